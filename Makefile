@@ -1,0 +1,74 @@
+# lmls: `make demo` and `make test` set everything up on a fresh Debian machine.
+SHELL := /bin/bash
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+export MUJOCO_GL ?= egl
+export PYOPENGL_PLATFORM ?= $(MUJOCO_GL)
+
+# Debian packages MuJoCo's off-screen rendering needs (EGL, with OSMesa as a fallback).
+GL_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1 libosmesa6
+GL_STAMP := $(VENV)/.gl-packages
+
+DEMO_DIR ?= runs/demo
+DEMO_EPISODES ?= 10
+
+.PHONY: all venv gl test test-slow test-lerobot lint format demo bench clean
+
+all: test
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --upgrade "pip>=23.2" -q
+	$(PY) -m pip install -e ".[dev]"
+	touch $(STAMP)
+
+$(GL_STAMP): | $(STAMP)
+	@missing=""; for p in $(GL_PACKAGES); do \
+	  dpkg-query -W -f='$${Status}' $$p 2>/dev/null | grep -q "install ok installed" || missing="$$missing $$p"; \
+	done; \
+	if [ -n "$$missing" ]; then \
+	  echo "installing Debian GL packages:$$missing"; \
+	  if [ "$$(id -u)" = 0 ]; then apt-get update -q && DEBIAN_FRONTEND=noninteractive apt-get install -y -q $$missing; \
+	  else sudo apt-get update -q && sudo DEBIAN_FRONTEND=noninteractive apt-get install -y -q $$missing; fi; \
+	fi
+	touch $(GL_STAMP)
+
+venv: $(STAMP) $(GL_STAMP)
+
+gl: $(GL_STAMP)
+
+test: venv
+	$(PY) -m pytest -m "not slow and not lerobot" -q; rc=$$?; [ $$rc -eq 5 ] && { echo "no tests ran"; exit 1; }; exit $$rc
+
+test-slow: venv
+	$(PY) -m pytest -m "slow" -q
+
+# Interoperability with LeRobot's own LeRobotDataset, in a separate venv (never a dependency).
+LEROBOT_VENV := .venv-lerobot
+$(LEROBOT_VENV)/.installed:
+	$(PYTHON) -m venv $(LEROBOT_VENV)
+	$(LEROBOT_VENV)/bin/pip install -q "lerobot==0.4.4"
+	touch $@
+
+test-lerobot: venv $(LEROBOT_VENV)/.installed
+	LMLS_LEROBOT_PYTHON=$(abspath $(LEROBOT_VENV))/bin/python $(PY) -m pytest -m lerobot -q
+
+lint: venv
+	$(VENV)/bin/ruff check src tests benchmarks
+	$(VENV)/bin/ruff format --check src tests benchmarks
+
+format: venv
+	$(VENV)/bin/ruff format src tests benchmarks
+	$(VENV)/bin/ruff check --fix src tests benchmarks
+
+demo: venv
+	$(VENV)/bin/lmls collect --task push --episodes $(DEMO_EPISODES) --out $(DEMO_DIR)/push --overwrite
+	$(VENV)/bin/lmls inspect $(DEMO_DIR)/push --out $(DEMO_DIR)/push-inspect.png
+
+bench: venv
+	$(PY) benchmarks/bench_data.py --out results/bench_data.json
+
+clean:
+	rm -rf $(VENV) $(LEROBOT_VENV) .pytest_cache .ruff_cache

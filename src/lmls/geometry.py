@@ -1,0 +1,333 @@
+"""SE(3) geometry: rigid transforms, quaternions, action encodings, frame changes.
+
+The only module in lmls that does matrix algebra on poses. Conventions:
+
+- A transform is a (..., 4, 4) float64 array `[[R, t], [0, 0, 0, 1]]` with R in
+  SO(3). Names say both frames: `transform_camera_to_world` maps points in the
+  camera frame to the world frame (p_w = T p_c); it is also the camera's pose in
+  the world.
+- A camera pose P_t is `transform_camera_to_world` at frame t. The action between
+  frames t and t+1 is the relative transform T_{t,t+1} = P_t^-1 P_{t+1}: the
+  motion of the camera expressed in the camera frame at t (paper, supplement
+  "Data Collection Details").
+- Quaternions carry their component order explicitly: "xyzw" (scalar last:
+  scipy, ROS, the authors' recordings) or "wxyz" (scalar first: MuJoCo).
+- Action encodings of a relative transform (paper, supplement "Training
+  Details"): `translation` (3-d, metres), `matrix` (12-d: the first three rows,
+  row-major), and `direction` (the authors' code: the unit translation, with its
+  length returned separately as the step size in metres).
+- Camera-frame motion to robot-frame motion with the hand-eye transform T_cr
+  (paper, supplement "Hardware Setup", eq. 1-2): T_r = T_cr^-1 T_c T_cr.
+"""
+
+from __future__ import annotations
+
+import enum
+from typing import Literal
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from lmls.errors import GeometryError, UnknownNameError
+
+__all__ = [
+    "ActionEncoding",
+    "QuatOrder",
+    "action_dim",
+    "camera_motion_to_robot_motion",
+    "check_se3",
+    "compose",
+    "decode_action",
+    "encode_action",
+    "identity",
+    "inverse",
+    "is_se3",
+    "make_transform",
+    "opengl_to_opencv_camera",
+    "matrix_to_quat",
+    "pose_from_position_quat",
+    "pose_to_position_quat",
+    "project_to_so3",
+    "quat_to_matrix",
+    "relative_transform",
+    "relative_transforms",
+    "robot_motion_to_camera_motion",
+    "rotation_angle",
+]
+
+QuatOrder = Literal["xyzw", "wxyz"]
+
+DEFAULT_ATOL = 1e-5
+"""Tolerance for rigidity checks: |R^T R - I|, |det R - 1| and the last row."""
+
+
+class ActionEncoding(str, enum.Enum):
+    """How a relative camera transform is turned into an action vector."""
+
+    TRANSLATION = "translation"
+    """3-d translation in metres, camera frame (the paper's translation tasks)."""
+    MATRIX = "matrix"
+    """12-d: the first three rows of the 4x4 transform (the paper's knob task)."""
+    DIRECTION = "direction"
+    """3-d unit translation; the step length is kept separately (the authors' code)."""
+
+    @classmethod
+    def parse(cls, name: str | ActionEncoding) -> ActionEncoding:
+        """The encoding called `name`; raises UnknownNameError listing the valid ones."""
+        if isinstance(name, ActionEncoding):
+            return name
+        try:
+            return cls(name)
+        except ValueError:
+            raise UnknownNameError("action encoding", name, [e.value for e in cls]) from None
+
+
+_ACTION_DIMS = {ActionEncoding.TRANSLATION: 3, ActionEncoding.MATRIX: 12, ActionEncoding.DIRECTION: 3}
+
+
+def action_dim(encoding: ActionEncoding | str) -> int:
+    """Length of the action vector of `encoding`."""
+    return _ACTION_DIMS[ActionEncoding.parse(encoding)]
+
+
+# --- Construction and validation -------------------------------------------------------------
+
+
+def identity(batch_shape: tuple[int, ...] = ()) -> np.ndarray:
+    """Identity transforms of shape (*batch_shape, 4, 4)."""
+    return np.broadcast_to(np.eye(4), (*batch_shape, 4, 4)).copy()
+
+
+def make_transform(rotation: np.ndarray, translation: np.ndarray) -> np.ndarray:
+    """Builds (..., 4, 4) transforms from (..., 3, 3) rotations and (..., 3) translations."""
+    rotation = np.asarray(rotation, dtype=np.float64)
+    translation = np.asarray(translation, dtype=np.float64)
+    batch = np.broadcast_shapes(rotation.shape[:-2], translation.shape[:-1])
+    out = identity(batch)
+    out[..., :3, :3] = rotation
+    out[..., :3, 3] = translation
+    return out
+
+
+def _rigidity_errors(transform: np.ndarray, atol: float) -> list[str]:
+    """What (if anything) stops `transform` from being a rigid transform."""
+    if transform.shape[-2:] != (4, 4):
+        return [f"shape {transform.shape} is not (..., 4, 4)"]
+    if not np.all(np.isfinite(transform)):
+        return ["it has NaN or infinite entries"]
+    problems = []
+    bottom = transform[..., 3, :]
+    if np.abs(bottom - np.array([0.0, 0.0, 0.0, 1.0])).max(initial=0.0) > atol:
+        problems.append("its last row is not [0, 0, 0, 1]")
+    rotation = transform[..., :3, :3]
+    gram = np.swapaxes(rotation, -1, -2) @ rotation
+    ortho = np.abs(gram - np.eye(3)).max(initial=0.0)
+    if ortho > atol:
+        problems.append(f"its rotation is not orthonormal (|R^T R - I| = {ortho:.2g})")
+    det = np.linalg.det(rotation) if rotation.size else np.ones(0)
+    if np.abs(det - 1.0).max(initial=0.0) > max(atol, 3 * ortho):
+        problems.append(f"its rotation has determinant {np.min(det):.4g}, not +1")
+    return problems
+
+
+def is_se3(transform: np.ndarray, atol: float = DEFAULT_ATOL) -> bool:
+    """Whether every transform in the (..., 4, 4) array is rigid and finite."""
+    return not _rigidity_errors(np.asarray(transform, dtype=np.float64), atol)
+
+
+def check_se3(transform: np.ndarray, what: str = "transform", atol: float = DEFAULT_ATOL) -> np.ndarray:
+    """Returns `transform` as float64 if rigid and finite, else raises GeometryError.
+
+    `what` names the thing in the message, e.g. "pose of frame 12 in poses.csv".
+    """
+    transform = np.asarray(transform, dtype=np.float64)
+    problems = _rigidity_errors(transform, atol)
+    if problems:
+        raise GeometryError(f"{what} is not a rigid transform: {'; '.join(problems)}")
+    return transform
+
+
+def project_to_so3(matrix: np.ndarray) -> np.ndarray:
+    """The rotation nearest (Frobenius norm) to each (..., 3, 3) matrix, via SVD."""
+    u, _, vt = np.linalg.svd(np.asarray(matrix, dtype=np.float64))
+    det = np.linalg.det(u @ vt)
+    fix = np.ones_like(u[..., 0, :])
+    fix[..., 2] = np.sign(det) + (det == 0)
+    return (u * fix[..., None, :]) @ vt
+
+
+# --- Group operations ------------------------------------------------------------------------
+
+
+def inverse(transform: np.ndarray) -> np.ndarray:
+    """T^-1 = [[R^T, -R^T t], [0, 1]] for (..., 4, 4) rigid transforms."""
+    transform = np.asarray(transform, dtype=np.float64)
+    rot_t = np.swapaxes(transform[..., :3, :3], -1, -2)
+    return make_transform(rot_t, -(rot_t @ transform[..., :3, 3:4])[..., 0])
+
+
+def compose(*transforms: np.ndarray) -> np.ndarray:
+    """The product T_1 T_2 ... T_n (broadcast over leading dimensions)."""
+    if not transforms:
+        return identity()
+    out = np.asarray(transforms[0], dtype=np.float64)
+    for transform in transforms[1:]:
+        out = out @ np.asarray(transform, dtype=np.float64)
+    return out
+
+
+def relative_transform(pose_a: np.ndarray, pose_b: np.ndarray) -> np.ndarray:
+    """T_ab = P_a^-1 P_b: the motion from pose a to pose b in the frame of pose a."""
+    return inverse(pose_a) @ np.asarray(pose_b, dtype=np.float64)
+
+
+def relative_transforms(poses: np.ndarray, stride: int = 1) -> np.ndarray:
+    """T_{t,t+stride} = P_t^-1 P_{t+stride} for a (T, 4, 4) trajectory: (T - stride, 4, 4)."""
+    poses = np.asarray(poses, dtype=np.float64)
+    if stride < 1:
+        raise ValueError(f"stride must be >= 1, got {stride}")
+    return relative_transform(poses[:-stride], poses[stride:])
+
+
+def rotation_angle(transform: np.ndarray) -> np.ndarray:
+    """Rotation angle in radians of each (..., 4, 4) transform (or (..., 3, 3) rotation)."""
+    transform = np.asarray(transform, dtype=np.float64)
+    rotation = transform[..., :3, :3]
+    cos = (np.trace(rotation, axis1=-2, axis2=-1) - 1.0) / 2.0
+    return np.arccos(np.clip(cos, -1.0, 1.0))
+
+
+# --- Frame changes ---------------------------------------------------------------------------
+
+
+def camera_motion_to_robot_motion(motion_camera: np.ndarray, transform_robot_to_camera: np.ndarray) -> np.ndarray:
+    """T_r = T_cr^-1 T_c T_cr (paper, supplement eq. 2).
+
+    `motion_camera` is the camera's relative motion T_{c0 c1} (camera frame);
+    `transform_robot_to_camera` is the hand-eye transform T_cr: it maps points in
+    the robot's end-effector (flange) frame to the camera frame, i.e. it is the
+    flange's pose seen from the camera. The result is the flange's relative
+    motion T_{r0 r1} in the flange frame.
+    """
+    t_cr = np.asarray(transform_robot_to_camera, dtype=np.float64)
+    return inverse(t_cr) @ np.asarray(motion_camera, dtype=np.float64) @ t_cr
+
+
+def robot_motion_to_camera_motion(motion_robot: np.ndarray, transform_robot_to_camera: np.ndarray) -> np.ndarray:
+    """The inverse frame change: T_c = T_cr T_r T_cr^-1."""
+    t_cr = np.asarray(transform_robot_to_camera, dtype=np.float64)
+    return t_cr @ np.asarray(motion_robot, dtype=np.float64) @ inverse(t_cr)
+
+
+def opengl_to_opencv_camera(pose: np.ndarray) -> np.ndarray:
+    """Re-expresses (..., 4, 4) camera poses from the OpenGL/MuJoCo camera convention
+    (x right, y up, looking along -z) in the OpenCV/COLMAP one (x right, y down,
+    looking along +z): P_cv = P_gl diag(1, -1, -1, 1). The map is its own inverse.
+    """
+    return np.asarray(pose, dtype=np.float64) @ np.diag([1.0, -1.0, -1.0, 1.0])
+
+
+# --- Quaternions -----------------------------------------------------------------------------
+
+
+def _check_order(order: str) -> None:
+    if order not in ("xyzw", "wxyz"):
+        raise UnknownNameError("quaternion order", order, ["xyzw", "wxyz"])
+
+
+def quat_to_matrix(quat: np.ndarray, order: QuatOrder) -> np.ndarray:
+    """(..., 4) unit quaternions in the stated component order -> (..., 3, 3) rotations.
+
+    Quaternions are normalised first; a zero or non-finite quaternion raises GeometryError.
+    """
+    _check_order(order)
+    quat = np.asarray(quat, dtype=np.float64)
+    if quat.shape[-1] != 4:
+        raise GeometryError(f"a quaternion has 4 components, got shape {quat.shape}")
+    norm = np.linalg.norm(quat, axis=-1, keepdims=True)
+    if not np.all(np.isfinite(quat)) or np.any(norm < 1e-8):
+        raise GeometryError("quaternion is zero or has NaN/infinite components")
+    xyzw = quat if order == "xyzw" else np.roll(quat, -1, axis=-1)
+    flat = (xyzw / norm).reshape(-1, 4)
+    return Rotation.from_quat(flat).as_matrix().reshape(*quat.shape[:-1], 3, 3)
+
+
+def matrix_to_quat(rotation: np.ndarray, order: QuatOrder) -> np.ndarray:
+    """(..., 3, 3) rotations -> (..., 4) unit quaternions with non-negative scalar part."""
+    _check_order(order)
+    rotation = np.asarray(rotation, dtype=np.float64)
+    flat = Rotation.from_matrix(rotation.reshape(-1, 3, 3)).as_quat()  # xyzw
+    flat = np.where(flat[:, 3:4] < 0, -flat, flat)
+    if order == "wxyz":
+        flat = np.roll(flat, 1, axis=-1)
+    return flat.reshape(*rotation.shape[:-2], 4)
+
+
+def pose_from_position_quat(position: np.ndarray, quat: np.ndarray, order: QuatOrder) -> np.ndarray:
+    """(..., 3) positions and (..., 4) quaternions -> (..., 4, 4) poses."""
+    position = np.asarray(position, dtype=np.float64)
+    if position.shape[-1] != 3:
+        raise GeometryError(f"a position has 3 components, got shape {position.shape}")
+    if not np.all(np.isfinite(position)):
+        raise GeometryError("position has NaN or infinite components")
+    return make_transform(quat_to_matrix(quat, order), position)
+
+
+def pose_to_position_quat(pose: np.ndarray, order: QuatOrder) -> tuple[np.ndarray, np.ndarray]:
+    """(..., 4, 4) poses -> ((..., 3) positions, (..., 4) quaternions in `order`)."""
+    pose = np.asarray(pose, dtype=np.float64)
+    return pose[..., :3, 3].copy(), matrix_to_quat(pose[..., :3, :3], order)
+
+
+# --- Action encodings ------------------------------------------------------------------------
+
+_MIN_STEP = 1e-9
+"""Translations shorter than this (metres) have no direction: they encode as zero."""
+
+
+def encode_action(motion: np.ndarray, encoding: ActionEncoding | str) -> np.ndarray:
+    """Relative transforms (..., 4, 4) -> action vectors (..., action_dim(encoding)).
+
+    `direction` returns unit vectors (zero for a motion shorter than 1e-9 m); get the
+    step lengths with `np.linalg.norm(motion[..., :3, 3], axis=-1)`.
+    """
+    encoding = ActionEncoding.parse(encoding)
+    motion = np.asarray(motion, dtype=np.float64)
+    translation = motion[..., :3, 3]
+    if encoding is ActionEncoding.TRANSLATION:
+        return translation.copy()
+    if encoding is ActionEncoding.MATRIX:
+        return motion[..., :3, :].reshape(*motion.shape[:-2], 12).copy()
+    length = np.linalg.norm(translation, axis=-1, keepdims=True)
+    return np.where(length > _MIN_STEP, translation / np.maximum(length, _MIN_STEP), 0.0)
+
+
+def decode_action(
+    action: np.ndarray, encoding: ActionEncoding | str, step_size: float | np.ndarray | None = None
+) -> np.ndarray:
+    """Action vectors (..., action_dim) -> relative transforms (..., 4, 4).
+
+    `translation`: pure translations. `matrix`: the 3x4 block, its rotation projected
+    onto SO(3) (a network's output need not be orthonormal). `direction`: the
+    direction normalised and scaled by `step_size` metres (required; the authors'
+    robot used 0.04).
+    """
+    encoding = ActionEncoding.parse(encoding)
+    action = np.asarray(action, dtype=np.float64)
+    dim = action_dim(encoding)
+    if action.shape[-1] != dim:
+        raise GeometryError(f"a {encoding.value} action has {dim} components, got shape {action.shape}")
+    if not np.all(np.isfinite(action)):
+        raise GeometryError(f"{encoding.value} action has NaN or infinite components")
+    batch = action.shape[:-1]
+    if encoding is ActionEncoding.TRANSLATION:
+        return make_transform(np.broadcast_to(np.eye(3), (*batch, 3, 3)), action)
+    if encoding is ActionEncoding.MATRIX:
+        block = action.reshape(*batch, 3, 4)
+        return make_transform(project_to_so3(block[..., :3]), block[..., 3])
+    if step_size is None:
+        raise GeometryError("decoding a direction action needs step_size (metres per step)")
+    length = np.linalg.norm(action, axis=-1, keepdims=True)
+    unit = np.where(length > _MIN_STEP, action / np.maximum(length, _MIN_STEP), 0.0)
+    step = np.asarray(step_size, dtype=np.float64)[..., None]
+    return make_transform(np.broadcast_to(np.eye(3), (*batch, 3, 3)), unit * step)
