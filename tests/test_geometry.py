@@ -46,9 +46,7 @@ def test_inverse_is_two_sided(t: np.ndarray) -> None:
 
 
 @given(transforms(), transforms(), transforms())
-def test_composition_is_associative_and_inverse_reverses_order(
-    a: np.ndarray, b: np.ndarray, c: np.ndarray
-) -> None:
+def test_composition_is_associative_and_inverse_reverses_order(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> None:
     np.testing.assert_allclose(g.compose(g.compose(a, b), c), g.compose(a, g.compose(b, c)), atol=1e-8)
     np.testing.assert_allclose(g.inverse(a @ b), g.inverse(b) @ g.inverse(a), atol=1e-8)
     assert g.is_se3(g.compose(a, b, c), atol=1e-8)
@@ -187,7 +185,7 @@ def test_check_se3_names_the_problem(matrix: np.ndarray, message: str) -> None:
     assert not g.is_se3(matrix)
     with pytest.raises(GeometryError, match=message):
         g.check_se3(matrix, what="pose of frame 3 in poses.csv")
-    with pytest.raises(GeometryError, match="poses.csv"):
+    with pytest.raises(GeometryError, match=r"poses\.csv"):
         g.check_se3(matrix, what="pose of frame 3 in poses.csv")
 
 

@@ -32,6 +32,7 @@ from lmls.errors import GeometryError, UnknownNameError
 
 __all__ = [
     "ActionEncoding",
+    "CameraConvention",
     "QuatOrder",
     "action_dim",
     "camera_motion_to_robot_motion",
@@ -40,11 +41,12 @@ __all__ = [
     "decode_action",
     "encode_action",
     "identity",
+    "interpolate_poses",
     "inverse",
     "is_se3",
     "make_transform",
-    "opengl_to_opencv_camera",
     "matrix_to_quat",
+    "opengl_to_opencv_camera",
     "pose_from_position_quat",
     "pose_to_position_quat",
     "project_to_so3",
@@ -53,6 +55,7 @@ __all__ = [
     "relative_transforms",
     "robot_motion_to_camera_motion",
     "rotation_angle",
+    "to_opencv_camera",
 ]
 
 QuatOrder = Literal["xyzw", "wxyz"]
@@ -225,6 +228,38 @@ def opengl_to_opencv_camera(pose: np.ndarray) -> np.ndarray:
     looking along +z): P_cv = P_gl diag(1, -1, -1, 1). The map is its own inverse.
     """
     return np.asarray(pose, dtype=np.float64) @ np.diag([1.0, -1.0, -1.0, 1.0])
+
+
+class CameraConvention(str, enum.Enum):
+    """Axis convention of a camera pose."""
+
+    OPENCV = "opencv"
+    """x right, y down, looking along +z (OpenCV, COLMAP, lmls datasets)."""
+    OPENGL = "opengl"
+    """x right, y up, looking along -z (OpenGL, MuJoCo, ARKit, RealSense T265)."""
+
+
+def to_opencv_camera(pose: np.ndarray, convention: CameraConvention | str) -> np.ndarray:
+    """Camera poses in `convention` re-expressed in the OpenCV convention."""
+    if CameraConvention(convention) is CameraConvention.OPENGL:
+        return opengl_to_opencv_camera(pose)
+    return np.asarray(pose, dtype=np.float64)
+
+
+def interpolate_poses(times: np.ndarray, poses: np.ndarray, query_times: np.ndarray) -> np.ndarray:
+    """Poses at `query_times` from (N, 4, 4) `poses` sampled at increasing `times`:
+    positions linearly, rotations by spherical linear interpolation. Queries outside
+    [times[0], times[-1]] are clamped to the end poses."""
+    from scipy.spatial.transform import Slerp
+
+    times = np.asarray(times, dtype=np.float64)
+    poses = np.asarray(poses, dtype=np.float64)
+    if len(times) != len(poses) or len(times) < 2 or np.any(np.diff(times) <= 0):
+        raise GeometryError("interpolation needs >= 2 poses at strictly increasing times")
+    query = np.clip(np.asarray(query_times, dtype=np.float64), times[0], times[-1])
+    position = np.stack([np.interp(query, times, poses[:, k, 3]) for k in range(3)], axis=-1)
+    rotation = Slerp(times, Rotation.from_matrix(poses[:, :3, :3]))(query).as_matrix()
+    return make_transform(rotation, position)
 
 
 # --- Quaternions -----------------------------------------------------------------------------

@@ -1,0 +1,174 @@
+"""The `lmls` command: thin sub-commands, each a config dataclass and one library call.
+
+Errors on user input print one line and exit non-zero; set LMLS_DEBUG=1 for the
+traceback. Every command saves its resolved config next to its output.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated, Any
+
+import tyro
+
+from lmls import __version__
+from lmls.config_io import save_config
+from lmls.errors import LmlsError
+
+__all__ = ["main"]
+
+log = logging.getLogger("lmls")
+
+
+@dataclass(frozen=True)
+class Command:
+    """A sub-command: its config type, what runs it, and a one-line description."""
+
+    config: type
+    run: Callable[[Any], None]
+    summary: str
+
+
+# --- collect ---------------------------------------------------------------------------------
+
+
+def _run_collect(config: Any) -> None:
+    from lmls.sources.collect import collect
+
+    result = collect(config)
+    print(
+        f"kept {result.kept} episodes ({result.frames} frames), discarded {result.discarded} "
+        f"failed attempts, {result.seconds:.1f} s ({result.frames_per_second:.1f} frames/s) -> {result.root}"
+    )
+
+
+# --- inspect ---------------------------------------------------------------------------------
+
+
+@dataclass
+class InspectConfig:
+    """Print what a dataset holds and write a PNG of frames and camera trajectories."""
+
+    dataset: Annotated[Path, tyro.conf.Positional]
+    """Dataset folder (LeRobot v3 layout with camera poses)."""
+    out: Path | None = None
+    """PNG to write (default: <dataset>-inspect.png beside the dataset)."""
+    stride: int = 1
+    """Read every stride-th frame (the authors used 5)."""
+    episodes: int = 3
+    """Episodes whose frames the PNG shows."""
+    json: bool = False
+    """Print the summary as JSON instead of a table."""
+
+
+def _run_inspect(config: InspectConfig) -> None:
+    import json
+
+    from rich.console import Console
+    from rich.table import Table
+
+    from lmls.data.dataset import EpisodeDataset
+    from lmls.data.inspect import plot_dataset, summarize
+
+    with EpisodeDataset(config.dataset, stride=config.stride) as ds:
+        summary = summarize(ds)
+        out = config.out or config.dataset.parent / f"{config.dataset.name}-inspect.png"
+        plot_dataset(ds, out, episodes=config.episodes)
+    save_config(out.with_suffix(".config.json"), "inspect", config)
+    if config.json:
+        print(json.dumps(summary.as_dict(), indent=2))
+        return
+    table = Table(title=f"{summary.root}", show_header=False)
+    for key, value in summary.as_dict().items():
+        table.add_row(key, f"{value:.3f}" if isinstance(value, float) else str(value))
+    Console().print(table)
+    print(f"wrote {out}")
+
+
+# --- registry --------------------------------------------------------------------------------
+
+
+def _commands() -> dict[str, Command]:
+    from lmls.sources.collect import CollectConfig
+    from lmls.sources.importers import IMPORTERS
+
+    commands = {
+        "collect": Command(
+            CollectConfig, _run_collect, "record scripted-expert demos of a simulated task from the wrist camera"
+        ),
+        "inspect": Command(InspectConfig, _run_inspect, "summarise a dataset and plot frames and trajectories"),
+    }
+    for name in IMPORTERS:
+        importer = IMPORTERS.get(name)
+        commands[f"import {name}"] = Command(importer.config, importer.run, importer.summary)
+    return commands
+
+
+_TYRO_CONFIG = (tyro.conf.OmitArgPrefixes, tyro.conf.EnumChoicesFromValues)
+
+
+def _print_overview(commands: dict[str, Command]) -> None:
+    print(f"lmls {__version__}: goal-image manipulation controllers from demonstration videos\n")
+    print("usage: lmls <command> [options]      lmls <command> --help for its options\n")
+    print("commands:")
+    width = max(len(name) for name in commands)
+    for name, command in commands.items():
+        print(f"  {name:<{width}}  {command.summary}")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the `lmls` console script."""
+    args = list(sys.argv[1:] if argv is None else argv)
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    logging.getLogger("lmls").setLevel(logging.INFO)
+    debug = os.environ.get("LMLS_DEBUG", "") not in ("", "0")
+    try:
+        commands = _commands()
+        if not args or args[0] in ("-h", "--help", "help"):
+            _print_overview(commands)
+            return 0
+        if args[0] == "--version":
+            print(__version__)
+            return 0
+        name = args[0]
+        rest = args[1:]
+        if name == "import":
+            if not rest or rest[0].startswith("-"):
+                formats = [n.split(" ", 1)[1] for n in commands if n.startswith("import ")]
+                print(f"usage: lmls import <format> ...   formats: {', '.join(formats)}")
+                return 0 if rest and rest[0] in ("-h", "--help") else 2
+            name, rest = f"import {rest[0]}", rest[1:]
+        if name not in commands:
+            available = sorted({n.split(" ")[0] for n in commands})
+            kind = "import format" if name.startswith("import ") else "command"
+            shown = name.split(" ", 1)[-1]
+            options = (
+                [n.split(" ", 1)[1] for n in commands if n.startswith("import ")] if kind != "command" else available
+            )
+            print(f"lmls: error: unknown {kind} {shown!r}; available: {', '.join(options)}", file=sys.stderr)
+            return 2
+        command = commands[name]
+        try:
+            config = tyro.cli(
+                command.config, args=rest, prog=f"lmls {name}", description=command.summary, config=_TYRO_CONFIG
+            )
+        except ValueError as err:  # a config's __post_init__ rejected a value
+            if debug:
+                raise
+            print(f"lmls {name}: error: {err}", file=sys.stderr)
+            return 2
+        command.run(config)
+        return 0
+    except LmlsError as err:
+        if debug:
+            raise
+        print(f"lmls: error: {err}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("lmls: interrupted", file=sys.stderr)
+        return 130

@@ -1,0 +1,63 @@
+"""Configs as JSON: every command saves the resolved config next to its output.
+
+Configs are dataclasses (tyro turns them into the CLI); this module turns them
+into JSON-ready dicts and back, so runs and checkpoints record exactly what
+produced them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime as _dt
+import enum
+import json
+import sys
+from pathlib import Path
+from typing import Any, TypeVar
+
+from lmls import __version__
+
+__all__ = ["config_record", "config_to_dict", "save_config"]
+
+T = TypeVar("T")
+
+
+def _plain(value: Any) -> Any:
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: _plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, enum.Enum):
+        return value.value
+    if isinstance(value, Path):
+        return str(value)
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_plain(v) for v in value]
+    return value
+
+
+def config_to_dict(config: object) -> dict[str, Any]:
+    """A config dataclass as a JSON-ready dict (enums by value, paths as strings)."""
+    if not dataclasses.is_dataclass(config):
+        raise TypeError(f"expected a dataclass, got {type(config).__name__}")
+    return _plain(config)
+
+
+def config_record(command: str, config: object) -> dict[str, Any]:
+    """What a command saves: its name, lmls version, time, argv and resolved config."""
+    return {
+        "command": command,
+        "lmls_version": __version__,
+        "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "argv": sys.argv[1:],
+        "config_type": type(config).__name__,
+        "config": config_to_dict(config),
+    }
+
+
+def save_config(path: Path, command: str, config: object) -> Path:
+    """Writes `config_record(command, config)` to `path` as indented JSON."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(config_record(command, config), indent=2) + "\n")
+    return path

@@ -1,0 +1,208 @@
+"""Video files with PyAV: encode RGB frames, decode them sequentially or at a timestamp.
+
+lmls writes what LeRobot writes by default (AV1 through libsvtav1, yuv420p, a
+keyframe every 2 frames so that random access decodes at most one extra frame)
+and reads any codec FFmpeg decodes (LeRobot's AV1 through libdav1d, H.264, ...).
+Several episodes share one file; each episode is a [from, to) timestamp range.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from dataclasses import dataclass
+from fractions import Fraction
+from pathlib import Path
+
+import numpy as np
+
+from lmls.errors import DatasetError
+
+__all__ = ["VideoEncoder", "VideoReader", "VideoSettings", "decode_frames", "probe_video"]
+
+os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints its banner to stderr unless told not to
+
+
+@dataclass(frozen=True)
+class VideoSettings:
+    """How videos are encoded."""
+
+    codec: str = "libsvtav1"
+    """FFmpeg encoder: libsvtav1 (AV1, LeRobot's default) or libx264 (H.264)."""
+    crf: int = 30
+    """Constant rate factor: lower is higher quality and larger files (LeRobot uses 30)."""
+    gop: int = 2
+    """Frames between keyframes; small values make random access cheap (LeRobot uses 2)."""
+    pix_fmt: str = "yuv420p"
+    """Pixel format of the stream; yuv420p plays everywhere and needs even sizes."""
+    preset: int = 10
+    """Encoder speed preset (libsvtav1: 0 slowest .. 13 fastest; ignored by libx264)."""
+
+    def __post_init__(self) -> None:
+        import av
+
+        if self.codec not in av.codecs_available:
+            raise DatasetError(f"video codec {self.codec!r} is not in this PyAV build; use libsvtav1 or libx264")
+        if not 0 <= self.crf <= 63:
+            raise ValueError(f"crf must be in [0, 63], got {self.crf}")
+        if self.gop < 1:
+            raise ValueError(f"gop must be >= 1, got {self.gop}")
+
+    @property
+    def codec_label(self) -> str:
+        """The codec's name as LeRobot records it in info.json (av1, h264)."""
+        return {"libsvtav1": "av1", "libaom-av1": "av1", "libx264": "h264"}.get(self.codec, self.codec)
+
+
+class VideoEncoder:
+    """Appends RGB uint8 frames of one size to an MP4 file at a constant frame rate."""
+
+    def __init__(self, path: Path, fps: int, width: int, height: int, settings: VideoSettings) -> None:
+        import av
+
+        if width % 2 or height % 2:
+            raise DatasetError(f"{path}: {settings.pix_fmt} video needs even frame sizes, got {width}x{height}")
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.width, self.height, self.fps = width, height, fps
+        self.frames_written = 0
+        self._container = av.open(str(self.path), mode="w")
+        self._stream = self._container.add_stream(settings.codec, rate=fps)
+        self._stream.width, self._stream.height = width, height
+        self._stream.pix_fmt = settings.pix_fmt
+        self._stream.time_base = Fraction(1, fps)
+        self._stream.codec_context.gop_size = settings.gop
+        options = {"crf": str(settings.crf), "g": str(settings.gop)}
+        if settings.codec == "libsvtav1":
+            options["preset"] = str(settings.preset)
+        elif settings.codec == "libx264":
+            options["preset"] = "veryfast"
+        self._stream.options = options
+
+    def write(self, frame: np.ndarray) -> None:
+        """Encodes one (H, W, 3) uint8 RGB frame."""
+        import av
+
+        if frame.shape != (self.height, self.width, 3) or frame.dtype != np.uint8:
+            raise DatasetError(
+                f"{self.path}: frames must be ({self.height}, {self.width}, 3) uint8, got {frame.shape} {frame.dtype}"
+            )
+        video_frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(frame), format="rgb24")
+        video_frame.pts = self.frames_written
+        for packet in self._stream.encode(video_frame):
+            self._container.mux(packet)
+        self.frames_written += 1
+
+    def close(self) -> None:
+        """Flushes the encoder and closes the file."""
+        if self._container is None:
+            return
+        for packet in self._stream.encode():
+            self._container.mux(packet)
+        self._container.close()
+        self._container = None
+
+    def __enter__(self) -> VideoEncoder:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _open(path: Path):
+    import av
+
+    if not Path(path).is_file():
+        raise DatasetError(f"{path}: video file is missing")
+    try:
+        return av.open(str(path))
+    except av.error.FFmpegError as err:
+        raise DatasetError(f"{path}: cannot open video ({err})") from None
+
+
+def probe_video(path: Path) -> dict[str, object]:
+    """Codec, size, pixel format and frame rate of the first video stream."""
+    with _open(path) as container:
+        if not container.streams.video:
+            raise DatasetError(f"{path}: has no video stream")
+        stream = container.streams.video[0]
+        return {
+            "codec": stream.codec_context.name,
+            "width": stream.codec_context.width,
+            "height": stream.codec_context.height,
+            "pix_fmt": stream.codec_context.pix_fmt,
+            "fps": float(stream.average_rate or stream.base_rate or 0),
+            "frames": stream.frames,
+        }
+
+
+def decode_frames(path: Path, start_s: float = 0.0, end_s: float = float("inf")) -> Iterator[tuple[float, np.ndarray]]:
+    """Yields (timestamp in seconds, (H, W, 3) uint8 RGB) for frames with start_s <= t < end_s."""
+    import av
+
+    with _open(path) as container:
+        stream = container.streams.video[0]
+        stream.thread_type = "AUTO"
+        tb = float(stream.time_base)
+        if start_s > 0:
+            container.seek(int(start_s / tb), stream=stream, backward=True, any_frame=False)
+        try:
+            for frame in container.decode(stream):
+                t = frame.pts * tb
+                if t < start_s - 1e-6:
+                    continue
+                if t >= end_s - 1e-6:
+                    break
+                yield t, frame.to_ndarray(format="rgb24")
+        except av.error.FFmpegError as err:
+            raise DatasetError(f"{path}: video is truncated or corrupt ({err})") from None
+
+
+class VideoReader:
+    """Random access to frames of one video by timestamp.
+
+    Keeps the file open and decodes forward from the nearest keyframe; reading
+    frames in increasing order never seeks twice.
+    """
+
+    def __init__(self, path: Path, tolerance_s: float = 1e-4) -> None:
+        import av
+
+        self._av = av
+        self.path = Path(path)
+        self._container = _open(self.path)
+        if not self._container.streams.video:
+            raise DatasetError(f"{path}: has no video stream")
+        self._stream = self._container.streams.video[0]
+        self._tb = float(self._stream.time_base)
+        self._tolerance = tolerance_s
+        self._iter: Iterator | None = None
+        self._last_t = float("inf")
+
+    def frame_at(self, timestamp_s: float) -> np.ndarray:
+        """The (H, W, 3) uint8 RGB frame shown at `timestamp_s`."""
+        av = self._av
+        if self._iter is None or timestamp_s <= self._last_t or timestamp_s - self._last_t > 1.0:
+            self._container.seek(int(max(timestamp_s - self._tolerance, 0) / self._tb), stream=self._stream)
+            self._iter = self._container.decode(self._stream)
+        try:
+            for frame in self._iter:
+                t = frame.pts * self._tb
+                self._last_t = t
+                if t >= timestamp_s - self._tolerance:
+                    if t > timestamp_s + self._tolerance:
+                        break
+                    return frame.to_ndarray(format="rgb24")
+        except av.error.FFmpegError as err:
+            raise DatasetError(f"{self.path}: video is truncated or corrupt ({err})") from None
+        self._iter = None
+        raise DatasetError(f"{self.path}: no frame at t={timestamp_s:.4f} s (video truncated?)")
+
+    def close(self) -> None:
+        self._container.close()
+
+    def __enter__(self) -> VideoReader:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

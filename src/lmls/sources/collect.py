@@ -1,0 +1,207 @@
+"""`lmls collect`: scripted-expert demonstrations from the simulated wrist camera.
+
+Each attempt k resets the task to the configuration drawn from (seed, k) and runs
+the expert until the task is solved, then `settle_steps` more, so the last frame
+(the goal image) shows the finished task. With `action_noise`, Gaussian noise is
+added to the expert's motion command and the camera poses record the motion that
+was actually executed; the gripper label stays the expert's command.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from lmls.config_io import config_record, config_to_dict
+from lmls.data.episode import Episode
+from lmls.data.video import VideoSettings
+from lmls.data.writer import DatasetWriter
+from lmls.errors import SourceError
+from lmls.sources.metaworld_tasks import TASKS, SimTask
+from lmls.sources.sim_camera import SimCameraConfig
+
+__all__ = ["CollectConfig", "CollectResult", "collect", "episode_seed", "record_episode"]
+
+log = logging.getLogger(__name__)
+
+CAMERA = "wrist"
+"""Camera name in the dataset (feature observation.images.wrist)."""
+
+
+@dataclass
+class CollectConfig:
+    """Record scripted-expert episodes of a simulated task from the wrist camera."""
+
+    # What to record
+    task: str = "push"
+    """Simulated task (push, pick-place, door-open, dial-turn, ...)."""
+    episodes: int = 100
+    """Number of episodes to keep."""
+    out: Path = Path("runs/push")
+    """Output dataset folder (LeRobot v3 layout)."""
+    seed: int = 0
+    """Base seed: attempt k uses the configuration and noise drawn from (seed, k)."""
+    # Demonstrations
+    action_noise: float = 0.0
+    """Std of Gaussian noise added to the expert's xyz command, Meta-World units (1 = 1 cm per step)."""
+    max_steps: int | None = None
+    """Steps before an attempt is cut off and counted as failed (None: the task's default)."""
+    settle_steps: int = 5
+    """Steps recorded after the task is first solved; the last frame is the goal image."""
+    keep_failures: bool = False
+    """Keep episodes that did not solve the task (they are discarded by default)."""
+    max_attempts: int | None = None
+    """Attempts before giving up on reaching `episodes` successes (None: 2 x episodes + 10)."""
+    # Camera and storage
+    camera: SimCameraConfig = field(default_factory=SimCameraConfig)
+    """The simulated wrist camera."""
+    video: VideoSettings = field(default_factory=VideoSettings)
+    """Video encoding."""
+    overwrite: bool = False
+    """Replace the output folder if it exists."""
+    progress: bool = True
+    """Show a progress bar."""
+
+    def __post_init__(self) -> None:
+        TASKS.get(self.task)
+        if self.episodes < 1:
+            raise ValueError(f"episodes must be >= 1, got {self.episodes}")
+        if self.action_noise < 0:
+            raise ValueError(f"action_noise must be >= 0, got {self.action_noise}")
+        if self.max_steps is not None and self.max_steps < 1:
+            raise ValueError(f"max_steps must be >= 1, got {self.max_steps}")
+        if self.settle_steps < 0:
+            raise ValueError(f"settle_steps must be >= 0, got {self.settle_steps}")
+
+    @property
+    def attempts_allowed(self) -> int:
+        return self.max_attempts if self.max_attempts is not None else 2 * self.episodes + 10
+
+
+@dataclass
+class CollectResult:
+    """What `collect` did."""
+
+    root: Path
+    kept: int
+    discarded: int
+    frames: int
+    seconds: float
+
+    @property
+    def frames_per_second(self) -> float:
+        return self.frames / max(self.seconds, 1e-9)
+
+
+def episode_seed(seed: int, attempt: int) -> int:
+    """The reset seed of attempt `attempt` under base seed `seed`."""
+    return int(np.random.SeedSequence([seed, attempt]).generate_state(1)[0])
+
+
+def record_episode(
+    task: SimTask, seed: int, max_steps: int, settle_steps: int, action_noise: float, noise_rng: np.random.Generator
+) -> Episode:
+    """Runs the expert once from the configuration drawn from `seed`; returns the episode."""
+    step = task.reset(seed)
+    images, poses, states = [step.image], [step.camera_pose], [step.state]
+    rewards, successes, expert, executed = [], [], [], []
+    solved_at = None
+    for t in range(max_steps):
+        command = task.expert_action()
+        action = command.copy()
+        if action_noise > 0:
+            action[:3] += noise_rng.normal(0.0, action_noise, size=3)
+        action = np.clip(action, -1.0, 1.0)
+        step = task.step(action)
+        expert.append(command)
+        executed.append(action)
+        images.append(step.image)
+        poses.append(step.camera_pose)
+        states.append(step.state)
+        rewards.append(step.reward)
+        successes.append(step.success)
+        if step.success and solved_at is None:
+            solved_at = t + 1
+        if solved_at is not None and t + 1 - solved_at >= settle_steps:
+            break
+    final_command = task.expert_action()
+    expert.append(final_command)
+    executed.append(np.zeros(4))
+    rewards.append(0.0)
+    successes.append(successes[-1] if successes else False)
+    length = len(images)
+    done = np.zeros(length, bool)
+    done[-1] = True
+    expert_arr = np.stack(expert).astype(np.float32)
+    return Episode(
+        images={CAMERA: np.stack(images)},
+        camera_poses=np.stack(poses),
+        task=task.spec.description,
+        gripper_labels=(expert_arr[:, 3] > 0).astype(np.int64),
+        success=bool(step.success),
+        extras={
+            "observation.environment_state": np.stack(states).astype(np.float32),
+            "expert_command": expert_arr,
+            "executed_command": np.stack(executed).astype(np.float32),
+            "next.reward": np.asarray(rewards, np.float32),
+            "next.success": np.asarray(successes, bool),
+            "next.done": done,
+        },
+        info={
+            "name": f"{task.name}-seed{seed}",
+            "seed": seed,
+            "task": task.name,
+            "env": task.spec.env_name,
+            "solved_at_step": solved_at,
+            "action_noise": action_noise,
+        },
+    )
+
+
+def collect(config: CollectConfig) -> CollectResult:
+    """Records `config.episodes` episodes and writes them as one dataset."""
+    from tqdm import tqdm
+
+    start = time.perf_counter()
+    with SimTask(config.task, config.camera) as task:
+        max_steps = config.max_steps or task.spec.max_steps
+        source = {
+            "kind": "metaworld",
+            "task": config.task,
+            "env": task.spec.env_name,
+            "camera": config_to_dict(config.camera),
+            "expert": task.spec.policy,
+        }
+        writer = DatasetWriter(
+            config.out, fps=task.fps, video=config.video, robot_type="sawyer", overwrite=config.overwrite, source=source
+        )
+        writer.attach_json("lmls_config.json", config_record("collect", config))
+        kept = discarded = frames = 0
+        bar = tqdm(total=config.episodes, desc=f"collect {config.task}", unit="ep", disable=not config.progress)
+        with writer, bar:
+            for attempt in range(config.attempts_allowed):
+                if kept == config.episodes:
+                    break
+                seed = episode_seed(config.seed, attempt)
+                noise_rng = np.random.default_rng([config.seed, attempt, 1])
+                episode = record_episode(task, seed, max_steps, config.settle_steps, config.action_noise, noise_rng)
+                episode.info["attempt"] = attempt
+                if episode.success or config.keep_failures:
+                    writer.add_episode(episode)
+                    kept += 1
+                    frames += episode.length
+                    bar.update(1)
+                else:
+                    discarded += 1
+                bar.set_postfix(discarded=discarded)
+            if kept < config.episodes:
+                raise SourceError(
+                    f"{config.task}: only {kept} of {config.episodes} episodes succeeded in "
+                    f"{config.attempts_allowed} attempts ({discarded} discarded); lower --action-noise, "
+                    "raise --max-steps or --max-attempts, or pass --keep-failures"
+                )
+    return CollectResult(Path(config.out), kept, discarded, frames, time.perf_counter() - start)

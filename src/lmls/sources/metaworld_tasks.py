@@ -1,0 +1,161 @@
+"""Meta-World v3 tasks seen from the wrist camera, with their scripted experts.
+
+Each registered task pairs a Meta-World environment with its expert policy and a
+language description. `SimTask` resets to a reproducible random configuration
+from an integer seed, steps with Meta-World's action ([dx, dy, dz] in [-1, 1],
+1 = 1 cm of hand motion, then the gripper command: -1 open, +1 close), renders
+the wrist camera and reports its 4x4 world pose in the OpenCV convention.
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+
+from lmls import geometry
+from lmls.errors import SourceError
+from lmls.registry import Registry
+from lmls.sources.sim_camera import SimCameraConfig, apply_camera_config
+
+__all__ = ["CAMERA_NAME", "TASKS", "SimStep", "SimTask", "SimTaskSpec", "make_sim_task"]
+
+CAMERA_NAME = "gripperPOV"
+"""Meta-World's wrist camera: upright, tracking the hand with a fixed orientation."""
+
+
+@dataclass(frozen=True)
+class SimTaskSpec:
+    """A Meta-World environment and the scripted expert that solves it."""
+
+    env_name: str
+    """Meta-World v3 environment name, e.g. "push-v3"."""
+    policy: str
+    """Expert policy class in `metaworld.policies`."""
+    description: str
+    """The task in words (stored as the dataset's task string)."""
+    max_steps: int = 300
+    """Environment steps before an episode is cut off (Meta-World allows 500)."""
+
+
+TASKS: Registry[SimTaskSpec] = Registry("task")
+TASKS.add("push", SimTaskSpec("push-v3", "SawyerPushV3Policy", "push the puck to the goal"))
+TASKS.add(
+    "pick-place", SimTaskSpec("pick-place-v3", "SawyerPickPlaceV3Policy", "pick up the puck and place it at the goal")
+)
+TASKS.add("door-open", SimTaskSpec("door-open-v3", "SawyerDoorOpenV3Policy", "open the door"))
+TASKS.add("dial-turn", SimTaskSpec("dial-turn-v3", "SawyerDialTurnV3Policy", "turn the dial"))
+
+
+@dataclass
+class SimStep:
+    """What one environment step (or reset) returns."""
+
+    image: np.ndarray
+    """(H, W, 3) uint8 RGB from the wrist camera."""
+    camera_pose: np.ndarray
+    """(4, 4) transform_camera_to_world, OpenCV convention (x right, y down, z forward)."""
+    state: np.ndarray
+    """(39,) Meta-World observation: hand xyz, gripper opening, object poses, goal xyz."""
+    reward: float
+    """Meta-World's dense reward for the step (0 after a reset)."""
+    success: bool
+    """Whether the task is solved in this state."""
+    info: dict
+    """Meta-World's info dict (near_object, grasp_success, obj_to_target, ...)."""
+
+
+class SimTask:
+    """One Meta-World environment rendered from the wrist camera."""
+
+    def __init__(self, name: str, camera: SimCameraConfig | None = None) -> None:
+        os.environ.setdefault("MUJOCO_GL", "egl")
+        self.name = name
+        self.spec = TASKS.get(name)
+        self.camera = camera or SimCameraConfig()
+        try:
+            import metaworld
+            import mujoco
+
+            policies = importlib.import_module("metaworld.policies")
+        except ImportError as err:
+            raise SourceError(f"the simulator needs metaworld and mujoco ({err}); run `make venv`") from None
+        self._mujoco = mujoco
+        benchmark = metaworld.MT1(self.spec.env_name, seed=0)  # MT1: the goal is visible to the expert
+        self.env = benchmark.train_classes[self.spec.env_name]()
+        self.env.set_task(benchmark.train_tasks[0])
+        self.env.max_path_length = max(self.spec.max_steps, 1) + 1
+        self.expert = getattr(policies, self.spec.policy)()
+        warnings.filterwarnings("ignore", message="Constant\\(s\\) may be too high", category=UserWarning)
+        model = self.env.model
+        self.camera_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, CAMERA_NAME)
+        apply_camera_config(model, self.camera_id, self.camera)
+        size = self.camera.image_size
+        try:
+            self._renderer = mujoco.Renderer(model, size, size)
+        except Exception as err:  # mujoco raises plain Exceptions when no GL context can be made
+            raise SourceError(
+                f"cannot render off-screen with MUJOCO_GL={os.environ.get('MUJOCO_GL')} ({err}); "
+                "install libegl1 libgl1-mesa-dri (or libosmesa6 and set MUJOCO_GL=osmesa): `make gl`"
+            ) from None
+        self._state = np.zeros(39)
+
+    @property
+    def fps(self) -> int:
+        """Control rate of the environment, steps per second (Meta-World: 80)."""
+        return round(1.0 / self.env.dt)
+
+    def reset(self, seed: int) -> SimStep:
+        """Resets to the random object/goal configuration drawn from `seed`."""
+        # Meta-World draws the configuration from its own seeded generator, re-drawing
+        # configurations it rejects (e.g. puck too close to the goal).
+        self.env._freeze_rand_vec = False
+        self.env.seeded_rand_vec = True
+        self.env.seed(int(seed) % 2**32)
+        state, info = self.env.reset()
+        self._state = state
+        return self._observe(0.0, False, info)
+
+    def step(self, action: np.ndarray) -> SimStep:
+        """Applies a Meta-World action [dx, dy, dz, grip] (clipped to [-1, 1])."""
+        action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
+        state, reward, _, _, info = self.env.step(action)
+        self._state = state
+        return self._observe(float(reward), bool(info.get("success", 0.0)), info)
+
+    def expert_action(self) -> np.ndarray:
+        """The scripted expert's action [dx, dy, dz, grip] for the current state."""
+        return np.clip(self.expert.get_action(self._state), -1.0, 1.0)
+
+    def camera_pose(self) -> np.ndarray:
+        """(4, 4) world pose of the wrist camera, OpenCV convention."""
+        data = self.env.data
+        pose_gl = geometry.make_transform(data.cam_xmat[self.camera_id].reshape(3, 3), data.cam_xpos[self.camera_id])
+        return geometry.opengl_to_opencv_camera(pose_gl)
+
+    def render(self) -> np.ndarray:
+        """(H, W, 3) uint8 RGB image from the wrist camera, the right way up."""
+        self._renderer.update_scene(self.env.data, camera=self.camera_id)
+        return self._renderer.render().copy()
+
+    def _observe(self, reward: float, success: bool, info: dict) -> SimStep:
+        return SimStep(self.render(), self.camera_pose(), self._state.copy(), reward, success, dict(info))
+
+    def close(self) -> None:
+        self._renderer.close()
+        self.env.close()
+
+    def __enter__(self) -> SimTask:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def make_sim_task(name: str, camera: SimCameraConfig | None = None) -> SimTask:
+    """The registered simulated task `name` (raises UnknownNameError listing the tasks)."""
+    TASKS.get(name)
+    return SimTask(name, camera)

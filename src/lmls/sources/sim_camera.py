@@ -1,0 +1,100 @@
+"""The simulated wrist camera: what it sees is an option, so its effect can be measured.
+
+The prototype findings in DESIGN.md are mixed on whether the default Meta-World
+gripper view lets a goal image identify the goal, so the camera's mount offset,
+field of view and the table's texture are configurable here.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["SimCameraConfig", "TableTexture", "apply_camera_config", "table_texture_image"]
+
+
+class TableTexture(str, enum.Enum):
+    """How the table top looks."""
+
+    WOOD = "wood"
+    """Meta-World's wood texture (the default)."""
+    PLAIN = "plain"
+    """A uniform grey table: no texture cue at all."""
+    GRID = "grid"
+    """A two-colour checkerboard with 4 cm squares: strong cues of position and motion."""
+
+
+@dataclass(frozen=True)
+class SimCameraConfig:
+    """The simulated wrist camera (Meta-World's `gripperPOV`, which rides on the hand
+    with a fixed, downward-looking orientation)."""
+
+    image_size: int = 224
+    """Rendered image height and width, pixels (store e.g. 240 to random-crop 224 later)."""
+    fov: float = 90.0
+    """Vertical field of view, degrees (Meta-World's gripperPOV has 90)."""
+    mount_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Camera shift from the stock mount, metres, world frame (x right, y away from the robot, z up)."""
+    table_texture: TableTexture = TableTexture.WOOD
+    """Table top appearance."""
+    shadows: bool = False
+    """Render shadows and anti-aliasing (about 7x slower off-screen; off by default)."""
+
+    def __post_init__(self) -> None:
+        if not 16 <= self.image_size <= 1024 or self.image_size % 2:
+            raise ValueError(f"image_size must be even and in [16, 1024] pixels, got {self.image_size}")
+        if not 10.0 <= self.fov <= 170.0:
+            raise ValueError(f"fov must be in [10, 170] degrees, got {self.fov}")
+        if len(self.mount_offset) != 3 or max(abs(v) for v in self.mount_offset) > 0.5:
+            raise ValueError(f"mount_offset must be 3 numbers within +-0.5 m, got {self.mount_offset}")
+        object.__setattr__(self, "table_texture", TableTexture(self.table_texture))
+
+
+def table_texture_image(kind: TableTexture, height: int, width: int, channels: int) -> np.ndarray | None:
+    """Texture pixels (height, width, channels) uint8 for `kind`, or None to keep the model's."""
+    if kind is TableTexture.WOOD:
+        return None
+    if kind is TableTexture.PLAIN:
+        return np.full((height, width, channels), 150, np.uint8)
+    # Meta-World maps the 0.8 m table top onto one face of the cube texture: 20 squares
+    # across a face are 4 cm squares on the table.
+    face = width
+    rows, cols = np.mgrid[:height, :width]
+    square = max(face // 20, 1)
+    light = ((rows % face) // square + cols // square) % 2 == 0
+    image = np.empty((height, width, channels), np.uint8)
+    image[...] = np.array([70, 95, 150, 255][:channels], np.uint8)
+    image[light] = np.array([205, 205, 195, 255][:channels], np.uint8)
+    return image
+
+
+def apply_camera_config(model, camera_id: int, config: SimCameraConfig) -> None:
+    """Edits a MuJoCo model in place before its first render: camera mount and field of
+    view, table texture, and (unless `shadows`) the cheap lighting that makes software
+    rendering fast."""
+    model.cam_pos0[camera_id] = model.cam_pos0[camera_id] + np.asarray(config.mount_offset)
+    model.cam_fovy[camera_id] = config.fov
+    if not config.shadows:
+        model.light_castshadow[:] = 0
+        model.vis.quality.offsamples = 0
+    texture_id = _table_texture_id(model)
+    if texture_id is None:
+        return
+    height, width, channels = (
+        int(model.tex_height[texture_id]),
+        int(model.tex_width[texture_id]),
+        int(model.tex_nchannel[texture_id]),
+    )
+    pixels = table_texture_image(config.table_texture, height, width, channels)
+    if pixels is not None:
+        start = int(model.tex_adr[texture_id])
+        model.tex_data[start : start + pixels.size] = pixels.reshape(-1)
+
+
+def _table_texture_id(model) -> int | None:
+    import mujoco
+
+    texture_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_TEXTURE, "T_table")
+    return None if texture_id < 0 else int(texture_id)
