@@ -66,6 +66,8 @@ class VideoEncoder:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.width, self.height, self.fps = width, height, fps
         self.frames_written = 0
+        self.bytes_written = 0
+        """Compressed bytes handed to the file so far (lags the frames by the encoder's lookahead)."""
         self._container = av.open(str(self.path), mode="w")
         self._stream = self._container.add_stream(settings.codec, rate=fps)
         self._stream.width, self._stream.height = width, height
@@ -90,6 +92,7 @@ class VideoEncoder:
         video_frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(frame), format="rgb24")
         video_frame.pts = self.frames_written
         for packet in self._stream.encode(video_frame):
+            self.bytes_written += packet.size
             self._container.mux(packet)
         self.frames_written += 1
 

@@ -36,6 +36,11 @@ def stored_poses(camera_poses: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return rows, geometry.pose_from_position_quat(rows[:, :3], rows[:, 3:], "xyzw")
 
 
+def _size_mb(path: Path) -> float:
+    """Size of a file being written, MB (0 until the writer has flushed anything)."""
+    return path.stat().st_size / 1e6 if path.exists() else 0.0
+
+
 @dataclass
 class _FileCursor:
     """The (chunk, file) being written and what is in it."""
@@ -196,7 +201,7 @@ class DatasetWriter:
         table = pa.table(columns)
         cursor = self._data_cursor
         path = self._tmp / fmt.DATA_PATH.format(chunk_index=cursor.chunk, file_index=cursor.file)
-        if self._data_writer is not None and path.stat().st_size >= self.data_file_size_mb * 1e6:
+        if self._data_writer is not None and _size_mb(path) >= self.data_file_size_mb:
             self._data_writer.close()
             self._data_writer = None
             cursor.chunk, cursor.file = fmt.next_file_index(cursor.chunk, cursor.file)
@@ -212,7 +217,7 @@ class DatasetWriter:
     def _write_video(self, key: str, frames: np.ndarray) -> dict[str, object]:
         cursor = self._video_cursor.setdefault(key, _FileCursor())
         encoder = self._encoders.get(key)
-        if encoder is not None and encoder.path.stat().st_size >= self.video_file_size_mb * 1e6:
+        if encoder is not None and encoder.bytes_written / 1e6 >= self.video_file_size_mb:
             encoder.close()
             cursor.chunk, cursor.file = fmt.next_file_index(cursor.chunk, cursor.file)
             cursor.frames = 0
