@@ -190,7 +190,7 @@ def test_check_se3_names_the_problem(matrix: np.ndarray, message: str) -> None:
 
 
 def test_bad_names_and_quaternions_are_rejected() -> None:
-    with pytest.raises(UnknownNameError, match="available: direction, matrix, translation"):
+    with pytest.raises(UnknownNameError, match="available: translation, matrix, direction"):
         g.ActionEncoding.parse("euler")
     with pytest.raises(UnknownNameError, match="xyzw"):
         g.quat_to_matrix([0, 0, 0, 1], "ijkw")  # type: ignore[arg-type]

@@ -157,7 +157,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             config = tyro.cli(
                 command.config, args=rest, prog=f"lmls {name}", description=command.summary, config=_TYRO_CONFIG
             )
-        except ValueError as err:  # a config's __post_init__ rejected a value
+        except LmlsError as err:  # a config's __post_init__ rejected a value
             if debug:
                 raise
             print(f"lmls {name}: error: {err}", file=sys.stderr)

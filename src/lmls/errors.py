@@ -9,6 +9,7 @@ from __future__ import annotations
 from collections.abc import Iterable
 
 __all__ = [
+    "ConfigError",
     "DatasetError",
     "GeometryError",
     "LmlsError",
@@ -19,6 +20,10 @@ __all__ = [
 
 class LmlsError(Exception):
     """Base class of every error lmls raises on user input."""
+
+
+class ConfigError(LmlsError):
+    """A config field has a value outside its allowed range."""
 
 
 class GeometryError(LmlsError, ValueError):
@@ -39,7 +44,7 @@ class UnknownNameError(LmlsError, KeyError):
     def __init__(self, kind: str, name: str, available: Iterable[str]) -> None:
         self.kind = kind
         self.name = name
-        self.available = sorted(available)
+        self.available = list(available)
         super().__init__(f"unknown {kind} {name!r}; available: {', '.join(self.available)}")
 
     def __str__(self) -> str:  # KeyError would quote the message

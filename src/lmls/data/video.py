@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lmls.errors import DatasetError
+from lmls.errors import ConfigError, DatasetError
 
 __all__ = ["VideoEncoder", "VideoReader", "VideoSettings", "decode_frames", "probe_video"]
 
@@ -44,9 +44,9 @@ class VideoSettings:
         if self.codec not in av.codecs_available:
             raise DatasetError(f"video codec {self.codec!r} is not in this PyAV build; use libsvtav1 or libx264")
         if not 0 <= self.crf <= 63:
-            raise ValueError(f"crf must be in [0, 63], got {self.crf}")
+            raise ConfigError(f"crf must be in [0, 63], got {self.crf}")
         if self.gop < 1:
-            raise ValueError(f"gop must be >= 1, got {self.gop}")
+            raise ConfigError(f"gop must be >= 1, got {self.gop}")
 
     @property
     def codec_label(self) -> str:

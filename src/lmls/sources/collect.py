@@ -20,7 +20,7 @@ from lmls.config_io import config_record, config_to_dict
 from lmls.data.episode import Episode
 from lmls.data.video import VideoSettings
 from lmls.data.writer import DatasetWriter
-from lmls.errors import SourceError
+from lmls.errors import ConfigError, SourceError
 from lmls.sources.metaworld_tasks import TASKS, SimTask
 from lmls.sources.sim_camera import SimCameraConfig
 
@@ -69,13 +69,13 @@ class CollectConfig:
     def __post_init__(self) -> None:
         TASKS.get(self.task)
         if self.episodes < 1:
-            raise ValueError(f"episodes must be >= 1, got {self.episodes}")
+            raise ConfigError(f"episodes must be >= 1, got {self.episodes}")
         if self.action_noise < 0:
-            raise ValueError(f"action_noise must be >= 0, got {self.action_noise}")
+            raise ConfigError(f"action_noise must be >= 0, got {self.action_noise}")
         if self.max_steps is not None and self.max_steps < 1:
-            raise ValueError(f"max_steps must be >= 1, got {self.max_steps}")
+            raise ConfigError(f"max_steps must be >= 1, got {self.max_steps}")
         if self.settle_steps < 0:
-            raise ValueError(f"settle_steps must be >= 0, got {self.settle_steps}")
+            raise ConfigError(f"settle_steps must be >= 0, got {self.settle_steps}")
 
     @property
     def attempts_allowed(self) -> int:

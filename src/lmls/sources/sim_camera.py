@@ -12,6 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lmls.errors import ConfigError
+
 __all__ = ["SimCameraConfig", "TableTexture", "apply_camera_config", "table_texture_image"]
 
 
@@ -44,11 +46,11 @@ class SimCameraConfig:
 
     def __post_init__(self) -> None:
         if not 16 <= self.image_size <= 1024 or self.image_size % 2:
-            raise ValueError(f"image_size must be even and in [16, 1024] pixels, got {self.image_size}")
+            raise ConfigError(f"image_size must be even and in [16, 1024] pixels, got {self.image_size}")
         if not 10.0 <= self.fov <= 170.0:
-            raise ValueError(f"fov must be in [10, 170] degrees, got {self.fov}")
+            raise ConfigError(f"fov must be in [10, 170] degrees, got {self.fov}")
         if len(self.mount_offset) != 3 or max(abs(v) for v in self.mount_offset) > 0.5:
-            raise ValueError(f"mount_offset must be 3 numbers within +-0.5 m, got {self.mount_offset}")
+            raise ConfigError(f"mount_offset must be 3 numbers within +-0.5 m, got {self.mount_offset}")
         object.__setattr__(self, "table_texture", TableTexture(self.table_texture))
 
 

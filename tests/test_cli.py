@@ -1,0 +1,112 @@
+"""The `lmls` command line: help for every command, configs saved, one-line errors."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from lmls.cli import _commands, main
+
+
+def run(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str, str]:
+    code = main(list(args))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_overview_lists_every_command(capsys: pytest.CaptureFixture[str]) -> None:
+    code, out, _ = run(capsys, "--help")
+    assert code == 0
+    for name in ("collect", "inspect", "import official", "import frames", "import lerobot"):
+        assert name in out
+
+
+@pytest.mark.parametrize("name", list(_commands()))
+def test_every_command_explains_its_options(name: str, capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        main([*name.split(" "), "--help"])
+    assert exit_info.value.code == 0
+    out = capsys.readouterr().out
+    assert f"lmls {name}" in out
+    # Every option has a description: no bare "--flag TYPE" without text.
+    assert "(default:" in out or "(required)" in out
+
+
+def test_unknown_command_and_format_list_the_valid_ones(capsys: pytest.CaptureFixture[str]) -> None:
+    code, _, err = run(capsys, "colect")
+    assert code == 2 and "unknown command 'colect'; available: collect, import, inspect" in err
+    code, _, err = run(capsys, "import", "rosbag")
+    assert code == 2 and "unknown import format 'rosbag'; available: official, frames, lerobot" in err
+
+
+def test_bad_input_is_one_line_without_traceback(tmp_path: Path) -> None:
+    result = subprocess.run(
+        [sys.executable, "-m", "lmls", "inspect", str(tmp_path / "missing")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert result.returncode == 1
+    assert result.stderr.strip() == f"lmls: error: {tmp_path / 'missing'}: dataset folder does not exist"
+    assert "Traceback" not in result.stderr
+
+
+def test_unknown_task_is_rejected_before_anything_runs(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    code, _, err = run(capsys, "collect", "--task", "pusj", "--out", str(tmp_path / "x"))
+    assert code == 2
+    assert "unknown task 'pusj'; available: push, pick-place, door-open, dial-turn" in err
+    assert not (tmp_path / "x").exists()
+
+
+def test_invalid_value_names_the_field(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    code, _, err = run(capsys, "collect", "--episodes", "0", "--out", str(tmp_path / "x"))
+    assert code == 2 and "episodes must be >= 1, got 0" in err
+
+
+def test_inspect_prints_summary_and_writes_png_and_config(
+    capsys: pytest.CaptureFixture[str], dataset_root: Path, tmp_path: Path
+) -> None:
+    png = tmp_path / "inspect.png"
+    code, out, _ = run(capsys, "inspect", str(dataset_root), "--out", str(png), "--json", "--stride", "2")
+    assert code == 0
+    summary = json.loads(out)
+    assert summary["episodes"] == 3 and summary["stride"] == 2
+    assert summary["frames"] == sum((n - 1) // 2 + 1 for n in (12, 15, 18))
+    assert summary["step_mm_mean"] > 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    record = json.loads(png.with_suffix(".config.json").read_text())
+    assert record["command"] == "inspect" and record["config"]["stride"] == 2
+
+
+def test_collect_and_import_save_their_config(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    out = tmp_path / "push"
+    code, stdout, _ = run(
+        capsys,
+        "collect",
+        "--episodes",
+        "1",
+        "--out",
+        str(out),
+        "--image-size",
+        "32",
+        "--no-progress",
+        "--table-texture",
+        "grid",
+        "--action-noise",
+        "0.1",
+    )
+    assert code == 0 and "kept 1 episodes" in stdout and "discarded 0" in stdout
+    record = json.loads((out / "meta" / "lmls_config.json").read_text())
+    assert record["command"] == "collect"
+    assert record["config"]["camera"]["table_texture"] == "grid" and record["config"]["action_noise"] == 0.1
+    code, _, err = run(capsys, "collect", "--episodes", "1", "--out", str(out), "--image-size", "32")
+    assert code == 1 and "already exists" in err and "--overwrite" in err
+    code, stdout, _ = run(
+        capsys, "import", "lerobot", str(out), "--pose-key", "observation.camera_pose", "--out", str(tmp_path / "copy")
+    )
+    assert code == 0 and "imported 1 episodes" in stdout
+    assert json.loads((tmp_path / "copy" / "meta" / "lmls_config.json").read_text())["command"] == "import lerobot"

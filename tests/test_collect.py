@@ -1,0 +1,130 @@
+"""Simulated demonstrations: a small real Meta-World collection and the camera options."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lmls import geometry
+from lmls.data.dataset import EpisodeDataset
+from lmls.errors import SourceError, UnknownNameError
+from lmls.sources.collect import CollectConfig, collect, episode_seed, record_episode
+from lmls.sources.metaworld_tasks import TASKS, SimTask
+from lmls.sources.sim_camera import SimCameraConfig, TableTexture
+
+
+@pytest.fixture(scope="module")
+def push_dataset(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, object]:
+    out = tmp_path_factory.mktemp("collect") / "push"
+    config = CollectConfig(
+        task="push", episodes=2, out=out, seed=3, camera=SimCameraConfig(image_size=64), progress=False
+    )
+    return out, collect(config)
+
+
+def test_collect_writes_successful_episodes_with_poses(push_dataset: tuple[Path, object]) -> None:
+    out, result = push_dataset
+    assert result.kept == 2
+    ds = EpisodeDataset(out)
+    assert ds.num_episodes == 2 and ds.image_shape == (64, 64, 3)
+    assert ds.fps == 80
+    for episode in range(2):
+        assert ds.success(episode) is True
+        assert ds.feature(episode, "next.success")[-1]
+        # The wrist camera tracks the hand with a fixed orientation: it translates as the hand does.
+        poses = ds.camera_poses(episode)
+        hand = ds.feature(episode, "observation.environment_state")[:, :3]
+        np.testing.assert_allclose(poses[:, :3, 3] - poses[0, :3, 3], hand - hand[0], atol=2e-3)
+        np.testing.assert_allclose(geometry.rotation_angle(ds.motions(episode)), 0.0, atol=1e-3)
+        # OpenCV convention: the camera looks down at the table (its +z axis points to world -z).
+        assert poses[0, 2, 2] < -0.9
+        labels = ds.gripper_labels(episode)
+        assert set(np.unique(labels)) <= {0, 1} and labels[-1] == 1  # push grasps the puck
+        assert ds.goal_image(episode).shape == (64, 64, 3)
+    assert (out / "meta" / "lmls_config.json").is_file()
+
+
+def test_the_same_seed_gives_the_same_episode() -> None:
+    with SimTask("push", SimCameraConfig(image_size=32)) as task:
+        seed = episode_seed(5, 0)
+        first = record_episode(task, seed, 25, 0, 0.3, np.random.default_rng(1))
+        second = record_episode(task, seed, 25, 0, 0.3, np.random.default_rng(1))
+        other = record_episode(task, episode_seed(5, 1), 25, 0, 0.3, np.random.default_rng(1))
+    np.testing.assert_allclose(first.camera_poses, second.camera_poses)
+    np.testing.assert_array_equal(first.images["wrist"], second.images["wrist"])
+    assert not np.allclose(
+        first.extras["observation.environment_state"][0], other.extras["observation.environment_state"][0]
+    )
+
+
+def test_action_noise_changes_the_executed_motion_not_the_labels() -> None:
+    with SimTask("push", SimCameraConfig(image_size=32)) as task:
+        clean = record_episode(task, 11, 20, 0, 0.0, np.random.default_rng(0))
+        noisy = record_episode(task, 11, 20, 0, 0.5, np.random.default_rng(0))
+    assert not np.allclose(clean.camera_poses[-1], noisy.camera_poses[-1], atol=1e-3)
+    executed = noisy.extras["executed_command"][:-1, :3]
+    expert = noisy.extras["expert_command"][:-1, :3]
+    assert np.abs(executed - expert).mean() > 0.1
+    np.testing.assert_array_equal(noisy.gripper_labels, (noisy.extras["expert_command"][:, 3] > 0).astype(int))
+
+
+def test_camera_options_change_what_the_camera_sees() -> None:
+    def first_frame(camera: SimCameraConfig) -> tuple[np.ndarray, np.ndarray]:
+        with SimTask("push", camera) as task:
+            step = task.reset(7)
+        return step.image, step.camera_pose
+
+    base_image, base_pose = first_frame(SimCameraConfig(image_size=48))
+    moved_image, moved_pose = first_frame(SimCameraConfig(image_size=48, mount_offset=(0.0, -0.1, 0.1)))
+    np.testing.assert_allclose(moved_pose[:3, 3] - base_pose[:3, 3], [0.0, -0.1, 0.1], atol=1e-6)
+    wide_image, _ = first_frame(SimCameraConfig(image_size=48, fov=120))
+    grid_image, _ = first_frame(SimCameraConfig(image_size=48, table_texture=TableTexture.GRID))
+    for other in (moved_image, wide_image, grid_image):
+        assert np.abs(other.astype(float) - base_image).mean() > 5.0
+
+
+@pytest.mark.parametrize("name", TASKS.names())
+def test_every_registered_task_resets_and_steps(name: str) -> None:
+    with SimTask(name, SimCameraConfig(image_size=32)) as task:
+        step = task.reset(0)
+        assert step.image.shape == (32, 32, 3)
+        assert geometry.is_se3(step.camera_pose)
+        step = task.step(task.expert_action())
+        assert step.state.shape == (39,)
+
+
+def test_unknown_task_lists_the_tasks() -> None:
+    with pytest.raises(UnknownNameError, match="unknown task 'pusj'; available: .*push"):
+        CollectConfig(task="pusj")
+
+
+def test_too_few_successes_is_an_error_and_writes_nothing(tmp_path: Path) -> None:
+    config = CollectConfig(
+        task="push",
+        episodes=1,
+        out=tmp_path / "ds",
+        max_steps=3,
+        max_attempts=2,
+        camera=SimCameraConfig(image_size=32),
+        progress=False,
+    )
+    with pytest.raises(SourceError, match=r"only 0 of 1 episodes succeeded.*2 discarded"):
+        collect(config)
+    assert not (tmp_path / "ds").exists()
+
+
+def test_keep_failures_keeps_them(tmp_path: Path) -> None:
+    config = CollectConfig(
+        task="push",
+        episodes=1,
+        out=tmp_path / "ds",
+        max_steps=3,
+        keep_failures=True,
+        camera=SimCameraConfig(image_size=32),
+        progress=False,
+    )
+    result = collect(config)
+    assert result.kept == 1 and result.discarded == 0
+    assert EpisodeDataset(tmp_path / "ds").success(0) is False
