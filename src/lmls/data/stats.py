@@ -42,12 +42,29 @@ def sample_frame_indices(length: int, max_samples: int = 100) -> np.ndarray:
 
 
 def compute_image_stats(frames: np.ndarray) -> Stats:
-    """Per-channel stats (3, 1, 1) in [0, 1] of (n, H, W, 3) uint8 frames (already sampled)."""
-    frames = np.asarray(frames)
-    step = max(1, max(frames.shape[1:3]) // 150) if max(frames.shape[1:3]) >= 300 else 1
-    pixels = frames[:, ::step, ::step].reshape(-1, 3).astype(np.float64) / 255.0
-    stats = compute_stats(pixels)
-    out = {k: v.reshape(3, 1, 1) for k, v in stats.items() if k != "count"}
+    """Per-channel stats (3, 1, 1) in [0, 1] of (n, H, W, 3) uint8 frames (already sampled).
+
+    Cheap: uint8 pixels have 256 values, so everything comes from a per-channel
+    histogram. min, max, mean and std are exact; a quantile is the first grey level
+    whose cumulative share reaches it (within 1/255 of np.quantile's interpolation).
+    """
+    frames = np.asarray(frames, dtype=np.uint8)
+    values = np.arange(256, dtype=np.float64) / 255.0
+    hist = np.stack([np.bincount(frames[..., c].reshape(-1), minlength=256) for c in range(3)]).astype(np.float64)
+    total = hist.sum(1, keepdims=True)
+    mean = (hist * values).sum(1) / total[:, 0]
+    std = np.sqrt(np.maximum((hist * values**2).sum(1) / total[:, 0] - mean**2, 0.0))
+    cdf = np.cumsum(hist, axis=1) / total
+    present = hist > 0
+    out = {
+        "min": values[np.argmax(present, axis=1)],
+        "max": values[255 - np.argmax(present[:, ::-1], axis=1)],
+        "mean": mean,
+        "std": std,
+    }
+    for key, q in zip(_QUANTILE_KEYS, QUANTILES, strict=True):
+        out[key] = values[np.argmax(cdf >= q, axis=1)]
+    out = {k: v.reshape(3, 1, 1) for k, v in out.items()}
     out["count"] = np.array([len(frames)], dtype=np.int64)
     return out
 
