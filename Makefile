@@ -50,6 +50,10 @@ LEROBOT_VENV := .venv-lerobot
 $(LEROBOT_VENV)/.installed:
 	$(PYTHON) -m venv $(LEROBOT_VENV)
 	$(LEROBOT_VENV)/bin/pip install -q "lerobot==0.4.4"
+	@# torchcodec, LeRobot's default video backend, loads the system's FFmpeg libraries.
+	@dpkg-query -W -f='$${Status}' ffmpeg 2>/dev/null | grep -q "install ok installed" || \
+	  { [ "$$(id -u)" = 0 ] && apt-get update -q && DEBIAN_FRONTEND=noninteractive apt-get install -y -q ffmpeg; } || \
+	  echo "ffmpeg not installed: the LeRobot tests will use the pyav backend only"
 	touch $@
 
 test-lerobot: venv $(LEROBOT_VENV)/.installed

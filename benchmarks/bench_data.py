@@ -35,10 +35,15 @@ def bench_collect(out: Path, episodes: int, image_size: int) -> dict[str, float]
         for k in range(3):
             frames += record_episode(task, episode_seed(99, k), 300, 5, 0.0, np.random.default_rng(k)).length
         sim_fps = frames / (time.perf_counter() - start)
-    result = collect(CollectConfig(task="push", episodes=episodes, out=out, camera=camera, progress=False,
-                                   overwrite=True))
-    return {"collect_frames_per_s": result.frames_per_second, "collect_frames": result.frames,
-            "collect_seconds": result.seconds, "sim_and_render_frames_per_s": sim_fps}
+    result = collect(
+        CollectConfig(task="push", episodes=episodes, out=out, camera=camera, progress=False, overwrite=True)
+    )
+    return {
+        "collect_frames_per_s": result.frames_per_second,
+        "collect_frames": result.frames,
+        "collect_seconds": result.seconds,
+        "sim_and_render_frames_per_s": sim_fps,
+    }
 
 
 def bench_read(root: Path, requests: int, cache_dir: Path) -> dict[str, float]:
@@ -63,9 +68,14 @@ def bench_read(root: Path, requests: int, cache_dir: Path) -> dict[str, float]:
     for episode in range(ds.num_episodes):
         ds.images(episode)
     sequential_fps = ds.num_frames / (time.perf_counter() - start)
-    return {"random_access_video_frames_per_s": video_fps, "random_access_cache_frames_per_s": cache_fps,
-            "cache_build_seconds": build_s, "sequential_decode_frames_per_s": sequential_fps,
-            "read_requests": requests, "dataset_frames": ds.num_frames}
+    return {
+        "random_access_video_frames_per_s": video_fps,
+        "random_access_cache_frames_per_s": cache_fps,
+        "cache_build_seconds": build_s,
+        "sequential_decode_frames_per_s": sequential_fps,
+        "read_requests": requests,
+        "dataset_frames": ds.num_frames,
+    }
 
 
 def main() -> None:
@@ -77,9 +87,11 @@ def main() -> None:
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp) / "push"
-        results = {"machine": {"cpus": os.cpu_count(), "platform": platform.platform(),
-                               "python": platform.python_version()},
-                   "image_size": args.image_size, "episodes": args.episodes}
+        results = {
+            "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version()},
+            "image_size": args.image_size,
+            "episodes": args.episodes,
+        }
         results.update(bench_collect(root, args.episodes, args.image_size))
         results.update(bench_read(root, args.requests, Path(tmp) / "cache"))
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -110,3 +110,11 @@ def test_collect_and_import_save_their_config(capsys: pytest.CaptureFixture[str]
     )
     assert code == 0 and "imported 1 episodes" in stdout
     assert json.loads((tmp_path / "copy" / "meta" / "lmls_config.json").read_text())["command"] == "import lerobot"
+
+
+def test_inspect_verify_reports_a_truncated_video(capsys: pytest.CaptureFixture[str], dataset_root: Path) -> None:
+    video = dataset_root / "videos/observation.images.wrist/chunk-000/file-000.mp4"
+    video.write_bytes(video.read_bytes()[: video.stat().st_size // 2])
+    code, _, err = run(capsys, "inspect", str(dataset_root), "--verify")
+    assert code == 1 and "file-000.mp4" in err and ("truncated" in err or "corrupt" in err)
+    assert len(err.strip().splitlines()) == 1

@@ -15,11 +15,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import make_episode, write_dataset
 
 from lmls import geometry
 from lmls.data.dataset import EpisodeDataset
 from lmls.data.lerobot_reader import LeRobotReader
+
+from conftest import make_episode, write_dataset
 
 pytestmark = pytest.mark.lerobot
 
@@ -35,16 +36,22 @@ def lerobot_python() -> str:
 
 
 def lerobot(*args: str) -> str:
-    result = subprocess.run([lerobot_python(), *args], capture_output=True, text=True, timeout=600,
-                            env={**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_CACHE": "/tmp/lmls-hf-cache"})
+    result = subprocess.run(
+        [lerobot_python(), *args],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env={**os.environ, "HF_HUB_OFFLINE": "1", "HF_DATASETS_CACHE": "/tmp/lmls-hf-cache"},
+    )
     assert result.returncode == 0, result.stderr[-3000:]
     return result.stdout
 
 
 def backends() -> list[str]:
     found = ["pyav"]
-    probe = subprocess.run([lerobot_python(), "-c", "from torchcodec.decoders import VideoDecoder"],
-                           capture_output=True, timeout=120)
+    probe = subprocess.run(
+        [lerobot_python(), "-c", "from torchcodec.decoders import VideoDecoder"], capture_output=True, timeout=120
+    )
     if probe.returncode == 0:  # torchcodec needs the system's FFmpeg libraries
         found.append("torchcodec")
     return found
@@ -83,8 +90,14 @@ def test_lmls_reads_what_lerobot_writes(tmp_path: Path) -> None:
     from lmls.sources.import_common import OutputConfig
     from lmls.sources.import_lerobot import ImportLeRobotConfig, run
 
-    run(ImportLeRobotConfig(source=root, gripper_key="observation.state", gripper_index=7,
-                            output=OutputConfig(out=tmp_path / "imported")))
+    run(
+        ImportLeRobotConfig(
+            source=root,
+            gripper_key="observation.state",
+            gripper_index=7,
+            output=OutputConfig(out=tmp_path / "imported"),
+        )
+    )
     imported = EpisodeDataset(tmp_path / "imported")
     np.testing.assert_allclose(geometry.rotation_angle(imported.motions(0)), 0.05, atol=1e-5)
     np.testing.assert_array_equal(imported.gripper_labels(0), (np.arange(12) >= 6).astype(int))

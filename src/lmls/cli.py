@@ -64,6 +64,8 @@ class InspectConfig:
     """Episodes whose frames the PNG shows."""
     json: bool = False
     """Print the summary as JSON instead of a table."""
+    verify: bool = False
+    """Decode every frame of every episode, so a truncated or corrupt video is reported now."""
 
 
 def _run_inspect(config: InspectConfig) -> None:
@@ -76,6 +78,9 @@ def _run_inspect(config: InspectConfig) -> None:
     from lmls.data.inspect import plot_dataset, summarize
 
     with EpisodeDataset(config.dataset, stride=config.stride) as ds:
+        if config.verify:
+            for episode in range(ds.num_episodes):
+                ds.reader.episode_frames(episode, ds.camera_key)
         summary = summarize(ds)
         out = config.out or config.dataset.parent / f"{config.dataset.name}-inspect.png"
         plot_dataset(ds, out, episodes=config.episodes)

@@ -120,7 +120,7 @@ def _open(path: Path):
     try:
         return av.open(str(path))
     except av.error.FFmpegError as err:
-        raise DatasetError(f"{path}: cannot open video ({err})") from None
+        raise DatasetError(f"{path}: cannot open video, truncated or corrupt? ({err.strerror})") from None
 
 
 def probe_video(path: Path) -> dict[str, object]:
