@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -240,27 +241,24 @@ def test_inconsistent_counts_are_refused(dataset_root: Path) -> None:
         EpisodeDataset(dataset_root)
 
 
-def test_actions_that_disagree_with_poses_are_refused(dataset_root: Path) -> None:
-    path = dataset_root / "data/chunk-000/file-000.parquet"
+def edit_column(root: Path, key: str, width: int, edit: Callable[[np.ndarray], None]) -> None:
+    """Rewrites one vector column of the dataset's data file on disk, as a corrupted file would have it."""
+    path = root / "data/chunk-000/file-000.parquet"
     table = pq.read_table(path)
-    actions = fmt.column_to_numpy(table.column(schema.ACTION_KEY), [12]).copy()
-    actions[5, 3] += 0.01
-    index = table.column_names.index(schema.ACTION_KEY)
-    table = table.set_column(index, schema.ACTION_KEY, fmt.arrow_column(actions, "float32", [12]))
+    values = fmt.column_to_numpy(table.column(key), [width]).copy()
+    edit(values)
+    table = table.set_column(table.column_names.index(key), key, fmt.arrow_column(values, "float32", [width]))
     pq.write_table(table, path)
+
+
+def test_actions_that_disagree_with_poses_are_refused(dataset_root: Path) -> None:
+    edit_column(dataset_root, schema.ACTION_KEY, 12, lambda actions: actions.__setitem__((5, 3), actions[5, 3] + 0.01))
     with pytest.raises(DatasetError, match="frame index 5 disagrees with the camera poses"):
         EpisodeDataset(dataset_root)
 
 
 def test_nan_pose_on_disk_is_refused(dataset_root: Path) -> None:
-    path = dataset_root / "data/chunk-000/file-000.parquet"
-    table = pq.read_table(path)
-    poses = fmt.column_to_numpy(table.column(schema.POSE_KEY), [7]).copy()
-    poses[14, 0] = np.nan
-    table = table.set_column(
-        table.column_names.index(schema.POSE_KEY), schema.POSE_KEY, fmt.arrow_column(poses, "float32", [7])
-    )
-    pq.write_table(table, path)
+    edit_column(dataset_root, schema.POSE_KEY, 7, lambda poses: poses.__setitem__((14, 0), np.nan))
     with pytest.raises(DatasetError, match="frame 2 of episode 1 is NaN"):
         EpisodeDataset(dataset_root)
 

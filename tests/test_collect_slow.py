@@ -1,0 +1,29 @@
+"""Longer collections of every task (`make test-slow`)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lmls.data.dataset import EpisodeDataset
+from lmls.sources.collect import CollectConfig, collect
+from lmls.sources.metaworld_tasks import TASKS
+from lmls.sources.sim_camera import SimCameraConfig
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.mark.parametrize("task", TASKS.names())
+def test_ten_episodes_of_every_task(task: str, tmp_path: Path) -> None:
+    result = collect(CollectConfig(task=task, episodes=10, out=tmp_path / task, camera=SimCameraConfig(image_size=64),
+                                   action_noise=0.2, progress=False))
+    assert result.kept == 10
+    assert result.discarded <= 5  # the experts succeed at least ~90% of the time, with mild noise too
+    ds = EpisodeDataset(tmp_path / task, stride=5)
+    for episode in range(ds.num_episodes):
+        assert ds.success(episode)
+        hand = ds.feature(episode, "observation.environment_state")[:, :3]
+        positions = ds.camera_poses(episode)[:, :3, 3]
+        np.testing.assert_allclose(positions - positions[0], hand - hand[0], atol=3e-3)
