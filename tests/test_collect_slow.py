@@ -17,8 +17,16 @@ pytestmark = pytest.mark.slow
 
 @pytest.mark.parametrize("task", TASKS.names())
 def test_ten_episodes_of_every_task(task: str, tmp_path: Path) -> None:
-    result = collect(CollectConfig(task=task, episodes=10, out=tmp_path / task, camera=SimCameraConfig(image_size=64),
-                                   action_noise=0.2, progress=False))
+    result = collect(
+        CollectConfig(
+            task=task,
+            episodes=10,
+            out=tmp_path / task,
+            camera=SimCameraConfig(image_size=64),
+            action_noise=0.2,
+            progress=False,
+        )
+    )
     assert result.kept == 10
     assert result.discarded <= 5  # the experts succeed at least ~90% of the time, with mild noise too
     ds = EpisodeDataset(tmp_path / task, stride=5)

@@ -1,0 +1,1 @@
+"""Pure nn.Modules: encoder (trunk + head), dynamics F, gripper classifier G."""

@@ -1,0 +1,133 @@
+"""The image encoder R: a ResNet-18 trunk and a projection head, L2-normalised.
+
+    trunk: torchvision ResNet-18 without its classifier, (B, 3, H, W) in [0, 1] -> (B, 512)
+    head:  ReLU -> Linear(512, 128)                                  (paper, supplement)
+    i = head(trunk(I)) / |head(trunk(I))|
+
+The trunk applies the ImageNet normalisation itself, which is R3M's preprocessing
+(R3M divides 0-255 input by 255, then normalises) and torchvision's. With a
+frozen trunk, `ProjectionHead` can standardise the features with dataset
+statistics first (the prototype in DESIGN.md found frozen features collapse
+without it).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from lmls.errors import ConfigError
+from lmls.models.weights import TrunkWeights, apply_trunk_weights, load_trunk_state_dict
+
+__all__ = ["TRUNK_DIM", "Encoder", "EncoderConfig", "ProjectionHead", "Trunk", "make_trunk"]
+
+log = logging.getLogger(__name__)
+
+TRUNK_DIM = 512
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+@dataclass
+class EncoderConfig:
+    """The image encoder."""
+
+    # Architecture
+    embedding_dim: int = 128
+    """Size of the L2-normalised embedding i (paper: 128)."""
+    standardize_features: bool = True
+    """Z-score trunk features with dataset statistics before the head (needed for frozen trunks)."""
+    # Weights
+    weights: TrunkWeights = TrunkWeights.RANDOM
+    """Trunk initialisation: random, r3m (model.pt), torchvision (ImageNet state dict) or lmls (pretrain)."""
+    weights_path: Path | None = None
+    """Local file with the trunk weights (required unless weights is random)."""
+
+    def __post_init__(self) -> None:
+        self.weights = TrunkWeights.parse(self.weights)
+        if self.embedding_dim < 1:
+            raise ConfigError(f"embedding_dim must be >= 1, got {self.embedding_dim}")
+        if self.weights is TrunkWeights.RANDOM and self.weights_path is not None:
+            raise ConfigError(
+                f"weights_path {self.weights_path} given with weights 'random'; pass the kind "
+                "of file with --weights r3m|torchvision|lmls"
+            )
+        if self.weights is not TrunkWeights.RANDOM and self.weights_path is None:
+            raise ConfigError(f"weights '{self.weights.value}' needs --weights-path to the local file")
+
+
+class Trunk(nn.Module):
+    """ResNet-18 up to global average pooling, with ImageNet normalisation built in."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        from torchvision.models import resnet18
+
+        self.resnet = resnet18(weights=None)
+        self.resnet.fc = nn.Identity()
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        """(B, 3, H, W) float in [0, 1] -> (B, 512) features."""
+        return self.resnet((images - self.mean) / self.std)
+
+
+def make_trunk(weights: TrunkWeights | str = TrunkWeights.RANDOM, path: Path | None = None) -> Trunk:
+    """A ResNet-18 trunk with the requested weights (random init is logged as a warning)."""
+    trunk = Trunk()
+    state = load_trunk_state_dict(weights, path)
+    if state is None:
+        log.warning(
+            "ResNet-18 trunk is RANDOMLY INITIALISED: expect a weak representation; pass --weights "
+            "r3m/torchvision/lmls with --weights-path, or build one with `lmls pretrain`"
+        )
+    else:
+        apply_trunk_weights(trunk.resnet, state, path)
+    return trunk
+
+
+class ProjectionHead(nn.Module):
+    """Trunk features (B, 512) -> L2-normalised embeddings (B, D): [standardise] -> ReLU -> Linear."""
+
+    def __init__(self, embedding_dim: int = 128, in_dim: int = TRUNK_DIM, standardize: bool = True) -> None:
+        super().__init__()
+        self.standardize = standardize
+        self.register_buffer("feature_mean", torch.zeros(in_dim))
+        self.register_buffer("feature_std", torch.ones(in_dim))
+        self.linear = nn.Linear(in_dim, embedding_dim)
+
+    def set_feature_stats(self, mean: torch.Tensor, std: torch.Tensor) -> None:
+        """Uses these per-feature statistics to standardise inputs (ignored if not `standardize`)."""
+        self.feature_mean.copy_(mean)
+        self.feature_std.copy_(std.clamp_min(1e-6))
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        if self.standardize:
+            features = (features - self.feature_mean) / self.feature_std
+        return F.normalize(self.linear(F.relu(features)), dim=-1)
+
+
+class Encoder(nn.Module):
+    """R(I) = head(trunk(I)), L2-normalised."""
+
+    def __init__(self, trunk: Trunk, head: ProjectionHead) -> None:
+        super().__init__()
+        self.trunk = trunk
+        self.head = head
+
+    @classmethod
+    def from_config(cls, config: EncoderConfig) -> Encoder:
+        return cls(
+            make_trunk(config.weights, config.weights_path),
+            ProjectionHead(config.embedding_dim, standardize=config.standardize_features),
+        )
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        """(B, 3, H, W) float in [0, 1] -> (B, D) unit embeddings."""
+        return self.head(self.trunk(images))

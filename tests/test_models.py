@@ -1,0 +1,136 @@
+"""Models: weight loaders on checkpoints written in each layout, encoder and dynamics maths."""
+
+from __future__ import annotations
+
+import pickle
+from pathlib import Path
+
+import pytest
+import torch
+from safetensors.torch import save_file
+from torchvision.models import resnet18
+
+from lmls.errors import ConfigError, LmlsError
+from lmls.models.dynamics import Dynamics
+from lmls.models.encoder import Encoder, EncoderConfig, ProjectionHead, make_trunk
+from lmls.models.gripper import GripperClassifier
+from lmls.models.weights import TrunkWeights
+
+IMAGENET_MEAN = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
+IMAGENET_STD = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
+
+
+@pytest.fixture(scope="module")
+def reference() -> torch.nn.Module:
+    torch.manual_seed(0)
+    net = resnet18(weights=None)
+    net.eval()
+    return net
+
+
+@pytest.fixture(scope="module")
+def images() -> torch.Tensor:
+    return torch.rand(2, 3, 64, 64, generator=torch.Generator().manual_seed(1))
+
+
+def reference_features(net: torch.nn.Module, images: torch.Tensor) -> torch.Tensor:
+    """What R3M computes: 0-255 input, / 255, ImageNet normalisation, ResNet-18 without fc."""
+    x255 = images * 255.0
+    x = (x255 / 255.0 - IMAGENET_MEAN) / IMAGENET_STD
+    trunk = torch.nn.Sequential(*list(net.children())[:-1])
+    return trunk(x).flatten(1)
+
+
+def test_r3m_model_pt_loads_and_matches_r3m_preprocessing(tmp_path: Path, reference, images) -> None:
+    state = {f"module.convnet.{k}": v for k, v in reference.state_dict().items() if not k.startswith("fc.")}
+    state["module.lang_rew.pred.0.weight"] = torch.zeros(4, 4)  # R3M's language head rides along
+    path = tmp_path / "model.pt"
+    torch.save({"r3m": state}, path)
+    trunk = make_trunk(TrunkWeights.R3M, path).eval()
+    with torch.no_grad():
+        torch.testing.assert_close(trunk(images), reference_features(reference, images))
+
+
+def test_torchvision_state_dict_loads(tmp_path: Path, reference, images) -> None:
+    path = tmp_path / "resnet18.pth"
+    torch.save(reference.state_dict(), path)  # includes the ImageNet fc, which is dropped
+    trunk = make_trunk("torchvision", path).eval()
+    with torch.no_grad():
+        torch.testing.assert_close(trunk(images), reference_features(reference, images))
+    wrapped = tmp_path / "wrapped.pth"
+    torch.save({"state_dict": reference.state_dict()}, wrapped)
+    make_trunk("torchvision", wrapped)
+
+
+def test_lmls_safetensors_trunk_loads(tmp_path: Path, reference, images) -> None:
+    path = tmp_path / "model.safetensors"
+    save_file(
+        {f"trunk.{k}": v.contiguous() for k, v in reference.state_dict().items() if not k.startswith("fc.")}, path
+    )
+    trunk = make_trunk("lmls", path).eval()
+    with torch.no_grad():
+        torch.testing.assert_close(trunk(images), reference_features(reference, images))
+
+
+def test_random_init_is_stated_loudly(caplog: pytest.LogCaptureFixture) -> None:
+    make_trunk("random")
+    assert "RANDOMLY INITIALISED" in caplog.text
+
+
+def test_weight_files_that_are_wrong_are_refused(tmp_path: Path, reference) -> None:
+    with pytest.raises(LmlsError, match="missing"):
+        make_trunk("r3m", tmp_path / "nothing.pt")
+    not_r3m = tmp_path / "plain.pt"
+    torch.save(reference.state_dict(), not_r3m)
+    with pytest.raises(LmlsError, match="expected the key 'r3m'"):
+        make_trunk("r3m", not_r3m)
+    resnet34_like = tmp_path / "wrong.pth"
+    state = dict(reference.state_dict())
+    state["layer1.0.conv1.weight"] = torch.zeros(3, 3, 3, 3)
+    torch.save(state, resnet34_like)
+    with pytest.raises(LmlsError, match="layer1.0.conv1.weight has shape"):
+        make_trunk("torchvision", resnet34_like)
+    code = tmp_path / "code.pt"
+    code.write_bytes(pickle.dumps(Path("x"), protocol=2))  # an object, not tensors: weights_only refuses it
+    with pytest.raises(LmlsError, match="weights-only"):
+        make_trunk("torchvision", code)
+    with pytest.raises(ConfigError, match="--weights-path"):
+        EncoderConfig(weights="r3m")
+    with pytest.raises(LmlsError, match="available: random, r3m, torchvision, lmls"):
+        EncoderConfig(weights="clip")
+
+
+def test_encoder_outputs_unit_embeddings(images) -> None:
+    encoder = Encoder.from_config(EncoderConfig(embedding_dim=16)).eval()
+    with torch.no_grad():
+        z = encoder(images)
+    assert z.shape == (2, 16)
+    torch.testing.assert_close(z.norm(dim=-1), torch.ones(2))
+
+
+def test_head_standardises_with_dataset_statistics() -> None:
+    head = ProjectionHead(embedding_dim=8, in_dim=4)
+    features = torch.randn(5, 4) * 100 + 50
+    head.set_feature_stats(features.mean(0), features.std(0))
+    plain = ProjectionHead(embedding_dim=8, in_dim=4, standardize=False)
+    plain.linear.load_state_dict(head.linear.state_dict())
+    standardized = (features - features.mean(0)) / features.std(0)
+    torch.testing.assert_close(head(features), plain(standardized))
+
+
+def test_candidate_scoring_equals_pairwise_forward() -> None:
+    torch.manual_seed(0)
+    dynamics = Dynamics(embedding_dim=16, action_dim=3, hidden_dim=32)
+    dynamics.set_action_stats(torch.tensor([0.0, 0.01, 0.0]), torch.tensor([0.005, 0.005, 0.01]))
+    z = torch.nn.functional.normalize(torch.randn(4, 16), dim=-1)
+    candidates = torch.randn(7, 3) * 0.01
+    batched = dynamics.forward_candidates(z, dynamics.action_features(candidates))
+    assert batched.shape == (4, 7, 16)
+    for b in range(4):
+        pairwise = dynamics(z[b].expand(7, 16), candidates)
+        torch.testing.assert_close(batched[b], pairwise)
+    torch.testing.assert_close(batched.norm(dim=-1), torch.ones(4, 7))
+
+
+def test_gripper_classifier_gives_one_logit_per_image() -> None:
+    assert GripperClassifier()(torch.randn(6, 512)).shape == (6,)
