@@ -1,0 +1,1 @@
+"""Training: sampler, losses, feature cache, trainer, checkpoints."""

@@ -1,0 +1,138 @@
+"""Sampler and loss: tuples, goals, negatives, resumable shuffles, the InfoNCE maths."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from lmls.data.dataset import EpisodeDataset
+from lmls.errors import DatasetError
+from lmls.models.dynamics import Dynamics
+from lmls.training.losses import LossConfig, lmls_loss
+from lmls.training.sampler import (
+    GoalMode,
+    NegativeMode,
+    SamplerConfig,
+    TransitionIndex,
+    TransitionSampler,
+    split_episodes,
+)
+
+
+def test_split_is_by_episode_and_reproducible() -> None:
+    train, val = split_episodes(10, 0.2, seed=3)
+    assert len(val) == 2 and len(train) == 8 and not set(train) & set(val)
+    np.testing.assert_array_equal(split_episodes(10, 0.2, seed=3)[1], val)
+    assert len(split_episodes(3, 0.01, seed=0)[1]) == 1  # at least one validation episode
+    assert len(split_episodes(1, 0.5, seed=0)[1]) == 0
+
+
+@pytest.mark.parametrize("stride", [1, 3])
+def test_index_addresses_frames_and_actions(dataset_root: Path, stride: int) -> None:
+    ds = EpisodeDataset(dataset_root, stride=stride)
+    index = TransitionIndex(ds, np.array([0, 2]), "translation")
+    expected = sum(ds.episode_length(e) - 1 for e in (0, 2))
+    assert len(index) == expected
+    np.testing.assert_array_equal(index.next_frame - index.frame, stride)
+    np.testing.assert_allclose(index.actions, np.concatenate([ds.actions(0), ds.actions(2)]), atol=1e-7)
+    rng = np.random.default_rng(0)
+    rows = np.arange(len(index))
+    last = index.goal_frames(rows, GoalMode.LAST, rng)
+    later = index.goal_frames(rows, GoalMode.LATER, rng)
+    for row in rows:
+        episode = index.episode[row]
+        end = ds.reader.from_index[episode] + ds.raw_frame(int(episode), -1)
+        assert last[row] == end
+        assert index.frame[row] < later[row] <= end
+        assert (later[row] - ds.reader.from_index[episode]) % stride == 0
+
+
+def test_sampler_resumes_with_the_same_batches(dataset_root: Path) -> None:
+    ds = EpisodeDataset(dataset_root)
+    index = TransitionIndex(ds, np.arange(3), "translation")
+    config = SamplerConfig(goal=GoalMode.LATER, negatives=5)
+    sampler = TransitionSampler(index, config, batch_size=4, seed=7)
+    for _ in range(5):
+        sampler.next_batch()
+    state = sampler.state_dict()
+    expected = [sampler.next_batch() for _ in range(12)]  # crosses an epoch boundary
+    resumed = TransitionSampler(index, config, batch_size=4, seed=7)
+    resumed.load_state_dict(state)
+    for a, b in zip(expected, [resumed.next_batch() for _ in range(12)], strict=True):
+        np.testing.assert_array_equal(a.frames, b.frames)
+        np.testing.assert_array_equal(a.goal_frames, b.goal_frames)
+        np.testing.assert_array_equal(a.negatives, b.negatives)
+    assert a.negatives.shape == (len(a.frames), 5, 3)
+
+
+def test_an_epoch_visits_every_transition_once(dataset_root: Path) -> None:
+    index = TransitionIndex(EpisodeDataset(dataset_root), np.arange(3), "matrix")
+    sampler = TransitionSampler(index, SamplerConfig(negatives=2), batch_size=8, seed=0)
+    frames = np.concatenate([b.frames for b in sampler.epoch_batches()])
+    np.testing.assert_array_equal(np.sort(frames), np.sort(index.frame))
+    assert sampler.batches_per_epoch == int(np.ceil(len(index) / 8))
+    second = np.concatenate([b.frames for b in sampler.epoch_batches()])
+    assert sampler.epoch == 1 and len(second) == len(index) and not np.array_equal(frames, second)
+
+
+def test_pool_mode_labels_the_nearest_pool_action(dataset_root: Path) -> None:
+    index = TransitionIndex(EpisodeDataset(dataset_root), np.arange(3), "translation")
+    sampler = TransitionSampler(index, SamplerConfig(negatives=10, negative_mode=NegativeMode.POOL), 6, seed=1)
+    batch = sampler.next_batch()
+    assert batch.negatives is None and sampler.pool.shape == (10, 3)
+    for action, label in zip(batch.actions, batch.pool_labels, strict=True):
+        distances = np.linalg.norm(sampler.pool - action, axis=1)
+        assert distances[label] == distances.min()
+
+
+def test_one_frame_episodes_cannot_be_trained_on(dataset_root: Path) -> None:
+    with pytest.raises(DatasetError, match="no episode has two frames"):
+        TransitionIndex(EpisodeDataset(dataset_root, stride=50), np.arange(3), "translation")
+
+
+def unit(x: torch.Tensor) -> torch.Tensor:
+    return F.normalize(x, dim=-1)
+
+
+def test_loss_matches_the_written_formula() -> None:
+    torch.manual_seed(0)
+    dynamics = Dynamics(embedding_dim=8, action_dim=3, hidden_dim=16)
+    z_t, z_next, z_goal = unit(torch.randn(4, 8)), unit(torch.randn(4, 8)), unit(torch.randn(4, 8))
+    actions, negatives = torch.randn(4, 3), torch.randn(4, 6, 3)
+    config = LossConfig(temperature=0.5, distance_weight=2.0, dynamics_weight=3.0)
+    loss, parts = lmls_loss(dynamics, z_t, actions, z_next, z_goal, config, negatives=negatives)
+    positive = dynamics(z_t, actions)
+    logits = [
+        torch.stack(
+            [positive[b] @ z_goal[b]]
+            + [dynamics(z_t[b : b + 1], negatives[b, j : j + 1])[0] @ z_goal[b] for j in range(6)]
+        )
+        for b in range(4)
+    ]
+    logits = torch.stack(logits) / 0.5
+    expected_d = F.cross_entropy(logits, torch.zeros(4, dtype=torch.long))
+    expected_f = ((positive - z_next) ** 2).mean()
+    torch.testing.assert_close(loss, 2.0 * expected_d + 3.0 * expected_f)
+    assert parts["loss_distance"] == pytest.approx(float(expected_d), rel=1e-5)
+    assert parts["loss_dynamics"] == pytest.approx(float(expected_f), rel=1e-5)
+    loss.backward()
+    assert dynamics.action_in.weight.grad is not None
+
+
+def test_top1_is_one_when_the_positive_wins_and_pool_mode_works() -> None:
+    dynamics = Dynamics(embedding_dim=8, action_dim=3)
+    z_t = unit(torch.randn(5, 8))
+    actions = torch.randn(5, 3)
+    z_goal = dynamics(z_t, actions).detach()  # the true action lands exactly on the goal
+    negatives = torch.randn(5, 20, 3) * 10
+    _, parts = lmls_loss(dynamics, z_t, actions, z_goal, z_goal, LossConfig(temperature=0.01), negatives=negatives)
+    assert parts["top1"] == 1.0 and parts["loss_dynamics"] < 1e-12
+    pool = torch.cat([actions, torch.randn(7, 3) * 10])
+    _, parts = lmls_loss(
+        dynamics, z_t, actions, z_goal, z_goal, LossConfig(temperature=0.01), pool=pool, pool_labels=torch.arange(5)
+    )
+    assert parts["top1"] == 1.0
