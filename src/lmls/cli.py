@@ -95,18 +95,34 @@ def _run_inspect(config: InspectConfig) -> None:
     print(f"wrote {out}")
 
 
+# --- train ---------------------------------------------------------------------------------
+
+
+def _run_train(config: Any) -> None:
+    from lmls.training.trainer import train
+
+    result = train(config)
+    shown = {k: round(v, 4) for k, v in result.metrics.items() if k.startswith(("val/", "train/loss"))}
+    print(
+        f"trained {result.epochs} epochs in {result.seconds:.1f} s ({result.samples_per_second:.0f} samples/s): "
+        f"{shown} -> {result.checkpoint}"
+    )
+
+
 # --- registry --------------------------------------------------------------------------------
 
 
 def _commands() -> dict[str, Command]:
     from lmls.sources.collect import CollectConfig
     from lmls.sources.importers import IMPORTERS
+    from lmls.training.trainer import TrainConfig
 
     commands = {
         "collect": Command(
             CollectConfig, _run_collect, "record scripted-expert demos of a simulated task from the wrist camera"
         ),
         "inspect": Command(InspectConfig, _run_inspect, "summarise a dataset and plot frames and trajectories"),
+        "train": Command(TrainConfig, _run_train, "train the encoder, dynamics F and gripper G with the LMLS loss"),
     }
     for name in IMPORTERS:
         importer = IMPORTERS.get(name)

@@ -192,6 +192,13 @@ class EpisodeDataset:
             return np.asarray(self._cache.frames[rows][:: self.stride])
         return self.reader.episode_frames(episode, self.camera_key)[:: self.stride]
 
+    def image_at(self, index: int) -> np.ndarray:
+        """(H, W, 3) uint8 RGB of the frame with global index `index` (its row in the data files)."""
+        if self._cache is not None:
+            return self._cache[int(index)]
+        episode = int(np.searchsorted(self.reader.from_index, index, side="right") - 1)
+        return self.reader.frame(episode, int(index - self.reader.from_index[episode]), self.camera_key)
+
     def goal_frame(self, episode: int) -> int:
         """Stored frame index of the episode's goal image (its last frame unless the source said otherwise)."""
         values = self.reader.episodes.get(schema.EPISODE_GOAL_KEY)

@@ -1,0 +1,89 @@
+"""The paper's image augmentations, batched and driven by an explicit generator.
+
+Training: resize to round(input_size * 240 / 224) (the paper crops 224 from 240),
+a random input_size crop, colour jitter of +-20% brightness, contrast and
+saturation, and grayscale with probability 0.05. Validation and planning: the
+same resize and a centre crop. Images are uint8 (B, H, W, 3) in, float
+(B, 3, S, S) in [0, 1] out.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+from lmls.errors import ConfigError
+
+__all__ = ["AugmentConfig", "augment", "center_view", "to_float_images"]
+
+
+@dataclass
+class AugmentConfig:
+    """Image sizes and augmentations (paper defaults)."""
+
+    input_size: int = 224
+    """Side of the square network input, pixels (paper: 224; use 64-128 for CPU end-to-end training)."""
+    jitter: float = 0.2
+    """Colour jitter strength: brightness, contrast and saturation factors in [1 - j, 1 + j]."""
+    grayscale_p: float = 0.05
+    """Probability of converting an image to grayscale."""
+    crop: bool = True
+    """Random crop from the slightly larger resize (paper: 224 from 240); centre crop when False."""
+
+    def __post_init__(self) -> None:
+        if not 16 <= self.input_size <= 512:
+            raise ConfigError(f"input_size must be in [16, 512] pixels, got {self.input_size}")
+        if not 0 <= self.jitter < 1 or not 0 <= self.grayscale_p <= 1:
+            raise ConfigError("jitter must be in [0, 1) and grayscale_p in [0, 1]")
+
+    @property
+    def resize_size(self) -> int:
+        return round(self.input_size * 240 / 224)
+
+
+def to_float_images(images: torch.Tensor, size: int) -> torch.Tensor:
+    """uint8 (B, H, W, 3) -> float (B, 3, size, size) in [0, 1], resized with antialiasing."""
+    x = images.permute(0, 3, 1, 2).float() / 255.0
+    if x.shape[-2:] != (size, size):
+        x = F.interpolate(x, size=(size, size), mode="bilinear", antialias=True, align_corners=False)
+    return x.clamp_(0.0, 1.0)
+
+
+def center_view(images: torch.Tensor, config: AugmentConfig) -> torch.Tensor:
+    """Resize and centre-crop (validation and planning)."""
+    x = to_float_images(images, config.resize_size)
+    offset = (config.resize_size - config.input_size) // 2
+    return x[..., offset : offset + config.input_size, offset : offset + config.input_size]
+
+
+def _gray(x: torch.Tensor) -> torch.Tensor:
+    return (0.299 * x[:, 0:1] + 0.587 * x[:, 1:2] + 0.114 * x[:, 2:3]).expand_as(x)
+
+
+def augment(images: torch.Tensor, config: AugmentConfig, generator: torch.Generator) -> torch.Tensor:
+    """A random training view of each image (uint8 (B, H, W, 3) -> float (B, 3, S, S))."""
+    x = to_float_images(images, config.resize_size)
+    batch, size = len(x), config.input_size
+    if config.crop and config.resize_size > size:
+        span = config.resize_size - size + 1
+        top = torch.randint(0, span, (batch,), generator=generator)
+        left = torch.randint(0, span, (batch,), generator=generator)
+        x = torch.stack([x[b, :, top[b] : top[b] + size, left[b] : left[b] + size] for b in range(batch)])
+    else:
+        offset = (config.resize_size - size) // 2
+        x = x[..., offset : offset + size, offset : offset + size]
+    if config.jitter > 0:
+        low, high = 1.0 - config.jitter, 1.0 + config.jitter
+        factors = torch.rand(batch, 3, generator=generator) * (high - low) + low  # brightness, contrast, saturation
+        x = x * factors[:, 0].view(-1, 1, 1, 1)
+        mean = _gray(x).mean(dim=(1, 2, 3), keepdim=True)
+        x = (x - mean) * factors[:, 1].view(-1, 1, 1, 1) + mean
+        gray = _gray(x)
+        x = (x - gray) * factors[:, 2].view(-1, 1, 1, 1) + gray
+        x = x.clamp(0.0, 1.0)
+    if config.grayscale_p > 0:
+        chosen = (torch.rand(batch, generator=generator) < config.grayscale_p).view(-1, 1, 1, 1)
+        x = torch.where(chosen, _gray(x), x)
+    return x.contiguous()

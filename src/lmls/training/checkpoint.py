@@ -1,0 +1,101 @@
+"""Checkpoints: model.safetensors + config.json (+ training state for resume).
+
+    <run>/checkpoints/last/          the newest, rewritten atomically
+    <run>/checkpoints/epoch-0050/    every save_every epochs (the newest few kept)
+        model.safetensors   LMLSModel weights and the planner's candidate actions
+        config.json         the training config and what the model expects (encoding, sizes)
+        training_state.pt   optimizer, sampler, RNG states (tensors and primitives only)
+
+Nothing is unpickled beyond `torch.load(weights_only=True)`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+import torch
+from safetensors.torch import load_file, save_file
+
+from lmls.errors import LmlsError
+from lmls.models.encoder import Trunk
+from lmls.models.lmls_model import LMLSModel
+
+__all__ = ["load_checkpoint", "load_training_state", "save_checkpoint"]
+
+CANDIDATES_KEY = "planner.candidates"
+
+
+def save_checkpoint(
+    folder: Path, model: LMLSModel, candidates: torch.Tensor, config: dict, training_state: dict | None = None
+) -> Path:
+    """Writes a checkpoint folder atomically (a temporary sibling, then a rename)."""
+    folder = Path(folder)
+    tmp = folder.parent / f".{folder.name}.partial"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+    tensors[CANDIDATES_KEY] = candidates.detach().cpu().contiguous().float()
+    save_file(tensors, tmp / "model.safetensors")
+    (tmp / "config.json").write_text(json.dumps(config, indent=2) + "\n")
+    if training_state is not None:
+        torch.save(training_state, tmp / "training_state.pt")
+    if folder.exists():
+        old = folder.parent / f".{folder.name}.old"
+        shutil.rmtree(old, ignore_errors=True)
+        os.replace(folder, old)
+        os.replace(tmp, folder)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.replace(tmp, folder)
+    return folder
+
+
+def _resolve(path: Path) -> Path:
+    path = Path(path)
+    for candidate in (path, path / "checkpoints" / "last"):
+        if (candidate / "model.safetensors").is_file() and (candidate / "config.json").is_file():
+            return candidate
+    raise LmlsError(
+        f"{path}: no checkpoint here (expected model.safetensors and config.json, or a run folder "
+        "with checkpoints/last)"
+    )
+
+
+def load_checkpoint(path: Path, device: torch.device | str = "cpu") -> tuple[LMLSModel, torch.Tensor, dict]:
+    """(model in eval mode, planner candidates (N, |a|), config dict) from a checkpoint or run folder."""
+    folder = _resolve(path)
+    config = json.loads((folder / "config.json").read_text())
+    try:
+        model_info = config["model"]
+        model = LMLSModel(
+            Trunk(),
+            int(model_info["embedding_dim"]),
+            int(model_info["action_dim"]),
+            bool(model_info["standardize_features"]),
+        )
+    except KeyError as err:
+        raise LmlsError(
+            f"{folder / 'config.json'}: the field {err} is missing; was it written by lmls train?"
+        ) from None
+    tensors = load_file(folder / "model.safetensors")
+    candidates = tensors.pop(CANDIDATES_KEY, None)
+    if candidates is None:
+        raise LmlsError(f"{folder / 'model.safetensors'}: has no planner candidates ({CANDIDATES_KEY})")
+    try:
+        model.load_state_dict(tensors)
+    except RuntimeError as err:
+        raise LmlsError(
+            f"{folder / 'model.safetensors'}: does not match its config.json ({str(err).splitlines()[0]})"
+        ) from None
+    return model.to(device).eval(), candidates.to(device), config
+
+
+def load_training_state(path: Path) -> dict | None:
+    """The training state of a checkpoint folder, or None if it has none."""
+    file = Path(path) / "training_state.pt"
+    if not file.is_file():
+        return None
+    return torch.load(file, map_location="cpu", weights_only=True)

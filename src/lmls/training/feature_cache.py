@@ -1,0 +1,130 @@
+"""Frozen-trunk features of every used frame, per augmented view, memory-mapped on disk.
+
+View 0 is the centre crop (validation, statistics); views 1..V are random
+training augmentations drawn from (seed, view, frame), so a rebuilt cache is
+identical. The cache is keyed by the dataset, the trunk's weights, the
+augmentation settings, the stride and V, and is reused across runs: the
+paper's 500-epoch schedule then trains only the head, F and G on these.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from lmls.data.dataset import EpisodeDataset
+from lmls.data.frame_cache import default_cache_dir
+from lmls.models.encoder import TRUNK_DIM, Trunk
+from lmls.training.augment import AugmentConfig, augment, center_view
+
+__all__ = ["TrunkFeatureCache", "trunk_fingerprint", "used_frames"]
+
+
+def trunk_fingerprint(trunk: Trunk) -> str:
+    """A hash of the trunk's weights and buffers."""
+    digest = hashlib.sha1()
+    for name, tensor in sorted(trunk.state_dict().items()):
+        digest.update(name.encode())
+        digest.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+    return digest.hexdigest()[:16]
+
+
+def used_frames(ds: EpisodeDataset) -> np.ndarray:
+    """Global indices of the sub-sampled frames of every episode."""
+    return np.concatenate(
+        [int(ds.reader.from_index[e]) + np.arange(ds.episode_length(e)) * ds.stride for e in range(ds.num_episodes)]
+    )
+
+
+class TrunkFeatureCache:
+    """features[row(frame), view] -> (512,) float32 trunk features."""
+
+    def __init__(
+        self,
+        ds: EpisodeDataset,
+        trunk: Trunk,
+        augment_config: AugmentConfig,
+        views: int,
+        seed: int,
+        device: torch.device,
+        cache_dir: Path | None = None,
+        batch_size: int = 64,
+        progress: bool = True,
+    ) -> None:
+        self.frames = used_frames(ds)
+        self.views = views
+        self._row = np.full(int(ds.reader.lengths.sum()), -1, dtype=np.int64)
+        self._row[self.frames] = np.arange(len(self.frames))
+        key = json.dumps(
+            {
+                "dataset": str(ds.root.resolve()),
+                "info": (ds.root / "meta/info.json").stat().st_mtime_ns,
+                "trunk": trunk_fingerprint(trunk),
+                "augment": augment_config.__dict__,
+                "views": views,
+                "seed": seed,
+                "stride": ds.stride,
+                "camera": ds.camera_key,
+            },
+            sort_keys=True,
+        )
+        folder = Path(cache_dir or default_cache_dir()) / "features" / hashlib.sha1(key.encode()).hexdigest()[:16]
+        self.path = folder / "features.npy"
+        if not (folder / "done.json").is_file():
+            self._build(ds, trunk, augment_config, seed, device, batch_size, folder, progress)
+            (folder / "done.json").write_text(key)
+        self.features = np.load(self.path, mmap_mode="r")
+
+    def _build(
+        self,
+        ds: EpisodeDataset,
+        trunk: Trunk,
+        config: AugmentConfig,
+        seed: int,
+        device: torch.device,
+        batch_size: int,
+        folder: Path,
+        progress: bool,
+    ) -> None:
+        from tqdm import tqdm
+
+        folder.mkdir(parents=True, exist_ok=True)
+        partial = folder / "features.partial.npy"
+        out = np.lib.format.open_memmap(
+            partial, mode="w+", dtype=np.float32, shape=(len(self.frames), self.views + 1, TRUNK_DIM)
+        )
+        trunk = trunk.to(device).eval()
+        chunks = range(0, len(self.frames), batch_size)
+        with torch.inference_mode():
+            for start in tqdm(chunks, desc="trunk features", unit="batch", disable=not progress, leave=False):
+                frames = self.frames[start : start + batch_size]
+                images = torch.from_numpy(np.stack([ds.image_at(int(f)) for f in frames]))
+                out[start : start + len(frames), 0] = trunk(center_view(images, config).to(device)).cpu().numpy()
+                for view in range(1, self.views + 1):
+                    generator = torch.Generator().manual_seed(
+                        int(np.random.SeedSequence([seed, view, start]).generate_state(1)[0])
+                    )
+                    x = augment(images, config, generator).to(device)
+                    out[start : start + len(frames), view] = trunk(x).cpu().numpy()
+        out.flush()
+        del out
+        os.replace(partial, self.path)
+
+    def rows(self, frames: np.ndarray) -> np.ndarray:
+        rows = self._row[frames]
+        if np.any(rows < 0):
+            raise KeyError("a requested frame is not in the feature cache")
+        return rows
+
+    def lookup(self, frames: np.ndarray, views: np.ndarray) -> torch.Tensor:
+        """(B,) frames and (B,) views -> (B, 512) float32 features."""
+        return torch.from_numpy(np.ascontiguousarray(self.features[self.rows(frames), views]))
+
+    def centre_features(self) -> np.ndarray:
+        """(N, 512) view-0 features of every cached frame (for statistics)."""
+        return np.asarray(self.features[:, 0])

@@ -1,0 +1,467 @@
+"""`lmls train`: fit R, F and G to a dataset with the LMLS loss.
+
+Modes:
+- `finetune` (the paper; a GPU job at 224 px): every weight trains; images are
+  decoded (from the decoded-frame cache), augmented and encoded every step.
+- `frozen` (the CPU default): the trunk is fixed; its features are computed once
+  per frame and per augmented view (`TrunkFeatureCache`), and only the head, F
+  and G train, so the paper's 500 epochs take minutes.
+
+G trains beside the LMLS loss with BCE on labelled frames (all of them, or a
+random subset of `gripper_frames`, as the paper's fewer than 100). Every epoch
+ends with validation on held-out episodes (centre crops, fixed negatives), a
+line in metrics.jsonl, TensorBoard scalars and checkpoints/last; rerunning the
+same command resumes from checkpoints/last exactly.
+"""
+
+from __future__ import annotations
+
+import enum
+import json
+import logging
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+import tyro
+
+from lmls import geometry
+from lmls.config_io import config_record, config_to_dict
+from lmls.data.dataset import EpisodeDataset
+from lmls.errors import ConfigError
+from lmls.models.encoder import EncoderConfig, make_trunk
+from lmls.models.lmls_model import LMLSModel
+from lmls.training.augment import AugmentConfig, augment, center_view
+from lmls.training.checkpoint import load_training_state, save_checkpoint
+from lmls.training.feature_cache import TrunkFeatureCache
+from lmls.training.losses import LossConfig, lmls_loss
+from lmls.training.sampler import Batch, SamplerConfig, TransitionIndex, TransitionSampler, split_episodes
+
+__all__ = ["TrainConfig", "TrainMode", "TrainResult", "train"]
+
+log = logging.getLogger(__name__)
+
+
+class TrainMode(str, enum.Enum):
+    FROZEN = "frozen"
+    """Fixed trunk, cached features; head, F and G train (the CPU default)."""
+    FINETUNE = "finetune"
+    """Every weight trains, images encoded every step (the paper; GPU)."""
+
+
+@dataclass
+class TrainConfig:
+    """Train the LMLS encoder, dynamics and gripper classifier on a dataset."""
+
+    dataset: Annotated[Path, tyro.conf.Positional]
+    """Dataset folder written by lmls collect/import."""
+    out: Path = Path("runs/train")
+    """Run folder: checkpoints/, metrics.jsonl, tensorboard/."""
+    mode: TrainMode = TrainMode.FROZEN
+    """frozen (trunk fixed, cached features; CPU) or finetune (all weights; the paper, GPU)."""
+    encoding: geometry.ActionEncoding = geometry.ActionEncoding.TRANSLATION
+    """Action encoding: translation (3-d), matrix (12-d, rotation tasks) or direction (unit, authors' code)."""
+    stride: int = 1
+    """Use every stride-th frame (the authors used 5)."""
+    # Optimisation
+    epochs: int = 500
+    """Passes over the training transitions (paper: 500)."""
+    batch_size: int = 64
+    """Transitions per step (paper: 64)."""
+    lr: float = 1e-3
+    """Adam learning rate (paper: 1e-3)."""
+    seed: int = 0
+    """Seed of the split, sampling, augmentation and initialisation."""
+    views: int = 4
+    """Frozen mode: augmented views cached per frame (view 0, the centre crop, is extra)."""
+    gripper_frames: int | None = None
+    """Labelled frames G trains on: None for all, or a random subset of this many (paper: < 100)."""
+    gripper_weight: float = 1.0
+    """Weight of G's BCE loss beside the LMLS loss."""
+    candidates: int = 4096
+    """Planner candidate actions sampled from the training actions and stored with the model (paper: 4096)."""
+    # Run
+    save_every: int = 50
+    """Keep a checkpoints/epoch-XXXX copy every this many epochs (checkpoints/last is written every epoch)."""
+    keep_checkpoints: int = 3
+    """How many epoch-XXXX copies to keep (the newest)."""
+    device: str = "auto"
+    """cuda, cpu, or auto (cuda when present)."""
+    progress: bool = True
+    """Show progress bars."""
+    cache_dir: Path | None = None
+    """Where frame and feature caches live (default $LMLS_CACHE_DIR or ~/.cache/lmls)."""
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    """Image encoder and its initial weights."""
+    sampler: SamplerConfig = field(default_factory=SamplerConfig)
+    """Training tuples and negatives."""
+    loss: LossConfig = field(default_factory=LossConfig)
+    """Loss weights and temperature."""
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+    """Input size and augmentations."""
+
+    def __post_init__(self) -> None:
+        self.mode = TrainMode(self.mode)
+        self.encoding = geometry.ActionEncoding.parse(self.encoding)
+        for name in ("stride", "epochs", "batch_size", "candidates", "save_every", "views"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.lr <= 0:
+            raise ConfigError(f"lr must be > 0, got {self.lr}")
+        if self.gripper_frames is not None and self.gripper_frames < 1:
+            raise ConfigError(f"gripper_frames must be >= 1 or None, got {self.gripper_frames}")
+
+
+@dataclass
+class TrainResult:
+    """What a training run produced."""
+
+    run_dir: Path
+    checkpoint: Path
+    epochs: int
+    metrics: dict[str, float]
+    seconds: float
+    samples_per_second: float
+
+
+# The fields that must agree for a run folder to be resumed.
+_RESUME_FIELDS = (
+    "dataset",
+    "mode",
+    "encoding",
+    "stride",
+    "batch_size",
+    "lr",
+    "seed",
+    "views",
+    "gripper_frames",
+    "candidates",
+    "encoder",
+    "sampler",
+    "loss",
+    "augment",
+)
+
+
+def _device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
+class _Embedder:
+    """Embeddings of frame addresses: cached trunk features (frozen) or encoded images (finetune)."""
+
+    def __init__(self, config: TrainConfig, ds: EpisodeDataset, model: LMLSModel, device: torch.device) -> None:
+        self.config, self.ds, self.model, self.device = config, ds, model, device
+        self.cache = None
+        if config.mode is TrainMode.FROZEN:
+            self.cache = TrunkFeatureCache(
+                ds,
+                model.trunk,
+                config.augment,
+                config.views,
+                config.seed,
+                device,
+                config.cache_dir,
+                progress=config.progress,
+            )
+
+    def features(self, frames: np.ndarray, generator: torch.Generator, train: bool) -> torch.Tensor:
+        """(B,) frames -> (B, 512) trunk features of a random training view (or the centre view)."""
+        if self.cache is not None:
+            views = (
+                torch.randint(1, self.config.views + 1, (len(frames),), generator=generator).numpy()
+                if train
+                else np.zeros(len(frames), dtype=np.int64)
+            )
+            return self.cache.lookup(frames, views).to(self.device)
+        images = torch.from_numpy(np.stack([self.ds.image_at(int(f)) for f in frames]))
+        x = augment(images, self.config.augment, generator) if train else center_view(images, self.config.augment)
+        return self.model.trunk(x.to(self.device))
+
+    def embed(self, frames: np.ndarray, generator: torch.Generator, train: bool) -> tuple[torch.Tensor, torch.Tensor]:
+        features = self.features(frames, generator, train)
+        return self.model.head(features), features
+
+
+def _batch_loss(
+    embedder: _Embedder,
+    batch: Batch,
+    sampler: TransitionSampler,
+    config: TrainConfig,
+    generator: torch.Generator,
+    train: bool,
+) -> tuple[torch.Tensor, dict[str, float]]:
+    device = embedder.device
+    everything = np.concatenate([batch.frames, batch.next_frames, batch.goal_frames])
+    z, _ = embedder.embed(everything, generator, train)
+    z_t, z_next, z_goal = z.split(len(batch.frames))
+    actions = torch.from_numpy(batch.actions).to(device)
+    if batch.negatives is not None:
+        return lmls_loss(
+            embedder.model.dynamics,
+            z_t,
+            actions,
+            z_next,
+            z_goal,
+            config.loss,
+            negatives=torch.from_numpy(batch.negatives).to(device),
+        )
+    return lmls_loss(
+        embedder.model.dynamics,
+        z_t,
+        actions,
+        z_next,
+        z_goal,
+        config.loss,
+        pool=torch.from_numpy(sampler.pool).to(device),
+        pool_labels=torch.from_numpy(batch.pool_labels).to(device),
+    )
+
+
+def _gripper_loss(
+    embedder: _Embedder, frames: np.ndarray, labels: np.ndarray, generator: torch.Generator, train: bool
+) -> tuple[torch.Tensor, float]:
+    logits = embedder.model.gripper_logits(embedder.features(frames, generator, train))
+    target = torch.from_numpy(labels.astype(np.float32)).to(embedder.device)
+    accuracy = ((logits > 0).float() == target).float().mean().item()
+    return F.binary_cross_entropy_with_logits(logits, target), accuracy
+
+
+def _labelled_frames(
+    ds: EpisodeDataset, episodes: np.ndarray, limit: int | None, seed: int
+) -> tuple[np.ndarray, np.ndarray]:
+    frames, labels = [], []
+    for episode in episodes:
+        raw = int(ds.reader.from_index[episode]) + np.arange(ds.episode_length(int(episode))) * ds.stride
+        values = ds.gripper_labels(int(episode))
+        keep = values >= 0
+        frames.append(raw[keep])
+        labels.append(values[keep])
+    frames_arr, labels_arr = np.concatenate(frames), np.concatenate(labels)
+    if limit is not None and limit < len(frames_arr):
+        chosen = np.sort(np.random.default_rng([seed, 41]).choice(len(frames_arr), size=limit, replace=False))
+        frames_arr, labels_arr = frames_arr[chosen], labels_arr[chosen]
+    return frames_arr, labels_arr
+
+
+def _set_statistics(
+    model: LMLSModel, embedder: _Embedder, train_index: TransitionIndex, device: torch.device, seed: int
+) -> None:
+    """Action statistics for F and trunk-feature statistics for the head and G, from training data."""
+    actions = torch.from_numpy(train_index.actions)
+    model.dynamics.set_action_stats(actions.mean(0).to(device), actions.std(0).to(device))
+    frames = np.unique(np.concatenate([train_index.frame, train_index.next_frame]))
+    if len(frames) > 2048:
+        frames = np.sort(np.random.default_rng([seed, 43]).choice(frames, 2048, replace=False))
+    with torch.no_grad():
+        features = torch.cat(
+            [embedder.features(frames[i : i + 256], torch.Generator(), train=False) for i in range(0, len(frames), 256)]
+        )
+    model.head.set_feature_stats(features.mean(0), features.std(0))
+
+
+def _model_info(config: TrainConfig, ds: EpisodeDataset, train_index: TransitionIndex) -> dict[str, object]:
+    """What the checkpoint's model expects and what the controller needs to execute its actions."""
+    steps = np.concatenate([ds.step_sizes(int(e)) for e in np.unique(train_index.episode)])
+    return {
+        "embedding_dim": config.encoder.embedding_dim,
+        "action_dim": geometry.action_dim(config.encoding),
+        "standardize_features": config.encoder.standardize_features,
+        "encoding": config.encoding.value,
+        "input_size": config.augment.input_size,
+        "resize_size": config.augment.resize_size,
+        "stride": config.stride,
+        "image_shape": list(ds.image_shape),
+        "fps": ds.fps,
+        "median_step_m": float(np.median(steps)),
+    }
+
+
+def _check_resume(run_dir: Path, config: TrainConfig) -> dict | None:
+    last = run_dir / "checkpoints" / "last"
+    if not (last / "config.json").is_file():
+        return None
+    saved = json.loads((last / "config.json").read_text())["config"]
+    current = config_to_dict(config)
+    different = [k for k in _RESUME_FIELDS if saved.get(k) != current.get(k)]
+    if different:
+        raise ConfigError(
+            f"{run_dir}: holds a run with different {', '.join(different)}; resume it with the same "
+            "settings or choose another --out"
+        )
+    return load_training_state(last)
+
+
+def train(config: TrainConfig) -> TrainResult:
+    """Trains (or resumes) the run in config.out; returns where the checkpoint is."""
+    from torch.utils.tensorboard import SummaryWriter
+    from tqdm import tqdm
+
+    device = _device(config.device)
+    torch.manual_seed(config.seed)
+    ds = EpisodeDataset(config.dataset, stride=config.stride, frame_cache=True, cache_dir=config.cache_dir)
+    train_episodes, val_episodes = split_episodes(ds.num_episodes, config.sampler.val_fraction, config.seed)
+    train_index = TransitionIndex(ds, train_episodes, config.encoding)
+    val_index = TransitionIndex(ds, val_episodes, config.encoding) if len(val_episodes) else None
+    run_dir = Path(config.out)
+    state = _check_resume(run_dir, config)
+    trunk = make_trunk(config.encoder.weights, config.encoder.weights_path)
+    model = LMLSModel(
+        trunk, config.encoder.embedding_dim, geometry.action_dim(config.encoding), config.encoder.standardize_features
+    ).to(device)
+    embedder = _Embedder(config, ds, model, device)
+    _set_statistics(model, embedder, train_index, device, config.seed)
+    sampler = TransitionSampler(train_index, config.sampler, config.batch_size, config.seed)
+    rng = np.random.default_rng([config.seed, 47])
+    candidates = torch.from_numpy(
+        train_index.actions[
+            rng.choice(len(train_index), config.candidates, replace=len(train_index) < config.candidates)
+        ]
+    )
+    gripper_frames, gripper_labels = _labelled_frames(ds, train_episodes, config.gripper_frames, config.seed)
+    frozen = config.mode is TrainMode.FROZEN
+    if frozen:
+        model.trunk.requires_grad_(False)
+        model.trunk.eval()
+    parameters = [p for p in model.parameters() if p.requires_grad]
+    optimizer = torch.optim.Adam(parameters, lr=config.lr)
+    generator = torch.Generator().manual_seed(config.seed)
+    start_epoch = 0
+    if state is not None:
+        from safetensors.torch import load_file
+
+        weights = load_file(run_dir / "checkpoints" / "last" / "model.safetensors")
+        candidates = weights.pop("planner.candidates")
+        model.load_state_dict(weights)
+        optimizer.load_state_dict(state["optimizer"])
+        sampler.load_state_dict(json.loads(state["sampler"]))
+        generator.set_state(state["generator"])
+        start_epoch = int(state["epoch"])
+        log.info("resuming %s from epoch %d", run_dir, start_epoch)
+    elif (run_dir / "checkpoints").exists():
+        raise ConfigError(f"{run_dir}: has checkpoints but no checkpoints/last to resume; choose another --out")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    record = config_record("train", config)
+    (run_dir / "config.json").write_text(json.dumps(record, indent=2) + "\n")
+    model_info = _model_info(config, ds, train_index)
+    val_batch = _validation_batch(val_index, config, sampler) if val_index is not None else None
+    writer = SummaryWriter(str(run_dir / "tensorboard"))
+    seconds, samples, metrics = 0.0, 0, {}
+    epochs = tqdm(
+        range(start_epoch, config.epochs),
+        desc="train",
+        unit="epoch",
+        disable=not config.progress,
+        initial=start_epoch,
+        total=config.epochs,
+    )
+    for epoch in epochs:
+        model.train(not frozen)
+        if frozen:
+            model.trunk.eval()
+        started, totals, count = time.perf_counter(), {}, 0
+        for batch in sampler.epoch_batches():
+            loss, parts = _batch_loss(embedder, batch, sampler, config, generator, train=True)
+            if len(gripper_frames):
+                pick = torch.randint(0, len(gripper_frames), (config.batch_size,), generator=generator).numpy()
+                g_loss, g_acc = _gripper_loss(embedder, gripper_frames[pick], gripper_labels[pick], generator, True)
+                loss = loss + config.gripper_weight * g_loss
+                parts.update(gripper_loss=g_loss.item(), gripper_accuracy=g_acc)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+            for key, value in parts.items():
+                totals[key] = totals.get(key, 0.0) + value
+            count += 1
+            samples += len(batch.frames)
+        seconds += time.perf_counter() - started
+        metrics = {f"train/{k}": v / count for k, v in totals.items()}
+        metrics.update(_validate(embedder, val_batch, sampler, config))
+        metrics["epoch"] = epoch + 1
+        for key, value in metrics.items():
+            if key != "epoch":
+                writer.add_scalar(key, value, epoch + 1)
+        with (run_dir / "metrics.jsonl").open("a") as handle:
+            handle.write(json.dumps(metrics) + "\n")
+        epochs.set_postfix(loss=f"{metrics['train/loss']:.3f}", top1=f"{metrics.get('val/top1', float('nan')):.2f}")
+        checkpoint_config = {
+            **record,
+            "model": model_info,
+            "epoch": epoch + 1,
+            "gripper_trained": bool(len(gripper_frames)),
+            "metrics": metrics,
+            "dataset_frames": ds.num_frames,
+        }
+        training_state = {
+            "optimizer": optimizer.state_dict(),
+            "sampler": json.dumps(sampler.state_dict()),
+            "generator": generator.get_state(),
+            "epoch": epoch + 1,
+        }
+        save_checkpoint(run_dir / "checkpoints" / "last", model, candidates, checkpoint_config, training_state)
+        if (epoch + 1) % config.save_every == 0 or epoch + 1 == config.epochs:
+            _keep_epoch_copy(run_dir, epoch + 1, config.keep_checkpoints)
+    writer.close()
+    return TrainResult(
+        run_dir, run_dir / "checkpoints" / "last", config.epochs, metrics, seconds, samples / max(seconds, 1e-9)
+    )
+
+
+def _keep_epoch_copy(run_dir: Path, epoch: int, keep: int) -> None:
+    folder = run_dir / "checkpoints"
+    shutil.copytree(folder / "last", folder / f"epoch-{epoch:04d}", dirs_exist_ok=True)
+    copies = sorted(folder.glob("epoch-*"))
+    for old in copies[: max(len(copies) - keep, 0)]:
+        shutil.rmtree(old)
+
+
+def _validation_batch(index: TransitionIndex, config: TrainConfig, train_sampler: TransitionSampler) -> Batch:
+    """A fixed batch of up to 512 validation transitions with fixed goals and negatives."""
+    rng = np.random.default_rng([config.seed, 53])
+    rows = np.sort(rng.choice(len(index), size=min(512, len(index)), replace=False))
+    negatives = labels = None
+    if train_sampler.pool is None:
+        pool = train_sampler.index.actions
+        negatives = pool[rng.integers(0, len(pool), size=(len(rows), config.sampler.negatives))]
+    else:
+        labels = train_sampler.pool_labels(index.actions[rows])
+    return Batch(
+        index.frame[rows],
+        index.next_frame[rows],
+        index.goal_frames(rows, config.sampler.goal, rng),
+        index.actions[rows],
+        negatives,
+        labels,
+    )
+
+
+def _validate(
+    embedder: _Embedder, batch: Batch | None, sampler: TransitionSampler, config: TrainConfig
+) -> dict[str, float]:
+    if batch is None:
+        return {}
+    embedder.model.eval()
+    out: dict[str, float] = {}
+    with torch.no_grad():
+        for start in range(0, len(batch.frames), 128):
+            part = slice(start, start + 128)
+            sub = Batch(
+                batch.frames[part],
+                batch.next_frames[part],
+                batch.goal_frames[part],
+                batch.actions[part],
+                None if batch.negatives is None else batch.negatives[part],
+                None if batch.pool_labels is None else batch.pool_labels[part],
+            )
+            _, parts = _batch_loss(embedder, sub, sampler, config, torch.Generator(), train=False)
+            weight = len(sub.frames) / len(batch.frames)
+            for key, value in parts.items():
+                out[f"val/{key}"] = out.get(f"val/{key}", 0.0) + weight * value
+    return out
