@@ -109,10 +109,26 @@ def _run_train(config: Any) -> None:
     )
 
 
+# --- eval ----------------------------------------------------------------------------------
+
+
+def _run_eval(config: Any) -> None:
+    from lmls.evaluation.rollout import evaluate
+
+    result = evaluate(config)
+    low, high = result.ci95
+    print(
+        f"{config.controller} on {config.task}: {result.successes}/{result.episodes} successes "
+        f"({100 * result.rate:.0f}%, 95% CI {100 * low:.0f}-{100 * high:.0f}%), {result.seconds:.0f} s "
+        f"-> {result.out / 'eval_info.json'}"
+    )
+
+
 # --- registry --------------------------------------------------------------------------------
 
 
 def _commands() -> dict[str, Command]:
+    from lmls.evaluation.rollout import EvalConfig
     from lmls.sources.collect import CollectConfig
     from lmls.sources.importers import IMPORTERS
     from lmls.training.trainer import TrainConfig
@@ -123,6 +139,7 @@ def _commands() -> dict[str, Command]:
         ),
         "inspect": Command(InspectConfig, _run_inspect, "summarise a dataset and plot frames and trajectories"),
         "train": Command(TrainConfig, _run_train, "train the encoder, dynamics F and gripper G with the LMLS loss"),
+        "eval": Command(EvalConfig, _run_eval, "run a controller closed-loop in the simulator; success rate + 95% CI"),
     }
     for name in IMPORTERS:
         importer = IMPORTERS.get(name)

@@ -68,11 +68,22 @@ class SimStep:
     """Meta-World's info dict (near_object, grasp_success, obj_to_target, ...)."""
 
 
+def _load_triton_before_mesa() -> None:
+    """Mesa's software renderer (llvmpipe, behind EGL and OSMesa) and Triton (imported by
+    torch/torchvision) each carry their own LLVM; loading Triton's after Mesa's crashes the
+    process. Loading Triton first, when it is installed, keeps both working."""
+    import importlib.util
+
+    if importlib.util.find_spec("triton") is not None:
+        importlib.import_module("triton")
+
+
 class SimTask:
     """One Meta-World environment rendered from the wrist camera."""
 
     def __init__(self, name: str, camera: SimCameraConfig | None = None) -> None:
         os.environ.setdefault("MUJOCO_GL", "egl")
+        _load_triton_before_mesa()
         self.name = name
         self.spec = TASKS.get(name)
         self.camera = camera or SimCameraConfig()
@@ -119,12 +130,40 @@ class SimTask:
         self._state = state
         return self._observe(0.0, False, info)
 
-    def step(self, action: np.ndarray) -> SimStep:
-        """Applies a Meta-World action [dx, dy, dz, grip] (clipped to [-1, 1])."""
+    def step(self, action: np.ndarray, render: bool = True) -> SimStep:
+        """Applies a Meta-World action [dx, dy, dz, grip] (clipped to [-1, 1]); `render=False` skips the image."""
         action = np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0)
         state, reward, _, _, info = self.env.step(action)
         self._state = state
-        return self._observe(float(reward), bool(info.get("success", 0.0)), info)
+        return self._observe(float(reward), bool(info.get("success", 0.0)), info, render)
+
+    def command_for_motion(self, motion_camera: np.ndarray, gripper_close: bool | None) -> np.ndarray:
+        """The Meta-World action that moves the wrist camera by `motion_camera`.
+
+        The motion is a relative camera transform (camera frame, OpenCV). The camera
+        rides on the hand with a fixed orientation, so the hand moves by the camera's
+        world displacement P_t T_c - P_t; Meta-World's Sawyer does not rotate its
+        hand, so the rotation part is not executable here and is dropped. One action
+        unit is `env.action_scale` metres (1 cm). The gripper opens unless told to close.
+        """
+        pose = self.camera_pose()
+        displacement = geometry.compose(pose, motion_camera)[:3, 3] - pose[:3, 3]
+        xyz = np.clip(displacement / self.env.action_scale, -1.0, 1.0)
+        return np.concatenate([xyz, [1.0 if gripper_close else -1.0]])
+
+    def expert_goal(self, seed: int, max_steps: int, settle_steps: int = 5) -> tuple[np.ndarray, bool]:
+        """(goal image, solved): runs the expert from the configuration of `seed` without
+        rendering until the task is solved, then `settle_steps` more, and renders the final view."""
+        self.reset(seed)
+        solved_at = None
+        step = None
+        for t in range(max_steps):
+            step = self.step(self.expert_action(), render=False)
+            if step.success and solved_at is None:
+                solved_at = t
+            if solved_at is not None and t - solved_at >= settle_steps:
+                break
+        return self.render(), bool(step is not None and step.success)
 
     def expert_action(self) -> np.ndarray:
         """The scripted expert's action [dx, dy, dz, grip] for the current state."""
@@ -141,8 +180,9 @@ class SimTask:
         self._renderer.update_scene(self.env.data, camera=self.camera_id)
         return self._renderer.render().copy()
 
-    def _observe(self, reward: float, success: bool, info: dict) -> SimStep:
-        return SimStep(self.render(), self.camera_pose(), self._state.copy(), reward, success, dict(info))
+    def _observe(self, reward: float, success: bool, info: dict, render: bool = True) -> SimStep:
+        image = self.render() if render else np.zeros((0, 0, 3), np.uint8)
+        return SimStep(image, self.camera_pose(), self._state.copy(), reward, success, dict(info))
 
     def close(self) -> None:
         self._renderer.close()

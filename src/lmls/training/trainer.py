@@ -281,6 +281,7 @@ def _model_info(config: TrainConfig, ds: EpisodeDataset, train_index: Transition
         "image_shape": list(ds.image_shape),
         "fps": ds.fps,
         "median_step_m": float(np.median(steps)),
+        "source": ds.reader.lmls_section().get("source", {}),
     }
 
 

@@ -1,0 +1,1 @@
+"""Controllers: the shared interface, the LMLS shooting planner, baselines."""

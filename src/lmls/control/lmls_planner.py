@@ -1,0 +1,134 @@
+"""The LMLS controller: a one-step shooting planner in embedding space (paper, Sec. 3.3).
+
+    C_g(i) = d(i, i_g) = -cos(i, i_g)
+    a*_t = argmin over candidates a_1..a_N of C_g(F(i_t, a))
+    stop when C_g(i_t) < lambda;  close the gripper when G(i_t) > threshold
+
+The candidates are N actions from the training data, stored with the checkpoint
+(or a user's grid). Their share of F's first layer is computed once, so a step
+costs one encoder pass plus one batched pass of F's last two layers over N.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from lmls import geometry
+from lmls.control.controller import Action, check_images
+from lmls.errors import ConfigError
+from lmls.models.lmls_model import LMLSModel
+from lmls.training.augment import AugmentConfig, center_view
+from lmls.training.checkpoint import load_checkpoint
+
+__all__ = ["LMLSController", "PlannerConfig"]
+
+
+@dataclass
+class PlannerConfig:
+    """How the LMLS planner picks actions."""
+
+    candidates: int | None = None
+    """Use this many of the checkpoint's candidate actions (None: all, paper: 4096)."""
+    stop_distance: float | None = None
+    """lambda: report done when d(i_t, i_g) = -cos < this (None: never; the authors' code has no stop)."""
+    gripper_threshold: float = 0.5
+    """Close the gripper when G's probability exceeds this."""
+    step_size: float | None = None
+    """Metres per step for direction-encoded actions (None: the median training step; authors: 0.04)."""
+    candidate_seed: int = 0
+    """Seed of the candidate subsample."""
+
+    def __post_init__(self) -> None:
+        if self.candidates is not None and self.candidates < 1:
+            raise ConfigError(f"candidates must be >= 1, got {self.candidates}")
+        if not 0.0 < self.gripper_threshold < 1.0:
+            raise ConfigError(f"gripper_threshold must be in (0, 1), got {self.gripper_threshold}")
+
+
+class LMLSController:
+    """Plans with a trained LMLSModel; answers the Controller interface."""
+
+    def __init__(
+        self,
+        model: LMLSModel,
+        candidates: torch.Tensor,
+        model_info: dict,
+        config: PlannerConfig,
+        gripper_trained: bool = True,
+    ) -> None:
+        self.model = model.eval()
+        self.config = config
+        self.info = model_info
+        self.encoding = geometry.ActionEncoding.parse(model_info["encoding"])
+        self.device = next(model.parameters()).device
+        if config.candidates is not None and config.candidates < len(candidates):
+            rows = np.random.default_rng(config.candidate_seed).choice(
+                len(candidates), config.candidates, replace=False
+            )
+            candidates = candidates[torch.from_numpy(np.sort(rows))]
+        self.candidates = candidates.to(self.device)
+        self.step_size = config.step_size if config.step_size is not None else float(model_info["median_step_m"])
+        self.view = AugmentConfig(input_size=int(model_info["input_size"]), jitter=0.0, grayscale_p=0.0)
+        self.image_shape = tuple(model_info["image_shape"])
+        self.gripper_trained = gripper_trained
+        with torch.no_grad():
+            self._candidate_features = model.dynamics.action_features(self.candidates)  # (N, hidden)
+        self._goal_key: bytes | None = None
+        self._goal_embedding: torch.Tensor | None = None
+
+    @classmethod
+    def from_pretrained(
+        cls, path: Path | str, config: PlannerConfig | None = None, device: str | torch.device = "cpu"
+    ) -> LMLSController:
+        """The controller of a checkpoint folder (or a run folder's checkpoints/last)."""
+        model, candidates, saved = load_checkpoint(Path(path), device)
+        return cls(
+            model, candidates, saved["model"], config or PlannerConfig(), bool(saved.get("gripper_trained", True))
+        )
+
+    def reset(self) -> None:
+        self._goal_key = None
+        self._goal_embedding = None
+
+    @torch.no_grad()
+    def _encode(self, image: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        x = center_view(torch.from_numpy(image)[None], self.view).to(self.device)
+        return self.model.embed(x)
+
+    def goal_embedding(self, goal_image: np.ndarray) -> torch.Tensor:
+        """i_g, computed once per distinct goal image."""
+        key = goal_image.tobytes()
+        if key != self._goal_key:
+            self._goal_embedding = self._encode(goal_image)[0]
+            self._goal_key = key
+        assert self._goal_embedding is not None
+        return self._goal_embedding
+
+    @torch.no_grad()
+    def scores(self, embedding: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        """C_g(F(i_t, a)) for every candidate: (N,)."""
+        predicted = self.model.dynamics.forward_candidates(embedding, self._candidate_features)[0]  # (N, D)
+        return -(predicted @ goal[0])
+
+    @torch.no_grad()
+    def act(self, image: np.ndarray, goal_image: np.ndarray) -> Action:
+        check_images(image, goal_image, self.image_shape)
+        goal = self.goal_embedding(goal_image)
+        embedding, features = self._encode(image)
+        distance = float(-(embedding[0] @ goal[0]))
+        scores = self.scores(embedding, goal)
+        best = int(torch.argmin(scores))
+        chosen = self.candidates[best].cpu().numpy().astype(np.float64)
+        motion = geometry.decode_action(chosen, self.encoding, step_size=self.step_size)
+        done = self.config.stop_distance is not None and distance < self.config.stop_distance
+        gripper = None
+        info = {"distance": distance, "predicted_distance": float(scores[best]), "candidate": best}
+        if self.gripper_trained:
+            probability = float(torch.sigmoid(self.model.gripper_logits(features))[0])
+            gripper = probability > self.config.gripper_threshold
+            info["gripper_probability"] = probability
+        return Action(motion=motion, gripper_close=gripper, done=done, info=info)

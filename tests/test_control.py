@@ -1,0 +1,125 @@
+"""Controllers and evaluation: the planner's choices, its errors, closed-loop rollouts, statistics."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from lmls import geometry
+from lmls.control.controller import Controller
+from lmls.control.lmls_planner import LMLSController, PlannerConfig
+from lmls.control.random_actions import RandomController
+from lmls.errors import LmlsError
+from lmls.evaluation.rollout import CONTROLLERS, EvalConfig, evaluate
+from lmls.evaluation.statistics import wilson_interval
+from lmls.models.encoder import EncoderConfig
+from lmls.sources.collect import CollectConfig, collect
+from lmls.sources.sim_camera import SimCameraConfig
+from lmls.training.augment import AugmentConfig
+from lmls.training.sampler import SamplerConfig
+from lmls.training.trainer import TrainConfig, train
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("control")
+    collect(
+        CollectConfig(task="push", episodes=2, out=root / "push", camera=SimCameraConfig(image_size=32), progress=False)
+    )
+    train(
+        TrainConfig(
+            dataset=root / "push",
+            out=root / "run",
+            epochs=2,
+            batch_size=16,
+            views=1,
+            candidates=64,
+            stride=2,
+            progress=False,
+            cache_dir=root / "cache",
+            augment=AugmentConfig(input_size=32),
+            sampler=SamplerConfig(negatives=16),
+            encoder=EncoderConfig(embedding_dim=16),
+        )
+    )
+    return root / "run"
+
+
+def test_wilson_interval_known_values() -> None:
+    assert wilson_interval(20, 20)[0] == pytest.approx(0.8389, abs=1e-4)
+    assert wilson_interval(0, 20)[1] == pytest.approx(0.1611, abs=1e-4)
+    low, high = wilson_interval(15, 80)
+    assert (low, high) == (pytest.approx(0.11705, abs=1e-5), pytest.approx(0.28658, abs=1e-5))  # by hand
+    assert wilson_interval(0, 0) == (0.0, 1.0)
+
+
+def test_planner_picks_the_candidate_whose_prediction_is_closest(checkpoint: Path) -> None:
+    controller = LMLSController.from_pretrained(checkpoint)
+    assert isinstance(controller, Controller)
+    rng = np.random.default_rng(0)
+    image, goal = (rng.integers(0, 255, (32, 32, 3), dtype=np.uint8) for _ in range(2))
+    action = controller.act(image, goal)
+    assert geometry.is_se3(action.motion) and action.gripper_close in (True, False) and not action.done
+    embedding, _ = controller._encode(image)
+    scores = controller.scores(embedding, controller.goal_embedding(goal))
+    assert action.info["candidate"] == int(torch.argmin(scores))
+    chosen = controller.candidates[action.info["candidate"]].numpy()
+    np.testing.assert_allclose(action.motion[:3, 3], chosen, atol=1e-6)  # translation encoding, executed as is
+    stopping = LMLSController.from_pretrained(checkpoint, PlannerConfig(stop_distance=2.0, candidates=8))
+    assert stopping.act(image, goal).done and len(stopping.candidates) == 8
+
+
+def test_planner_refuses_wrong_images(checkpoint: Path) -> None:
+    controller = LMLSController.from_pretrained(checkpoint)
+    image = np.zeros((32, 32, 3), np.uint8)
+    with pytest.raises(LmlsError, match="goal_image has shape"):
+        controller.act(image, np.zeros((16, 16, 3), np.uint8))
+    with pytest.raises(LmlsError, match="trained on"):
+        controller.act(np.zeros((64, 64, 3), np.uint8), np.zeros((64, 64, 3), np.uint8))
+    with pytest.raises(LmlsError, match="uint8"):
+        controller.act(image.astype(np.float32), image)
+
+
+def test_random_controller_uses_the_checkpoint_candidates(checkpoint: Path) -> None:
+    controller = RandomController.from_pretrained(checkpoint, seed=3)
+    image = np.zeros((32, 32, 3), np.uint8)
+    picks = {controller.act(image, image).info["candidate"] for _ in range(20)}
+    assert len(picks) > 5 and CONTROLLERS.names() == ["lmls", "random"]
+
+
+def test_eval_writes_records_ci_and_videos(checkpoint: Path, tmp_path: Path) -> None:
+    result = evaluate(
+        EvalConfig(checkpoint=checkpoint, episodes=2, max_steps=4, videos=1, out=tmp_path / "eval", progress=False)
+    )
+    info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
+    assert info["episodes"] == 2 and len(info["records"]) == 2
+    assert info["ci95"] == list(wilson_interval(info["successes"], 2))
+    assert {"seed", "success", "steps", "final_distance"} <= set(info["records"][0])
+    assert info["records"][0]["seed"] != info["records"][1]["seed"]
+    assert (tmp_path / "eval" / "rollout-000.mp4").stat().st_size > 0
+    assert not (tmp_path / "eval" / "rollout-001.mp4").exists()
+    assert result.episodes == 2
+    again = evaluate(
+        EvalConfig(checkpoint=checkpoint, episodes=2, max_steps=4, videos=0, out=tmp_path / "again", progress=False)
+    )
+    assert [r["seed"] for r in json.loads((tmp_path / "again" / "eval_info.json").read_text())["records"]] == [
+        r["seed"] for r in info["records"]
+    ]  # identical starts: comparisons are paired
+    assert again.episodes == 2
+
+
+def test_camera_motion_becomes_the_hand_command() -> None:
+    from lmls.sources.metaworld_tasks import SimTask
+
+    with SimTask("push", SimCameraConfig(image_size=32)) as task:
+        task.reset(0)
+        pose = task.camera_pose()
+        world_step = np.array([0.004, -0.002, 0.003])
+        motion = geometry.make_transform(np.eye(3), pose[:3, :3].T @ world_step)  # camera-frame translation
+        command = task.command_for_motion(motion, gripper_close=True)
+        np.testing.assert_allclose(command[:3], world_step / 0.01, atol=1e-9)
+        assert command[3] == 1.0
