@@ -124,6 +124,20 @@ def _run_eval(config: Any) -> None:
     )
 
 
+# --- pretrain ------------------------------------------------------------------------------
+
+
+def _run_pretrain(config: Any) -> None:
+    from lmls.training.pretrain import pretrain
+
+    result = pretrain(config)
+    print(
+        f"pre-trained {result.steps} steps in {result.seconds:.0f} s (loss {result.final_loss:.3f}, "
+        f"accuracy {result.final_accuracy:.2f}) -> {result.path}; use it with "
+        f"`lmls train ... --weights lmls --weights-path {result.path}`"
+    )
+
+
 # --- registry --------------------------------------------------------------------------------
 
 
@@ -131,6 +145,7 @@ def _commands() -> dict[str, Command]:
     from lmls.evaluation.rollout import EvalConfig
     from lmls.sources.collect import CollectConfig
     from lmls.sources.importers import IMPORTERS
+    from lmls.training.pretrain import PretrainConfig
     from lmls.training.trainer import TrainConfig
 
     commands = {
@@ -139,6 +154,9 @@ def _commands() -> dict[str, Command]:
         ),
         "inspect": Command(InspectConfig, _run_inspect, "summarise a dataset and plot frames and trajectories"),
         "train": Command(TrainConfig, _run_train, "train the encoder, dynamics F and gripper G with the LMLS loss"),
+        "pretrain": Command(
+            PretrainConfig, _run_pretrain, "pre-train a ResNet-18 trunk with an R3M-style time-contrastive objective"
+        ),
         "eval": Command(EvalConfig, _run_eval, "run a controller closed-loop in the simulator; success rate + 95% CI"),
     }
     for name in IMPORTERS:
