@@ -123,3 +123,37 @@ def test_camera_motion_becomes_the_hand_command() -> None:
         command = task.command_for_motion(motion, gripper_close=True)
         np.testing.assert_allclose(command[:3], world_step / 0.01, atol=1e-9)
         assert command[3] == 1.0
+
+
+def test_demo_runs_end_to_end_and_reports(tmp_path: Path) -> None:
+    from lmls.evaluation.demo import DemoConfig, run_demo
+
+    report = run_demo(
+        DemoConfig(
+            out=tmp_path / "demo",
+            demos=2,
+            image_size=32,
+            epochs=1,
+            negatives=8,
+            episodes=1,
+            max_steps=3,
+            progress=False,
+        )
+    )
+    text = report.read_text()
+    assert "| lmls | " in text and "| random | " in text and "95% CI" in text
+    assert (tmp_path / "demo" / "losses.png").is_file()
+    assert (tmp_path / "demo" / "run" / "eval-push-lmls" / "rollout-000.mp4").is_file()
+    rerun = run_demo(
+        DemoConfig(
+            out=tmp_path / "demo",
+            demos=2,
+            image_size=32,
+            epochs=1,
+            negatives=8,
+            episodes=1,
+            max_steps=3,
+            progress=False,
+        )
+    )  # resumes: nothing is collected or trained again
+    assert "Final validation metrics: {'val/" in rerun.read_text()

@@ -138,10 +138,22 @@ def _run_pretrain(config: Any) -> None:
     )
 
 
+# --- demo ----------------------------------------------------------------------------------
+
+
+def _run_demo(config: Any) -> None:
+    from lmls.evaluation.demo import run_demo
+
+    report = run_demo(config)
+    print(report.read_text())
+    print(f"wrote {report}")
+
+
 # --- registry --------------------------------------------------------------------------------
 
 
 def _commands() -> dict[str, Command]:
+    from lmls.evaluation.demo import DemoConfig
     from lmls.evaluation.rollout import EvalConfig
     from lmls.sources.collect import CollectConfig
     from lmls.sources.importers import IMPORTERS
@@ -159,6 +171,9 @@ def _commands() -> dict[str, Command]:
         ),
         "eval": Command(EvalConfig, _run_eval, "run a controller closed-loop in the simulator; success rate + 95% CI"),
     }
+    commands["demo"] = Command(
+        DemoConfig, _run_demo, "collect, train, evaluate and report on push (what make demo runs)"
+    )
     for name in IMPORTERS:
         importer = IMPORTERS.get(name)
         commands[f"import {name}"] = Command(importer.config, importer.run, importer.summary)

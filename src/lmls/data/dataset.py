@@ -41,6 +41,7 @@ class EpisodeDataset:
         frame_cache: bool = False,
         cache_dir: Path | None = None,
         check_actions: bool = True,
+        progress: bool = True,
     ) -> None:
         if stride < 1:
             raise DatasetError(f"stride must be >= 1, got {stride}")
@@ -65,7 +66,7 @@ class EpisodeDataset:
         self._poses = self._load_poses()
         if check_actions:
             self._check_actions()
-        self._cache = FrameCache(self.reader, self.camera_key, cache_dir, progress=True) if frame_cache else None
+        self._cache = FrameCache(self.reader, self.camera_key, cache_dir, progress=progress) if frame_cache else None
 
     # --- loading and checks ----------------------------------------------------------------
 

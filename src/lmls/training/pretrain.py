@@ -115,7 +115,9 @@ class _Frames:
 
     def __init__(self, config: PretrainConfig) -> None:
         self.datasets = [
-            EpisodeDataset(p, stride=config.stride, frame_cache=True, cache_dir=config.cache_dir)
+            EpisodeDataset(
+                p, stride=config.stride, frame_cache=True, cache_dir=config.cache_dir, progress=config.progress
+            )
             for p in config.datasets
         ]
         self.window = config.window

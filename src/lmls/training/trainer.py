@@ -307,7 +307,9 @@ def train(config: TrainConfig) -> TrainResult:
 
     device = _device(config.device)
     torch.manual_seed(config.seed)
-    ds = EpisodeDataset(config.dataset, stride=config.stride, frame_cache=True, cache_dir=config.cache_dir)
+    ds = EpisodeDataset(
+        config.dataset, stride=config.stride, frame_cache=True, cache_dir=config.cache_dir, progress=config.progress
+    )
     train_episodes, val_episodes = split_episodes(ds.num_episodes, config.sampler.val_fraction, config.seed)
     train_index = TransitionIndex(ds, train_episodes, config.encoding)
     val_index = TransitionIndex(ds, val_episodes, config.encoding) if len(val_episodes) else None
@@ -334,7 +336,7 @@ def train(config: TrainConfig) -> TrainResult:
     parameters = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.Adam(parameters, lr=config.lr)
     generator = torch.Generator().manual_seed(config.seed)
-    start_epoch = 0
+    start_epoch, metrics = 0, {}
     if state is not None:
         from safetensors.torch import load_file
 
@@ -345,6 +347,7 @@ def train(config: TrainConfig) -> TrainResult:
         sampler.load_state_dict(json.loads(state["sampler"]))
         generator.set_state(state["generator"])
         start_epoch = int(state["epoch"])
+        metrics = json.loads((run_dir / "checkpoints" / "last" / "config.json").read_text()).get("metrics", {})
         log.info("resuming %s from epoch %d", run_dir, start_epoch)
     elif (run_dir / "checkpoints").exists():
         raise ConfigError(f"{run_dir}: has checkpoints but no checkpoints/last to resume; choose another --out")
@@ -354,7 +357,7 @@ def train(config: TrainConfig) -> TrainResult:
     model_info = _model_info(config, ds, train_index)
     val_batch = _validation_batch(val_index, config, sampler) if val_index is not None else None
     writer = SummaryWriter(str(run_dir / "tensorboard"))
-    seconds, samples, metrics = 0.0, 0, {}
+    seconds, samples = 0.0, 0
     epochs = tqdm(
         range(start_epoch, config.epochs),
         desc="train",

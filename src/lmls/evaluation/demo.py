@@ -1,0 +1,161 @@
+"""`lmls demo`: the whole method on a fresh machine, with no downloads, and a report.
+
+collect push demonstrations -> train LMLS -> evaluate it and the random-action
+baseline on the same held-out starts -> report.md with success rates and 95%
+Wilson intervals, loss curves (PNG) and a rollout video. Each stage is skipped
+when its output already exists, so a rerun only repeats what is missing.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from lmls.control.lmls_planner import PlannerConfig
+from lmls.evaluation.rollout import EvalConfig, evaluate
+from lmls.sources.collect import CollectConfig, collect
+from lmls.sources.sim_camera import SimCameraConfig
+from lmls.training.augment import AugmentConfig
+from lmls.training.losses import LossConfig
+from lmls.training.sampler import GoalMode, SamplerConfig
+from lmls.training.trainer import TrainConfig, train
+
+__all__ = ["DemoConfig", "run_demo"]
+
+
+@dataclass
+class DemoConfig:
+    """Collect, train, evaluate and report on push, on this machine's CPU."""
+
+    out: Path = Path("runs/demo")
+    """Folder for the dataset, the run, the evaluations and report.md."""
+    task: str = "push"
+    """Simulated task."""
+    demos: int = 60
+    """Demonstrations to collect."""
+    action_noise: float = 0.3
+    """Noise on the expert's commands during collection (coverage of off-demonstration states)."""
+    image_size: int = 128
+    """Wrist-camera resolution, pixels."""
+    epochs: int = 60
+    """Training epochs (frozen trunk, cached features)."""
+    negatives: int = 256
+    """InfoNCE negatives per sample."""
+    temperature: float = 0.1
+    """InfoNCE temperature (the prototype needed 0.1)."""
+    stride: int = 2
+    """Frame sub-sampling."""
+    episodes: int = 20
+    """Evaluation episodes per controller."""
+    max_steps: int = 200
+    """Controller steps per evaluation episode."""
+    seed: int = 0
+    """Seed of collection and training (evaluation starts use seed 1000)."""
+    progress: bool = True
+    """Show progress bars."""
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    """Planner settings."""
+
+
+def _plot_losses(metrics: Path, out: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [json.loads(line) for line in metrics.read_text().splitlines()]
+    epochs = [r["epoch"] for r in rows]
+    fig, axes = plt.subplots(1, 3, figsize=(12, 3.2))
+    for ax, key in zip(axes, ("loss_distance", "loss_dynamics", "top1"), strict=True):
+        for split in ("train", "val"):
+            values = [r.get(f"{split}/{key}") for r in rows]
+            if any(v is not None for v in values):
+                ax.plot(epochs, values, label=split)
+        ax.set_title(key)
+        ax.set_xlabel("epoch")
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(out, dpi=80)
+    plt.close(fig)
+    return out
+
+
+def run_demo(config: DemoConfig) -> Path:
+    """Runs (or completes) the demo; returns the report's path."""
+    started = time.perf_counter()
+    out = Path(config.out)
+    dataset, run = out / f"{config.task}-demos", out / "run"
+    if not (dataset / "meta" / "info.json").is_file():
+        collect(
+            CollectConfig(
+                task=config.task,
+                episodes=config.demos,
+                out=dataset,
+                seed=config.seed,
+                action_noise=config.action_noise,
+                camera=SimCameraConfig(image_size=config.image_size),
+                progress=config.progress,
+                overwrite=True,
+            )
+        )
+    train_config = TrainConfig(
+        dataset=dataset,
+        out=run,
+        epochs=config.epochs,
+        stride=config.stride,
+        seed=config.seed,
+        progress=config.progress,
+        save_every=config.epochs,
+        augment=AugmentConfig(input_size=config.image_size),
+        loss=LossConfig(temperature=config.temperature),
+        sampler=SamplerConfig(goal=GoalMode.LATER, negatives=config.negatives),
+    )
+    trained = train(train_config)
+    results = {}
+    for controller in ("lmls", "random"):
+        results[controller] = evaluate(
+            EvalConfig(
+                checkpoint=run,
+                task=config.task,
+                episodes=config.episodes,
+                max_steps=config.max_steps,
+                controller=controller,
+                videos=2 if controller == "lmls" else 0,
+                progress=config.progress,
+                planner=config.planner,
+            )
+        )
+    curves = _plot_losses(run / "metrics.jsonl", out / "losses.png")
+    seconds = time.perf_counter() - started
+    lines = [
+        f"# lmls demo: {config.task}",
+        "",
+        f"{config.demos} scripted demonstrations at {config.image_size} px (action noise {config.action_noise}), "
+        f"frozen random-init ResNet-18 trunk, {config.epochs} epochs of head + dynamics, "
+        f"{config.episodes} evaluation episodes per controller on the same held-out starts (base seed 1000).",
+        "",
+        "| controller | successes | rate | 95% CI (Wilson) |",
+        "|---|---|---|---|",
+    ]
+    for name, result in results.items():
+        low, high = result.ci95
+        lines.append(
+            f"| {name} | {result.successes}/{result.episodes} | {100 * result.rate:.0f}% | "
+            f"{100 * low:.0f}-{100 * high:.0f}% |"
+        )
+    val = {k: round(v, 3) for k, v in trained.metrics.items() if k.startswith("val/")}
+    lines += [
+        "",
+        f"Final validation metrics: {val}",
+        "",
+        f"![losses]({curves.name})",
+        "",
+        f"Rollout videos (observation | goal): `{results['lmls'].out.relative_to(out)}/rollout-000.mp4`",
+        "",
+        f"Wall time: {seconds:.0f} s on this machine.",
+    ]
+    report = out / "report.md"
+    report.write_text("\n".join(lines) + "\n")
+    return report
