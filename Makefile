@@ -12,7 +12,6 @@ GL_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1 libosmesa6
 GL_STAMP := $(VENV)/.gl-packages
 
 DEMO_DIR ?= runs/demo
-DEMO_EPISODES ?= 10
 
 .PHONY: all venv gl test test-slow test-lerobot lint format demo bench clean
 
@@ -68,8 +67,8 @@ format: venv
 	$(VENV)/bin/ruff check --fix src tests benchmarks
 
 demo: venv
-	$(VENV)/bin/lmls collect --task push --episodes $(DEMO_EPISODES) --out $(DEMO_DIR)/push --overwrite
-	$(VENV)/bin/lmls inspect $(DEMO_DIR)/push --out $(DEMO_DIR)/push-inspect.png
+	$(VENV)/bin/lmls demo --out $(DEMO_DIR)
+	$(VENV)/bin/lmls inspect $(DEMO_DIR)/push-demos --out $(DEMO_DIR)/push-inspect.png --stride 2
 
 bench: venv
 	$(PY) benchmarks/bench_data.py --out results/bench_data.json

@@ -73,6 +73,15 @@ def test_planner_picks_the_candidate_whose_prediction_is_closest(checkpoint: Pat
     assert stopping.act(image, goal).done and len(stopping.candidates) == 8
 
 
+def test_planner_can_search_a_user_grid(checkpoint: Path) -> None:
+    controller = LMLSController.from_pretrained(checkpoint, PlannerConfig(grid=5, grid_extent=0.01))
+    assert controller.candidates.shape == (125, 3)
+    assert float(controller.candidates.abs().max()) == pytest.approx(0.01)
+    image = np.zeros((32, 32, 3), np.uint8)
+    chosen = controller.act(image, image).motion[:3, 3]
+    assert any(np.allclose(chosen, c, atol=1e-7) for c in controller.candidates.numpy())
+
+
 def test_planner_refuses_wrong_images(checkpoint: Path) -> None:
     controller = LMLSController.from_pretrained(checkpoint)
     image = np.zeros((32, 32, 3), np.uint8)

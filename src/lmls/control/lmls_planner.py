@@ -41,10 +41,16 @@ class PlannerConfig:
     """Metres per step for direction-encoded actions (None: the median training step; authors: 0.04)."""
     candidate_seed: int = 0
     """Seed of the candidate subsample."""
+    grid: int | None = None
+    """Replace the candidates by a grid of grid^3 translations (odd counts include zero motion)."""
+    grid_extent: float | None = None
+    """Half-width of the grid, metres per axis (None: 1.5 x the median training step)."""
 
     def __post_init__(self) -> None:
         if self.candidates is not None and self.candidates < 1:
             raise ConfigError(f"candidates must be >= 1, got {self.candidates}")
+        if self.grid is not None and self.grid < 2:
+            raise ConfigError(f"grid must be >= 2 points per axis, got {self.grid}")
         if not 0.0 < self.gripper_threshold < 1.0:
             raise ConfigError(f"gripper_threshold must be in (0, 1), got {self.gripper_threshold}")
 
@@ -65,6 +71,8 @@ class LMLSController:
         self.info = model_info
         self.encoding = geometry.ActionEncoding.parse(model_info["encoding"])
         self.device = next(model.parameters()).device
+        if config.grid is not None:
+            candidates = self._grid_candidates(config, model_info)
         if config.candidates is not None and config.candidates < len(candidates):
             rows = np.random.default_rng(config.candidate_seed).choice(
                 len(candidates), config.candidates, replace=False
@@ -79,6 +87,19 @@ class LMLSController:
             self._candidate_features = model.dynamics.action_features(self.candidates)  # (N, hidden)
         self._goal_key: bytes | None = None
         self._goal_embedding: torch.Tensor | None = None
+
+    @staticmethod
+    def _grid_candidates(config: PlannerConfig, model_info: dict) -> torch.Tensor:
+        encoding = geometry.ActionEncoding.parse(model_info["encoding"])
+        if encoding is geometry.ActionEncoding.MATRIX:
+            raise ConfigError("a translation grid needs a translation or direction model, not matrix")
+        extent = config.grid_extent if config.grid_extent is not None else 1.5 * float(model_info["median_step_m"])
+        axis = np.linspace(-extent, extent, config.grid)
+        points = np.stack(np.meshgrid(axis, axis, axis, indexing="ij"), axis=-1).reshape(-1, 3)
+        if encoding is geometry.ActionEncoding.DIRECTION:
+            points = geometry.encode_action(geometry.decode_action(points, "translation"), "direction")
+            points = np.unique(points[np.linalg.norm(points, axis=1) > 0].round(9), axis=0)
+        return torch.from_numpy(points.astype(np.float32))
 
     @classmethod
     def from_pretrained(
