@@ -166,3 +166,19 @@ def test_demo_runs_end_to_end_and_reports(tmp_path: Path) -> None:
         )
     )  # resumes: nothing is collected or trained again
     assert "Final validation metrics: {'val/" in rerun.read_text()
+
+
+def test_a_checkpoint_whose_config_does_not_match_its_weights_is_refused(checkpoint: Path, tmp_path: Path) -> None:
+    import shutil
+
+    from lmls.training.checkpoint import load_checkpoint
+
+    copy = tmp_path / "ckpt"
+    shutil.copytree(checkpoint / "checkpoints" / "last", copy)
+    config = json.loads((copy / "config.json").read_text())
+    config["model"]["action_dim"] = 12
+    (copy / "config.json").write_text(json.dumps(config))
+    with pytest.raises(LmlsError, match="does not match its config.json"):
+        load_checkpoint(copy)
+    with pytest.raises(LmlsError, match="no checkpoint here"):
+        load_checkpoint(tmp_path / "nothing")

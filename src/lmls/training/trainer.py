@@ -329,6 +329,7 @@ def train(config: TrainConfig) -> TrainResult:
         ]
     )
     gripper_frames, gripper_labels = _labelled_frames(ds, train_episodes, config.gripper_frames, config.seed)
+    val_gripper = _labelled_frames(ds, val_episodes, 512, config.seed) if len(val_episodes) else (np.zeros(0), None)
     frozen = config.mode is TrainMode.FROZEN
     if frozen:
         model.trunk.requires_grad_(False)
@@ -388,6 +389,10 @@ def train(config: TrainConfig) -> TrainResult:
         seconds += time.perf_counter() - started
         metrics = {f"train/{k}": v / count for k, v in totals.items()}
         metrics.update(_validate(embedder, val_batch, sampler, config))
+        if len(val_gripper[0]):
+            with torch.no_grad():
+                _, accuracy = _gripper_loss(embedder, val_gripper[0], val_gripper[1], generator, train=False)
+            metrics["val/gripper_accuracy"] = accuracy
         metrics["epoch"] = epoch + 1
         for key, value in metrics.items():
             if key != "epoch":
