@@ -73,6 +73,26 @@ def test_planner_picks_the_candidate_whose_prediction_is_closest(checkpoint: Pat
     assert stopping.act(image, goal).done and len(stopping.candidates) == 8
 
 
+def test_multi_step_planner_rolls_sequences_through_dynamics(checkpoint: Path) -> None:
+    controller = LMLSController.from_pretrained(checkpoint, PlannerConfig(horizon=3, sequences=64))
+    image, goal_image = (np.random.default_rng(k).integers(0, 255, (32, 32, 3), dtype=np.uint8) for k in (1, 2))
+    embedding, _ = controller._encode(image)
+    goal = controller.goal_embedding(goal_image)
+    state = controller._rng.get_state()
+    first, predicted = controller.plan(embedding, goal)
+    # Redo the rollout by hand with the same sequences: pairwise F, three steps, distance at the end.
+    controller._rng.set_state(state)
+    choices = torch.randint(0, len(controller.candidates), (64, 3), generator=controller._rng)
+    z = embedding.expand(64, -1)
+    with torch.no_grad():
+        for step in range(3):
+            z = controller.model.dynamics(z, controller.candidates[choices[:, step]])
+    distances = -(z @ goal[0])
+    best = int(torch.argmin(distances))
+    assert first == int(choices[best, 0])
+    assert predicted == pytest.approx(float(distances[best]), abs=1e-5)
+
+
 def test_planner_can_search_a_user_grid(checkpoint: Path) -> None:
     controller = LMLSController.from_pretrained(checkpoint, PlannerConfig(grid=5, grid_extent=0.01))
     assert controller.candidates.shape == (125, 3)

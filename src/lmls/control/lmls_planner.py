@@ -41,6 +41,11 @@ class PlannerConfig:
     """Metres per step for direction-encoded actions (None: the median training step; authors: 0.04)."""
     candidate_seed: int = 0
     """Seed of the candidate subsample."""
+    horizon: int = 1
+    """Steps planned ahead: 1 is the paper's greedy planner; > 1 rolls random candidate sequences out
+    through F and executes the first action of the sequence whose final prediction is nearest the goal."""
+    sequences: int = 1024
+    """Random candidate sequences scored per step when horizon > 1."""
     grid: int | None = None
     """Replace the candidates by a grid of grid^3 translations (odd counts include zero motion)."""
     grid_extent: float | None = None
@@ -49,6 +54,8 @@ class PlannerConfig:
     def __post_init__(self) -> None:
         if self.candidates is not None and self.candidates < 1:
             raise ConfigError(f"candidates must be >= 1, got {self.candidates}")
+        if self.horizon < 1 or self.sequences < 1:
+            raise ConfigError(f"horizon and sequences must be >= 1, got {self.horizon} and {self.sequences}")
         if self.grid is not None and self.grid < 2:
             raise ConfigError(f"grid must be >= 2 points per axis, got {self.grid}")
         if not 0.0 < self.gripper_threshold < 1.0:
@@ -85,6 +92,7 @@ class LMLSController:
         self.gripper_trained = gripper_trained
         with torch.no_grad():
             self._candidate_features = model.dynamics.action_features(self.candidates)  # (N, hidden)
+        self._rng = torch.Generator(device="cpu").manual_seed(config.candidate_seed)
         self._goal_key: bytes | None = None
         self._goal_embedding: torch.Tensor | None = None
 
@@ -136,18 +144,34 @@ class LMLSController:
         return -(predicted @ goal[0])
 
     @torch.no_grad()
+    def plan(self, embedding: torch.Tensor, goal: torch.Tensor) -> tuple[int, float]:
+        """(index of the candidate to execute, its predicted distance to the goal)."""
+        if self.config.horizon == 1:
+            scores = self.scores(embedding, goal)
+            best = int(torch.argmin(scores))
+            return best, float(scores[best])
+        count, steps = self.config.sequences, self.config.horizon
+        choices = torch.randint(0, len(self.candidates), (count, steps), generator=self._rng).to(self.device)
+        state = embedding.expand(count, -1)
+        for step in range(steps):  # z_{k+1} = F(z_k, a_k), all sequences at once
+            hidden = self.model.dynamics.embed_in(state) + self._candidate_features[choices[:, step]]
+            state = torch.nn.functional.normalize(self.model.dynamics.rest(hidden), dim=-1)
+        scores = -(state @ goal[0])  # (S,)
+        best = int(torch.argmin(scores))
+        return int(choices[best, 0]), float(scores[best])
+
+    @torch.no_grad()
     def act(self, image: np.ndarray, goal_image: np.ndarray) -> Action:
         check_images(image, goal_image, self.image_shape)
         goal = self.goal_embedding(goal_image)
         embedding, features = self._encode(image)
         distance = float(-(embedding[0] @ goal[0]))
-        scores = self.scores(embedding, goal)
-        best = int(torch.argmin(scores))
+        best, predicted = self.plan(embedding, goal)
         chosen = self.candidates[best].cpu().numpy().astype(np.float64)
         motion = geometry.decode_action(chosen, self.encoding, step_size=self.step_size)
         done = self.config.stop_distance is not None and distance < self.config.stop_distance
         gripper = None
-        info = {"distance": distance, "predicted_distance": float(scores[best]), "candidate": best}
+        info = {"distance": distance, "predicted_distance": predicted, "candidate": best}
         if self.gripper_trained:
             probability = float(torch.sigmoid(self.model.gripper_logits(features))[0])
             gripper = probability > self.config.gripper_threshold
