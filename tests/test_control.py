@@ -157,34 +157,15 @@ def test_camera_motion_becomes_the_hand_command() -> None:
 def test_demo_runs_end_to_end_and_reports(tmp_path: Path) -> None:
     from lmls.evaluation.demo import DemoConfig, run_demo
 
-    report = run_demo(
-        DemoConfig(
-            out=tmp_path / "demo",
-            demos=2,
-            image_size=32,
-            epochs=1,
-            negatives=8,
-            episodes=1,
-            max_steps=3,
-            progress=False,
-        )
+    tiny = DemoConfig(
+        out=tmp_path / "demo", demos=2, image_size=32, epochs=1, negatives=8, episodes=1, max_steps=3, progress=False
     )
+    report = run_demo(tiny)
     text = report.read_text()
     assert "| lmls | " in text and "| random | " in text and "95% CI" in text
     assert (tmp_path / "demo" / "losses.png").is_file()
     assert (tmp_path / "demo" / "run" / "eval-push-lmls" / "rollout-000.mp4").is_file()
-    rerun = run_demo(
-        DemoConfig(
-            out=tmp_path / "demo",
-            demos=2,
-            image_size=32,
-            epochs=1,
-            negatives=8,
-            episodes=1,
-            max_steps=3,
-            progress=False,
-        )
-    )  # resumes: nothing is collected or trained again
+    rerun = run_demo(tiny)  # resumes: nothing is collected or trained again
     assert "Final validation metrics: {'val/" in rerun.read_text()
 
 

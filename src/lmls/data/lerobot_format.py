@@ -7,8 +7,8 @@ Layout (LeRobot 0.4.4, `lerobot/datasets/utils.py`):
     meta/tasks.parquet                 task strings (the pandas index) -> task_index
     meta/episodes/chunk-000/file-000.parquet   one row per episode: lengths, file indices,
                                        video time ranges, per-episode stats
-    data/chunk-XXX/file-XXX.parquet    one row per frame, one column per non-video feature
-    videos/<key>/chunk-XXX/file-XXX.mp4  the episodes of a camera back to back
+    data/chunk-NNN/file-NNN.parquet    one row per frame, one column per non-video feature
+    videos/<key>/chunk-NNN/file-NNN.mp4  the episodes of a camera back to back
 
 LeRobot reads rows by position: episode e is row e of the episodes table, frame
 `index` i is row i of the concatenated data files, task t is row t of tasks.

@@ -38,7 +38,7 @@ class LeRobotReader:
         self.from_index = np.asarray(self.episodes["dataset_from_index"], dtype=np.int64)
         self._data_files = sorted((self.root / "data").glob("*/*.parquet"))
         if not self._data_files:
-            raise DatasetError(f"{self.root / 'data'}: no data parquet files (data/chunk-XXX/file-XXX.parquet)")
+            raise DatasetError(f"{self.root / 'data'}: no data parquet files (data/chunk-NNN/file-NNN.parquet)")
         self._columns: dict[str, np.ndarray] = {}
         self._readers: OrderedDict[Path, VideoReader] = OrderedDict()
         self._max_open = max_open_videos

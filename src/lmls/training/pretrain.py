@@ -182,6 +182,7 @@ def pretrain(config: PretrainConfig) -> PretrainResult:
             optimizer.step()
             if step % 10 == 0 or step == config.steps - 1:
                 log.write(json.dumps({"step": step + 1, **metrics}) + "\n")
+                log.flush()
     seconds = time.perf_counter() - started
     state = {
         f"trunk.{k}": v.detach().cpu().contiguous()

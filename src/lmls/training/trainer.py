@@ -87,9 +87,9 @@ class TrainConfig:
     """Planner candidate actions sampled from the training actions and stored with the model (paper: 4096)."""
     # Run
     save_every: int = 50
-    """Keep a checkpoints/epoch-XXXX copy every this many epochs (checkpoints/last is written every epoch)."""
+    """Keep a checkpoints/epoch-NNNN copy every this many epochs (checkpoints/last is written every epoch)."""
     keep_checkpoints: int = 3
-    """How many epoch-XXXX copies to keep (the newest)."""
+    """How many epoch-NNNN copies to keep (the newest)."""
     device: str = "auto"
     """cuda, cpu, or auto (cuda when present)."""
     progress: bool = True
@@ -204,25 +204,13 @@ def _batch_loss(
     z_t, z_next, z_goal = z.split(len(batch.frames))
     actions = torch.from_numpy(batch.actions).to(device)
     if batch.negatives is not None:
-        return lmls_loss(
-            embedder.model.dynamics,
-            z_t,
-            actions,
-            z_next,
-            z_goal,
-            config.loss,
-            negatives=torch.from_numpy(batch.negatives).to(device),
-        )
-    return lmls_loss(
-        embedder.model.dynamics,
-        z_t,
-        actions,
-        z_next,
-        z_goal,
-        config.loss,
-        pool=torch.from_numpy(sampler.pool).to(device),
-        pool_labels=torch.from_numpy(batch.pool_labels).to(device),
-    )
+        negatives = {"negatives": torch.from_numpy(batch.negatives).to(device)}
+    else:
+        negatives = {
+            "pool": torch.from_numpy(sampler.pool).to(device),
+            "pool_labels": torch.from_numpy(batch.pool_labels).to(device),
+        }
+    return lmls_loss(embedder.model.dynamics, z_t, actions, z_next, z_goal, config.loss, **negatives)
 
 
 def _gripper_loss(
