@@ -102,6 +102,14 @@ def test_planner_can_search_a_user_grid(checkpoint: Path) -> None:
     assert any(np.allclose(chosen, c, atol=1e-7) for c in controller.candidates.numpy())
 
 
+def test_optimised_encoder_matches_the_model(checkpoint: Path) -> None:
+    fast = LMLSController.from_pretrained(checkpoint)
+    plain = LMLSController.from_pretrained(checkpoint, PlannerConfig(optimize_encoder=False))
+    image = np.random.default_rng(4).integers(0, 255, (32, 32, 3), dtype=np.uint8)
+    torch.testing.assert_close(fast._encode(image)[0], plain._encode(image)[0], atol=1e-4, rtol=1e-4)
+    assert fast.act(image, image).info["candidate"] == plain.act(image, image).info["candidate"]
+
+
 def test_planner_refuses_wrong_images(checkpoint: Path) -> None:
     controller = LMLSController.from_pretrained(checkpoint)
     image = np.zeros((32, 32, 3), np.uint8)

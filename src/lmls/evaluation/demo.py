@@ -39,7 +39,7 @@ class DemoConfig:
     """Noise on the expert's commands during collection (coverage of off-demonstration states)."""
     image_size: int = 128
     """Wrist-camera resolution, pixels."""
-    epochs: int = 60
+    epochs: int = 40
     """Training epochs (frozen trunk, cached features)."""
     negatives: int = 256
     """InfoNCE negatives per sample."""
@@ -49,8 +49,8 @@ class DemoConfig:
     """Frame sub-sampling."""
     episodes: int = 20
     """Evaluation episodes per controller."""
-    max_steps: int = 200
-    """Controller steps per evaluation episode."""
+    max_steps: int = 150
+    """Controller steps per evaluation episode (the expert needs about 60)."""
     seed: int = 0
     """Seed of collection and training (evaluation starts use seed 1000)."""
     progress: bool = True
