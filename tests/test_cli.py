@@ -38,7 +38,10 @@ def test_every_command_explains_its_options(name: str, capsys: pytest.CaptureFix
 
 def test_unknown_command_and_format_list_the_valid_ones(capsys: pytest.CaptureFixture[str]) -> None:
     code, _, err = run(capsys, "colect")
-    assert code == 2 and "unknown command 'colect'; available: collect, eval, import, inspect, train" in err
+    assert (
+        code == 2
+        and "unknown command 'colect'; available: collect, demo, eval, import, inspect, pretrain, train" in err
+    )
     code, _, err = run(capsys, "import", "rosbag")
     assert code == 2 and "unknown import format 'rosbag'; available: official, frames, lerobot" in err
 

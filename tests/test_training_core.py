@@ -117,8 +117,8 @@ def test_loss_matches_the_written_formula() -> None:
     expected_d = F.cross_entropy(logits, torch.zeros(4, dtype=torch.long))
     expected_f = ((positive - z_next) ** 2).mean()
     torch.testing.assert_close(loss, 2.0 * expected_d + 3.0 * expected_f)
-    assert parts["loss_distance"] == pytest.approx(float(expected_d), rel=1e-5)
-    assert parts["loss_dynamics"] == pytest.approx(float(expected_f), rel=1e-5)
+    assert parts["loss_distance"] == pytest.approx(expected_d.item(), rel=1e-5)
+    assert parts["loss_dynamics"] == pytest.approx(expected_f.item(), rel=1e-5)
     loss.backward()
     assert dynamics.action_in.weight.grad is not None
 
