@@ -133,3 +133,23 @@ def test_datasets_too_short_to_train_on_are_refused(tmp_path: Path) -> None:
     with pytest.raises(DatasetError, match="no episode has two frames"):
         train(config(root, tmp_path / "run", stride=5))
     assert not (tmp_path / "run").exists()
+
+
+def test_feature_statistics_leave_batch_norm_untouched(small_dataset: Path, tmp_path: Path) -> None:
+    import numpy as np
+
+    from lmls.data.dataset import EpisodeDataset
+    from lmls.models.encoder import Trunk
+    from lmls.models.lmls_model import LMLSModel
+    from lmls.training.sampler import TransitionIndex
+
+    cfg = config(small_dataset, tmp_path / "run", mode=TrainMode.FINETUNE)
+    ds = EpisodeDataset(small_dataset, frame_cache=True, cache_dir=tmp_path / "cache", progress=False)
+    model = LMLSModel(Trunk(), 16, 3)
+    before = model.trunk.resnet.bn1.running_mean.clone()
+    embedder = trainer_module._Embedder(cfg, ds, model, torch.device("cpu"))
+    trainer_module._set_statistics(
+        model, embedder, TransitionIndex(ds, np.arange(3), "translation"), torch.device("cpu"), seed=0
+    )
+    assert torch.equal(model.trunk.resnet.bn1.running_mean, before) and model.trunk.training
+    assert not torch.equal(model.head.feature_std, torch.ones(512))

@@ -248,10 +248,13 @@ def _set_statistics(
     frames = np.unique(np.concatenate([train_index.frame, train_index.next_frame]))
     if len(frames) > 2048:
         frames = np.sort(np.random.default_rng([seed, 43]).choice(frames, 2048, replace=False))
+    was_training = model.trunk.training
+    model.trunk.eval()  # statistics must not move batch-norm running statistics
     with torch.no_grad():
         features = torch.cat(
             [embedder.features(frames[i : i + 256], torch.Generator(), train=False) for i in range(0, len(frames), 256)]
         )
+    model.trunk.train(was_training)
     model.head.set_feature_stats(features.mean(0), features.std(0))
 
 
