@@ -90,9 +90,9 @@ class EvalResult:
 
 
 def _camera_for(checkpoint: Path) -> SimCameraConfig:
-    from lmls.training.checkpoint import load_checkpoint
+    from lmls.training.checkpoint import load_checkpoint_config
 
-    _, _, saved = load_checkpoint(checkpoint)
+    saved = load_checkpoint_config(checkpoint)  # the controller has the weights; only the config is needed
     source = saved["model"].get("source", {})
     camera = source.get("camera") if source.get("kind") == "metaworld" else None
     shape = saved["model"]["image_shape"]

@@ -23,7 +23,7 @@ from lmls.errors import LmlsError
 from lmls.models.encoder import Trunk
 from lmls.models.lmls_model import LMLSModel
 
-__all__ = ["load_checkpoint", "load_training_state", "save_checkpoint"]
+__all__ = ["CANDIDATES_KEY", "load_checkpoint", "load_checkpoint_config", "load_training_state", "save_checkpoint"]
 
 CANDIDATES_KEY = "planner.candidates"
 
@@ -64,10 +64,15 @@ def _resolve(path: Path) -> Path:
     )
 
 
+def load_checkpoint_config(path: Path) -> dict:
+    """The config.json of a checkpoint or run folder, without loading any weights."""
+    return json.loads((_resolve(path) / "config.json").read_text())
+
+
 def load_checkpoint(path: Path, device: torch.device | str = "cpu") -> tuple[LMLSModel, torch.Tensor, dict]:
     """(model in eval mode, planner candidates (N, |a|), config dict) from a checkpoint or run folder."""
     folder = _resolve(path)
-    config = json.loads((folder / "config.json").read_text())
+    config = load_checkpoint_config(folder)
     try:
         model_info = config["model"]
         model = LMLSModel(

@@ -37,7 +37,7 @@ from lmls.errors import ConfigError
 from lmls.models.encoder import EncoderConfig, make_trunk
 from lmls.models.lmls_model import LMLSModel
 from lmls.training.augment import AugmentConfig, augment, center_view
-from lmls.training.checkpoint import load_training_state, save_checkpoint
+from lmls.training.checkpoint import CANDIDATES_KEY, load_training_state, save_checkpoint
 from lmls.training.feature_cache import TrunkFeatureCache
 from lmls.training.losses import LossConfig, lmls_loss
 from lmls.training.sampler import Batch, SamplerConfig, TransitionIndex, TransitionSampler, split_episodes
@@ -333,7 +333,7 @@ def train(config: TrainConfig) -> TrainResult:
         from safetensors.torch import load_file
 
         weights = load_file(run_dir / "checkpoints" / "last" / "model.safetensors")
-        candidates = weights.pop("planner.candidates")
+        candidates = weights.pop(CANDIDATES_KEY)
         model.load_state_dict(weights)
         optimizer.load_state_dict(state["optimizer"])
         sampler.load_state_dict(json.loads(state["sampler"]))
