@@ -191,3 +191,35 @@ def test_a_checkpoint_whose_config_does_not_match_its_weights_is_refused(checkpo
         load_checkpoint(copy)
     with pytest.raises(LmlsError, match="no checkpoint here"):
         load_checkpoint(tmp_path / "nothing")
+
+
+def test_oracle_gripper_takes_the_experts_gripper_command() -> None:
+    from lmls.control.controller import Action
+    from lmls.evaluation.rollout import run_episode
+    from lmls.sources.metaworld_tasks import SimTask
+
+    class FollowsTheExpertButNeverCloses:
+        def reset(self) -> None:
+            pass
+
+        def act(self, image: np.ndarray, goal_image: np.ndarray) -> Action:
+            world = task.expert_action()[:3] * task.env.action_scale
+            motion = geometry.make_transform(np.eye(3), task.camera_pose()[:3, :3].T @ world)
+            return Action(motion=motion, gripper_close=False, done=False, info={})
+
+    with SimTask("push", SimCameraConfig(image_size=32)) as task:
+        sent: list[tuple[float, float]] = []
+        original = task.step
+
+        def step(command: np.ndarray, render: bool = True):
+            if render:  # the controller's steps (expert_goal runs the expert without rendering)
+                sent.append((float(command[3]), float(task.expert_action()[3])))
+            return original(command, render)
+
+        task.step = step  # type: ignore[method-assign]
+        run_episode(task, FollowsTheExpertButNeverCloses(), seed=3, max_steps=60, oracle_gripper=True)
+        assert [s for s, _ in sent] == [1.0 if e > 0 else -1.0 for _, e in sent]
+        assert any(e > 0 for _, e in sent)  # the expert closed at some point, so the override mattered
+        sent.clear()
+        run_episode(task, FollowsTheExpertButNeverCloses(), seed=3, max_steps=10, oracle_gripper=False)
+        assert all(s == -1.0 for s, _ in sent)

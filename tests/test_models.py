@@ -12,7 +12,7 @@ from torchvision.models import resnet18
 
 from lmls.errors import ConfigError, LmlsError
 from lmls.models.dynamics import Dynamics
-from lmls.models.encoder import Encoder, EncoderConfig, ProjectionHead, make_trunk
+from lmls.models.encoder import Encoder, EncoderConfig, ProjectionHead, Trunk, make_trunk
 from lmls.models.gripper import GripperClassifier
 from lmls.models.weights import TrunkWeights
 
@@ -134,3 +134,22 @@ def test_candidate_scoring_equals_pairwise_forward() -> None:
 
 def test_gripper_classifier_gives_one_logit_per_image() -> None:
     assert GripperClassifier()(torch.randn(6, 512)).shape == (6,)
+
+
+def test_pool_grid_keeps_where_things_are(images) -> None:
+    trunk = Trunk(pool_grid=2).eval()
+    assert trunk.feature_dim == 2048
+    with torch.no_grad():
+        features = trunk(images)
+        flipped = trunk(images.flip(-1))
+        pooled = Trunk().eval()
+        pooled.load_state_dict(trunk.state_dict())
+        global_features = pooled(images)
+    assert features.shape == (2, 2048)
+    # the 2x2 cells average to the global pool, channel-major
+    torch.testing.assert_close(features.view(2, 512, 4).mean(-1), global_features, rtol=1e-5, atol=1e-5)
+    # a mirrored image moves features between the left and right cells
+    cells, mirrored = features.view(2, 512, 2, 2), flipped.view(2, 512, 2, 2)
+    assert not torch.allclose(cells, mirrored, atol=1e-3)
+    with pytest.raises(ConfigError, match="pool_grid"):
+        EncoderConfig(pool_grid=0)

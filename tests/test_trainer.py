@@ -55,7 +55,7 @@ def test_frozen_training_writes_a_loadable_checkpoint(small_dataset: Path, tmp_p
     assert saved["model"]["action_dim"] == 3 and saved["model"]["input_size"] == 32 and saved["epoch"] == 30
     assert saved["gripper_trained"] is True
     assert (tmp_path / "run" / "config.json").is_file() and list((tmp_path / "run" / "tensorboard").iterdir())
-    assert sorted(p.name for p in (tmp_path / "run" / "checkpoints").iterdir()) == ["epoch-0030", "last"]
+    assert sorted(p.name for p in (tmp_path / "run" / "checkpoints").iterdir()) == ["best", "epoch-0030", "last"]
     with torch.no_grad():
         z, _ = model.embed(torch.rand(2, 3, 32, 32))
     torch.testing.assert_close(z.norm(dim=-1), torch.ones(2))
@@ -153,3 +153,19 @@ def test_feature_statistics_leave_batch_norm_untouched(small_dataset: Path, tmp_
     )
     assert torch.equal(model.trunk.resnet.bn1.running_mean, before) and model.trunk.training
     assert not torch.equal(model.head.feature_std, torch.ones(512))
+
+
+def test_pool_grid_trains_and_reloads(small_dataset: Path, tmp_path: Path) -> None:
+    train(config(small_dataset, tmp_path / "run", epochs=2, encoder=EncoderConfig(embedding_dim=16, pool_grid=2)))
+    model, _, saved = load_checkpoint(tmp_path / "run")
+    assert saved["model"]["pool_grid"] == 2 and model.trunk.feature_dim == 2048
+    assert model.head.linear.in_features == 2048 and model.gripper.linear.in_features == 2048
+
+
+def test_best_checkpoint_is_the_lowest_validation_loss(small_dataset: Path, tmp_path: Path) -> None:
+    train(config(small_dataset, tmp_path / "run", epochs=6, lr=3e-3))
+    lines = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    best_line = min(lines, key=lambda m: m["val/loss_distance"])
+    _, _, saved = load_checkpoint(tmp_path / "run" / "checkpoints" / "best")
+    assert saved["epoch"] == best_line["epoch"]
+    assert saved["best"] == {"epoch": best_line["epoch"], "val/loss_distance": best_line["val/loss_distance"]}

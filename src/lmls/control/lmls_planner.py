@@ -138,7 +138,7 @@ class LMLSController:
 
     @torch.no_grad()
     def _encode(self, image: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
-        """(unit embedding (1, D), trunk features (1, 512)) of one image."""
+        """(unit embedding (1, D), trunk features (1, F)) of one image."""
         x = center_view(torch.from_numpy(image)[None], self.view).to(self.device)
         features = self._trunk(x)
         return self.model.head(features), features

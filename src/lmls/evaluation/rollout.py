@@ -69,6 +69,8 @@ class EvalConfig:
     """Show a progress bar."""
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     """LMLS planner settings."""
+    oracle_gripper: bool = False
+    """Diagnostic: the scripted expert opens and closes the gripper, the controller only moves (isolates G)."""
 
     def __post_init__(self) -> None:
         TASKS.get(self.task)
@@ -107,8 +109,23 @@ def _camera_for(checkpoint: Path) -> SimCameraConfig:
     )
 
 
+def _default_out(checkpoint: Path, config: EvalConfig) -> Path:
+    """<run>/eval-<task>-<controller>, with the checkpoint's name unless it is checkpoints/last or the run."""
+    name = f"eval-{config.task}-{config.controller}"
+    if checkpoint.parent.name != "checkpoints":
+        return checkpoint / name
+    if checkpoint.name == "last":
+        return checkpoint.parent.parent / name
+    return checkpoint.parent.parent / f"{name}-{checkpoint.name}"
+
+
 def run_episode(
-    task: SimTask, controller: Controller, seed: int, max_steps: int, frames: list[np.ndarray] | None = None
+    task: SimTask,
+    controller: Controller,
+    seed: int,
+    max_steps: int,
+    frames: list[np.ndarray] | None = None,
+    oracle_gripper: bool = False,
 ) -> dict[str, object]:
     """One closed-loop episode from the start drawn from `seed`; returns its record."""
     goal, expert_solved = task.expert_goal(seed, task.spec.max_steps)
@@ -124,7 +141,8 @@ def run_episode(
         if action.done:
             done = True
             break
-        step = task.step(task.command_for_motion(action.motion, action.gripper_close))
+        close = bool(task.expert_action()[3] > 0) if oracle_gripper else action.gripper_close
+        step = task.step(task.command_for_motion(action.motion, close))
         success = success or step.success
         if success:
             break
@@ -146,8 +164,7 @@ def evaluate(config: EvalConfig) -> EvalResult:
 
     checkpoint = Path(config.checkpoint)
     controller = CONTROLLERS.get(config.controller)(checkpoint, config.planner, config.seed)
-    run_dir = checkpoint.parent.parent if checkpoint.name == "last" else checkpoint
-    out = config.out or run_dir / f"eval-{config.task}-{config.controller}"
+    out = config.out or _default_out(checkpoint, config)
     out.mkdir(parents=True, exist_ok=True)
     camera = _camera_for(checkpoint)
     records = []
@@ -161,7 +178,8 @@ def evaluate(config: EvalConfig) -> EvalResult:
         )
         for k in bar:
             frames: list[np.ndarray] | None = [] if k < config.videos else None
-            record = run_episode(task, controller, episode_seed(config.seed, k), config.max_steps, frames)
+            seed = episode_seed(config.seed, k)
+            record = run_episode(task, controller, seed, config.max_steps, frames, config.oracle_gripper)
             record["episode"] = k
             records.append(record)
             if frames:
@@ -173,6 +191,7 @@ def evaluate(config: EvalConfig) -> EvalResult:
         **config_record("eval", config),
         "task": config.task,
         "controller": config.controller,
+        "oracle_gripper": config.oracle_gripper,
         "episodes": len(records),
         "successes": successes,
         "success_rate": successes / len(records),

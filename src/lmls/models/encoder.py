@@ -4,6 +4,10 @@
     head:  ReLU -> Linear(512, 128)                                  (paper, supplement)
     i = head(trunk(I)) / |head(trunk(I))|
 
+`pool_grid` k > 1 replaces the trunk's global average pool by a k x k average
+pool (features 512 k^2, channel-major): a frozen trunk then still says where
+things are in the image, which a global average mostly discards.
+
 The trunk applies the ImageNet normalisation itself, which is R3M's preprocessing
 (R3M divides 0-255 input by 255, then normalises) and torchvision's. With a
 frozen trunk, `ProjectionHead` can standardise the features with dataset
@@ -42,6 +46,8 @@ class EncoderConfig:
     """Size of the L2-normalised embedding i (paper: 128)."""
     standardize_features: bool = True
     """Z-score trunk features with dataset statistics before the head (needed for frozen trunks)."""
+    pool_grid: int = 1
+    """Trunk output pooling: 1 is the global average (paper, 512-d); k keeps a k x k grid (512 k^2-d)."""
     # Weights
     weights: TrunkWeights = TrunkWeights.RANDOM
     """Trunk initialisation: random, r3m (model.pt), torchvision (ImageNet state dict) or lmls (pretrain)."""
@@ -52,6 +58,8 @@ class EncoderConfig:
         self.weights = TrunkWeights.parse(self.weights)
         if self.embedding_dim < 1:
             raise ConfigError(f"embedding_dim must be >= 1, got {self.embedding_dim}")
+        if not 1 <= self.pool_grid <= 8:
+            raise ConfigError(f"pool_grid must be in [1, 8], got {self.pool_grid}")
         if self.weights is TrunkWeights.RANDOM and self.weights_path is not None:
             raise ConfigError(
                 f"weights_path {self.weights_path} given with weights 'random'; pass the kind "
@@ -62,25 +70,30 @@ class EncoderConfig:
 
 
 class Trunk(nn.Module):
-    """ResNet-18 up to global average pooling, with ImageNet normalisation built in."""
+    """ResNet-18 up to average pooling (global, or a pool_grid x pool_grid grid), ImageNet normalisation built in."""
 
-    def __init__(self) -> None:
+    def __init__(self, pool_grid: int = 1) -> None:
         super().__init__()
         from torchvision.models import resnet18
 
         self.resnet = resnet18(weights=None)
+        self.resnet.avgpool = nn.AdaptiveAvgPool2d(pool_grid)
         self.resnet.fc = nn.Identity()
+        self.pool_grid = pool_grid
+        self.feature_dim = TRUNK_DIM * pool_grid * pool_grid
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
-        """(B, 3, H, W) float in [0, 1] -> (B, 512) features."""
+        """(B, 3, H, W) float in [0, 1] -> (B, feature_dim) features."""
         return self.resnet((images - self.mean) / self.std)
 
 
-def make_trunk(weights: TrunkWeights | str = TrunkWeights.RANDOM, path: Path | None = None) -> Trunk:
+def make_trunk(
+    weights: TrunkWeights | str = TrunkWeights.RANDOM, path: Path | None = None, pool_grid: int = 1
+) -> Trunk:
     """A ResNet-18 trunk with the requested weights (random init is logged as a warning)."""
-    trunk = Trunk()
+    trunk = Trunk(pool_grid)
     state = load_trunk_state_dict(weights, path)
     if state is None:
         log.warning(
@@ -93,7 +106,7 @@ def make_trunk(weights: TrunkWeights | str = TrunkWeights.RANDOM, path: Path | N
 
 
 class ProjectionHead(nn.Module):
-    """Trunk features (B, 512) -> L2-normalised embeddings (B, D): [standardise] -> ReLU -> Linear."""
+    """Trunk features (B, F) -> L2-normalised embeddings (B, D): [standardise] -> ReLU -> Linear."""
 
     def __init__(self, embedding_dim: int = 128, in_dim: int = TRUNK_DIM, standardize: bool = True) -> None:
         super().__init__()
@@ -124,8 +137,8 @@ class Encoder(nn.Module):
     @classmethod
     def from_config(cls, config: EncoderConfig) -> Encoder:
         return cls(
-            make_trunk(config.weights, config.weights_path),
-            ProjectionHead(config.embedding_dim, standardize=config.standardize_features),
+            trunk := make_trunk(config.weights, config.weights_path, config.pool_grid),
+            ProjectionHead(config.embedding_dim, trunk.feature_dim, config.standardize_features),
         )
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:

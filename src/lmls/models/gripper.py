@@ -20,5 +20,5 @@ class GripperClassifier(nn.Module):
         self.linear = nn.Linear(in_dim, 1)
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
-        """(B, 512) -> (B,) logits."""
+        """(B, F) trunk features -> (B,) logits."""
         return self.linear(features).squeeze(-1)

@@ -2,6 +2,7 @@
 
     <run>/checkpoints/last/          the newest, rewritten atomically
     <run>/checkpoints/epoch-0050/    every save_every epochs (the newest few kept)
+    <run>/checkpoints/best/          the epoch with the lowest validation InfoNCE loss
         model.safetensors   LMLSModel weights and the planner's candidate actions
         config.json         the training config and what the model expects (encoding, sizes)
         training_state.pt   optimizer, sampler, RNG states (tensors and primitives only)
@@ -76,7 +77,7 @@ def load_checkpoint(path: Path, device: torch.device | str = "cpu") -> tuple[LML
     try:
         model_info = config["model"]
         model = LMLSModel(
-            Trunk(),
+            Trunk(int(model_info.get("pool_grid", 1))),
             int(model_info["embedding_dim"]),
             int(model_info["action_dim"]),
             bool(model_info["standardize_features"]),

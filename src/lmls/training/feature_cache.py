@@ -19,7 +19,7 @@ import torch
 
 from lmls.data.dataset import EpisodeDataset
 from lmls.data.frame_cache import default_cache_dir
-from lmls.models.encoder import TRUNK_DIM, Trunk
+from lmls.models.encoder import Trunk
 from lmls.training.augment import AugmentConfig, augment, center_view
 
 __all__ = ["TrunkFeatureCache", "trunk_fingerprint", "used_frames"]
@@ -42,7 +42,7 @@ def used_frames(ds: EpisodeDataset) -> np.ndarray:
 
 
 class TrunkFeatureCache:
-    """features[row(frame), view] -> (512,) float32 trunk features."""
+    """features[row(frame), view] -> (F,) float32 trunk features."""
 
     def __init__(
         self,
@@ -65,6 +65,7 @@ class TrunkFeatureCache:
                 "dataset": str(ds.root.resolve()),
                 "info": (ds.root / "meta/info.json").stat().st_mtime_ns,
                 "trunk": trunk_fingerprint(trunk),
+                "pool_grid": trunk.pool_grid,
                 "augment": augment_config.__dict__,
                 "views": views,
                 "seed": seed,
@@ -96,7 +97,7 @@ class TrunkFeatureCache:
         folder.mkdir(parents=True, exist_ok=True)
         partial = folder / "features.partial.npy"
         out = np.lib.format.open_memmap(
-            partial, mode="w+", dtype=np.float32, shape=(len(self.frames), self.views + 1, TRUNK_DIM)
+            partial, mode="w+", dtype=np.float32, shape=(len(self.frames), self.views + 1, trunk.feature_dim)
         )
         trunk = trunk.to(device).eval()
         chunks = range(0, len(self.frames), batch_size)
@@ -122,9 +123,9 @@ class TrunkFeatureCache:
         return rows
 
     def lookup(self, frames: np.ndarray, views: np.ndarray) -> torch.Tensor:
-        """(B,) frames and (B,) views -> (B, 512) float32 features."""
+        """(B,) frames and (B,) views -> (B, F) float32 features."""
         return torch.from_numpy(np.ascontiguousarray(self.features[self.rows(frames), views]))
 
     def centre_features(self) -> np.ndarray:
-        """(N, 512) view-0 features of every cached frame (for statistics)."""
+        """(N, F) view-0 features of every cached frame (for statistics)."""
         return np.asarray(self.features[:, 0])

@@ -90,6 +90,8 @@ class TrainConfig:
     """Keep a checkpoints/epoch-NNNN copy every this many epochs (checkpoints/last is written every epoch)."""
     keep_checkpoints: int = 3
     """How many epoch-NNNN copies to keep (the newest)."""
+    keep_best: bool = True
+    """Also keep checkpoints/best: the epoch with the lowest validation InfoNCE loss (needs validation episodes)."""
     device: str = "auto"
     """cuda, cpu, or auto (cuda when present)."""
     progress: bool = True
@@ -173,7 +175,7 @@ class _Embedder:
             )
 
     def features(self, frames: np.ndarray, generator: torch.Generator, train: bool) -> torch.Tensor:
-        """(B,) frames -> (B, 512) trunk features of a random training view (or the centre view)."""
+        """(B,) frames -> (B, F) trunk features of a random training view (or the centre view)."""
         if self.cache is not None:
             views = (
                 torch.randint(1, self.config.views + 1, (len(frames),), generator=generator).numpy()
@@ -265,6 +267,7 @@ def _model_info(config: TrainConfig, ds: EpisodeDataset, train_index: Transition
         "embedding_dim": config.encoder.embedding_dim,
         "action_dim": geometry.action_dim(config.encoding),
         "standardize_features": config.encoder.standardize_features,
+        "pool_grid": config.encoder.pool_grid,
         "encoding": config.encoding.value,
         "input_size": config.augment.input_size,
         "resize_size": config.augment.resize_size,
@@ -306,7 +309,7 @@ def train(config: TrainConfig) -> TrainResult:
     val_index = TransitionIndex(ds, val_episodes, config.encoding) if len(val_episodes) else None
     run_dir = Path(config.out)
     state = _check_resume(run_dir, config)
-    trunk = make_trunk(config.encoder.weights, config.encoder.weights_path)
+    trunk = make_trunk(config.encoder.weights, config.encoder.weights_path, config.encoder.pool_grid)
     model = LMLSModel(
         trunk, config.encoder.embedding_dim, geometry.action_dim(config.encoding), config.encoder.standardize_features
     ).to(device)
@@ -328,7 +331,7 @@ def train(config: TrainConfig) -> TrainResult:
     parameters = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.Adam(parameters, lr=config.lr)
     generator = torch.Generator().manual_seed(config.seed)
-    start_epoch, metrics = 0, {}
+    start_epoch, metrics, best = 0, {}, {"epoch": 0, "val/loss_distance": float("inf")}
     if state is not None:
         from safetensors.torch import load_file
 
@@ -339,7 +342,8 @@ def train(config: TrainConfig) -> TrainResult:
         sampler.load_state_dict(json.loads(state["sampler"]))
         generator.set_state(state["generator"])
         start_epoch = int(state["epoch"])
-        metrics = json.loads((run_dir / "checkpoints" / "last" / "config.json").read_text()).get("metrics", {})
+        last_config = json.loads((run_dir / "checkpoints" / "last" / "config.json").read_text())
+        metrics, best = last_config.get("metrics", {}), last_config.get("best", best)
         log.info("resuming %s from epoch %d", run_dir, start_epoch)
     elif (run_dir / "checkpoints").exists():
         raise ConfigError(f"{run_dir}: has checkpoints but no checkpoints/last to resume; choose another --out")
@@ -377,14 +381,19 @@ def train(config: TrainConfig) -> TrainResult:
                 totals[key] = totals.get(key, 0.0) + value
             count += 1
             samples += len(batch.frames)
-        seconds += time.perf_counter() - started
+        epoch_seconds = time.perf_counter() - started
+        seconds += epoch_seconds
         metrics = {f"train/{k}": v / count for k, v in totals.items()}
+        metrics["train/epoch_seconds"] = epoch_seconds
         metrics.update(_validate(embedder, val_batch, sampler, config))
         if len(val_gripper[0]):
             with torch.no_grad():
                 _, accuracy = _gripper_loss(embedder, val_gripper[0], val_gripper[1], generator, train=False)
             metrics["val/gripper_accuracy"] = accuracy
         metrics["epoch"] = epoch + 1
+        improved = metrics.get("val/loss_distance", float("inf")) < best["val/loss_distance"]
+        if improved:
+            best = {"epoch": epoch + 1, "val/loss_distance": metrics["val/loss_distance"]}
         for key, value in metrics.items():
             if key != "epoch":
                 writer.add_scalar(key, value, epoch + 1)
@@ -397,6 +406,7 @@ def train(config: TrainConfig) -> TrainResult:
             "epoch": epoch + 1,
             "gripper_trained": bool(len(gripper_frames)),
             "metrics": metrics,
+            "best": best,
             "dataset_frames": ds.num_frames,
         }
         training_state = {
@@ -408,6 +418,8 @@ def train(config: TrainConfig) -> TrainResult:
         save_checkpoint(run_dir / "checkpoints" / "last", model, candidates, checkpoint_config, training_state)
         if (epoch + 1) % config.save_every == 0 or epoch + 1 == config.epochs:
             _keep_epoch_copy(run_dir, epoch + 1, config.keep_checkpoints)
+        if improved and config.keep_best:
+            save_checkpoint(run_dir / "checkpoints" / "best", model, candidates, checkpoint_config)
     writer.close()
     return TrainResult(
         run_dir, run_dir / "checkpoints" / "last", config.epochs, metrics, seconds, samples / max(seconds, 1e-9)

@@ -1,0 +1,214 @@
+"""The levers of push success, each measured with `lmls` commands on the same held-out starts.
+
+    python benchmarks/bench_levers.py --cells rand-frozen grid4-frozen --episodes 50
+    python benchmarks/bench_levers.py --list
+
+A cell is a dataset (an `lmls collect` command), a training run (`lmls train`)
+and an evaluation (`lmls eval`), each written under --work and skipped when it
+is already complete, so cells share datasets and runs and a rerun only does
+what is missing. Evaluation starts are always base seed 1000, episode k drawn
+from SeedSequence([1000, k]): the first 20 starts of a 50-episode cell are the
+starts of a 20-episode one. Results (one record per cell, with the commands)
+go to --out as JSON and a markdown table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shlex
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+# Datasets: name -> `lmls collect` arguments (besides --out).
+DATASETS: dict[str, list[str]] = {
+    "push100": shlex.split("--task push --episodes 100 --image-size 128 --action-noise 0.3 --seed 0"),
+    "push100-clean": shlex.split("--task push --episodes 100 --image-size 128 --action-noise 0.0 --seed 0"),
+    "push100-noise0.6": shlex.split("--task push --episodes 100 --image-size 128 --action-noise 0.6 --seed 0"),
+    "push100-wide": shlex.split(
+        "--task push --episodes 100 --image-size 128 --action-noise 0.3 --seed 0 --fov 120 --mount-offset 0 -0.1 0.1"
+    ),
+}
+
+FROZEN = shlex.split("--stride 2 --input-size 128 --negatives 256 --temperature 0.1 --goal later")
+TCN_TRUNK = "runs/exp/pretrain-tcn/trunk.safetensors"
+
+
+@dataclass
+class Cell:
+    """One row of the lever table."""
+
+    lever: str
+    """What this cell varies."""
+    dataset: str
+    """Key of DATASETS."""
+    train: list[str]
+    """`lmls train` arguments (besides the dataset and --out)."""
+    planner: list[str] = field(default_factory=list)
+    """Extra `lmls eval` arguments (planner settings)."""
+    checkpoint: str = "best"
+    """Which checkpoint of the run to evaluate: best (lowest validation InfoNCE) or last."""
+
+
+CELLS: dict[str, Cell] = {
+    "rand-frozen": Cell("representation: random-init ResNet-18, frozen", "push100", [*FROZEN, "--epochs", "30"]),
+    "grid4-frozen": Cell(
+        "representation: random-init, frozen, 4x4 pooled features",
+        "push100",
+        [*FROZEN, "--epochs", "30", "--pool-grid", "4"],
+    ),
+    "tcn-frozen": Cell(
+        "representation: TCN-pretrained trunk (lmls pretrain), frozen",
+        "push100",
+        [*FROZEN, "--epochs", "30", "--weights", "lmls", "--weights-path", TCN_TRUNK],
+    ),
+    "tcn-grid4-frozen": Cell(
+        "representation: TCN-pretrained trunk, frozen, 4x4 pooled features",
+        "push100",
+        [*FROZEN, "--epochs", "30", "--pool-grid", "4", "--weights", "lmls", "--weights-path", TCN_TRUNK],
+    ),
+    "finetune64": Cell(
+        "representation: end to end from random init at 64 px",
+        "push100",
+        shlex.split("--mode finetune --input-size 64 --stride 2 --negatives 256 --temperature 0.1 --goal later")
+        + shlex.split("--epochs 12"),
+    ),
+    "grid4-horizon3": Cell(
+        "planning horizon 3 (1024 random sequences through F)",
+        "push100",
+        [*FROZEN, "--epochs", "30", "--pool-grid", "4"],
+        ["--horizon", "3", "--sequences", "1024"],
+    ),
+    "grid4-direction": Cell(
+        "action encoding: unit direction + median step (authors' code)",
+        "push100",
+        [*FROZEN, "--epochs", "30", "--pool-grid", "4", "--encoding", "direction"],
+    ),
+    "grid4-clean": Cell(
+        "demo noise 0 (clean expert)", "push100-clean", [*FROZEN, "--epochs", "30", "--pool-grid", "4"]
+    ),
+    "grid4-noise0.6": Cell("demo noise 0.6", "push100-noise0.6", [*FROZEN, "--epochs", "30", "--pool-grid", "4"]),
+    "grid4-wide": Cell(
+        "camera: 120 deg field of view, raised 0.1 m and pulled back 0.1 m",
+        "push100-wide",
+        [*FROZEN, "--epochs", "30", "--pool-grid", "4"],
+    ),
+}
+
+
+def lmls(args: list[str], log: Path) -> None:
+    """Runs one lmls command, its output appended to `log`; raises on failure."""
+    command = [sys.executable, "-m", "lmls", *args]
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with log.open("a") as handle:
+        handle.write(f"$ lmls {shlex.join(args)}\n")
+        handle.flush()
+        done = subprocess.run(command, stdout=handle, stderr=subprocess.STDOUT, check=False)
+    if done.returncode != 0:
+        raise SystemExit(f"lmls {shlex.join(args)} failed with exit {done.returncode}; see {log}")
+
+
+def run_key(cell: Cell) -> str:
+    """Runs are shared by cells that differ only in planner settings."""
+    import hashlib
+
+    return f"{cell.dataset}-" + hashlib.sha1(json.dumps(cell.train).encode()).hexdigest()[:8]
+
+
+def run_cell(name: str, cell: Cell, work: Path, episodes: int, max_steps: int) -> dict[str, object]:
+    log = work / "logs" / f"{name}.log"
+    dataset = work / "data" / cell.dataset
+    commands = []
+    collect = [*DATASETS[cell.dataset], "--out", str(dataset), "--no-progress"]
+    commands.append("lmls collect " + shlex.join(collect))
+    if not (dataset / "meta" / "info.json").is_file():
+        lmls(["collect", *collect], log)
+    run = work / "runs" / run_key(cell)
+    train = [str(dataset), "--out", str(run), *cell.train, "--no-progress"]
+    commands.append("lmls train " + shlex.join(train))
+    epochs = int(cell.train[cell.train.index("--epochs") + 1])
+    last = run / "checkpoints" / "last" / "config.json"
+    if not (last.is_file() and json.loads(last.read_text())["epoch"] >= epochs):
+        lmls(["train", *train], log)
+    checkpoint = run / "checkpoints" / cell.checkpoint
+    out = work / "evals" / f"{name}-{episodes}"
+    evaluate = [str(checkpoint), "--task", "push", "--episodes", str(episodes), "--max-steps", str(max_steps)]
+    evaluate += [*cell.planner, "--out", str(out), "--no-progress"]
+    commands.append("lmls eval " + shlex.join(evaluate))
+    if not (out / "eval_info.json").is_file():
+        lmls(["eval", *evaluate], log)
+    info = json.loads((out / "eval_info.json").read_text())
+    saved = json.loads((checkpoint / "config.json").read_text())
+    train_seconds = sum(json.loads(line).get("train/epoch_seconds", 0.0) for line in (run / "metrics.jsonl").open())
+    return {
+        "cell": name,
+        "lever": cell.lever,
+        "commands": commands,
+        "episodes": info["episodes"],
+        "successes": info["successes"],
+        "success_rate": info["success_rate"],
+        "ci95": info["ci95"],
+        "eval_base_seed": info["seeds"]["base_seed"],
+        "max_steps": max_steps,
+        "checkpoint": cell.checkpoint,
+        "checkpoint_epoch": saved["epoch"],
+        "val_top1": saved["metrics"].get("val/top1"),
+        "val_gripper_accuracy": saved["metrics"].get("val/gripper_accuracy"),
+        "eval_seconds": info["seconds"],
+        "train_epoch_seconds": train_seconds,
+    }
+
+
+def markdown(rows: list[dict[str, object]]) -> str:
+    lines = [
+        "| cell | lever | successes | rate | 95% CI | val top-1 | epoch |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        low, high = r["ci95"]
+        top1 = "—" if r["val_top1"] is None else f"{r['val_top1']:.2f}"
+        lines.append(
+            f"| {r['cell']} | {r['lever']} | {r['successes']}/{r['episodes']} | {r['success_rate']:.0%} | "
+            f"{low:.0%}–{high:.0%} | {top1} | {r['checkpoint_epoch']} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--cells", nargs="*", default=[], help="cells to run (see --list)")
+    parser.add_argument("--list", action="store_true", help="list the cells and exit")
+    parser.add_argument("--episodes", type=int, default=20, help="evaluation episodes per cell")
+    parser.add_argument("--max-steps", type=int, default=150, help="controller steps per episode")
+    parser.add_argument("--work", type=Path, default=Path("runs/levers"), help="datasets, runs and evals")
+    parser.add_argument("--out", type=Path, default=Path("results/levers.json"))
+    args = parser.parse_args()
+    if args.list or not args.cells:
+        for name, cell in CELLS.items():
+            print(f"{name:18s} {cell.lever}")
+        return
+    unknown = [c for c in args.cells if c not in CELLS]
+    if unknown:
+        raise SystemExit(f"unknown cells {unknown}; valid: {', '.join(CELLS)}")
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    previous = json.loads(args.out.read_text())["cells"] if args.out.is_file() else []
+    rows = {(r["cell"], r["episodes"]): r for r in previous}
+    for name in args.cells:
+        started = time.perf_counter()
+        row = run_cell(name, CELLS[name], args.work, args.episodes, args.max_steps)
+        row["wall_seconds"] = time.perf_counter() - started
+        rows[(name, row["episodes"])] = row
+        print(markdown([row]).splitlines()[-1], flush=True)
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        record = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count()}, "cells": list(rows.values())}
+        args.out.write_text(json.dumps(record, indent=2) + "\n")
+        args.out.with_suffix(".md").write_text(markdown(list(rows.values())))
+
+
+if __name__ == "__main__":
+    main()
