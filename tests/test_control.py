@@ -199,7 +199,7 @@ def test_oracle_gripper_takes_the_experts_gripper_command() -> None:
     from lmls.sources.metaworld_tasks import SimTask
 
     class FollowsTheExpertButNeverCloses:
-        def reset(self) -> None:
+        def reset(self, seed: int | None = None) -> None:
             pass
 
         def act(self, image: np.ndarray, goal_image: np.ndarray) -> Action:
@@ -217,9 +217,52 @@ def test_oracle_gripper_takes_the_experts_gripper_command() -> None:
             return original(command, render)
 
         task.step = step  # type: ignore[method-assign]
-        run_episode(task, FollowsTheExpertButNeverCloses(), seed=3, max_steps=60, oracle_gripper=True)
+        run_episode(task, FollowsTheExpertButNeverCloses(), 3, 60, oracle_gripper=True, executor="command")
         assert [s for s, _ in sent] == [1.0 if e > 0 else -1.0 for _, e in sent]
         assert any(e > 0 for _, e in sent)  # the expert closed at some point, so the override mattered
         sent.clear()
-        run_episode(task, FollowsTheExpertButNeverCloses(), seed=3, max_steps=10, oracle_gripper=False)
+        run_episode(task, FollowsTheExpertButNeverCloses(), 3, 10, oracle_gripper=False, executor="command")
         assert all(s == -1.0 for s, _ in sent)
+
+
+def test_parallel_evaluation_equals_the_serial_run(checkpoint: Path, tmp_path: Path) -> None:
+    def run(workers: int, out: str) -> list[dict]:
+        evaluate(
+            EvalConfig(
+                checkpoint=checkpoint,
+                episodes=3,
+                max_steps=5,
+                videos=1,
+                workers=workers,
+                out=tmp_path / out,
+                progress=False,
+                planner=PlannerConfig(horizon=2, sequences=32),  # random sequences: needs per-episode seeding
+            )
+        )
+        records = json.loads((tmp_path / out / "eval_info.json").read_text())["records"]
+        return [{k: v for k, v in r.items() if k != "seconds"} for r in records]
+
+    serial, parallel = run(1, "serial"), run(2, "parallel")
+    assert [r["episode"] for r in parallel] == [0, 1, 2]
+    assert parallel == serial
+    assert (tmp_path / "parallel" / "rollout-000.mp4").stat().st_size > 0
+
+
+def test_servo_executes_an_action_that_one_command_cuts_short() -> None:
+    from lmls.sources.metaworld_tasks import SimTask
+
+    errors = {}
+    with SimTask("push", SimCameraConfig(image_size=32)) as task:
+        for name in ("servo", "command"):
+            task.reset(0)
+            pose = task.camera_pose()
+            world_step = np.array([0.012, 0.006, 0.0])  # within one command's 1 cm per axis
+            motion = geometry.make_transform(np.eye(3), pose[:3, :3].T @ world_step)
+            if name == "servo":
+                step, count = task.move_camera(motion, gripper_close=False, substeps=8)
+                assert 1 <= count <= 8 and step.image.shape == (32, 32, 3)
+            else:
+                step = task.step(task.command_for_motion(motion, gripper_close=False))
+            errors[name] = float(np.linalg.norm(step.camera_pose[:3, 3] - (pose[:3, 3] + world_step)))
+    # the hand's lag leaves most of one command undone; the servo gets most of the way
+    assert errors["servo"] < 0.5 * errors["command"] and errors["servo"] < 0.007, errors

@@ -36,8 +36,9 @@ class Action:
 class Controller(Protocol):
     """A goal-image controller."""
 
-    def reset(self) -> None:
-        """Forgets everything about the previous episode."""
+    def reset(self, seed: int | None = None) -> None:
+        """Forgets everything about the previous episode; a stochastic controller reseeds from `seed`
+        (the episode's), so an episode's actions do not depend on which episodes ran before it."""
 
     def act(self, image: np.ndarray, goal_image: np.ndarray) -> Action:
         """The next action from the current (H, W, 3) uint8 RGB image and the goal image."""

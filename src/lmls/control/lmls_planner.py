@@ -122,9 +122,11 @@ class LMLSController:
             model, candidates, saved["model"], config or PlannerConfig(), bool(saved.get("gripper_trained", True))
         )
 
-    def reset(self) -> None:
+    def reset(self, seed: int | None = None) -> None:
         self._goal_key = None
         self._goal_embedding = None
+        if seed is not None:  # multi-step sequences drawn per episode, independent of episode order
+            self._rng.manual_seed(int(np.random.SeedSequence([self.config.candidate_seed, seed]).generate_state(1)[0]))
 
     def _inference_trunk(self) -> torch.nn.Module:
         """The trunk traced at the planner's input size, frozen and optimised (conv-bn folding)."""

@@ -35,8 +35,9 @@ class RandomController:
         _, candidates, saved = load_checkpoint(Path(path))
         return cls(candidates.numpy(), saved["model"]["encoding"], float(saved["model"]["median_step_m"]), seed)
 
-    def reset(self) -> None:
-        pass
+    def reset(self, seed: int | None = None) -> None:
+        if seed is not None:
+            self.rng = np.random.default_rng([self.seed, seed])
 
     def act(self, image: np.ndarray, goal_image: np.ndarray) -> Action:
         check_images(image, goal_image)

@@ -3,8 +3,11 @@
 For every evaluation start (seed), the scripted expert is run from that start
 without rendering to produce the goal image (its final wrist view); the task is
 then reset to the same start and the controller acts from the wrist camera until
-it stops, the task is solved, or `max_steps` pass. Its camera-frame actions
-become Meta-World commands (`SimTask.command_for_motion`). Starts are drawn from
+it stops, the task is solved, or `max_steps` pass. Its camera-frame actions are
+executed by a servo that drives the camera to its target pose over up to
+`substeps` simulator steps (`SimTask.move_camera`, what a robot's position
+controller does), or, as an option, by one Meta-World command each
+(`SimTask.command_for_motion`, which the hand's lag cuts to about half). Starts are drawn from
 `seed` (default 1000) exactly as `collect` draws them from its seed (default 0),
 so evaluation starts are not training starts.
 
@@ -36,11 +39,24 @@ from lmls.sources.collect import episode_seed
 from lmls.sources.metaworld_tasks import TASKS, SimTask
 from lmls.sources.sim_camera import SimCameraConfig
 
-__all__ = ["CONTROLLERS", "EvalConfig", "EvalResult", "evaluate", "run_episode"]
+__all__ = ["CONTROLLERS", "EXECUTORS", "EvalConfig", "EvalResult", "evaluate", "run_episode"]
 
 CONTROLLERS: Registry[Callable[[Path, PlannerConfig, int], Controller]] = Registry("controller")
 CONTROLLERS.add("lmls", lambda path, planner, seed: LMLSController.from_pretrained(path, planner))
 CONTROLLERS.add("random", lambda path, planner, seed: RandomController.from_pretrained(path, seed))
+
+
+def _servo(task: SimTask, motion: np.ndarray, close: bool | None, substeps: int, tolerance: float) -> tuple:
+    return task.move_camera(motion, close, substeps, tolerance)
+
+
+def _command(task: SimTask, motion: np.ndarray, close: bool | None, substeps: int, tolerance: float) -> tuple:
+    return task.step(task.command_for_motion(motion, close)), 1
+
+
+EXECUTORS: Registry[Callable[..., tuple]] = Registry("executor")
+EXECUTORS.add("servo", _servo)
+EXECUTORS.add("command", _command)
 
 
 @dataclass
@@ -71,12 +87,24 @@ class EvalConfig:
     """LMLS planner settings."""
     oracle_gripper: bool = False
     """Diagnostic: the scripted expert opens and closes the gripper, the controller only moves (isolates G)."""
+    workers: int = 1
+    """Processes running episodes in parallel, each with its own simulator (results equal the serial run's)."""
+    executor: str = "servo"
+    """How an action is executed: servo (drive the camera to its target pose, as a robot's position
+    controller does) or command (one Meta-World step of displacement / 1 cm, which the hand's lag cuts short)."""
+    substeps: int = 8
+    """servo: at most this many simulator steps per action."""
+    tolerance: float = 0.002
+    """servo: stop early once the camera is this close to its target, metres."""
 
     def __post_init__(self) -> None:
         TASKS.get(self.task)
         CONTROLLERS.get(self.controller)
-        if self.episodes < 1 or self.max_steps < 1:
-            raise ConfigError("episodes and max_steps must be >= 1")
+        EXECUTORS.get(self.executor)
+        if self.substeps < 1 or self.tolerance <= 0:
+            raise ConfigError(f"substeps must be >= 1 and tolerance > 0, got {self.substeps} and {self.tolerance}")
+        if self.episodes < 1 or self.max_steps < 1 or self.workers < 1:
+            raise ConfigError("episodes, max_steps and workers must be >= 1")
 
 
 @dataclass
@@ -126,12 +154,16 @@ def run_episode(
     max_steps: int,
     frames: list[np.ndarray] | None = None,
     oracle_gripper: bool = False,
+    executor: str = "servo",
+    substeps: int = 8,
+    tolerance: float = 0.002,
 ) -> dict[str, object]:
     """One closed-loop episode from the start drawn from `seed`; returns its record."""
+    execute = EXECUTORS.get(executor)
     goal, expert_solved = task.expert_goal(seed, task.spec.max_steps)
     step = task.reset(seed)
-    controller.reset()
-    success, steps, distance, done = False, 0, float("nan"), False
+    controller.reset(seed)
+    success, steps, distance, done, sim_steps = False, 0, float("nan"), False, 0
     started = time.perf_counter()
     for steps in range(1, max_steps + 1):  # noqa: B007 - steps is the episode length afterwards
         action = controller.act(step.image, goal)
@@ -142,7 +174,8 @@ def run_episode(
             done = True
             break
         close = bool(task.expert_action()[3] > 0) if oracle_gripper else action.gripper_close
-        step = task.step(task.command_for_motion(action.motion, close))
+        step, simulated = execute(task, action.motion, close, substeps, tolerance)
+        sim_steps += simulated
         success = success or step.success
         if success:
             break
@@ -152,6 +185,7 @@ def run_episode(
         "seed": seed,
         "success": bool(success),
         "steps": steps,
+        "sim_steps": sim_steps,
         "final_distance": distance,
         "stopped_by_controller": done,
         "expert_solved": expert_solved,
@@ -159,32 +193,84 @@ def run_episode(
     }
 
 
+_WORKER: dict[str, object] = {}
+
+
+def _start_worker(config: EvalConfig, camera: SimCameraConfig, out: Path, threads: int | None) -> None:
+    """Builds this process's controller and simulator (once per worker)."""
+    if threads is not None:
+        import torch
+
+        torch.set_num_threads(threads)
+    _WORKER["controller"] = CONTROLLERS.get(config.controller)(Path(config.checkpoint), config.planner, config.seed)
+    _WORKER["task"] = SimTask(config.task, camera)
+    _WORKER["config"], _WORKER["out"] = config, out
+
+
+def _run_job(k: int) -> dict[str, object]:
+    """Episode k of the evaluation, in whichever process runs it."""
+    config, out = _WORKER["config"], _WORKER["out"]
+    assert isinstance(config, EvalConfig) and isinstance(out, Path)
+    frames: list[np.ndarray] | None = [] if k < config.videos else None
+    seed = episode_seed(config.seed, k)
+    record = run_episode(
+        _WORKER["task"],
+        _WORKER["controller"],
+        seed,
+        config.max_steps,
+        frames,
+        config.oracle_gripper,
+        config.executor,
+        config.substeps,
+        config.tolerance,
+    )
+    record["episode"] = k
+    if frames:
+        _write_video(out / f"rollout-{k:03d}.mp4", frames, config.video_fps)
+    return record
+
+
 def evaluate(config: EvalConfig) -> EvalResult:
+    import multiprocessing
+    import os
+
     from tqdm import tqdm
 
     checkpoint = Path(config.checkpoint)
-    controller = CONTROLLERS.get(config.controller)(checkpoint, config.planner, config.seed)
     out = config.out or _default_out(checkpoint, config)
     out.mkdir(parents=True, exist_ok=True)
     camera = _camera_for(checkpoint)
-    records = []
+    records: list[dict[str, object]] = []
     started = time.perf_counter()
-    with SimTask(config.task, camera) as task:
-        bar = tqdm(
-            range(config.episodes),
-            desc=f"eval {config.task} ({config.controller})",
-            unit="ep",
-            disable=not config.progress,
+    bar = tqdm(
+        total=config.episodes,
+        desc=f"eval {config.task} ({config.controller})",
+        unit="ep",
+        disable=not config.progress,
+    )
+    jobs = range(config.episodes)
+    if config.workers == 1:
+        _start_worker(config, camera, out, None)
+        results = map(_run_job, jobs)
+        pool = None
+    else:  # each worker owns a simulator and a controller; episodes are independent of their order
+        threads = max(1, (os.cpu_count() or 1) // config.workers)
+        pool = multiprocessing.get_context("spawn").Pool(
+            config.workers, initializer=_start_worker, initargs=(config, camera, out, threads)
         )
-        for k in bar:
-            frames: list[np.ndarray] | None = [] if k < config.videos else None
-            seed = episode_seed(config.seed, k)
-            record = run_episode(task, controller, seed, config.max_steps, frames, config.oracle_gripper)
-            record["episode"] = k
+        results = pool.imap_unordered(_run_job, jobs)
+    try:
+        for record in results:
             records.append(record)
-            if frames:
-                _write_video(out / f"rollout-{k:03d}.mp4", frames, config.video_fps)
+            bar.update(1)
             bar.set_postfix(success=f"{sum(r['success'] for r in records)}/{len(records)}")
+    finally:
+        bar.close()
+        if pool is not None:
+            pool.terminate()
+        else:
+            _WORKER.pop("task").close()  # type: ignore[union-attr]
+    records.sort(key=lambda r: int(r["episode"]))
     successes = sum(r["success"] for r in records)
     low, high = wilson_interval(successes, len(records))
     summary = {
@@ -199,6 +285,7 @@ def evaluate(config: EvalConfig) -> EvalResult:
         "ci_method": "Wilson score, 95%",
         "seeds": {"base_seed": config.seed, "episode_seed": "SeedSequence([base_seed, k])"},
         "mean_steps": float(np.mean([r["steps"] for r in records])),
+        "mean_sim_steps": float(np.mean([r["sim_steps"] for r in records])),
         "expert_solved": int(sum(r["expert_solved"] for r in records)),
         "seconds": time.perf_counter() - started,
         "records": records,

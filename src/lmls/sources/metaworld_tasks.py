@@ -98,7 +98,7 @@ class SimTask:
         benchmark = metaworld.MT1(self.spec.env_name, seed=0)  # MT1: the goal is visible to the expert
         self.env = benchmark.train_classes[self.spec.env_name]()
         self.env.set_task(benchmark.train_tasks[0])
-        self.env.max_path_length = max(self.spec.max_steps, 1) + 1
+        self.env.max_path_length = 10**6  # lmls's loops bound episodes (collect, eval); never Meta-World's truncation
         self.expert = getattr(policies, self.spec.policy)()
         warnings.filterwarnings("ignore", message="Constant\\(s\\) may be too high", category=UserWarning)
         model = self.env.model
@@ -150,6 +150,33 @@ class SimTask:
         displacement = geometry.compose(pose, motion_camera)[:3, 3] - pose[:3, 3]
         xyz = np.clip(displacement / self.env.action_scale, -1.0, 1.0)
         return np.concatenate([xyz, [1.0 if gripper_close else -1.0]])
+
+    def move_camera(
+        self, motion_camera: np.ndarray, gripper_close: bool | None, substeps: int = 5, tolerance: float = 0.002
+    ) -> tuple[SimStep, int]:
+        """Drives the wrist camera to `pose @ motion_camera`, as a robot's position controller would.
+
+        Meta-World's hand follows a mocap target with a lag (a 1 cm command moves it
+        about 0.5 cm in that step and the rest over the next few), so one command per
+        action executes only part of it. Here the mocap target is set to where the hand
+        must be for the camera to reach its target, and the simulation runs until the
+        camera is within `tolerance` metres of it or `substeps` steps pass; the image
+        is rendered once, at the end. Returns (the last step, the steps simulated).
+        Rotation is dropped, as in `command_for_motion`.
+        """
+        pose = self.camera_pose()
+        target = geometry.compose(pose, motion_camera)[:3, 3]
+        data = self.env.data
+        hand_target = target - (pose[:3, 3] - data.body("hand").xpos)  # the camera rides rigidly on the hand
+        grip = 1.0 if gripper_close else -1.0
+        step, count = None, 0
+        for count in range(1, substeps + 1):  # noqa: B007 - count is the number of steps afterwards
+            delta = np.clip((hand_target - data.mocap_pos[0]) / self.env.action_scale, -1.0, 1.0)
+            step = self.step(np.concatenate([delta, [grip]]), render=False)
+            if step.success or np.linalg.norm(target - step.camera_pose[:3, 3]) < tolerance:
+                break
+        assert step is not None
+        return SimStep(self.render(), step.camera_pose, step.state, step.reward, step.success, step.info), count
 
     def expert_goal(self, seed: int, max_steps: int, settle_steps: int = 5) -> tuple[np.ndarray, bool]:
         """(goal image, solved): runs the expert from the configuration of `seed` without
