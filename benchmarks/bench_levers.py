@@ -78,6 +78,18 @@ CELLS: dict[str, Cell] = {
         shlex.split("--mode finetune --input-size 64 --stride 2 --negatives 256 --temperature 0.1 --goal later")
         + shlex.split("--epochs 12"),
     ),
+    "grid4-command": Cell(
+        "execution: one Meta-World command per action (the hand's lag cuts it short)",
+        "push100",
+        [*FROZEN, "--epochs", "30", "--pool-grid", "4"],
+        ["--executor", "command"],
+    ),
+    "grid4-oracle-gripper": Cell(
+        "diagnostic: the expert opens and closes the gripper, LMLS only moves",
+        "push100",
+        [*FROZEN, "--epochs", "30", "--pool-grid", "4"],
+        ["--oracle-gripper"],
+    ),
     "grid4-horizon3": Cell(
         "planning horizon 3 (1024 random sequences through F)",
         "push100",
@@ -120,7 +132,7 @@ def run_key(cell: Cell) -> str:
     return f"{cell.dataset}-" + hashlib.sha1(json.dumps(cell.train).encode()).hexdigest()[:8]
 
 
-def run_cell(name: str, cell: Cell, work: Path, episodes: int, max_steps: int) -> dict[str, object]:
+def run_cell(name: str, cell: Cell, work: Path, episodes: int, max_steps: int, workers: int) -> dict[str, object]:
     log = work / "logs" / f"{name}.log"
     dataset = work / "data" / cell.dataset
     commands = []
@@ -138,7 +150,7 @@ def run_cell(name: str, cell: Cell, work: Path, episodes: int, max_steps: int) -
     checkpoint = run / "checkpoints" / cell.checkpoint
     out = work / "evals" / f"{name}-{episodes}"
     evaluate = [str(checkpoint), "--task", "push", "--episodes", str(episodes), "--max-steps", str(max_steps)]
-    evaluate += [*cell.planner, "--out", str(out), "--no-progress"]
+    evaluate += [*cell.planner, "--workers", str(workers), "--out", str(out), "--no-progress"]
     commands.append("lmls eval " + shlex.join(evaluate))
     if not (out / "eval_info.json").is_file():
         lmls(["eval", *evaluate], log)
@@ -155,6 +167,8 @@ def run_cell(name: str, cell: Cell, work: Path, episodes: int, max_steps: int) -
         "ci95": info["ci95"],
         "eval_base_seed": info["seeds"]["base_seed"],
         "max_steps": max_steps,
+        "executor": info.get("executor", "command"),  # evaluations older than the servo used one command
+        "mean_sim_steps": info.get("mean_sim_steps"),
         "checkpoint": cell.checkpoint,
         "checkpoint_epoch": saved["epoch"],
         "val_top1": saved["metrics"].get("val/top1"),
@@ -185,6 +199,7 @@ def main() -> None:
     parser.add_argument("--list", action="store_true", help="list the cells and exit")
     parser.add_argument("--episodes", type=int, default=20, help="evaluation episodes per cell")
     parser.add_argument("--max-steps", type=int, default=150, help="controller steps per episode")
+    parser.add_argument("--workers", type=int, default=2, help="evaluation processes")
     parser.add_argument("--work", type=Path, default=Path("runs/levers"), help="datasets, runs and evals")
     parser.add_argument("--out", type=Path, default=Path("results/levers.json"))
     args = parser.parse_args()
@@ -200,7 +215,7 @@ def main() -> None:
     rows = {(r["cell"], r["episodes"]): r for r in previous}
     for name in args.cells:
         started = time.perf_counter()
-        row = run_cell(name, CELLS[name], args.work, args.episodes, args.max_steps)
+        row = run_cell(name, CELLS[name], args.work, args.episodes, args.max_steps, args.workers)
         row["wall_seconds"] = time.perf_counter() - started
         rows[(name, row["episodes"])] = row
         print(markdown([row]).splitlines()[-1], flush=True)

@@ -278,6 +278,7 @@ def evaluate(config: EvalConfig) -> EvalResult:
         "task": config.task,
         "controller": config.controller,
         "oracle_gripper": config.oracle_gripper,
+        "executor": config.executor,
         "episodes": len(records),
         "successes": successes,
         "success_rate": successes / len(records),
