@@ -76,7 +76,7 @@ CELLS: dict[str, Cell] = {
         "representation: end to end from random init at 64 px",
         "push100",
         shlex.split("--mode finetune --input-size 64 --stride 2 --negatives 256 --temperature 0.1 --goal later")
-        + shlex.split("--epochs 12"),
+        + shlex.split("--epochs 6"),
     ),
     "grid4-command": Cell(
         "execution: one Meta-World command per action (the hand's lag cuts it short)",
@@ -90,10 +90,22 @@ CELLS: dict[str, Cell] = {
         [*FROZEN, "--epochs", "30", "--pool-grid", "4"],
         ["--oracle-gripper"],
     ),
+    "grid4-oracle-gripper-command": Cell(
+        "diagnostic: expert gripper, one command per action",
+        "push100",
+        [*FROZEN, "--epochs", "30", "--pool-grid", "4"],
+        ["--oracle-gripper", "--executor", "command"],
+    ),
     "grid4-horizon3": Cell(
         "planning horizon 3 (1024 random sequences through F)",
         "push100",
         [*FROZEN, "--epochs", "30", "--pool-grid", "4"],
+        ["--horizon", "3", "--sequences", "1024"],
+    ),
+    "tcn-horizon3": Cell(
+        "TCN-pretrained trunk with planning horizon 3",
+        "push100",
+        [*FROZEN, "--epochs", "30", "--weights", "lmls", "--weights-path", TCN_TRUNK],
         ["--horizon", "3", "--sequences", "1024"],
     ),
     "grid4-direction": Cell(
@@ -126,10 +138,13 @@ def lmls(args: list[str], log: Path) -> None:
 
 
 def run_key(cell: Cell) -> str:
-    """Runs are shared by cells that differ only in planner settings."""
+    """Runs are shared by cells that differ only in planner settings or epochs (a run resumes to more)."""
     import hashlib
 
-    return f"{cell.dataset}-" + hashlib.sha1(json.dumps(cell.train).encode()).hexdigest()[:8]
+    args = list(cell.train)
+    if "--epochs" in args:
+        del args[args.index("--epochs") : args.index("--epochs") + 2]
+    return f"{cell.dataset}-" + hashlib.sha1(json.dumps(args).encode()).hexdigest()[:8]
 
 
 def run_cell(name: str, cell: Cell, work: Path, episodes: int, max_steps: int, workers: int) -> dict[str, object]:

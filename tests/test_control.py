@@ -166,7 +166,15 @@ def test_demo_runs_end_to_end_and_reports(tmp_path: Path) -> None:
     from lmls.evaluation.demo import DemoConfig, run_demo
 
     tiny = DemoConfig(
-        out=tmp_path / "demo", demos=2, image_size=32, epochs=1, negatives=8, episodes=1, max_steps=3, progress=False
+        out=tmp_path / "demo",
+        demos=2,
+        image_size=32,
+        epochs=1,
+        negatives=8,
+        episodes=1,
+        max_steps=3,
+        workers=1,
+        progress=False,
     )
     report = run_demo(tiny)
     text = report.read_text()
@@ -266,3 +274,15 @@ def test_servo_executes_an_action_that_one_command_cuts_short() -> None:
             errors[name] = float(np.linalg.norm(step.camera_pose[:3, 3] - (pose[:3, 3] + world_step)))
     # the hand's lag leaves most of one command undone; the servo gets most of the way
     assert errors["servo"] < 0.5 * errors["command"] and errors["servo"] < 0.007, errors
+
+
+def test_planner_falls_back_to_the_eager_trunk_when_tracing_cannot_pool(tmp_path: Path) -> None:
+    from lmls.models.encoder import Trunk
+    from lmls.models.lmls_model import LMLSModel
+
+    model = LMLSModel(Trunk(pool_grid=4), 16, 3).eval()  # 224 px -> a 7 x 7 map, which 4 does not divide
+    info = {"encoding": "translation", "input_size": 224, "image_shape": [224, 224, 3], "median_step_m": 0.01}
+    controller = LMLSController(model, torch.randn(8, 3) * 0.01, info, PlannerConfig())
+    image = np.zeros((224, 224, 3), np.uint8)
+    action = controller.act(image, image)
+    assert action.motion.shape == (4, 4) and controller._trunk is model.trunk

@@ -11,6 +11,7 @@ costs one encoder pass plus one batched pass of F's last two layers over N.
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -25,6 +26,8 @@ from lmls.training.augment import AugmentConfig, center_view
 from lmls.training.checkpoint import load_checkpoint
 
 __all__ = ["LMLSController", "PlannerConfig"]
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -136,7 +139,13 @@ class LMLSController:
         with warnings.catch_warnings(), torch.no_grad():
             warnings.simplefilter("ignore")
             traced = torch.jit.trace(self.model.trunk.eval(), example)
-            return torch.jit.optimize_for_inference(torch.jit.freeze(traced))
+            optimized = torch.jit.optimize_for_inference(torch.jit.freeze(traced))
+            try:  # e.g. a pool grid that does not divide the feature map is not supported when traced
+                optimized(example)
+            except RuntimeError as err:
+                log.info("using the eager trunk for inference (tracing failed: %s)", str(err).splitlines()[-1])
+                return self.model.trunk
+            return optimized
 
     @torch.no_grad()
     def _encode(self, image: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:

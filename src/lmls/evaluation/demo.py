@@ -15,6 +15,7 @@ from pathlib import Path
 
 from lmls.control.lmls_planner import PlannerConfig
 from lmls.evaluation.rollout import EvalConfig, evaluate
+from lmls.models.encoder import EncoderConfig
 from lmls.sources.collect import CollectConfig, collect
 from lmls.sources.sim_camera import SimCameraConfig
 from lmls.training.augment import AugmentConfig
@@ -35,8 +36,8 @@ class DemoConfig:
     """Simulated task."""
     demos: int = 60
     """Demonstrations to collect."""
-    action_noise: float = 0.3
-    """Noise on the expert's commands during collection (coverage of off-demonstration states)."""
+    action_noise: float = 0.0
+    """Noise on the expert's commands during collection (0.3 measured 15% vs 50% for clean; docs/LEARNING.md)."""
     image_size: int = 128
     """Wrist-camera resolution, pixels."""
     epochs: int = 40
@@ -47,12 +48,16 @@ class DemoConfig:
     """InfoNCE temperature (the prototype needed 0.1)."""
     stride: int = 2
     """Frame sub-sampling."""
+    pool_grid: int = 4
+    """Trunk feature grid (1: the paper's global average; 4: a 4 x 4 grid, as measured in docs/LEARNING.md)."""
     episodes: int = 20
     """Evaluation episodes per controller."""
     max_steps: int = 150
     """Controller steps per evaluation episode (the expert needs about 60)."""
     seed: int = 0
     """Seed of collection and training (evaluation starts use seed 1000)."""
+    workers: int = 2
+    """Evaluation processes (episodes run in parallel; results equal a serial run's)."""
     progress: bool = True
     """Show progress bars."""
     planner: PlannerConfig = field(default_factory=PlannerConfig)
@@ -111,13 +116,18 @@ def run_demo(config: DemoConfig) -> Path:
         augment=AugmentConfig(input_size=config.image_size),
         loss=LossConfig(temperature=config.temperature),
         sampler=SamplerConfig(goal=GoalMode.LATER, negatives=config.negatives),
+        encoder=EncoderConfig(pool_grid=config.pool_grid),
     )
     trained = train(train_config)
+    best = run / "checkpoints" / "best"
+    checkpoint = best if best.is_dir() else run / "checkpoints" / "last"
     results = {}
     for controller in ("lmls", "random"):
         results[controller] = evaluate(
             EvalConfig(
-                checkpoint=run,
+                checkpoint=checkpoint,
+                out=run / f"eval-{config.task}-{controller}",
+                workers=config.workers,
                 task=config.task,
                 episodes=config.episodes,
                 max_steps=config.max_steps,
@@ -128,13 +138,17 @@ def run_demo(config: DemoConfig) -> Path:
             )
         )
     curves = _plot_losses(run / "metrics.jsonl", out / "losses.png")
+    pooling = "global average pool" if config.pool_grid == 1 else f"{config.pool_grid} x {config.pool_grid} pooled"
+    epoch = json.loads((checkpoint / "config.json").read_text())["epoch"]
     seconds = time.perf_counter() - started
     lines = [
         f"# lmls demo: {config.task}",
         "",
         f"{config.demos} scripted demonstrations at {config.image_size} px (action noise {config.action_noise}), "
-        f"frozen random-init ResNet-18 trunk, {config.epochs} epochs of head + dynamics, "
-        f"{config.episodes} evaluation episodes per controller on the same held-out starts (base seed 1000).",
+        f"frozen random-init ResNet-18 trunk ({pooling}), {config.epochs} epochs of head + dynamics, "
+        f"checkpoint `{checkpoint.name}` (epoch {epoch}, lowest validation InfoNCE), "
+        f"{config.episodes} evaluation episodes per controller on the same held-out starts (base seed 1000), "
+        "actions executed by the servo (camera driven to each target pose).",
         "",
         "| controller | successes | rate | 95% CI (Wilson) |",
         "|---|---|---|---|",
