@@ -116,6 +116,11 @@ CELLS: dict[str, Cell] = {
     "grid4-clean": Cell(
         "demo noise 0 (clean expert)", "push100-clean", [*FROZEN, "--epochs", "30", "--pool-grid", "4"]
     ),
+    "tcn-clean": Cell(
+        "TCN-pretrained trunk on clean demonstrations",
+        "push100-clean",
+        [*FROZEN, "--epochs", "30", "--weights", "lmls", "--weights-path", TCN_TRUNK],
+    ),
     "grid4-noise0.6": Cell("demo noise 0.6", "push100-noise0.6", [*FROZEN, "--epochs", "30", "--pool-grid", "4"]),
     "grid4-wide": Cell(
         "camera: 120 deg field of view, raised 0.1 m and pulled back 0.1 m",

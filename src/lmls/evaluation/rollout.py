@@ -270,6 +270,7 @@ def evaluate(config: EvalConfig) -> EvalResult:
             pool.terminate()
         else:
             _WORKER.pop("task").close()  # type: ignore[union-attr]
+            _WORKER.clear()  # the serial run's controller is not kept alive after it
     records.sort(key=lambda r: int(r["episode"]))
     successes = sum(r["success"] for r in records)
     low, high = wilson_interval(successes, len(records))
