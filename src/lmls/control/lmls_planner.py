@@ -180,8 +180,7 @@ class LMLSController:
         choices = torch.randint(0, len(self.candidates), (count, steps), generator=self._rng).to(self.device)
         state = embedding.expand(count, -1)
         for step in range(steps):  # z_{k+1} = F(z_k, a_k), all sequences at once
-            hidden = self.model.dynamics.embed_in(state) + self._candidate_features[choices[:, step]]
-            state = torch.nn.functional.normalize(self.model.dynamics.rest(hidden), dim=-1)
+            state = self.model.dynamics.forward_features(state, self._candidate_features[choices[:, step]])
         scores = -(state @ goal[0])  # (S,)
         best = int(torch.argmin(scores))
         return int(choices[best, 0]), float(scores[best])

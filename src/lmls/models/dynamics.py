@@ -49,7 +49,11 @@ class Dynamics(nn.Module):
 
     def forward(self, embeddings: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """(B, D), (B, |a|) -> (B, D) unit predicted next embeddings."""
-        return F.normalize(self.rest(self.embed_in(embeddings) + self.action_features(actions)), dim=-1)
+        return self.forward_features(embeddings, self.action_features(actions))
+
+    def forward_features(self, embeddings: torch.Tensor, action_features: torch.Tensor) -> torch.Tensor:
+        """F with the actions' first-layer share precomputed: (B, D), (B, hidden) -> (B, D)."""
+        return F.normalize(self.rest(self.embed_in(embeddings) + action_features), dim=-1)
 
     def forward_candidates(self, embeddings: torch.Tensor, action_features: torch.Tensor) -> torch.Tensor:
         """Every embedding with every candidate: (B, D), (N, hidden) or (B, N, hidden) -> (B, N, D)."""
