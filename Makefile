@@ -21,6 +21,7 @@ $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --upgrade "pip>=23.2" -q
 	$(PY) -m pip install -q -e ".[dev]"
+	$(PY) -m pip install -q --no-deps "d3rlpy==2.8.1"  # IQL; its gymnasium pin conflicts with metaworld's
 	touch $(STAMP)
 
 $(GL_STAMP): | $(STAMP)

@@ -33,9 +33,15 @@ DATASETS: dict[str, list[str]] = {
     "push100-wide": shlex.split(
         "--task push --episodes 100 --image-size 128 --action-noise 0.3 --seed 0 --fov 120 --mount-offset 0 -0.1 0.1"
     ),
+    "push100-wide-clean": shlex.split(
+        "--task push --episodes 100 --image-size 128 --action-noise 0.0 --seed 0 --fov 120 --mount-offset 0 -0.1 0.1"
+    ),
+    "push200-clean": shlex.split("--task push --episodes 200 --image-size 128 --action-noise 0.0 --seed 0"),
 }
 
 FROZEN = shlex.split("--stride 2 --input-size 128 --negatives 256 --temperature 0.1 --goal later")
+FROZEN_STRIDE1 = shlex.split("--stride 1 --input-size 128 --negatives 256 --temperature 0.1 --goal later")
+FROZEN_GOAL_LAST = shlex.split("--stride 2 --input-size 128 --negatives 256 --temperature 0.1 --goal last")
 TCN_TRUNK = "runs/exp/pretrain-tcn/trunk.safetensors"
 
 
@@ -126,6 +132,38 @@ CELLS: dict[str, Cell] = {
         "camera: 120 deg field of view, raised 0.1 m and pulled back 0.1 m",
         "push100-wide",
         [*FROZEN, "--epochs", "30", "--pool-grid", "4"],
+    ),
+    "grid4-wide-clean": Cell(
+        "camera (wide, as grid4-wide) on clean demonstrations",
+        "push100-wide-clean",
+        [*FROZEN, "--epochs", "30", "--pool-grid", "4"],
+    ),
+    "grid4-clean200": Cell(
+        "data: 200 clean demonstrations instead of 100",
+        "push200-clean",
+        [*FROZEN, "--epochs", "30", "--pool-grid", "4"],
+    ),
+    "grid4-clean-stride1": Cell(
+        "action magnitude: stride 1 (consecutive frames, half the step) on clean demonstrations",
+        "push100-clean",
+        [*FROZEN_STRIDE1, "--epochs", "30", "--pool-grid", "4"],
+    ),
+    "grid4-clean-goal-last": Cell(
+        "training goal: the episode's last frame (the paper) on clean demonstrations",
+        "push100-clean",
+        [*FROZEN_GOAL_LAST, "--epochs", "30", "--pool-grid", "4"],
+    ),
+    "grid4-clean-horizon3": Cell(
+        "planning horizon 3 on clean demonstrations",
+        "push100-clean",
+        [*FROZEN, "--epochs", "30", "--pool-grid", "4"],
+        ["--horizon", "3", "--sequences", "1024"],
+    ),
+    "grid4-clean-oracle-gripper": Cell(
+        "diagnostic: expert gripper on clean demonstrations",
+        "push100-clean",
+        [*FROZEN, "--epochs", "30", "--pool-grid", "4"],
+        ["--oracle-gripper"],
     ),
 }
 

@@ -21,7 +21,15 @@ def run(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str, str]:
 def test_overview_lists_every_command(capsys: pytest.CaptureFixture[str]) -> None:
     code, out, _ = run(capsys, "--help")
     assert code == 0
-    for name in ("collect", "inspect", "import official", "import frames", "import lerobot"):
+    for name in (
+        "collect",
+        "inspect",
+        "import official",
+        "import frames",
+        "import lerobot",
+        "baseline bc",
+        "baseline iql",
+    ):
         assert name in out
 
 
@@ -40,10 +48,13 @@ def test_unknown_command_and_format_list_the_valid_ones(capsys: pytest.CaptureFi
     code, _, err = run(capsys, "colect")
     assert (
         code == 2
-        and "unknown command 'colect'; available: collect, demo, eval, import, inspect, pretrain, train" in err
+        and "unknown command 'colect'; available: baseline, collect, demo, eval, import, inspect, pretrain, train"
+        in err
     )
     code, _, err = run(capsys, "import", "rosbag")
     assert code == 2 and "unknown import format 'rosbag'; available: official, frames, lerobot" in err
+    code, _, err = run(capsys, "baseline", "gail")
+    assert code == 2 and "unknown baseline method 'gail'; available: bc, ibc, iql" in err
 
 
 def test_bad_input_is_one_line_without_traceback(tmp_path: Path) -> None:

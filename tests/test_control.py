@@ -64,7 +64,7 @@ def test_planner_picks_the_candidate_whose_prediction_is_closest(checkpoint: Pat
     image, goal = (rng.integers(0, 255, (32, 32, 3), dtype=np.uint8) for _ in range(2))
     action = controller.act(image, goal)
     assert geometry.is_se3(action.motion) and action.gripper_close in (True, False) and not action.done
-    embedding, _ = controller._encode(image)
+    embedding, _ = controller.encode(image)
     scores = controller.scores(embedding, controller.goal_embedding(goal))
     assert action.info["candidate"] == int(torch.argmin(scores))
     chosen = controller.candidates[action.info["candidate"]].numpy()
@@ -76,7 +76,7 @@ def test_planner_picks_the_candidate_whose_prediction_is_closest(checkpoint: Pat
 def test_multi_step_planner_rolls_sequences_through_dynamics(checkpoint: Path) -> None:
     controller = LMLSController.from_pretrained(checkpoint, PlannerConfig(horizon=3, sequences=64))
     image, goal_image = (np.random.default_rng(k).integers(0, 255, (32, 32, 3), dtype=np.uint8) for k in (1, 2))
-    embedding, _ = controller._encode(image)
+    embedding, _ = controller.encode(image)
     goal = controller.goal_embedding(goal_image)
     state = controller._rng.get_state()
     first, predicted = controller.plan(embedding, goal)
@@ -106,7 +106,7 @@ def test_optimised_encoder_matches_the_model(checkpoint: Path) -> None:
     fast = LMLSController.from_pretrained(checkpoint)
     plain = LMLSController.from_pretrained(checkpoint, PlannerConfig(optimize_encoder=False))
     image = np.random.default_rng(4).integers(0, 255, (32, 32, 3), dtype=np.uint8)
-    torch.testing.assert_close(fast._encode(image)[0], plain._encode(image)[0], atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(fast.encode(image)[0], plain.encode(image)[0], atol=1e-4, rtol=1e-4)
     assert fast.act(image, image).info["candidate"] == plain.act(image, image).info["candidate"]
 
 
@@ -125,7 +125,7 @@ def test_random_controller_uses_the_checkpoint_candidates(checkpoint: Path) -> N
     controller = RandomController.from_pretrained(checkpoint, seed=3)
     image = np.zeros((32, 32, 3), np.uint8)
     picks = {controller.act(image, image).info["candidate"] for _ in range(20)}
-    assert len(picks) > 5 and CONTROLLERS.names() == ["lmls", "random"]
+    assert len(picks) > 5 and CONTROLLERS.names() == ["lmls", "bc", "ibc", "iql", "random"]
 
 
 def test_eval_writes_records_ci_and_videos(checkpoint: Path, tmp_path: Path) -> None:
@@ -285,4 +285,4 @@ def test_planner_falls_back_to_the_eager_trunk_when_tracing_cannot_pool(tmp_path
     controller = LMLSController(model, torch.randn(8, 3) * 0.01, info, PlannerConfig())
     image = np.zeros((224, 224, 3), np.uint8)
     action = controller.act(image, image)
-    assert action.motion.shape == (4, 4) and controller._trunk is model.trunk
+    assert action.motion.shape == (4, 4) and controller.images.trunk is model.trunk

@@ -148,9 +148,7 @@ def test_feature_statistics_leave_batch_norm_untouched(small_dataset: Path, tmp_
     model = LMLSModel(Trunk(), 16, 3)
     before = model.trunk.resnet.bn1.running_mean.clone()
     embedder = trainer_module._Embedder(cfg, ds, model, torch.device("cpu"))
-    trainer_module._set_statistics(
-        model, embedder, TransitionIndex(ds, np.arange(3), "translation"), torch.device("cpu"), seed=0
-    )
+    trainer_module._set_statistics(model, embedder, TransitionIndex(ds, np.arange(3), "translation"), seed=0)
     assert torch.equal(model.trunk.resnet.bn1.running_mean, before) and model.trunk.training
     assert not torch.equal(model.head.feature_std, torch.ones(512))
 

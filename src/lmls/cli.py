@@ -118,7 +118,7 @@ def _run_eval(config: Any) -> None:
     result = evaluate(config)
     low, high = result.ci95
     print(
-        f"{config.controller} on {config.task}: {result.successes}/{result.episodes} successes "
+        f"{result.controller} on {config.task}: {result.successes}/{result.episodes} successes "
         f"({100 * result.rate:.0f}%, 95% CI {100 * low:.0f}-{100 * high:.0f}%), {result.seconds:.0f} s "
         f"-> {result.out / 'eval_info.json'}"
     )
@@ -136,6 +136,17 @@ def _run_pretrain(config: Any) -> None:
         f"accuracy {result.final_accuracy:.2f}) -> {result.path}; use it with "
         f"`lmls train ... --weights lmls --weights-path {result.path}`"
     )
+
+
+# --- baseline ------------------------------------------------------------------------------
+
+
+def _run_baseline(config: Any) -> None:
+    from lmls.training.baselines import BASELINES
+
+    result = BASELINES.get(config.method).train(config)
+    shown = {k: round(v, 4) for k, v in result.metrics.items() if k.startswith(("val/", "train/loss"))}
+    print(f"trained {config.method} in {result.seconds:.1f} s: {shown} -> {result.checkpoint}")
 
 
 # --- demo ----------------------------------------------------------------------------------
@@ -157,6 +168,7 @@ def _commands() -> dict[str, Command]:
     from lmls.evaluation.rollout import EvalConfig
     from lmls.sources.collect import CollectConfig
     from lmls.sources.importers import IMPORTERS
+    from lmls.training.baselines import BASELINES
     from lmls.training.pretrain import PretrainConfig
     from lmls.training.trainer import TrainConfig
 
@@ -177,8 +189,14 @@ def _commands() -> dict[str, Command]:
     for name in IMPORTERS:
         importer = IMPORTERS.get(name)
         commands[f"import {name}"] = Command(importer.config, importer.run, importer.summary)
+    for name in BASELINES:
+        baseline = BASELINES.get(name)
+        commands[f"baseline {name}"] = Command(baseline.config, _run_baseline, baseline.summary)
     return commands
 
+
+# Commands with sub-commands: the group's name -> what one member is called.
+_GROUPS = {"import": "format", "baseline": "method"}
 
 _TYRO_CONFIG = (tyro.conf.OmitArgPrefixes, tyro.conf.EnumChoicesFromValues)
 
@@ -208,20 +226,21 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 0
         name = args[0]
         rest = args[1:]
-        if name == "import":
+        if name in _GROUPS:
+            members = [n.split(" ", 1)[1] for n in commands if n.startswith(f"{name} ")]
             if not rest or rest[0].startswith("-"):
-                formats = [n.split(" ", 1)[1] for n in commands if n.startswith("import ")]
-                print(f"usage: lmls import <format> ...   formats: {', '.join(formats)}")
+                print(f"usage: lmls {name} <{_GROUPS[name]}> ...   {_GROUPS[name]}s: {', '.join(members)}")
                 return 0 if rest and rest[0] in ("-h", "--help") else 2
-            name, rest = f"import {rest[0]}", rest[1:]
+            if rest[0] not in members:
+                print(
+                    f"lmls: error: unknown {name} {_GROUPS[name]} {rest[0]!r}; available: {', '.join(members)}",
+                    file=sys.stderr,
+                )
+                return 2
+            name, rest = f"{name} {rest[0]}", rest[1:]
         if name not in commands:
             available = sorted({n.split(" ")[0] for n in commands})
-            kind = "import format" if name.startswith("import ") else "command"
-            shown = name.split(" ", 1)[-1]
-            options = (
-                [n.split(" ", 1)[1] for n in commands if n.startswith("import ")] if kind != "command" else available
-            )
-            print(f"lmls: error: unknown {kind} {shown!r}; available: {', '.join(options)}", file=sys.stderr)
+            print(f"lmls: error: unknown command {name!r}; available: {', '.join(available)}", file=sys.stderr)
             return 2
         command = commands[name]
         try:

@@ -11,7 +11,6 @@ costs one encoder pass plus one batched pass of F's last two layers over N.
 
 from __future__ import annotations
 
-import logging
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -20,14 +19,12 @@ import torch
 
 from lmls import geometry
 from lmls.control.controller import Action, check_images
+from lmls.control.image_features import ImageFeatures
 from lmls.errors import ConfigError
 from lmls.models.lmls_model import LMLSModel
-from lmls.training.augment import AugmentConfig, center_view
 from lmls.training.checkpoint import load_checkpoint
 
 __all__ = ["LMLSController", "PlannerConfig"]
-
-log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -92,15 +89,12 @@ class LMLSController:
             candidates = candidates[torch.from_numpy(np.sort(rows))]
         self.candidates = candidates.to(self.device)
         self.step_size = config.step_size if config.step_size is not None else float(model_info["median_step_m"])
-        self.view = AugmentConfig(input_size=int(model_info["input_size"]), jitter=0.0, grayscale_p=0.0)
         self.image_shape = tuple(model_info["image_shape"])
         self.gripper_trained = gripper_trained
         with torch.no_grad():
             self._candidate_features = model.dynamics.action_features(self.candidates)  # (N, hidden)
         self._rng = torch.Generator(device="cpu").manual_seed(config.candidate_seed)
-        self._trunk = self._inference_trunk() if config.optimize_encoder and self.device.type == "cpu" else model.trunk
-        self._goal_key: bytes | None = None
-        self._goal_embedding: torch.Tensor | None = None
+        self.images = ImageFeatures(model.trunk, model_info, self.device, config.optimize_encoder)
 
     @staticmethod
     def _grid_candidates(config: PlannerConfig, model_info: dict) -> torch.Tensor:
@@ -126,42 +120,20 @@ class LMLSController:
         )
 
     def reset(self, seed: int | None = None) -> None:
-        self._goal_key = None
-        self._goal_embedding = None
+        self.images.reset()
         if seed is not None:  # multi-step sequences drawn per episode, independent of episode order
             self._rng.manual_seed(int(np.random.SeedSequence([self.config.candidate_seed, seed]).generate_state(1)[0]))
 
-    def _inference_trunk(self) -> torch.nn.Module:
-        """The trunk traced at the planner's input size, frozen and optimised (conv-bn folding)."""
-        import warnings
-
-        example = torch.zeros(1, 3, self.view.input_size, self.view.input_size, device=self.device)
-        with warnings.catch_warnings(), torch.no_grad():
-            warnings.simplefilter("ignore")
-            traced = torch.jit.trace(self.model.trunk.eval(), example)
-            optimized = torch.jit.optimize_for_inference(torch.jit.freeze(traced))
-            try:  # e.g. a pool grid that does not divide the feature map is not supported when traced
-                optimized(example)
-            except RuntimeError as err:
-                log.info("using the eager trunk for inference (tracing failed: %s)", str(err).splitlines()[-1])
-                return self.model.trunk
-            return optimized
-
     @torch.no_grad()
-    def _encode(self, image: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+    def encode(self, image: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         """(unit embedding (1, D), trunk features (1, F)) of one image."""
-        x = center_view(torch.from_numpy(image)[None], self.view).to(self.device)
-        features = self._trunk(x)
+        features = self.images(image)
         return self.model.head(features), features
 
+    @torch.no_grad()
     def goal_embedding(self, goal_image: np.ndarray) -> torch.Tensor:
-        """i_g, computed once per distinct goal image."""
-        key = goal_image.tobytes()
-        if key != self._goal_key:
-            self._goal_embedding = self._encode(goal_image)[0]
-            self._goal_key = key
-        assert self._goal_embedding is not None
-        return self._goal_embedding
+        """i_g (1, D), from the goal's trunk features (computed once per distinct goal image)."""
+        return self.model.head(self.images.goal(goal_image))
 
     @torch.no_grad()
     def scores(self, embedding: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
@@ -189,7 +161,7 @@ class LMLSController:
     def act(self, image: np.ndarray, goal_image: np.ndarray) -> Action:
         check_images(image, goal_image, self.image_shape)
         goal = self.goal_embedding(goal_image)
-        embedding, features = self._encode(image)
+        embedding, features = self.encode(image)
         distance = float(-(embedding[0] @ goal[0]))
         best, predicted = self.plan(embedding, goal)
         chosen = self.candidates[best].cpu().numpy().astype(np.float64)

@@ -17,6 +17,7 @@ Wilson interval) and MP4s of the first few rollouts (observation | goal).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from collections.abc import Callable
@@ -29,8 +30,9 @@ import tyro
 
 from lmls.config_io import config_record
 from lmls.control.controller import Controller
-from lmls.control.lmls_planner import LMLSController, PlannerConfig
-from lmls.control.random_actions import RandomController
+from lmls.control.lmls_planner import PlannerConfig
+from lmls.control.loading import CONTROLLERS, checkpoint_method, load_controller
+from lmls.control.policies import PolicyConfig
 from lmls.data.video import VideoEncoder, VideoSettings
 from lmls.errors import ConfigError, LmlsError
 from lmls.evaluation.statistics import wilson_interval
@@ -40,10 +42,6 @@ from lmls.sources.metaworld_tasks import TASKS, SimTask
 from lmls.sources.sim_camera import SimCameraConfig
 
 __all__ = ["CONTROLLERS", "EXECUTORS", "EvalConfig", "EvalResult", "evaluate", "run_episode"]
-
-CONTROLLERS: Registry[Callable[[Path, PlannerConfig, int], Controller]] = Registry("controller")
-CONTROLLERS.add("lmls", lambda path, planner, seed: LMLSController.from_pretrained(path, planner))
-CONTROLLERS.add("random", lambda path, planner, seed: RandomController.from_pretrained(path, seed))
 
 
 def _servo(task: SimTask, motion: np.ndarray, close: bool | None, substeps: int, tolerance: float) -> tuple:
@@ -73,8 +71,8 @@ class EvalConfig:
     """Base seed of the evaluation starts (collect's default is 0, so they differ from training)."""
     max_steps: int = 300
     """Controller steps before an episode counts as failed."""
-    controller: str = "lmls"
-    """Controller: lmls (the planner) or random (random training actions)."""
+    controller: str | None = None
+    """Controller: None for the checkpoint's own method (lmls, bc, ibc, iql), or random (random training actions)."""
     out: Path | None = None
     """Output folder (default: <run>/eval-<task>-<controller>)."""
     videos: int = 3
@@ -84,7 +82,9 @@ class EvalConfig:
     progress: bool = True
     """Show a progress bar."""
     planner: PlannerConfig = field(default_factory=PlannerConfig)
-    """LMLS planner settings."""
+    """LMLS planner settings (the gripper threshold, step size and trunk tracing apply to every method)."""
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    """IBC's inference settings."""
     oracle_gripper: bool = False
     """Diagnostic: the scripted expert opens and closes the gripper, the controller only moves (isolates G)."""
     workers: int = 1
@@ -99,7 +99,8 @@ class EvalConfig:
 
     def __post_init__(self) -> None:
         TASKS.get(self.task)
-        CONTROLLERS.get(self.controller)
+        if self.controller is not None:
+            CONTROLLERS.get(self.controller)
         EXECUTORS.get(self.executor)
         if self.substeps < 1 or self.tolerance <= 0:
             raise ConfigError(f"substeps must be >= 1 and tolerance > 0, got {self.substeps} and {self.tolerance}")
@@ -117,6 +118,7 @@ class EvalResult:
     rate: float
     ci95: tuple[float, float]
     seconds: float
+    controller: str
 
 
 def _camera_for(checkpoint: Path) -> SimCameraConfig:
@@ -202,7 +204,9 @@ def _start_worker(config: EvalConfig, camera: SimCameraConfig, out: Path, thread
         import torch
 
         torch.set_num_threads(threads)
-    _WORKER["controller"] = CONTROLLERS.get(config.controller)(Path(config.checkpoint), config.planner, config.seed)
+    _WORKER["controller"] = load_controller(
+        Path(config.checkpoint), config.controller, config.planner, config.policy, config.seed
+    )
     _WORKER["task"] = SimTask(config.task, camera)
     _WORKER["config"], _WORKER["out"] = config, out
 
@@ -237,6 +241,7 @@ def evaluate(config: EvalConfig) -> EvalResult:
     from tqdm import tqdm
 
     checkpoint = Path(config.checkpoint)
+    config = dataclasses.replace(config, controller=config.controller or checkpoint_method(checkpoint))
     out = config.out or _default_out(checkpoint, config)
     out.mkdir(parents=True, exist_ok=True)
     camera = _camera_for(checkpoint)
@@ -293,7 +298,9 @@ def evaluate(config: EvalConfig) -> EvalResult:
         "records": records,
     }
     (out / "eval_info.json").write_text(json.dumps(summary, indent=2) + "\n")
-    return EvalResult(out, successes, len(records), successes / len(records), (low, high), summary["seconds"])
+    return EvalResult(
+        out, successes, len(records), successes / len(records), (low, high), summary["seconds"], config.controller
+    )
 
 
 def _write_video(path: Path, frames: list[np.ndarray], fps: int) -> None:

@@ -24,13 +24,20 @@ from lmls.errors import LmlsError
 from lmls.models.encoder import Trunk
 from lmls.models.lmls_model import LMLSModel
 
-__all__ = ["CANDIDATES_KEY", "load_checkpoint", "load_checkpoint_config", "load_training_state", "save_checkpoint"]
+__all__ = [
+    "CANDIDATES_KEY",
+    "load_checkpoint",
+    "load_checkpoint_config",
+    "load_training_state",
+    "resolve_checkpoint",
+    "save_checkpoint",
+]
 
 CANDIDATES_KEY = "planner.candidates"
 
 
 def save_checkpoint(
-    folder: Path, model: LMLSModel, candidates: torch.Tensor, config: dict, training_state: dict | None = None
+    folder: Path, model: torch.nn.Module, candidates: torch.Tensor, config: dict, training_state: dict | None = None
 ) -> Path:
     """Writes a checkpoint folder atomically (a temporary sibling, then a rename)."""
     folder = Path(folder)
@@ -54,7 +61,8 @@ def save_checkpoint(
     return folder
 
 
-def _resolve(path: Path) -> Path:
+def resolve_checkpoint(path: Path) -> Path:
+    """The checkpoint folder of `path`: itself, or a run folder's checkpoints/last."""
     path = Path(path)
     for candidate in (path, path / "checkpoints" / "last"):
         if (candidate / "model.safetensors").is_file() and (candidate / "config.json").is_file():
@@ -67,13 +75,19 @@ def _resolve(path: Path) -> Path:
 
 def load_checkpoint_config(path: Path) -> dict:
     """The config.json of a checkpoint or run folder, without loading any weights."""
-    return json.loads((_resolve(path) / "config.json").read_text())
+    return json.loads((resolve_checkpoint(path) / "config.json").read_text())
 
 
 def load_checkpoint(path: Path, device: torch.device | str = "cpu") -> tuple[LMLSModel, torch.Tensor, dict]:
     """(model in eval mode, planner candidates (N, |a|), config dict) from a checkpoint or run folder."""
-    folder = _resolve(path)
+    folder = resolve_checkpoint(path)
     config = load_checkpoint_config(folder)
+    method = config.get("method", "lmls")
+    if method != "lmls":
+        raise LmlsError(
+            f"{folder / 'config.json'}: a {method} checkpoint, not an LMLS model; `lmls eval {path}` "
+            "evaluates any method, and lmls.control.policies.load_controller loads one"
+        )
     try:
         model_info = config["model"]
         model = LMLSModel(

@@ -34,6 +34,7 @@ __all__ = [
     "SamplerConfig",
     "TransitionIndex",
     "TransitionSampler",
+    "labelled_frames",
     "split_episodes",
 ]
 
@@ -218,3 +219,21 @@ class TransitionSampler:
         self.epoch = int(state["epoch"])
         self.position = int(state["position"])
         self._order = np.asarray(state["order"], dtype=np.int64)
+
+
+def labelled_frames(
+    ds: EpisodeDataset, episodes: np.ndarray, limit: int | None, seed: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """(global frame indices, 0/1 labels) of the gripper-labelled frames of `episodes`, at most `limit`."""
+    frames, labels = [], []
+    for episode in episodes:
+        raw = int(ds.reader.from_index[episode]) + np.arange(ds.episode_length(int(episode))) * ds.stride
+        values = ds.gripper_labels(int(episode))
+        keep = values >= 0
+        frames.append(raw[keep])
+        labels.append(values[keep])
+    frames_arr, labels_arr = np.concatenate(frames), np.concatenate(labels)
+    if limit is not None and limit < len(frames_arr):
+        chosen = np.sort(np.random.default_rng([seed, 41]).choice(len(frames_arr), size=limit, replace=False))
+        frames_arr, labels_arr = frames_arr[chosen], labels_arr[chosen]
+    return frames_arr, labels_arr

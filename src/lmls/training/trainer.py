@@ -36,13 +36,20 @@ from lmls.data.dataset import EpisodeDataset
 from lmls.errors import ConfigError
 from lmls.models.encoder import EncoderConfig, make_trunk
 from lmls.models.lmls_model import LMLSModel
-from lmls.training.augment import AugmentConfig, augment, center_view
+from lmls.training.augment import AugmentConfig
 from lmls.training.checkpoint import CANDIDATES_KEY, load_training_state, save_checkpoint
-from lmls.training.feature_cache import TrunkFeatureCache
+from lmls.training.frame_features import FrameFeatures
 from lmls.training.losses import LossConfig, lmls_loss
-from lmls.training.sampler import Batch, SamplerConfig, TransitionIndex, TransitionSampler, split_episodes
+from lmls.training.sampler import (
+    Batch,
+    SamplerConfig,
+    TransitionIndex,
+    TransitionSampler,
+    labelled_frames,
+    split_episodes,
+)
 
-__all__ = ["TrainConfig", "TrainMode", "TrainResult", "train"]
+__all__ = ["TrainConfig", "TrainMode", "TrainResult", "describe_model", "train"]
 
 log = logging.getLogger(__name__)
 
@@ -157,35 +164,21 @@ def _device(name: str) -> torch.device:
 
 
 class _Embedder:
-    """Embeddings of frame addresses: cached trunk features (frozen) or encoded images (finetune)."""
+    """Embeddings of frame addresses: head(trunk features), the features from `FrameFeatures`."""
 
     def __init__(self, config: TrainConfig, ds: EpisodeDataset, model: LMLSModel, device: torch.device) -> None:
-        self.config, self.ds, self.model, self.device = config, ds, model, device
-        self.cache = None
-        if config.mode is TrainMode.FROZEN:
-            self.cache = TrunkFeatureCache(
-                ds,
-                model.trunk,
-                config.augment,
-                config.views,
-                config.seed,
-                device,
-                config.cache_dir,
-                progress=config.progress,
-            )
-
-    def features(self, frames: np.ndarray, generator: torch.Generator, train: bool) -> torch.Tensor:
-        """(B,) frames -> (B, F) trunk features of a random training view (or the centre view)."""
-        if self.cache is not None:
-            views = (
-                torch.randint(1, self.config.views + 1, (len(frames),), generator=generator).numpy()
-                if train
-                else np.zeros(len(frames), dtype=np.int64)
-            )
-            return self.cache.lookup(frames, views).to(self.device)
-        images = torch.from_numpy(np.stack([self.ds.image_at(int(f)) for f in frames]))
-        x = augment(images, self.config.augment, generator) if train else center_view(images, self.config.augment)
-        return self.model.trunk(x.to(self.device))
+        self.model, self.device = model, device
+        self.features = FrameFeatures(
+            ds,
+            model.trunk,
+            config.augment,
+            config.mode is TrainMode.FROZEN,
+            config.views,
+            config.seed,
+            device,
+            config.cache_dir,
+            config.progress,
+        )
 
     def embed(self, frames: np.ndarray, generator: torch.Generator, train: bool) -> tuple[torch.Tensor, torch.Tensor]:
         features = self.features(frames, generator, train)
@@ -224,43 +217,15 @@ def _gripper_loss(
     return F.binary_cross_entropy_with_logits(logits, target), accuracy
 
 
-def _labelled_frames(
-    ds: EpisodeDataset, episodes: np.ndarray, limit: int | None, seed: int
-) -> tuple[np.ndarray, np.ndarray]:
-    frames, labels = [], []
-    for episode in episodes:
-        raw = int(ds.reader.from_index[episode]) + np.arange(ds.episode_length(int(episode))) * ds.stride
-        values = ds.gripper_labels(int(episode))
-        keep = values >= 0
-        frames.append(raw[keep])
-        labels.append(values[keep])
-    frames_arr, labels_arr = np.concatenate(frames), np.concatenate(labels)
-    if limit is not None and limit < len(frames_arr):
-        chosen = np.sort(np.random.default_rng([seed, 41]).choice(len(frames_arr), size=limit, replace=False))
-        frames_arr, labels_arr = frames_arr[chosen], labels_arr[chosen]
-    return frames_arr, labels_arr
-
-
-def _set_statistics(
-    model: LMLSModel, embedder: _Embedder, train_index: TransitionIndex, device: torch.device, seed: int
-) -> None:
+def _set_statistics(model: LMLSModel, embedder: _Embedder, train_index: TransitionIndex, seed: int) -> None:
     """Action statistics for F and trunk-feature statistics for the head and G, from training data."""
     actions = torch.from_numpy(train_index.actions)
-    model.dynamics.set_action_stats(actions.mean(0).to(device), actions.std(0).to(device))
-    frames = np.unique(np.concatenate([train_index.frame, train_index.next_frame]))
-    if len(frames) > 2048:
-        frames = np.sort(np.random.default_rng([seed, 43]).choice(frames, 2048, replace=False))
-    was_training = model.trunk.training
-    model.trunk.eval()  # statistics must not move batch-norm running statistics
-    with torch.no_grad():
-        features = torch.cat(
-            [embedder.features(frames[i : i + 256], torch.Generator(), train=False) for i in range(0, len(frames), 256)]
-        )
-    model.trunk.train(was_training)
-    model.head.set_feature_stats(features.mean(0), features.std(0))
+    model.dynamics.set_action_stats(actions.mean(0).to(embedder.device), actions.std(0).to(embedder.device))
+    mean, std = embedder.features.statistics(np.concatenate([train_index.frame, train_index.next_frame]), seed)
+    model.head.set_feature_stats(mean, std)
 
 
-def _model_info(config: TrainConfig, ds: EpisodeDataset, train_index: TransitionIndex) -> dict[str, object]:
+def describe_model(config: TrainConfig, ds: EpisodeDataset, train_index: TransitionIndex) -> dict[str, object]:
     """What the checkpoint's model expects and what the controller needs to execute its actions."""
     steps = np.concatenate([ds.step_sizes(int(e)) for e in np.unique(train_index.episode)])
     return {
@@ -314,7 +279,7 @@ def train(config: TrainConfig) -> TrainResult:
         trunk, config.encoder.embedding_dim, geometry.action_dim(config.encoding), config.encoder.standardize_features
     ).to(device)
     embedder = _Embedder(config, ds, model, device)
-    _set_statistics(model, embedder, train_index, device, config.seed)
+    _set_statistics(model, embedder, train_index, config.seed)
     sampler = TransitionSampler(train_index, config.sampler, config.batch_size, config.seed)
     rng = np.random.default_rng([config.seed, 47])
     candidates = torch.from_numpy(
@@ -322,8 +287,8 @@ def train(config: TrainConfig) -> TrainResult:
             rng.choice(len(train_index), config.candidates, replace=len(train_index) < config.candidates)
         ]
     )
-    gripper_frames, gripper_labels = _labelled_frames(ds, train_episodes, config.gripper_frames, config.seed)
-    val_gripper = _labelled_frames(ds, val_episodes, 512, config.seed) if len(val_episodes) else (np.zeros(0), None)
+    gripper_frames, gripper_labels = labelled_frames(ds, train_episodes, config.gripper_frames, config.seed)
+    val_gripper = labelled_frames(ds, val_episodes, 512, config.seed) if len(val_episodes) else (np.zeros(0), None)
     frozen = config.mode is TrainMode.FROZEN
     if frozen:
         model.trunk.requires_grad_(False)
@@ -350,7 +315,7 @@ def train(config: TrainConfig) -> TrainResult:
     run_dir.mkdir(parents=True, exist_ok=True)
     record = config_record("train", config)
     (run_dir / "config.json").write_text(json.dumps(record, indent=2) + "\n")
-    model_info = _model_info(config, ds, train_index)
+    model_info = describe_model(config, ds, train_index)
     val_batch = _validation_batch(val_index, config, sampler) if val_index is not None else None
     writer = SummaryWriter(str(run_dir / "tensorboard"))
     seconds, samples = 0.0, 0

@@ -1,0 +1,72 @@
+"""Trunk features of dataset frames, for every trainer (LMLS and the baselines).
+
+Frozen mode looks features up in the `TrunkFeatureCache` (one random augmented
+view per sample in training, the centre view in validation); fine-tune mode
+decodes, augments and encodes the frames every step, so gradients reach the
+trunk. Methods trained on the same dataset, trunk and augmentation share the
+cache, so a benchmark cell encodes its frames once.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from lmls.data.dataset import EpisodeDataset
+from lmls.models.encoder import Trunk
+from lmls.training.augment import AugmentConfig, augment, center_view
+from lmls.training.feature_cache import TrunkFeatureCache
+
+__all__ = ["FrameFeatures"]
+
+
+class FrameFeatures:
+    """features(frames) -> (B, F) trunk features, from the cache (frozen) or the trunk (fine-tune)."""
+
+    def __init__(
+        self,
+        ds: EpisodeDataset,
+        trunk: Trunk,
+        augment_config: AugmentConfig,
+        frozen: bool,
+        views: int,
+        seed: int,
+        device: torch.device,
+        cache_dir: Path | None = None,
+        progress: bool = True,
+    ) -> None:
+        self.ds, self.trunk, self.augment, self.views, self.device = ds, trunk, augment_config, views, device
+        self.cache = (
+            TrunkFeatureCache(ds, trunk, augment_config, views, seed, device, cache_dir, progress=progress)
+            if frozen
+            else None
+        )
+
+    def __call__(self, frames: np.ndarray, generator: torch.Generator, train: bool) -> torch.Tensor:
+        """(B,) global frame indices -> (B, F) features of a random training view (or the centre view)."""
+        if self.cache is not None:
+            views = (
+                torch.randint(1, self.views + 1, (len(frames),), generator=generator).numpy()
+                if train
+                else np.zeros(len(frames), dtype=np.int64)
+            )
+            return self.cache.lookup(frames, views).to(self.device)
+        images = torch.from_numpy(np.stack([self.ds.image_at(int(f)) for f in frames]))
+        x = augment(images, self.augment, generator) if train else center_view(images, self.augment)
+        return self.trunk(x.to(self.device))
+
+    def statistics(self, frames: np.ndarray, seed: int, limit: int = 2048) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-feature (mean, std) of centre-view features of up to `limit` of `frames`."""
+        frames = np.unique(frames)
+        if len(frames) > limit:
+            frames = np.sort(np.random.default_rng([seed, 43]).choice(frames, limit, replace=False))
+        was_training = self.trunk.training
+        self.trunk.eval()  # statistics must not move batch-norm running statistics
+        with torch.no_grad():
+            features = torch.cat(
+                [self(frames[i : i + 256], torch.Generator(), train=False) for i in range(0, len(frames), 256)]
+            )
+        self.trunk.train(was_training)
+        return features.mean(0), features.std(0)

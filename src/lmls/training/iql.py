@@ -1,0 +1,339 @@
+"""`lmls baseline iql`: implicit Q-learning with d3rlpy on trunk-feature embeddings (paper, supplement).
+
+The observation of a transition is s_t = [P f(I_t); P f(I_g)]: the trunk
+features of the current frame and of the episode's goal frame (its last
+frame, which the rewards refer to), standardised with training statistics and
+projected onto their first `pca_dim` principal components (fit on training
+frames), so d3rlpy's MLPs see a compact vector. Frozen trunk, centre views.
+
+Rewards are the paper's sparse events, derived from the simulator state stored
+with collected data (`observation.environment_state`, `next.success`):
+
+    r_t = +2 if the state reached by a_t solves the task,
+          +1 if instead the end effector is within `reach_radius` of the object,
+           0 otherwise;   the episode's last transition is terminal.
+
+d3rlpy's IQL (expectile 0.7, weight temperature 3, 2 critics) trains for
+`steps` gradient steps (paper: 500k). Its actor and every lmls part (trunk,
+statistics, projection, gripper classifier) go into one model.safetensors;
+d3rlpy's own config is saved as JSON, so loading unpickles nothing.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+import types
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated, Any, ClassVar
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+import tyro
+from torch import nn
+
+from lmls import geometry
+from lmls.config_io import config_record
+from lmls.data.dataset import EpisodeDataset
+from lmls.errors import ConfigError, DatasetError, LmlsError
+from lmls.models.encoder import EncoderConfig, Trunk, make_trunk
+from lmls.models.gripper import GripperClassifier
+from lmls.models.policies import GoalInputs
+from lmls.training.augment import AugmentConfig
+from lmls.training.checkpoint import CANDIDATES_KEY, resolve_checkpoint, save_checkpoint
+from lmls.training.frame_features import FrameFeatures
+from lmls.training.sampler import GoalMode, TransitionIndex, labelled_frames, split_episodes
+from lmls.training.trainer import TrainResult, describe_model
+
+__all__ = ["IQLPolicy", "IQLTrainConfig", "event_rewards", "load_iql", "train_iql"]
+
+log = logging.getLogger(__name__)
+
+STATE_KEY = "observation.environment_state"
+SUCCESS_KEY = "next.success"
+
+
+@dataclass
+class IQLTrainConfig:
+    """Offline RL baseline: IQL (d3rlpy) on trunk embeddings with sparse event rewards."""
+
+    dataset: Annotated[Path, tyro.conf.Positional]
+    """Dataset folder written by lmls collect (it must hold the simulator state for the rewards)."""
+    out: Path = Path("runs/iql")
+    """Run folder: checkpoints/, metrics.jsonl, config.json."""
+    encoding: geometry.ActionEncoding = geometry.ActionEncoding.TRANSLATION
+    """Action encoding: translation (3-d), matrix (12-d) or direction (unit)."""
+    stride: int = 1
+    """Use every stride-th frame."""
+    val_fraction: float = 0.1
+    """Share of episodes held out (the same split as lmls train with the same seed; IQL does not use them)."""
+    steps: int = 500_000
+    """Gradient steps (paper: 500k; ~15-20 ms each on two CPU cores at batch 256)."""
+    steps_per_epoch: int = 10_000
+    """Steps between lines of metrics.jsonl."""
+    batch_size: int = 256
+    """Transitions per step (d3rlpy's default)."""
+    gamma: float = 0.99
+    """Discount."""
+    expectile: float = 0.7
+    """IQL's value expectile."""
+    weight_temp: float = 3.0
+    """IQL's advantage temperature for the actor."""
+    learning_rate: float = 3e-4
+    """Actor and critic Adam learning rate."""
+    pca_dim: int = 128
+    """Principal components kept per image (>= the feature count: the standardised features themselves)."""
+    reach_radius: float = 0.05
+    """Metres between end effector and object that count as reaching it (+1)."""
+    reach_reward: float = 1.0
+    """Reward for reaching the object (paper: +1)."""
+    goal_reward: float = 2.0
+    """Reward for solving the task (paper: +2)."""
+    seed: int = 0
+    """Seed of the split, projection and d3rlpy."""
+    views: int = 4
+    """Augmented views of the shared feature cache (only the centre view is used; keep lmls train's value)."""
+    gripper_frames: int | None = None
+    """Labelled frames the gripper classifier trains on (None: all)."""
+    candidates: int = 4096
+    """Training actions stored with the model (the random baseline)."""
+    device: str = "auto"
+    """cuda, cpu, or auto (cuda when present)."""
+    progress: bool = True
+    """Show progress bars."""
+    cache_dir: Path | None = None
+    """Where frame and feature caches live (default $LMLS_CACHE_DIR or ~/.cache/lmls)."""
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    """Image trunk and its initial weights."""
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+    """Input size (centre crops only)."""
+
+    method: ClassVar[str] = "iql"
+
+    def __post_init__(self) -> None:
+        self.encoding = geometry.ActionEncoding.parse(self.encoding)
+        for name in ("stride", "steps", "steps_per_epoch", "batch_size", "candidates", "views"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.pca_dim < 1 or self.reach_radius <= 0 or not 0 < self.gamma <= 1:
+            raise ConfigError("pca_dim must be >= 1, reach_radius > 0 and gamma in (0, 1]")
+
+
+class IQLPolicy(nn.Module):
+    """Trunk, goal inputs, projection, G and d3rlpy's actor: s_t = [P f_t; P f_g] -> a_t."""
+
+    def __init__(self, trunk: Trunk, pca_dim: int, actor: nn.Module) -> None:
+        super().__init__()
+        self.trunk = trunk
+        self.inputs = GoalInputs(trunk.feature_dim)
+        self.gripper = GripperClassifier(trunk.feature_dim)
+        self.register_buffer("pca_basis", torch.zeros(trunk.feature_dim, min(pca_dim, trunk.feature_dim)))
+        self.actor = actor
+
+    def observe(self, features: torch.Tensor, goal_features: torch.Tensor) -> torch.Tensor:
+        """(B, F), (B, F) trunk features -> (B, 2k) observations."""
+        project = self.inputs.standardize
+        return torch.cat([project(features) @ self.pca_basis, project(goal_features) @ self.pca_basis], dim=-1)
+
+    def gripper_logits(self, features: torch.Tensor) -> torch.Tensor:
+        return self.gripper(self.inputs.standardize(features))
+
+
+def event_rewards(ds: EpisodeDataset, episode: int, reach_radius: float, reach: float, goal: float) -> np.ndarray:
+    """(T - 1,) rewards of the sub-sampled transitions of `episode`, from the stored simulator state."""
+    missing = [k for k in (STATE_KEY, SUCCESS_KEY) if k not in ds.reader.features]
+    if missing:
+        raise DatasetError(
+            f"{ds.root / 'meta' / 'info.json'}: no {', '.join(missing)} feature, so the reward events (object "
+            "reached, task solved) cannot be derived; IQL needs a dataset from `lmls collect`"
+        )
+    state = ds.reader.episode_column(episode, STATE_KEY)
+    if state.ndim != 2 or state.shape[1] < 7:
+        raise DatasetError(
+            f"{ds.root / 'meta' / 'info.json'}: {STATE_KEY} has shape {state.shape[1:]}; the reward events need "
+            "Meta-World's layout (hand xyz at 0:3, object xyz at 4:7)"
+        )
+    solved_after = ds.reader.episode_column(episode, SUCCESS_KEY).astype(bool)  # row j: solved after step j
+    solved = np.concatenate([[False], solved_after[:-1]])  # solved in state j
+    reached = np.linalg.norm(state[:, 0:3] - state[:, 4:7], axis=1) < reach_radius
+    after = np.arange(1, ds.episode_length(episode)) * ds.stride  # raw state reached by each transition
+    return np.where(solved[after], goal, np.where(reached[after], reach, 0.0)).astype(np.float32)
+
+
+def _devices(name: str) -> tuple[torch.device, str]:
+    """(torch device, d3rlpy device string) of cuda, cpu or auto."""
+    cuda = name.startswith("cuda") or (name == "auto" and torch.cuda.is_available())
+    return (torch.device("cuda"), "cuda:0") if cuda else (torch.device("cpu"), "cpu:0")
+
+
+def _projection(features: torch.Tensor, k: int, seed: int) -> torch.Tensor:
+    """(F, k) principal directions of standardised features (the identity when k >= F)."""
+    if k >= features.shape[1]:
+        return torch.eye(features.shape[1])
+    torch.manual_seed(seed)
+    _, _, v = torch.pca_lowrank(features, q=min(k + 8, *features.shape), center=True, niter=4)
+    return v[:, :k].contiguous()
+
+
+def _fit_gripper(
+    policy: IQLPolicy, features: torch.Tensor, labels: np.ndarray, seed: int, steps: int = 500
+) -> dict[str, float]:
+    """Trains G with BCE on standardised features (Adam 1e-3, batch 64); returns its training accuracy."""
+    if not len(labels):
+        return {}
+    generator = torch.Generator().manual_seed(seed)
+    target = torch.from_numpy(labels.astype(np.float32))
+    optimizer = torch.optim.Adam(policy.gripper.parameters(), lr=1e-3)
+    for _ in range(steps):
+        pick = torch.randint(0, len(target), (64,), generator=generator)
+        loss = F.binary_cross_entropy_with_logits(policy.gripper_logits(features[pick]), target[pick])
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+    with torch.no_grad():
+        accuracy = ((policy.gripper_logits(features) > 0).float() == target).float().mean().item()
+    return {"train/gripper_accuracy": accuracy}
+
+
+def _d3rlpy() -> types.ModuleType:
+    try:
+        import d3rlpy
+    except ImportError:
+        raise LmlsError(
+            "IQL needs d3rlpy: pip install --no-deps d3rlpy==2.8.1 (its gymnasium==1.0 pin conflicts with "
+            "metaworld's; lmls already depends on the rest of what it needs)"
+        ) from None
+    return d3rlpy
+
+
+def train_iql(config: IQLTrainConfig) -> TrainResult:
+    """Builds the offline dataset, trains IQL with d3rlpy and writes checkpoints/last."""
+    d3rlpy = _d3rlpy()
+
+    started = time.perf_counter()
+    run_dir = Path(config.out)
+    last = run_dir / "checkpoints" / "last"
+    if (last / "config.json").is_file():
+        raise ConfigError(f"{run_dir}: already holds a trained IQL run; choose another --out or delete it")
+    ds = EpisodeDataset(
+        config.dataset, stride=config.stride, frame_cache=True, cache_dir=config.cache_dir, progress=config.progress
+    )
+    train_episodes, _ = split_episodes(ds.num_episodes, config.val_fraction, config.seed)
+    index = TransitionIndex(ds, train_episodes, config.encoding)
+    rewards = np.concatenate(
+        [
+            event_rewards(ds, int(e), config.reach_radius, config.reach_reward, config.goal_reward)
+            for e in train_episodes
+            if ds.episode_length(int(e)) >= 2
+        ]
+    )
+    trunk = make_trunk(config.encoder.weights, config.encoder.weights_path, config.encoder.pool_grid)
+    device, algo_device = _devices(config.device)
+    features = FrameFeatures(
+        ds, trunk, config.augment, True, config.views, config.seed, device, config.cache_dir, config.progress
+    )
+    generator = torch.Generator()
+    centre = torch.cat(
+        [features(index.frame[i : i + 512], generator, train=False) for i in range(0, len(index), 512)]
+    ).cpu()
+    goal_frames = index.goal_frames(np.arange(len(index)), GoalMode.LAST, np.random.default_rng(0))
+    goals = torch.cat(
+        [features(goal_frames[i : i + 512], generator, train=False) for i in range(0, len(index), 512)]
+    ).cpu()
+    policy = IQLPolicy(trunk.cpu(), config.pca_dim, nn.Identity())  # d3rlpy's actor replaces it after fit
+    policy.inputs.set_feature_stats(centre.mean(0), centre.std(0))
+    basis = _projection(policy.inputs.standardize(centre), config.pca_dim, config.seed)
+    policy.pca_basis = basis
+    with torch.no_grad():
+        observations = policy.observe(centre, goals).numpy().astype(np.float32)
+    terminals = np.zeros(len(index), np.float32)
+    terminals[np.flatnonzero(np.diff(index.episode, append=-1) != 0)] = 1.0  # each episode's last transition
+    actions = index.actions
+    scaler_std = observations.std(0) + 1e-6
+    algo_config = d3rlpy.algos.IQLConfig(
+        batch_size=config.batch_size,
+        gamma=config.gamma,
+        expectile=config.expectile,
+        weight_temp=config.weight_temp,
+        actor_learning_rate=config.learning_rate,
+        critic_learning_rate=config.learning_rate,
+        observation_scaler=d3rlpy.preprocessing.StandardObservationScaler(mean=observations.mean(0), std=scaler_std),
+        action_scaler=d3rlpy.preprocessing.MinMaxActionScaler(
+            minimum=actions.min(0) - 1e-6, maximum=actions.max(0) + 1e-6
+        ),
+    )
+    d3rlpy.seed(config.seed)
+    algo = algo_config.create(device=algo_device)
+    dataset = d3rlpy.dataset.MDPDataset(observations, actions, rewards, terminals)
+    history = algo.fit(
+        dataset,
+        n_steps=config.steps,
+        n_steps_per_epoch=min(config.steps_per_epoch, config.steps),
+        show_progress=config.progress,
+        logger_adapter=d3rlpy.logging.NoopAdapterFactory(),
+    )
+    policy.actor = algo.impl.modules.policy
+    labelled, labels = labelled_frames(ds, train_episodes, config.gripper_frames, config.seed)
+    gripper_features = (
+        torch.cat([features(labelled[i : i + 512], generator, False) for i in range(0, len(labelled), 512)]).cpu()
+        if len(labelled)
+        else torch.zeros(0, trunk.feature_dim)
+    )
+    metrics: dict[str, float] = {}
+    run_dir.mkdir(parents=True, exist_ok=True)
+    with (run_dir / "metrics.jsonl").open("w") as handle:
+        for epoch, values in history:
+            line = {f"train/{k}": float(v) for k, v in values.items()} | {"epoch": int(epoch)}
+            handle.write(json.dumps(line) + "\n")
+            metrics = line
+    metrics = {**metrics, **_fit_gripper(policy, gripper_features, labels, config.seed)}
+    metrics["train/reward_mean"] = float(rewards.mean())
+    metrics["train/reward_goal_share"] = float((rewards == config.goal_reward).mean())
+    rng = np.random.default_rng([config.seed, 47])
+    rows = rng.choice(len(index), config.candidates, replace=len(index) < config.candidates)
+    record = {**config_record("baseline iql", config), "method": "iql"}
+    (run_dir / "config.json").write_text(json.dumps(record, indent=2) + "\n")
+    info = {
+        **describe_model(config, ds, index),
+        "method": "iql",
+        "pca_dim": config.pca_dim,
+        "observation_dim": int(observations.shape[1]),
+        "d3rlpy_config": algo_config.serialize_to_dict(),
+    }
+    checkpoint_config = {
+        **record,
+        "model": info,
+        "epoch": int(history[-1][0]) if history else 0,
+        "gripper_trained": bool(len(labels)),
+        "metrics": metrics,
+    }
+    save_checkpoint(last, policy, torch.from_numpy(actions[rows]), checkpoint_config)
+    seconds = time.perf_counter() - started
+    return TrainResult(run_dir, last, config.steps, metrics, seconds, config.steps * config.batch_size / seconds)
+
+
+def load_iql(path: Path | str, device: str = "cpu") -> tuple[IQLPolicy, Any, torch.Tensor, dict]:
+    """(IQLPolicy, the d3rlpy algorithm whose actor it holds, stored actions, config) from a checkpoint."""
+    d3rlpy = _d3rlpy()
+    from safetensors.torch import load_file
+
+    folder = resolve_checkpoint(Path(path))
+    saved = json.loads((folder / "config.json").read_text())
+    if saved.get("method") != "iql":
+        raise LmlsError(f"{folder / 'config.json'}: a {saved.get('method', 'lmls')} checkpoint, not IQL")
+    info = saved["model"]
+    algo = d3rlpy.algos.IQLConfig.deserialize_from_dict(info["d3rlpy_config"]).create(device=_devices(device)[1])
+    algo.create_impl((int(info["observation_dim"]),), int(info["action_dim"]))
+    policy = IQLPolicy(Trunk(int(info.get("pool_grid", 1))), int(info["pca_dim"]), algo.impl.modules.policy)
+    tensors = load_file(folder / "model.safetensors")
+    candidates = tensors.pop(CANDIDATES_KEY)
+    try:
+        policy.load_state_dict(tensors)
+    except RuntimeError as err:
+        raise LmlsError(
+            f"{folder / 'model.safetensors'}: does not match its config.json ({str(err).splitlines()[0]})"
+        ) from None
+    return policy.to(_devices(device)[0]).eval(), algo, candidates, saved

@@ -1,0 +1,176 @@
+"""The baselines: BC, IBC and IQL train on lmls datasets, resume, reload, act, and fail clearly."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from lmls.control.loading import checkpoint_method, load_controller
+from lmls.control.policies import BCController, IBCController, IQLController, PolicyConfig
+from lmls.data.dataset import EpisodeDataset
+from lmls.data.episode import Episode
+from lmls.errors import ConfigError, DatasetError, LmlsError
+from lmls.models.encoder import EncoderConfig
+from lmls.training.augment import AugmentConfig
+from lmls.training.checkpoint import load_checkpoint
+from lmls.training.iql import IQLTrainConfig, event_rewards, load_iql, train_iql
+from lmls.training.policy_trainer import BCConfig, IBCConfig, train_policy
+
+from conftest import frame_pattern, make_episode, random_trajectory, write_dataset
+
+
+def sim_like_episode(length: int, seed: int, reach_at: int, solved_at: int) -> Episode:
+    """An episode whose stored simulator state reaches the object at `reach_at` and solves at `solved_at`."""
+    rng = np.random.default_rng(seed)
+    state = np.zeros((length, 39), np.float32)
+    state[:, 4:7] = [0.0, 0.6, 0.02]  # the object
+    state[:, 0:3] = state[:, 4:7] + [0.0, 0.0, 0.2]  # the hand, 0.2 m above it
+    state[reach_at:, 0:3] = state[reach_at:, 4:7] + [0.0, 0.0, 0.03]
+    success = np.arange(length) >= solved_at - 1  # row j: solved after step j
+    return Episode(
+        images={"wrist": np.stack([frame_pattern(seed * 100 + t, 32, 32) for t in range(length)])},
+        camera_poses=random_trajectory(length, rng),
+        task="push",
+        gripper_labels=(np.arange(length) >= reach_at).astype(np.int64),
+        success=True,
+        extras={"observation.environment_state": state, "next.success": success},
+        info={"name": f"sim-like-{seed}", "seed": seed},
+    )
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("baselines") / "ds"
+    return write_dataset(root, [sim_like_episode(14, k, reach_at=6, solved_at=11) for k in range(6)])
+
+
+def bc_config(dataset: Path, out: Path, **overrides: object) -> BCConfig:
+    base = {
+        "dataset": dataset,
+        "out": out,
+        "epochs": 3,
+        "batch_size": 8,
+        "views": 2,
+        "candidates": 32,
+        "progress": False,
+        "cache_dir": out.parent / "cache",
+        "augment": AugmentConfig(input_size=32),
+        "val_fraction": 0.2,
+    }
+    base.update(overrides)
+    return BCConfig(**base)
+
+
+def ibc_config(dataset: Path, out: Path, **overrides: object) -> IBCConfig:
+    return IBCConfig(**{**bc_config(dataset, out).__dict__, "negatives": 64, "temperature": 0.1, **overrides})
+
+
+def test_bc_learns_reloads_and_acts(dataset: Path, tmp_path: Path) -> None:
+    result = train_policy(bc_config(dataset, tmp_path / "bc", epochs=40, lr=3e-3))
+    lines = [json.loads(line) for line in (tmp_path / "bc" / "metrics.jsonl").read_text().splitlines()]
+    assert lines[-1]["train/loss_action"] < 0.5 * lines[0]["train/loss_action"]  # it fits the actions
+    assert {"val/loss", "val/gripper_accuracy", "train/gripper_loss"} <= set(lines[-1])
+    assert checkpoint_method(result.checkpoint) == "bc"
+    controller = load_controller(tmp_path / "bc")
+    assert isinstance(controller, BCController)
+    image = frame_pattern(3, 32, 32)
+    action = controller.act(image, frame_pattern(9, 32, 32))
+    assert action.motion.shape == (4, 4) and isinstance(action.gripper_close, bool)
+    # the action executed is the network's own output, decoded as a translation
+    f, g = controller.images(image), controller.images.goal(frame_pattern(9, 32, 32))
+    with torch.no_grad():
+        expected = controller.network.actions(f, g)[0].numpy()
+    np.testing.assert_allclose(action.motion[:3, 3], expected, atol=1e-6)
+    with pytest.raises(LmlsError, match="a bc checkpoint, not an LMLS model"):
+        load_checkpoint(tmp_path / "bc")
+
+
+def test_bc_resume_gives_the_same_weights_as_an_uninterrupted_run(dataset: Path, tmp_path: Path) -> None:
+    train_policy(bc_config(dataset, tmp_path / "straight", epochs=4))
+    train_policy(bc_config(dataset, tmp_path / "resumed", epochs=2))
+    train_policy(bc_config(dataset, tmp_path / "resumed", epochs=4))
+    a = load_file(tmp_path / "straight" / "checkpoints" / "last" / "model.safetensors")
+    b = load_file(tmp_path / "resumed" / "checkpoints" / "last" / "model.safetensors")
+    assert a.keys() == b.keys()
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], rtol=0, atol=0, msg=key)
+    with pytest.raises(ConfigError, match="different lr"):
+        train_policy(bc_config(dataset, tmp_path / "resumed", epochs=5, lr=0.5))
+    with pytest.raises(ConfigError, match="holds a bc run, not ibc"):
+        train_policy(ibc_config(dataset, tmp_path / "resumed"))
+
+
+def test_ibc_learns_and_dfo_finds_low_energy_actions(dataset: Path, tmp_path: Path) -> None:
+    train_policy(ibc_config(dataset, tmp_path / "ibc", epochs=30, lr=3e-3))
+    lines = [json.loads(line) for line in (tmp_path / "ibc" / "metrics.jsonl").read_text().splitlines()]
+    assert lines[-1]["train/top1"] > lines[0]["train/top1"]
+    assert lines[-1]["train/loss_action"] < lines[0]["train/loss_action"]
+    dfo = load_controller(tmp_path / "ibc", policy=PolicyConfig(dfo_samples=2048))
+    dataset_argmin = load_controller(tmp_path / "ibc", policy=PolicyConfig(ibc_inference="dataset"))
+    assert isinstance(dfo, IBCController) and isinstance(dataset_argmin, IBCController)
+    image, goal = frame_pattern(2, 32, 32), frame_pattern(12, 32, 32)
+    with torch.no_grad():
+        embedding = dfo.network.image_embedding(dfo.images(image), dfo.images(goal))
+        found = dfo.dfo(embedding)
+        energies = dfo.network.energies(embedding, dfo.candidates)[0]
+        e_found = dfo.network.energies(embedding, found[None])[0, 0]
+    assert torch.all(found >= dfo.low - 1e-6) and torch.all(found <= dfo.high + 1e-6)
+    assert e_found <= energies.min() + 0.05  # at least as good as the best stored training action
+    chosen = dataset_argmin.act(image, goal).motion[:3, 3]
+    best = dataset_argmin.candidates[torch.argmin(energies)].numpy()
+    np.testing.assert_allclose(chosen, best, atol=1e-6)
+    dfo.reset(seed=5)
+    first = dfo.act(image, goal).motion
+    dfo.reset(seed=5)
+    np.testing.assert_array_equal(dfo.act(image, goal).motion, first)  # reseeded per episode
+
+
+def test_event_rewards_follow_the_stored_simulator_state(dataset: Path) -> None:
+    ds = EpisodeDataset(dataset)
+    rewards = event_rewards(ds, 0, reach_radius=0.05, reach=1.0, goal=2.0)
+    # transition t reaches state t + 1: reached from state 6, solved from state 11
+    np.testing.assert_array_equal(rewards, [0, 0, 0, 0, 0, 1, 1, 1, 1, 1, 2, 2, 2])
+    strided = EpisodeDataset(dataset, stride=3)  # states 3, 6, 9, 12 (of 0, 3, ..., 12)
+    np.testing.assert_array_equal(event_rewards(strided, 0, 0.05, 1.0, 2.0), [0, 1, 1, 2])
+
+
+def test_iql_trains_with_d3rlpy_and_reloads_to_the_same_actions(dataset: Path, tmp_path: Path) -> None:
+    config = IQLTrainConfig(
+        dataset=dataset,
+        out=tmp_path / "iql",
+        steps=30,
+        steps_per_epoch=10,
+        batch_size=16,
+        pca_dim=8,
+        views=2,
+        candidates=16,
+        progress=False,
+        cache_dir=tmp_path / "cache",
+        augment=AugmentConfig(input_size=32),
+        encoder=EncoderConfig(),
+    )
+    result = train_iql(config)
+    assert result.metrics["train/reward_goal_share"] > 0 and "train/critic_loss" in result.metrics
+    assert len((tmp_path / "iql" / "metrics.jsonl").read_text().splitlines()) == 3
+    controller = load_controller(tmp_path / "iql")
+    assert isinstance(controller, IQLController)
+    image, goal = frame_pattern(1, 32, 32), frame_pattern(13, 32, 32)
+    action = controller.act(image, goal)
+    policy, algo, _, saved = load_iql(tmp_path / "iql")
+    with torch.no_grad():
+        observation = policy.observe(controller.images(image), controller.images(goal)).numpy()
+    assert observation.shape == (1, 16) and saved["model"]["observation_dim"] == 16
+    np.testing.assert_allclose(action.motion[:3, 3], algo.predict(observation)[0], atol=1e-6)
+    with pytest.raises(ConfigError, match="already holds a trained IQL run"):
+        train_iql(config)
+
+
+def test_iql_refuses_a_dataset_without_simulator_state(tmp_path: Path) -> None:
+    plain = write_dataset(tmp_path / "plain", [make_episode(8, seed=k, size=(32, 32)) for k in range(3)])
+    with pytest.raises(DatasetError, match="info.json.*observation.environment_state has shape"):
+        train_iql(IQLTrainConfig(dataset=plain, out=tmp_path / "iql", steps=5, progress=False))
