@@ -174,3 +174,27 @@ def test_iql_refuses_a_dataset_without_simulator_state(tmp_path: Path) -> None:
     plain = write_dataset(tmp_path / "plain", [make_episode(8, seed=k, size=(32, 32)) for k in range(3)])
     with pytest.raises(DatasetError, match="info.json.*observation.environment_state has shape"):
         train_iql(IQLTrainConfig(dataset=plain, out=tmp_path / "iql", steps=5, progress=False))
+
+
+def test_baselines_run_closed_loop_on_collected_push_data(tmp_path: Path) -> None:
+    from lmls.evaluation.rollout import EvalConfig, evaluate
+    from lmls.sources.collect import CollectConfig, collect
+    from lmls.sources.sim_camera import SimCameraConfig
+
+    data = tmp_path / "push"
+    collect(CollectConfig(task="push", episodes=2, out=data, camera=SimCameraConfig(image_size=32), progress=False))
+    ds = EpisodeDataset(data, stride=2)
+    rewards = np.concatenate([event_rewards(ds, e, 0.05, 1.0, 2.0) for e in range(ds.num_episodes)])
+    assert rewards.max() == 2.0 and (rewards == 1.0).any()  # the expert reaches the puck, then solves
+    common = {"stride": 2, "views": 1, "candidates": 32, "progress": False, "cache_dir": tmp_path / "cache"}
+    train_policy(BCConfig(dataset=data, out=tmp_path / "bc", epochs=2, augment=AugmentConfig(input_size=32), **common))
+    train_iql(
+        IQLTrainConfig(
+            dataset=data, out=tmp_path / "iql", steps=20, batch_size=16, augment=AugmentConfig(input_size=32), **common
+        )
+    )
+    for method in ("bc", "iql"):
+        result = evaluate(EvalConfig(checkpoint=tmp_path / method, episodes=1, max_steps=3, videos=0, progress=False))
+        info = json.loads((result.out / "eval_info.json").read_text())
+        assert result.controller == method and info["controller"] == method
+        assert info["records"][0]["steps"] == 3 and result.out.name == f"eval-push-{method}"

@@ -166,6 +166,7 @@ def run_episode(
     step = task.reset(seed)
     controller.reset(seed)
     success, steps, distance, done, sim_steps = False, 0, float("nan"), False, 0
+    object_x = [float(step.state[4])]  # Meta-World's object x: which way round an obstacle it went
     started = time.perf_counter()
     for steps in range(1, max_steps + 1):  # noqa: B007 - steps is the episode length afterwards
         action = controller.act(step.image, goal)
@@ -178,6 +179,7 @@ def run_episode(
         close = bool(task.expert_action()[3] > 0) if oracle_gripper else action.gripper_close
         step, simulated = execute(task, action.motion, close, substeps, tolerance)
         sim_steps += simulated
+        object_x.append(float(step.state[4]))
         success = success or step.success
         if success:
             break
@@ -191,6 +193,8 @@ def run_episode(
         "final_distance": distance,
         "stopped_by_controller": done,
         "expert_solved": expert_solved,
+        "expert": task.expert_name,
+        "object_x_range": [min(object_x), max(object_x)],
         "seconds": time.perf_counter() - started,
     }
 
@@ -217,6 +221,7 @@ def _run_job(k: int) -> dict[str, object]:
     assert isinstance(config, EvalConfig) and isinstance(out, Path)
     frames: list[np.ndarray] | None = [] if k < config.videos else None
     seed = episode_seed(config.seed, k)
+    _WORKER["task"].select_expert(k)  # type: ignore[union-attr]  # the goal's expert, in turn as in collect
     record = run_episode(
         _WORKER["task"],
         _WORKER["controller"],

@@ -188,8 +188,10 @@ def collect(config: CollectConfig) -> CollectResult:
                     break
                 seed = episode_seed(config.seed, attempt)
                 noise_rng = np.random.default_rng([config.seed, attempt, 1])
+                expert = task.select_expert(kept)  # tasks with several experts alternate them by episode
                 episode = record_episode(task, seed, max_steps, config.settle_steps, config.action_noise, noise_rng)
                 episode.info["attempt"] = attempt
+                episode.info["expert"] = expert
                 if episode.success or config.keep_failures:
                     writer.add_episode(episode)
                     kept += 1

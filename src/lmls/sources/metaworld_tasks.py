@@ -12,13 +12,17 @@ from __future__ import annotations
 import importlib
 import os
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
+from functools import partial
+from typing import Any
 
 import numpy as np
 
 from lmls import geometry
 from lmls.errors import SourceError
 from lmls.registry import Registry
+from lmls.sources.obstacle_push import ObstacleExpert, centre_the_wall
 from lmls.sources.sim_camera import SimCameraConfig, apply_camera_config
 
 __all__ = ["CAMERA_NAME", "TASKS", "SimStep", "SimTask", "SimTaskSpec", "make_sim_task"]
@@ -39,6 +43,12 @@ class SimTaskSpec:
     """The task in words (stored as the dataset's task string)."""
     max_steps: int = 300
     """Environment steps before an episode is cut off (Meta-World allows 500)."""
+    experts: tuple[Callable[[], Any], ...] = ()
+    """Scripted experts taken in turn (episode k uses expert k mod n); empty: `policy` from metaworld.policies."""
+    expert_names: tuple[str, ...] = ()
+    """A name for each of `experts` (stored with every episode)."""
+    prepare: Callable[[Any], None] | None = None
+    """Changes to the environment's model made once, before the first reset."""
 
 
 TASKS: Registry[SimTaskSpec] = Registry("task")
@@ -48,6 +58,18 @@ TASKS.add(
 )
 TASKS.add("door-open", SimTaskSpec("door-open-v3", "SawyerDoorOpenV3Policy", "open the door"))
 TASKS.add("dial-turn", SimTaskSpec("dial-turn-v3", "SawyerDialTurnV3Policy", "turn the dial"))
+TASKS.add(
+    "obstacle-push",
+    SimTaskSpec(
+        "push-wall-v3",
+        "lmls.sources.obstacle_push.ObstacleExpert",
+        "push the puck around the wall to the goal",
+        max_steps=400,
+        experts=(partial(ObstacleExpert, -1), partial(ObstacleExpert, 1)),
+        expert_names=("left", "right"),
+        prepare=centre_the_wall,
+    ),
+)
 
 
 @dataclass
@@ -99,7 +121,11 @@ class SimTask:
         self.env = benchmark.train_classes[self.spec.env_name]()
         self.env.set_task(benchmark.train_tasks[0])
         self.env.max_path_length = 10**6  # lmls's loops bound episodes (collect, eval); never Meta-World's truncation
-        self.expert = getattr(policies, self.spec.policy)()
+        self.experts = [make() for make in self.spec.experts] or [getattr(policies, self.spec.policy)()]
+        self.expert = self.experts[0]
+        self.expert_name = self.spec.expert_names[0] if self.spec.expert_names else self.spec.policy
+        if self.spec.prepare is not None:
+            self.spec.prepare(self.env)
         warnings.filterwarnings("ignore", message="Constant\\(s\\) may be too high", category=UserWarning)
         model = self.env.model
         self.camera_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, CAMERA_NAME)
@@ -191,6 +217,13 @@ class SimTask:
             if solved_at is not None and t - solved_at >= settle_steps:
                 break
         return self.render(), bool(step is not None and step.success)
+
+    def select_expert(self, k: int) -> str:
+        """Uses expert k mod n from now on (tasks with several experts, e.g. left and right); returns its name."""
+        self.expert = self.experts[k % len(self.experts)]
+        if self.spec.expert_names:
+            self.expert_name = self.spec.expert_names[k % len(self.experts)]
+        return self.expert_name
 
     def expert_action(self) -> np.ndarray:
         """The scripted expert's action [dx, dy, dz, grip] for the current state."""

@@ -245,8 +245,7 @@ def train_iql(config: IQLTrainConfig) -> TrainResult:
     ).cpu()
     policy = IQLPolicy(trunk.cpu(), config.pca_dim, nn.Identity())  # d3rlpy's actor replaces it after fit
     policy.inputs.set_feature_stats(centre.mean(0), centre.std(0))
-    basis = _projection(policy.inputs.standardize(centre), config.pca_dim, config.seed)
-    policy.pca_basis = basis
+    policy.pca_basis = _projection(policy.inputs.standardize(centre), config.pca_dim, config.seed)
     with torch.no_grad():
         observations = policy.observe(centre, goals).numpy().astype(np.float32)
     terminals = np.zeros(len(index), np.float32)
@@ -299,7 +298,7 @@ def train_iql(config: IQLTrainConfig) -> TrainResult:
     info = {
         **describe_model(config, ds, index),
         "method": "iql",
-        "pca_dim": config.pca_dim,
+        "pca_dim": int(policy.pca_basis.shape[1]),  # fewer than asked when there are fewer frames
         "observation_dim": int(observations.shape[1]),
         "d3rlpy_config": algo_config.serialize_to_dict(),
     }
@@ -334,6 +333,6 @@ def load_iql(path: Path | str, device: str = "cpu") -> tuple[IQLPolicy, Any, tor
         policy.load_state_dict(tensors)
     except RuntimeError as err:
         raise LmlsError(
-            f"{folder / 'model.safetensors'}: does not match its config.json ({str(err).splitlines()[0]})"
+            f"{folder / 'model.safetensors'}: does not match its config.json ({' '.join(str(err).split())[:400]})"
         ) from None
     return policy.to(_devices(device)[0]).eval(), algo, candidates, saved

@@ -448,6 +448,6 @@ def load_policy(path: Path | str, device: torch.device | str = "cpu") -> tuple[t
         model.load_state_dict(tensors)
     except RuntimeError as err:
         raise LmlsError(
-            f"{folder / 'model.safetensors'}: does not match its config.json ({str(err).splitlines()[0]})"
+            f"{folder / 'model.safetensors'}: does not match its config.json ({' '.join(str(err).split())[:400]})"
         ) from None
     return model.to(device).eval(), candidates.to(device), saved
