@@ -1,0 +1,67 @@
+"""The multimodal obstacle push: two experts that pass the wall on opposite sides; straight pushing fails."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lmls.sources.collect import CollectConfig, collect, episode_seed
+from lmls.sources.metaworld_tasks import SimTask
+from lmls.sources.obstacle_push import WALL_CLEARANCE_X
+from lmls.sources.sim_camera import SimCameraConfig
+
+
+def run_expert(task: SimTask, seed: int, steps: int = 400) -> tuple[bool, float, float]:
+    """(solved, min object x, max object x) of the current expert from `seed`."""
+    step = task.reset(seed)
+    xs = [step.state[4]]
+    for _ in range(steps):
+        step = task.step(task.expert_action(), render=False)
+        xs.append(step.state[4])
+        if step.success:
+            break
+    return step.success, min(xs), max(xs)
+
+
+@pytest.fixture(scope="module")
+def task() -> SimTask:
+    with SimTask("obstacle-push", SimCameraConfig(image_size=32)) as sim:
+        yield sim
+
+
+def test_the_two_experts_solve_it_on_opposite_sides(task: SimTask) -> None:
+    for k in range(2):
+        seed = episode_seed(0, k)
+        assert task.select_expert(0) == "left"
+        solved, low, high = run_expert(task, seed)
+        assert solved and low < -WALL_CLEARANCE_X + 0.03 and high < 0.06
+        assert task.select_expert(1) == "right"
+        solved, low, high = run_expert(task, seed)
+        assert solved and high > WALL_CLEARANCE_X - 0.03 and low > -0.06
+
+
+def test_pushing_straight_at_the_goal_is_blocked_by_the_wall(task: SimTask) -> None:
+    from metaworld.policies import SawyerPushV3Policy
+
+    task.expert = SawyerPushV3Policy()  # Meta-World's push expert heads straight for the goal
+    try:
+        solved = [run_expert(task, episode_seed(0, k), 250)[0] for k in range(2)]
+    finally:
+        task.select_expert(0)
+    assert not any(solved)
+
+
+def test_collect_alternates_the_experts(tmp_path: Path) -> None:
+    from lmls.data.dataset import EpisodeDataset
+
+    collect(
+        CollectConfig(
+            task="obstacle-push", episodes=2, out=tmp_path / "ds", camera=SimCameraConfig(image_size=32), progress=False
+        )
+    )
+    ds = EpisodeDataset(tmp_path / "ds")
+    assert [ds.episode_info(e)["expert"] for e in range(2)] == ["left", "right"]
+    xs = [ds.feature(e, "observation.environment_state")[:, 4] for e in range(2)]
+    assert np.min(xs[0]) < -0.1 and np.max(xs[1]) > 0.1
