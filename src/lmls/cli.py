@@ -149,6 +149,17 @@ def _run_baseline(config: Any) -> None:
     print(f"trained {config.method} in {result.seconds:.1f} s: {shown} -> {result.checkpoint}")
 
 
+# --- bench ---------------------------------------------------------------------------------
+
+
+def _run_bench(config: Any) -> None:
+    from lmls.evaluation.bench import run_bench
+
+    out = run_bench(config)
+    print((out / "tables.md").read_text())
+    print(f"wrote {out / 'results.json'}, {out / 'tables.md'}")
+
+
 # --- demo ----------------------------------------------------------------------------------
 
 
@@ -164,6 +175,7 @@ def _run_demo(config: Any) -> None:
 
 
 def _commands() -> dict[str, Command]:
+    from lmls.evaluation.bench import BenchConfig
     from lmls.evaluation.demo import DemoConfig
     from lmls.evaluation.rollout import EvalConfig
     from lmls.sources.collect import CollectConfig
@@ -183,6 +195,9 @@ def _commands() -> dict[str, Command]:
         ),
         "eval": Command(EvalConfig, _run_eval, "run a controller closed-loop in the simulator; success rate + 95% CI"),
     }
+    commands["bench"] = Command(
+        BenchConfig, _run_bench, "regenerate the paper's comparisons: a suite of collect, train, evaluate cells"
+    )
     commands["demo"] = Command(
         DemoConfig, _run_demo, "collect, train, evaluate and report on push (what make demo runs)"
     )

@@ -199,8 +199,16 @@ def _fit_gripper(
 
 
 def _d3rlpy() -> types.ModuleType:
+    """d3rlpy, imported quietly (gym's import banner, d3rlpy's per-epoch info logs)."""
+    import contextlib
+    import io
+
     try:
-        import d3rlpy
+        with contextlib.redirect_stderr(io.StringIO()):
+            import d3rlpy
+        import structlog
+
+        structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.WARNING))
     except ImportError:
         raise LmlsError(
             "IQL needs d3rlpy: pip install --no-deps d3rlpy==2.8.1 (its gymnasium==1.0 pin conflicts with "

@@ -1,0 +1,488 @@
+"""`lmls bench SUITE`: the paper's comparisons, regenerated end to end with honest statistics.
+
+A suite is a list of cells (method x task x demos x representation x seed).
+Each cell collects its demonstrations, trains its method and evaluates it on
+the same held-out starts (base seed 1000) and goal images as every other
+method of the same task, so differences are the methods'. Every stage is
+cached under `--work` (shared by all suites) and skipped when finished, so an
+interrupted bench resumes; `results/<suite>/` gets results.json (every run
+and the pooled aggregates, wall time and memory), tables.md in the layout of
+the paper's tables, and PNG plots. A results folder made with another
+configuration is refused rather than mixed.
+
+Suites: table1 (all methods x push, pick-place, door-open, dial-turn),
+scaling (50-600 demos on push and pick-place for LMLS, BC, IBC), ablation
+(no dynamics; a random-init trunk instead of the pre-trained one), multimodal
+(obstacle-push: LMLS, BC, IQL) and smoke (a tiny version of all of them).
+
+Representation: `pretrain` gives each task a trunk made by `lmls pretrain` on
+demonstrations of the *other* paper tasks only (cached per task), so no cell
+sees its own task before training; `random` is the random-init trunk; `file`
+uses --weights/--weights-path (e.g. the user's R3M) for every cell.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import platform
+import resource
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Annotated, Any
+
+import numpy as np
+import tyro
+
+from lmls.config_io import config_to_dict
+from lmls.errors import ConfigError
+from lmls.evaluation.statistics import wilson_interval
+from lmls.models.weights import TrunkWeights
+from lmls.registry import Registry
+
+__all__ = ["SUITES", "BenchConfig", "Cell", "run_bench"]
+
+PAPER_TASKS = ("push", "pick-place", "door-open", "dial-turn")
+# Tasks too close to another to pre-train on it: the obstacle push is a push.
+RELATED = {"obstacle-push": "push"}
+METHODS = ("lmls", "lmls-nodyn", "bc", "ibc", "iql", "random")
+
+
+@dataclass
+class BenchConfig:
+    """Regenerate the paper's comparisons: a named suite of collect -> train -> evaluate cells."""
+
+    suite: Annotated[str, tyro.conf.Positional]
+    """Suite: table1, scaling, ablation, multimodal or smoke."""
+    out: Path | None = None
+    """Results folder (default results/<suite>)."""
+    work: Path = Path("runs/bench")
+    """Datasets, trunks, runs and evaluations, shared by all suites (finished stages are reused)."""
+    seeds: int | None = None
+    """Training seeds per cell (default: 3; smoke 1)."""
+    episodes: int | None = None
+    """Evaluation episodes per run (default: 50; smoke 2)."""
+    max_steps: int | None = None
+    """Controller steps per evaluation episode (default: 150; smoke 4)."""
+    image_size: int | None = None
+    """Wrist-camera resolution of the demonstrations (default: 128; smoke 32)."""
+    stride: int = 2
+    """Frame sub-sampling for every method."""
+    pool_grid: int = 4
+    """Trunk feature grid for every method (4: measured best for a frozen trunk on a CPU)."""
+    representation: str = "pretrain"
+    """pretrain (lmls pretrain on the other paper tasks, per task), random, or file (--weights-path)."""
+    weights: TrunkWeights = TrunkWeights.R3M
+    """representation file: the kind of --weights-path (r3m, torchvision or lmls)."""
+    weights_path: Path | None = None
+    """representation file: the local weights every cell uses."""
+    pretrain_demos: int | None = None
+    """Demonstrations of each other task for the pre-trained trunk (default: 100; smoke 1)."""
+    pretrain_steps: int | None = None
+    """lmls pretrain steps per trunk (default: 300, about 26 min on two CPU cores; smoke 2)."""
+    lmls_epochs: int | None = None
+    """LMLS epochs (default: 30 with cached frozen features; the paper's 500 is a GPU schedule)."""
+    bc_epochs: int | None = None
+    """BC epochs (default: 200, the paper's)."""
+    ibc_epochs: int | None = None
+    """IBC epochs (default: 100; paper: 500)."""
+    ibc_negatives: int = 1024
+    """IBC counter-examples per batch (paper: 4096 per sample)."""
+    iql_steps: int | None = None
+    """IQL gradient steps (default: 20000; paper: 500k, ~2.5 h on two CPU cores)."""
+    negatives: int = 256
+    """LMLS InfoNCE negatives."""
+    temperature: float = 0.1
+    """InfoNCE temperature of LMLS and IBC (the prototype needed 0.1; 1 is raw cosines)."""
+    workers: int = 2
+    """Evaluation processes."""
+    progress: bool = True
+    """Show progress bars."""
+
+    def __post_init__(self) -> None:
+        SUITES.get(self.suite)
+        if self.representation not in ("pretrain", "random", "file"):
+            raise ConfigError(f"representation must be pretrain, random or file, got {self.representation!r}")
+        if self.representation == "file" and self.weights_path is None:
+            raise ConfigError("representation file needs --weights-path (and --weights r3m|torchvision|lmls)")
+        self.weights = TrunkWeights(self.weights)
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One run of a suite: a method trained and evaluated on one task's demonstrations."""
+
+    method: str
+    task: str
+    demos: int
+    representation: str
+    seed: int
+
+    @property
+    def group(self) -> tuple[str, str, int, str]:
+        """Runs that differ only in seed are pooled."""
+        return self.method, self.task, self.demos, self.representation
+
+
+@dataclass(frozen=True)
+class Suite:
+    """What a suite runs and the settings it defaults to."""
+
+    cells: Callable[[BenchConfig], list[Cell]]
+    defaults: dict[str, Any] = field(default_factory=dict)
+
+
+def _grid(methods: tuple[str, ...], tasks: tuple[str, ...], demos: tuple[int, ...], representation: str, seeds: int):
+    return [Cell(m, t, d, representation, s) for t in tasks for d in demos for m in methods for s in range(seeds)]
+
+
+def _table1(c: BenchConfig) -> list[Cell]:
+    return _grid(("lmls", "bc", "ibc", "iql"), PAPER_TASKS, (100,), c.representation, c.seeds)
+
+
+def _scaling(c: BenchConfig) -> list[Cell]:
+    return _grid(("lmls", "bc", "ibc"), ("push", "pick-place"), (50, 100, 200, 400, 600), c.representation, c.seeds)
+
+
+def _ablation(c: BenchConfig) -> list[Cell]:
+    cells = _grid(("lmls", "lmls-nodyn"), PAPER_TASKS, (100,), c.representation, c.seeds)
+    if c.representation != "random":
+        cells += _grid(("lmls",), PAPER_TASKS, (100,), "random", c.seeds)
+    return cells
+
+
+def _multimodal(c: BenchConfig) -> list[Cell]:
+    return _grid(("lmls", "bc", "iql"), ("obstacle-push",), (100,), c.representation, c.seeds)
+
+
+def _smoke(c: BenchConfig) -> list[Cell]:
+    return (
+        _grid(("lmls", "bc", "ibc", "iql"), ("push",), (4,), c.representation, c.seeds)
+        + _grid(("lmls-nodyn",), ("push",), (4,), c.representation, c.seeds)
+        + _grid(("lmls",), ("push",), (4,), "random", c.seeds)
+        + _grid(("lmls", "bc"), ("obstacle-push",), (2,), c.representation, c.seeds)
+    )
+
+
+_FULL = {
+    "seeds": 3,
+    "episodes": 50,
+    "max_steps": 150,
+    "image_size": 128,
+    "pretrain_demos": 100,
+    "pretrain_steps": 300,
+    "lmls_epochs": 30,
+    "bc_epochs": 200,
+    "ibc_epochs": 100,
+    "iql_steps": 20_000,
+}
+SUITES: Registry[Suite] = Registry("suite")
+SUITES.add("table1", Suite(_table1, _FULL))
+SUITES.add("scaling", Suite(_scaling, _FULL))
+SUITES.add("ablation", Suite(_ablation, _FULL))
+SUITES.add("multimodal", Suite(_multimodal, _FULL))
+SUITES.add(
+    "smoke",
+    Suite(
+        _smoke,
+        {
+            "seeds": 1,
+            "episodes": 2,
+            "max_steps": 4,
+            "image_size": 32,
+            "pretrain_demos": 1,
+            "pretrain_steps": 2,
+            "lmls_epochs": 2,
+            "bc_epochs": 2,
+            "ibc_epochs": 2,
+            "iql_steps": 20,
+        },
+    ),
+)
+
+
+def resolve(config: BenchConfig) -> BenchConfig:
+    """The config with every unset field taken from the suite's defaults."""
+    defaults = SUITES.get(config.suite).defaults
+    return replace(config, **{k: v for k, v in defaults.items() if getattr(config, k) is None})
+
+
+# --- stages ---------------------------------------------------------------------------------------------------
+
+
+def _digest(value: object) -> str:
+    return hashlib.sha1(json.dumps(value, sort_keys=True, default=str).encode()).hexdigest()[:8]
+
+
+def _dataset(config: BenchConfig, task: str, demos: int) -> Path:
+    from lmls.sources.collect import CollectConfig, collect
+    from lmls.sources.sim_camera import SimCameraConfig
+
+    out = config.work / "data" / f"{task}-{demos}-{config.image_size}px"
+    if not (out / "meta" / "info.json").is_file():
+        collect(
+            CollectConfig(
+                task=task,
+                episodes=demos,
+                out=out,
+                camera=SimCameraConfig(image_size=config.image_size),
+                overwrite=True,
+                progress=config.progress,
+            )
+        )
+    return out
+
+
+def _trunk(config: BenchConfig, cell: Cell) -> tuple[TrunkWeights, Path | None]:
+    """The trunk weights of a cell: (kind, local file or None)."""
+    if cell.representation == "random":
+        return TrunkWeights.RANDOM, None
+    if cell.representation == "file":
+        return config.weights, config.weights_path
+    from lmls.training.augment import AugmentConfig
+    from lmls.training.pretrain import PretrainConfig, pretrain
+
+    held_out = {cell.task, RELATED.get(cell.task, cell.task)}
+    others = [t for t in PAPER_TASKS if t not in held_out]  # never the cell's own task (or its relative)
+    name = "+".join(others) + f"-{config.pretrain_demos}demos-{config.pretrain_steps}steps-{config.image_size}px"
+    out = config.work / "trunks" / name
+    trunk = out / "trunk.safetensors"
+    if not trunk.is_file():
+        datasets = [_dataset(config, task, int(config.pretrain_demos)) for task in others]
+        pretrain(
+            PretrainConfig(
+                datasets=datasets,
+                out=out,
+                steps=int(config.pretrain_steps),
+                stride=config.stride,
+                progress=config.progress,
+                augment=AugmentConfig(input_size=min(128, int(config.image_size))),
+            )
+        )
+    return TrunkWeights.LMLS, trunk
+
+
+def _train(config: BenchConfig, cell: Cell, dataset: Path) -> Path:
+    """Trains the cell's method (or reuses a finished run); returns the checkpoint to evaluate."""
+    from lmls.models.encoder import EncoderConfig
+    from lmls.training.augment import AugmentConfig
+
+    weights, path = _trunk(config, cell)
+    encoder = EncoderConfig(weights=weights, weights_path=path, pool_grid=config.pool_grid)
+    augment = AugmentConfig(input_size=min(128, int(config.image_size)))
+    common = {"dataset": dataset, "stride": config.stride, "seed": cell.seed, "progress": config.progress}
+    method = "lmls" if cell.method == "random" else cell.method
+    settings = {"method": method, "encoder": asdict(encoder), "augment": asdict(augment), **common}
+    if method in ("lmls", "lmls-nodyn"):
+        settings.update(epochs=config.lmls_epochs, negatives=config.negatives, temperature=config.temperature)
+    elif method == "bc":
+        settings.update(epochs=config.bc_epochs)
+    elif method == "ibc":
+        settings.update(epochs=config.ibc_epochs, negatives=config.ibc_negatives, temperature=config.temperature)
+    else:
+        settings.update(steps=config.iql_steps)
+    out = config.work / "runs" / f"{dataset.name}-{method}-s{cell.seed}-{_digest(settings)}"
+    last = out / "checkpoints" / "last" / "config.json"
+    finished = last.is_file() and (method == "iql" or json.loads(last.read_text())["epoch"] >= settings["epochs"])
+    if not finished:
+        TRAINERS.get(method)(config, settings, out, encoder, augment, common)
+    best = out / "checkpoints" / "best"
+    return best if (best / "config.json").is_file() else out / "checkpoints" / "last"
+
+
+def _train_lmls(config: BenchConfig, s: dict, out: Path, encoder: Any, augment: Any, common: dict) -> None:
+    from lmls.training.losses import LossConfig
+    from lmls.training.sampler import GoalMode, SamplerConfig
+    from lmls.training.trainer import TrainConfig, train
+
+    loss = LossConfig(temperature=config.temperature, dynamics_weight=0.0 if s["method"] == "lmls-nodyn" else 1.0)
+    sampler = SamplerConfig(negatives=config.negatives, goal=GoalMode.LATER)
+    train(
+        TrainConfig(out=out, epochs=s["epochs"], encoder=encoder, augment=augment, loss=loss, sampler=sampler, **common)
+    )
+
+
+def _train_bc(config: BenchConfig, s: dict, out: Path, encoder: Any, augment: Any, common: dict) -> None:
+    from lmls.training.policy_trainer import BCConfig, train_policy
+    from lmls.training.sampler import GoalMode
+
+    train_policy(BCConfig(out=out, epochs=s["epochs"], goal=GoalMode.LATER, encoder=encoder, augment=augment, **common))
+
+
+def _train_ibc(config: BenchConfig, s: dict, out: Path, encoder: Any, augment: Any, common: dict) -> None:
+    from lmls.training.policy_trainer import IBCConfig, train_policy
+    from lmls.training.sampler import GoalMode
+
+    train_policy(
+        IBCConfig(
+            out=out,
+            epochs=s["epochs"],
+            negatives=s["negatives"],
+            temperature=s["temperature"],
+            goal=GoalMode.LATER,
+            encoder=encoder,
+            augment=augment,
+            **common,
+        )
+    )
+
+
+def _train_iql(config: BenchConfig, s: dict, out: Path, encoder: Any, augment: Any, common: dict) -> None:
+    import shutil
+
+    from lmls.training.iql import IQLTrainConfig, train_iql
+
+    shutil.rmtree(out, ignore_errors=True)  # an unfinished IQL run has no resumable state
+    train_iql(IQLTrainConfig(out=out, steps=s["steps"], encoder=encoder, augment=augment, **common))
+
+
+TRAINERS: Registry[Callable[..., None]] = Registry("bench method")
+TRAINERS.add("lmls", _train_lmls)
+TRAINERS.add("lmls-nodyn", _train_lmls)
+TRAINERS.add("bc", _train_bc)
+TRAINERS.add("ibc", _train_ibc)
+TRAINERS.add("iql", _train_iql)
+
+
+def _evaluate(config: BenchConfig, cell: Cell, checkpoint: Path) -> dict:
+    from lmls.evaluation.rollout import EvalConfig, evaluate
+
+    controller = "random" if cell.method == "random" else None
+    settings = {"episodes": config.episodes, "max_steps": config.max_steps, "checkpoint": str(checkpoint)}
+    out = (
+        config.work
+        / "evals"
+        / f"{cell.task}-{cell.demos}-{cell.method}-{cell.representation}-s{cell.seed}-{_digest(settings)}"
+    )
+    if not (out / "eval_info.json").is_file():
+        evaluate(
+            EvalConfig(
+                checkpoint=checkpoint,
+                task=cell.task,
+                episodes=int(config.episodes),
+                max_steps=int(config.max_steps),
+                controller=controller,
+                out=out,
+                videos=1,
+                workers=config.workers,
+                progress=config.progress,
+            )
+        )
+    return json.loads((out / "eval_info.json").read_text()) | {"eval_dir": str(out)}
+
+
+# --- the whole suite --------------------------------------------------------------------------------------------
+
+# Fields that make a different experiment (a results folder holds one).
+_IDENTITY = [f for f in BenchConfig.__dataclass_fields__ if f not in ("out", "work", "workers", "progress")]
+
+
+def _check_folder(out: Path, config: BenchConfig) -> None:
+    saved_file = out / "bench_config.json"
+    identity = {k: v for k, v in config_to_dict(config).items() if k in _IDENTITY}
+    if saved_file.is_file():
+        saved = json.loads(saved_file.read_text())
+        different = sorted(k for k in _IDENTITY if saved.get(k) != identity.get(k))
+        if different:
+            raise ConfigError(
+                f"{saved_file}: these results were made with different {', '.join(different)}; "
+                "pass --out to write a new results folder (results are never mixed)"
+            )
+    out.mkdir(parents=True, exist_ok=True)
+    saved_file.write_text(json.dumps(identity, indent=2) + "\n")
+
+
+def _sides(records: list[dict], past: float = 0.1) -> dict[str, int]:
+    """How many episodes took the object left (x < -past), right (x > past) or neither way round the wall."""
+    sides = {"left": 0, "right": 0, "neither": 0}
+    for record in records:
+        low, high = record["object_x_range"]
+        side = "neither" if max(-low, high) < past else "left" if -low > high else "right"
+        sides[side] += 1
+    return sides
+
+
+def _aggregate(runs: list[dict]) -> list[dict]:
+    groups: dict[tuple, list[dict]] = {}
+    for run in runs:
+        groups.setdefault((run["method"], run["task"], run["demos"], run["representation"]), []).append(run)
+    rows = []
+    for (method, task, demos, representation), members in groups.items():
+        successes = sum(r["successes"] for r in members)
+        episodes = sum(r["episodes"] for r in members)
+        low, high = wilson_interval(successes, episodes)
+        rates = [r["rate"] for r in members]
+        sides = [r["sides"] for r in members if "sides" in r]
+        extra = {"sides": {k: sum(s[k] for s in sides) for k in sides[0]}} if sides else {}
+        rows.append(
+            {
+                **extra,
+                "method": method,
+                "task": task,
+                "demos": demos,
+                "representation": representation,
+                "seeds": sorted(r["seed"] for r in members),
+                "episodes": episodes,
+                "successes": successes,
+                "rate": successes / episodes,
+                "ci95": [low, high],
+                "seed_rate_mean": float(np.mean(rates)),
+                "seed_rate_std": float(np.std(rates)),
+            }
+        )
+    return rows
+
+
+def run_bench(config: BenchConfig) -> Path:
+    """Runs (or resumes) every cell of the suite; writes results.json, tables.md and plots; returns the folder."""
+    from lmls.evaluation.bench_report import write_report
+
+    config = resolve(config)
+    out = config.out or Path("results") / config.suite
+    _check_folder(out, config)
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    started = time.perf_counter()
+    runs = []
+    for cell in SUITES.get(config.suite).cells(config):
+        t0 = time.perf_counter()
+        dataset = _dataset(config, cell.task, cell.demos)
+        checkpoint = _train(config, cell, dataset)
+        info = _evaluate(config, cell, checkpoint)
+        runs.append(
+            {
+                **asdict(cell),
+                "episodes": info["episodes"],
+                "successes": info["successes"],
+                "rate": info["success_rate"],
+                "ci95": info["ci95"],
+                "eval_base_seed": info["seeds"]["base_seed"],
+                "checkpoint": str(checkpoint),
+                "eval_dir": info["eval_dir"],
+                "eval_seconds": info["seconds"],
+                "cell_seconds": time.perf_counter() - t0,
+                **({"sides": _sides(info["records"])} if cell.task == "obstacle-push" else {}),
+            }
+        )
+        record = {
+            "suite": config.suite,
+            "config": config_to_dict(config),
+            "machine": {"platform": platform.platform(), "cpus": os.cpu_count()},
+            "wall_seconds": time.perf_counter() - started,
+            "peak_rss_mb": _peak_rss_mb(),
+            "finished_cells": len(runs),
+            "runs": runs,
+            "aggregates": _aggregate(runs),
+        }
+        (out / "results.json").write_text(json.dumps(record, indent=2) + "\n")
+    write_report(out, record)
+    return out
+
+
+def _peak_rss_mb() -> float:
+    """The high-water mark of resident memory of this process and its finished children, MiB."""
+    own = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    children = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    return max(own, children) / 1024.0

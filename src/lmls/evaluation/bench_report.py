@@ -1,0 +1,233 @@
+"""Tables and plots of a bench run, in the layout of the paper's Tables 1-3 and the multimodal result.
+
+Every number is the pooled success over a group's seeds ("k/n, rate, 95%
+Wilson CI"); the paper's own number (real robot, 20 trials) sits beside it
+where the paper reports one. Plots: success against demonstrations with CI
+bands (where a suite varies the demos) and per-task bars.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+__all__ = ["PAPER", "write_report"]
+
+TASK_NAMES = {
+    "push": "Pushing",
+    "pick-place": "Pick and Place",
+    "door-open": "Door Opening",
+    "dial-turn": "Knob Turning (dial-turn)",
+    "obstacle-push": "Obstacle push (multimodal)",
+}
+METHOD_NAMES = {
+    "lmls": "LMLS",
+    "lmls-nodyn": "LMLS, no dynamics",
+    "bc": "BC",
+    "ibc": "IBC",
+    "iql": "IQL",
+    "random": "random actions",
+}
+
+# The paper's success rates (%), real robot: Table 1, Table 2 (scaling), Table 3 (ablation), Sec. 4.3.
+PAPER: dict[str, dict] = {
+    "table1": {
+        "push": {"lmls": 85, "bc": 70, "ibc": 70, "iql": 65},
+        "pick-place": {"lmls": 60, "bc": 30, "ibc": 30, "iql": 45},
+        "door-open": {"lmls": 55, "bc": 40, "ibc": 45, "iql": 50},
+        "dial-turn": {"lmls": 40, "bc": 20, "ibc": 20, "iql": 35},
+    },
+    "scaling": {
+        "push": {50: (70, 50, 40), 100: (85, 70, 70), 200: (90, 80, 100), 400: (100, 100, 100), 600: (100, 100, 100)},
+        "pick-place": {50: (0, 0, 0), 100: (10, 10, 0), 200: (20, 20, 10), 400: (60, 30, 30), 600: (70, 50, 40)},
+    },
+    "ablation": {
+        "push": (90, 40, 60),
+        "pick-place": (60, 40, 35),
+        "door-open": (55, 45, 50),
+        "dial-turn": (40, 15, 40),
+    },
+    "multimodal": {"lmls": 95, "bc": 0, "iql": 90},
+}
+
+
+def _cell(row: dict | None) -> str:
+    if row is None:
+        return "—"
+    low, high = row["ci95"]
+    return f"{row['successes']}/{row['episodes']} ({100 * row['rate']:.0f}%, {100 * low:.0f}–{100 * high:.0f})"
+
+
+def _find(rows: list[dict], **match: object) -> dict | None:
+    for row in rows:
+        if all(row[k] == v for k, v in match.items()):
+            return row
+    return None
+
+
+def _main_representation(rows: list[dict], record: dict) -> str:
+    return str(record["config"]["representation"])
+
+
+def _table1(rows: list[dict], record: dict) -> list[str]:
+    rep = _main_representation(rows, record)
+    methods = ["lmls", "bc", "ibc", "iql"]
+    lines = [
+        "| task | " + " | ".join(f"{METHOD_NAMES[m]} (paper)" for m in methods) + " |",
+        "|---|" + "---|" * len(methods),
+    ]
+    for task, paper in PAPER["table1"].items():
+        cells = [f"{_cell(_find(rows, method=m, task=task, representation=rep))} ({paper[m]}%)" for m in methods]
+        lines.append(f"| {TASK_NAMES[task]} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def _scaling(rows: list[dict], record: dict) -> list[str]:
+    rep = _main_representation(rows, record)
+    methods = ["lmls", "bc", "ibc"]
+    lines = []
+    for task, paper in PAPER["scaling"].items():
+        lines += [
+            f"**{TASK_NAMES[task]}**",
+            "",
+            "| demos | " + " | ".join(f"{METHOD_NAMES[m]} (paper)" for m in methods) + " |",
+            "|---|" + "---|" * len(methods),
+        ]
+        for demos, numbers in paper.items():
+            cells = [
+                f"{_cell(_find(rows, method=m, task=task, demos=demos, representation=rep))} ({numbers[i]}%)"
+                for i, m in enumerate(methods)
+            ]
+            lines.append(f"| {demos} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return lines
+
+
+def _ablation(rows: list[dict], record: dict) -> list[str]:
+    rep = _main_representation(rows, record)
+    lines = [
+        f"| task | LMLS, {rep} trunk (paper) | random-init trunk (paper: ImageNet) | no dynamics (paper) |",
+        "|---|---|---|---|",
+    ]
+    for task, (ours, weaker, nodyn) in PAPER["ablation"].items():
+        cells = [
+            f"{_cell(_find(rows, method='lmls', task=task, representation=rep))} ({ours}%)",
+            f"{_cell(_find(rows, method='lmls', task=task, representation='random'))} ({weaker}%)",
+            f"{_cell(_find(rows, method='lmls-nodyn', task=task, representation=rep))} ({nodyn}%)",
+        ]
+        lines.append(f"| {TASK_NAMES[task]} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def _multimodal(rows: list[dict], record: dict) -> list[str]:
+    rep = _main_representation(rows, record)
+    lines = ["| method | success (paper) | episodes passing left / right / neither |", "|---|---|---|"]
+    for method, paper in PAPER["multimodal"].items():
+        row = _find(rows, method=method, task="obstacle-push", representation=rep)
+        sides = row.get("sides") if row else None
+        side_text = f"{sides['left']} / {sides['right']} / {sides['neither']}" if sides else "—"
+        lines.append(f"| {METHOD_NAMES[method]} | {_cell(row)} ({paper}%) | {side_text} |")
+    return lines
+
+
+_LAYOUTS = {"table1": _table1, "scaling": _scaling, "ablation": _ablation, "multimodal": _multimodal}
+
+
+def _all_groups(rows: list[dict]) -> list[str]:
+    lines = [
+        "| method | task | demos | trunk | seeds | successes | rate | 95% CI | per-seed mean ± std |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in sorted(rows, key=lambda r: (r["task"], r["demos"], r["representation"], r["method"])):
+        low, high = r["ci95"]
+        lines.append(
+            f"| {METHOD_NAMES.get(r['method'], r['method'])} | {r['task']} | {r['demos']} | {r['representation']} | "
+            f"{len(r['seeds'])} | {r['successes']}/{r['episodes']} | {100 * r['rate']:.0f}% | "
+            f"{100 * low:.0f}–{100 * high:.0f}% | {100 * r['seed_rate_mean']:.0f} ± {100 * r['seed_rate_std']:.0f}% |"
+        )
+    return lines
+
+
+def _plots(out: Path, rows: list[dict]) -> list[str]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    written = []
+    tasks = sorted({r["task"] for r in rows})
+    varied = [t for t in tasks if len({r["demos"] for r in rows if r["task"] == t}) > 1]
+    if varied:
+        tasks_v = varied
+        fig, axes = plt.subplots(1, len(tasks_v), figsize=(5 * len(tasks_v), 4), squeeze=False)
+        for ax, task in zip(axes[0], tasks_v, strict=True):
+            for key in sorted({(r["method"], r["representation"]) for r in rows if r["task"] == task}):
+                series = sorted(
+                    (r for r in rows if (r["method"], r["representation"]) == key and r["task"] == task),
+                    key=lambda r: r["demos"],
+                )
+                demos = [r["demos"] for r in series]
+                ax.plot(
+                    demos, [100 * r["rate"] for r in series], marker="o", label=f"{METHOD_NAMES[key[0]]} ({key[1]})"
+                )
+                ax.fill_between(
+                    demos, [100 * r["ci95"][0] for r in series], [100 * r["ci95"][1] for r in series], alpha=0.2
+                )
+            ax.set(title=TASK_NAMES.get(task, task), xlabel="demonstrations", ylabel="success (%)", ylim=(0, 100))
+            ax.legend(fontsize=8)
+        fig.tight_layout()
+        fig.savefig(out / "success_vs_demos.png", dpi=100)
+        plt.close(fig)
+        written.append("success_vs_demos.png")
+    keys = sorted({(r["method"], r["representation"]) for r in rows})
+    fig, ax = plt.subplots(figsize=(max(6, 1.8 * len(tasks) * max(1, len(keys)) / 2), 4))
+    width = 0.8 / max(1, len(keys))
+    for i, key in enumerate(keys):
+        xs, ys, errors = [], [], [[], []]
+        for j, task in enumerate(tasks):
+            row = max(
+                (r for r in rows if (r["method"], r["representation"]) == key and r["task"] == task),
+                key=lambda r: r["demos"],
+                default=None,
+            )
+            if row is None:
+                continue
+            xs.append(j + i * width)
+            ys.append(100 * row["rate"])
+            errors[0].append(100 * (row["rate"] - row["ci95"][0]))
+            errors[1].append(100 * (row["ci95"][1] - row["rate"]))
+        ax.bar(xs, ys, width, yerr=errors, capsize=3, label=f"{METHOD_NAMES[key[0]]} ({key[1]})")
+    ax.set_xticks([j + 0.4 - width / 2 for j in range(len(tasks))], [TASK_NAMES.get(t, t) for t in tasks], fontsize=8)
+    ax.set(ylabel="success (%)", ylim=(0, 100))
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "per_task.png", dpi=100)
+    plt.close(fig)
+    written.append("per_task.png")
+    return written
+
+
+def write_report(out: Path, record: dict) -> Path:
+    """Writes tables.md and the PNGs for a results record; returns tables.md."""
+    rows = record["aggregates"]
+    suite = record["suite"]
+    config = record["config"]
+    lines = [
+        f"# lmls bench {suite}",
+        "",
+        f"{record['finished_cells']} runs on {record['machine']['platform']} ({record['machine']['cpus']} CPUs), "
+        f"{record['wall_seconds'] / 60:.1f} min wall, peak memory {record['peak_rss_mb']:.0f} MiB. "
+        f"Trunk: {config['representation']}, frozen, {config['image_size']} px demos, pool grid {config['pool_grid']}, "
+        f"stride {config['stride']}; {config['seeds']} training seed(s) x {config['episodes']} evaluation episodes "
+        f"(starts from base seed 1000, the same for every method), max {config['max_steps']} steps. "
+        "Cells: k/n successes pooled over seeds (rate, 95% Wilson CI); in brackets the paper's real-robot rate.",
+        "",
+    ]
+    layout = _LAYOUTS.get(suite)
+    if layout is not None:
+        lines += [*layout(rows, record), ""]
+    lines += ["## Every group", "", *_all_groups(rows), ""]
+    for name in _plots(out, rows):
+        lines += [f"![{name}]({name})", ""]
+    path = out / "tables.md"
+    path.write_text("\n".join(lines))
+    return path

@@ -1,0 +1,109 @@
+"""`lmls bench`: the smoke suite end to end, resume, refusal to mix, and the paper-layout tables."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from lmls.errors import ConfigError, UnknownNameError
+from lmls.evaluation.bench import SUITES, BenchConfig, resolve, run_bench
+from lmls.evaluation.bench_report import write_report
+
+
+def test_smoke_suite_runs_every_method_on_the_same_starts_then_resumes(tmp_path: Path) -> None:
+    config = BenchConfig("smoke", out=tmp_path / "results", work=tmp_path / "work", progress=False)
+    out = run_bench(config)
+    record = json.loads((out / "results.json").read_text())
+    runs = record["runs"]
+    assert {(r["method"], r["task"], r["representation"]) for r in runs} == {
+        ("lmls", "push", "pretrain"),
+        ("bc", "push", "pretrain"),
+        ("ibc", "push", "pretrain"),
+        ("iql", "push", "pretrain"),
+        ("lmls-nodyn", "push", "pretrain"),
+        ("lmls", "push", "random"),
+        ("lmls", "obstacle-push", "pretrain"),
+        ("bc", "obstacle-push", "pretrain"),
+    }
+    for run in runs:
+        assert run["episodes"] == 2 and run["eval_base_seed"] == 1000 and 0 <= run["successes"] <= 2
+        info = json.loads((Path(run["eval_dir"]) / "eval_info.json").read_text())
+        assert [r["seed"] for r in info["records"]] == [r["seed"] for r in first_records(runs)]  # identical starts
+        assert info["controller"] == run["method"].replace("lmls-nodyn", "lmls")
+    assert all("sides" in r for r in runs if r["task"] == "obstacle-push")
+    assert record["wall_seconds"] > 0 and record["peak_rss_mb"] > 100
+    # the pre-trained trunks never saw the cell's task: push's and obstacle-push's share one without push
+    trunks = sorted(p.name for p in (tmp_path / "work" / "trunks").iterdir())
+    assert trunks == ["pick-place+door-open+dial-turn-1demos-2steps-32px"]
+    tables = (out / "tables.md").read_text()
+    assert "| LMLS, no dynamics | push | 4 | pretrain | 1 | " in tables and (out / "per_task.png").is_file()
+    checkpoints = {run["checkpoint"]: Path(run["checkpoint"]).stat().st_mtime_ns for run in runs}
+    run_bench(config)  # finished cells are reused, not retrained
+    assert {c: Path(c).stat().st_mtime_ns for c in checkpoints} == checkpoints
+    with pytest.raises(ConfigError, match="made with different episodes"):
+        run_bench(BenchConfig("smoke", out=tmp_path / "results", work=tmp_path / "work", episodes=3, progress=False))
+
+
+def first_records(runs: list[dict]) -> list[dict]:
+    return json.loads((Path(runs[0]["eval_dir"]) / "eval_info.json").read_text())["records"]
+
+
+def test_unknown_suite_lists_the_valid_ones() -> None:
+    with pytest.raises(UnknownNameError, match="table1, scaling, ablation, multimodal, smoke"):
+        BenchConfig("table2")
+    with pytest.raises(ConfigError, match="needs --weights-path"):
+        BenchConfig("table1", representation="file")
+
+
+def test_suites_cover_the_paper_and_default_to_its_statistics() -> None:
+    config = resolve(BenchConfig("table1"))
+    assert config.seeds == 3 and config.episodes == 50
+    cells = SUITES.get("table1").cells(config)
+    assert len(cells) == 4 * 4 * 3 and {c.task for c in cells} == {"push", "pick-place", "door-open", "dial-turn"}
+    scaling = SUITES.get("scaling").cells(resolve(BenchConfig("scaling", seeds=1)))
+    assert sorted({c.demos for c in scaling}) == [50, 100, 200, 400, 600] and {c.method for c in scaling} == {
+        "lmls",
+        "bc",
+        "ibc",
+    }
+    ablation = SUITES.get("ablation").cells(resolve(BenchConfig("ablation", seeds=1)))
+    assert {(c.method, c.representation) for c in ablation} == {
+        ("lmls", "pretrain"),
+        ("lmls-nodyn", "pretrain"),
+        ("lmls", "random"),
+    }
+
+
+def test_tables_follow_the_papers_layout(tmp_path: Path) -> None:
+    def row(method: str, task: str, successes: int, representation: str = "pretrain", **extra: object) -> dict:
+        return {
+            "method": method,
+            "task": task,
+            "demos": 100,
+            "representation": representation,
+            "seeds": [0],
+            "episodes": 20,
+            "successes": successes,
+            "rate": successes / 20,
+            "ci95": [0.1, 0.5],
+            "seed_rate_mean": successes / 20,
+            "seed_rate_std": 0.0,
+            **extra,
+        }
+
+    base = {
+        "finished_cells": 3,
+        "machine": {"platform": "test", "cpus": 2},
+        "wall_seconds": 60.0,
+        "peak_rss_mb": 500.0,
+        "config": {"representation": "pretrain", "image_size": 128, "pool_grid": 4, "stride": 2, "seeds": 1}
+        | {"episodes": 20, "max_steps": 150},
+    }
+    write_report(tmp_path, {**base, "suite": "table1", "aggregates": [row("lmls", "push", 9), row("bc", "push", 4)]})
+    tables = (tmp_path / "tables.md").read_text()
+    assert "| Pushing | 9/20 (45%, 10–50) (85%) | 4/20 (20%, 10–50) (70%) | — (70%) | — (65%) |" in tables
+    sides = {"left": 5, "right": 4, "neither": 11}
+    write_report(tmp_path, {**base, "suite": "multimodal", "aggregates": [row("bc", "obstacle-push", 2, sides=sides)]})
+    assert "| BC | 2/20 (10%, 10–50) (0%) | 5 / 4 / 11 |" in (tmp_path / "tables.md").read_text()
