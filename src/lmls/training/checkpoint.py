@@ -29,6 +29,7 @@ __all__ = [
     "load_checkpoint",
     "load_checkpoint_config",
     "load_training_state",
+    "load_weights",
     "resolve_checkpoint",
     "save_checkpoint",
 ]
@@ -100,17 +101,23 @@ def load_checkpoint(path: Path, device: torch.device | str = "cpu") -> tuple[LML
         raise LmlsError(
             f"{folder / 'config.json'}: the field {err} is missing; was it written by lmls train?"
         ) from None
-    tensors = load_file(folder / "model.safetensors")
+    candidates = load_weights(folder, model)
+    return model.to(device).eval(), candidates.to(device), config
+
+
+def load_weights(folder: Path, model: torch.nn.Module) -> torch.Tensor:
+    """Loads a checkpoint folder's model.safetensors into `model`; returns the stored candidate actions."""
+    tensors = load_file(Path(folder) / "model.safetensors")
     candidates = tensors.pop(CANDIDATES_KEY, None)
     if candidates is None:
-        raise LmlsError(f"{folder / 'model.safetensors'}: has no planner candidates ({CANDIDATES_KEY})")
+        raise LmlsError(f"{folder / 'model.safetensors'}: has no stored candidate actions ({CANDIDATES_KEY})")
     try:
         model.load_state_dict(tensors)
     except RuntimeError as err:
         raise LmlsError(
             f"{folder / 'model.safetensors'}: does not match its config.json ({' '.join(str(err).split())[:400]})"
         ) from None
-    return model.to(device).eval(), candidates.to(device), config
+    return candidates
 
 
 def load_training_state(path: Path) -> dict | None:

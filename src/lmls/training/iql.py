@@ -43,7 +43,7 @@ from lmls.models.encoder import EncoderConfig, Trunk, make_trunk
 from lmls.models.gripper import GripperClassifier
 from lmls.models.policies import GoalInputs
 from lmls.training.augment import AugmentConfig
-from lmls.training.checkpoint import CANDIDATES_KEY, resolve_checkpoint, save_checkpoint
+from lmls.training.checkpoint import load_weights, resolve_checkpoint, save_checkpoint
 from lmls.training.frame_features import FrameFeatures
 from lmls.training.sampler import GoalMode, TransitionIndex, labelled_frames, split_episodes
 from lmls.training.trainer import TrainResult, describe_model
@@ -325,7 +325,6 @@ def train_iql(config: IQLTrainConfig) -> TrainResult:
 def load_iql(path: Path | str, device: str = "cpu") -> tuple[IQLPolicy, Any, torch.Tensor, dict]:
     """(IQLPolicy, the d3rlpy algorithm whose actor it holds, stored actions, config) from a checkpoint."""
     d3rlpy = _d3rlpy()
-    from safetensors.torch import load_file
 
     folder = resolve_checkpoint(Path(path))
     saved = json.loads((folder / "config.json").read_text())
@@ -335,12 +334,5 @@ def load_iql(path: Path | str, device: str = "cpu") -> tuple[IQLPolicy, Any, tor
     algo = d3rlpy.algos.IQLConfig.deserialize_from_dict(info["d3rlpy_config"]).create(device=_devices(device)[1])
     algo.create_impl((int(info["observation_dim"]),), int(info["action_dim"]))
     policy = IQLPolicy(Trunk(int(info.get("pool_grid", 1))), int(info["pca_dim"]), algo.impl.modules.policy)
-    tensors = load_file(folder / "model.safetensors")
-    candidates = tensors.pop(CANDIDATES_KEY)
-    try:
-        policy.load_state_dict(tensors)
-    except RuntimeError as err:
-        raise LmlsError(
-            f"{folder / 'model.safetensors'}: does not match its config.json ({' '.join(str(err).split())[:400]})"
-        ) from None
+    candidates = load_weights(folder, policy)
     return policy.to(_devices(device)[0]).eval(), algo, candidates, saved

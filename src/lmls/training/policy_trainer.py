@@ -35,7 +35,13 @@ from lmls.models.encoder import EncoderConfig, Trunk, make_trunk
 from lmls.models.policies import BCPolicy, IBCEnergy
 from lmls.registry import Registry
 from lmls.training.augment import AugmentConfig
-from lmls.training.checkpoint import CANDIDATES_KEY, load_training_state, resolve_checkpoint, save_checkpoint
+from lmls.training.checkpoint import (
+    CANDIDATES_KEY,
+    load_training_state,
+    load_weights,
+    resolve_checkpoint,
+    save_checkpoint,
+)
 from lmls.training.frame_features import FrameFeatures
 from lmls.training.sampler import GoalMode, TransitionIndex, labelled_frames, split_episodes
 from lmls.training.trainer import TrainMode, TrainResult, describe_model
@@ -298,7 +304,7 @@ def train_policy(config: PolicyTrainConfig) -> TrainResult:
     run_dir.mkdir(parents=True, exist_ok=True)
     record = {**config_record(f"baseline {config.method}", config), "method": config.method}
     (run_dir / "config.json").write_text(json.dumps(record, indent=2) + "\n")
-    val_batch = _validation_batch(val_index, config) if val_index is not None else None
+    val_batch = _validation_batch(val_index, config, train_index.actions) if val_index is not None else None
     seconds, samples = 0.0, 0
     bar = tqdm(
         range(start_epoch, config.epochs),
@@ -381,8 +387,9 @@ class _ValidationBatch:
     negatives: np.ndarray | None
 
 
-def _validation_batch(index: TransitionIndex, config: PolicyTrainConfig) -> _ValidationBatch:
-    """Up to 512 validation transitions with fixed goals and counter-examples."""
+def _validation_batch(index: TransitionIndex, config: PolicyTrainConfig, pool: np.ndarray) -> _ValidationBatch:
+    """Up to 512 validation transitions with fixed goals and counter-examples (drawn from `pool`, the training
+    actions, as in training)."""
     rng = np.random.default_rng([config.seed, 53])
     rows = np.sort(rng.choice(len(index), size=min(512, len(index)), replace=False))
     goals = index.goal_frames(rows, config.goal, rng)
@@ -431,7 +438,6 @@ def _validate(
 
 def load_policy(path: Path | str, device: torch.device | str = "cpu") -> tuple[torch.nn.Module, torch.Tensor, dict]:
     """(BC or IBC network in eval mode, stored training actions, config dict) from a checkpoint or run folder."""
-    from safetensors.torch import load_file
 
     folder = resolve_checkpoint(Path(path))
     saved = json.loads((folder / "config.json").read_text())
@@ -442,12 +448,5 @@ def load_policy(path: Path | str, device: torch.device | str = "cpu") -> tuple[t
         )
     info = saved["model"]
     model = POLICY_METHODS.get(name).build(Trunk(int(info.get("pool_grid", 1))), int(info["action_dim"]), info)
-    tensors = load_file(folder / "model.safetensors")
-    candidates = tensors.pop(CANDIDATES_KEY)
-    try:
-        model.load_state_dict(tensors)
-    except RuntimeError as err:
-        raise LmlsError(
-            f"{folder / 'model.safetensors'}: does not match its config.json ({' '.join(str(err).split())[:400]})"
-        ) from None
+    candidates = load_weights(folder, model)
     return model.to(device).eval(), candidates.to(device), saved
