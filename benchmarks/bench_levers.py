@@ -159,6 +159,12 @@ CELLS: dict[str, Cell] = {
         [*FROZEN, "--epochs", "30", "--pool-grid", "4"],
         ["--horizon", "3", "--sequences", "1024"],
     ),
+    "grid4-clean-grasp10": Cell(
+        "execution: a blocking grasp (hand held still for 10 steps while the gripper changes) on clean demos",
+        "push100-clean",
+        [*FROZEN, "--epochs", "30", "--pool-grid", "4"],
+        ["--gripper-steps", "10"],
+    ),
     "grid4-clean-oracle-gripper": Cell(
         "diagnostic: expert gripper on clean demonstrations",
         "push100-clean",

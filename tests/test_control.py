@@ -203,7 +203,7 @@ def test_a_checkpoint_whose_config_does_not_match_its_weights_is_refused(checkpo
 
 def test_oracle_gripper_takes_the_experts_gripper_command() -> None:
     from lmls.control.controller import Action
-    from lmls.evaluation.rollout import run_episode
+    from lmls.evaluation.rollout import Execution, run_episode
     from lmls.sources.metaworld_tasks import SimTask
 
     class FollowsTheExpertButNeverCloses:
@@ -225,12 +225,36 @@ def test_oracle_gripper_takes_the_experts_gripper_command() -> None:
             return original(command, render)
 
         task.step = step  # type: ignore[method-assign]
-        run_episode(task, FollowsTheExpertButNeverCloses(), 3, 60, oracle_gripper=True, executor="command")
+        run_episode(task, FollowsTheExpertButNeverCloses(), 3, 60, execution=Execution("command", oracle_gripper=True))
         assert [s for s, _ in sent] == [1.0 if e > 0 else -1.0 for _, e in sent]
         assert any(e > 0 for _, e in sent)  # the expert closed at some point, so the override mattered
         sent.clear()
-        run_episode(task, FollowsTheExpertButNeverCloses(), 3, 10, oracle_gripper=False, executor="command")
+        run_episode(task, FollowsTheExpertButNeverCloses(), 3, 10, execution=Execution("command"))
         assert all(s == -1.0 for s, _ in sent)
+
+
+def test_a_blocking_grasp_closes_the_fingers_with_the_hand_held_still() -> None:
+    from lmls.control.controller import Action
+    from lmls.evaluation.rollout import Execution, run_episode
+    from lmls.sources.metaworld_tasks import SimTask
+
+    class ClosesWithoutMoving:
+        def reset(self, seed: int | None = None) -> None:
+            pass
+
+        def act(self, image: np.ndarray, goal_image: np.ndarray) -> Action:
+            return Action(motion=np.eye(4), gripper_close=True, done=False, info={})
+
+    with SimTask("push", SimCameraConfig(image_size=32)) as task:
+        record = run_episode(task, ClosesWithoutMoving(), 3, 1, execution=Execution(gripper_steps=10))
+        assert record["sim_steps"] >= 10  # the grasp's steps, then the (zero) motion's
+        task.reset(3)
+        hand = task.env.data.body("hand").xpos.copy()
+        step, count = task.actuate_gripper(True, 10)
+        assert count == 10 and step.state[3] < 0.9  # the fingers closed (1 = open) ...
+        assert np.linalg.norm(task.env.data.body("hand").xpos - hand) < 0.005  # ... and the hand stayed put
+        no_wait = run_episode(task, ClosesWithoutMoving(), 3, 1, execution=Execution())
+        assert no_wait["sim_steps"] < record["sim_steps"]
 
 
 def test_parallel_evaluation_equals_the_serial_run(checkpoint: Path, tmp_path: Path) -> None:

@@ -41,7 +41,7 @@ from lmls.sources.collect import episode_seed
 from lmls.sources.metaworld_tasks import TASKS, SimTask
 from lmls.sources.sim_camera import SimCameraConfig
 
-__all__ = ["CONTROLLERS", "EXECUTORS", "EvalConfig", "EvalResult", "evaluate", "run_episode"]
+__all__ = ["CONTROLLERS", "EXECUTORS", "EvalConfig", "EvalResult", "Execution", "evaluate", "run_episode"]
 
 
 def _servo(task: SimTask, motion: np.ndarray, close: bool | None, substeps: int, tolerance: float) -> tuple:
@@ -96,14 +96,17 @@ class EvalConfig:
     """servo: at most this many simulator steps per action."""
     tolerance: float = 0.002
     """servo: stop early once the camera is this close to its target, metres."""
+    gripper_steps: int = 0
+    """Simulator steps the hand holds still while the gripper opens or closes, as a real gripper's blocking
+    grasp (0: the gripper moves with the arm, Meta-World's default)."""
 
     def __post_init__(self) -> None:
         TASKS.get(self.task)
         if self.controller is not None:
             CONTROLLERS.get(self.controller)
         EXECUTORS.get(self.executor)
-        if self.substeps < 1 or self.tolerance <= 0:
-            raise ConfigError(f"substeps must be >= 1 and tolerance > 0, got {self.substeps} and {self.tolerance}")
+        if self.substeps < 1 or self.tolerance <= 0 or self.gripper_steps < 0:
+            raise ConfigError("substeps must be >= 1, tolerance > 0 and gripper_steps >= 0")
         if self.episodes < 1 or self.max_steps < 1 or self.workers < 1:
             raise ConfigError("episodes, max_steps and workers must be >= 1")
 
@@ -149,24 +152,39 @@ def _default_out(checkpoint: Path, config: EvalConfig) -> Path:
     return checkpoint.parent.parent / f"{name}-{checkpoint.name}"
 
 
+@dataclass(frozen=True)
+class Execution:
+    """How a controller's actions reach the simulated arm."""
+
+    executor: str = "servo"
+    """servo (drive the camera to its target pose) or command (one Meta-World step per action)."""
+    substeps: int = 8
+    """servo: at most this many simulator steps per action."""
+    tolerance: float = 0.002
+    """servo: stop early once the camera is this close to its target, metres."""
+    gripper_steps: int = 0
+    """Simulator steps the hand holds still while the gripper changes state (0: move and grip at once)."""
+    oracle_gripper: bool = False
+    """Diagnostic: the scripted expert decides the gripper."""
+
+
 def run_episode(
     task: SimTask,
     controller: Controller,
     seed: int,
     max_steps: int,
     frames: list[np.ndarray] | None = None,
-    oracle_gripper: bool = False,
-    executor: str = "servo",
-    substeps: int = 8,
-    tolerance: float = 0.002,
+    execution: Execution | None = None,
 ) -> dict[str, object]:
     """One closed-loop episode from the start drawn from `seed`; returns its record."""
-    execute = EXECUTORS.get(executor)
+    execution = execution or Execution()
+    execute = EXECUTORS.get(execution.executor)
     goal, expert_solved = task.expert_goal(seed, task.spec.max_steps)
     step = task.reset(seed)
     controller.reset(seed)
     success, steps, distance, done, sim_steps = False, 0, float("nan"), False, 0
     object_x = [float(step.state[4])]  # Meta-World's object x: which way round an obstacle it went
+    closed = False  # the gripper is open after a reset
     started = time.perf_counter()
     for steps in range(1, max_steps + 1):  # noqa: B007 - steps is the episode length afterwards
         action = controller.act(step.image, goal)
@@ -176,8 +194,12 @@ def run_episode(
         if action.done:
             done = True
             break
-        close = bool(task.expert_action()[3] > 0) if oracle_gripper else action.gripper_close
-        step, simulated = execute(task, action.motion, close, substeps, tolerance)
+        close = bool(task.expert_action()[3] > 0) if execution.oracle_gripper else action.gripper_close
+        if execution.gripper_steps and bool(close) != closed:  # a blocking grasp or release, hand held still
+            step, simulated = task.actuate_gripper(bool(close), execution.gripper_steps)
+            sim_steps += simulated
+        closed = bool(close)
+        step, simulated = execute(task, action.motion, close, execution.substeps, execution.tolerance)
         sim_steps += simulated
         object_x.append(float(step.state[4]))
         success = success or step.success
@@ -222,17 +244,10 @@ def _run_job(k: int) -> dict[str, object]:
     frames: list[np.ndarray] | None = [] if k < config.videos else None
     seed = episode_seed(config.seed, k)
     _WORKER["task"].select_expert(k)  # type: ignore[union-attr]  # the goal's expert, in turn as in collect
-    record = run_episode(
-        _WORKER["task"],
-        _WORKER["controller"],
-        seed,
-        config.max_steps,
-        frames,
-        config.oracle_gripper,
-        config.executor,
-        config.substeps,
-        config.tolerance,
+    execution = Execution(
+        config.executor, config.substeps, config.tolerance, config.gripper_steps, config.oracle_gripper
     )
+    record = run_episode(_WORKER["task"], _WORKER["controller"], seed, config.max_steps, frames, execution)
     record["episode"] = k
     if frames:
         _write_video(out / f"rollout-{k:03d}.mp4", frames, config.video_fps)
@@ -290,6 +305,7 @@ def evaluate(config: EvalConfig) -> EvalResult:
         "controller": config.controller,
         "oracle_gripper": config.oracle_gripper,
         "executor": config.executor,
+        "gripper_steps": config.gripper_steps,
         "episodes": len(records),
         "successes": successes,
         "success_rate": successes / len(records),

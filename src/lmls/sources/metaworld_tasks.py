@@ -204,6 +204,15 @@ class SimTask:
         assert step is not None
         return SimStep(self.render(), step.camera_pose, step.state, step.reward, step.success, step.info), count
 
+    def actuate_gripper(self, close: bool, steps: int) -> tuple[SimStep, int]:
+        """Opens or closes the gripper over `steps` simulator steps, the hand's target held where it is."""
+        command = np.array([0.0, 0.0, 0.0, 1.0 if close else -1.0])
+        step = None
+        for _ in range(steps):
+            step = self.step(command, render=False)
+        assert step is not None
+        return SimStep(self.render(), step.camera_pose, step.state, step.reward, step.success, step.info), steps
+
     def expert_goal(self, seed: int, max_steps: int, settle_steps: int = 5) -> tuple[np.ndarray, bool]:
         """(goal image, solved): runs the expert from the configuration of `seed` without
         rendering until the task is solved, then `settle_steps` more, and renders the final view."""
