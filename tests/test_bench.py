@@ -61,7 +61,7 @@ def test_suites_cover_the_paper_and_default_to_its_statistics() -> None:
     config = resolve(BenchConfig("table1"))
     assert config.seeds == 3 and config.episodes == 50
     cells = SUITES.get("table1").cells(config)
-    assert len(cells) == 4 * 4 * 3 and {c.task for c in cells} == {"push", "pick-place", "door-open", "dial-turn"}
+    assert len(cells) == 5 * 4 * 3 and {c.task for c in cells} == {"push", "pick-place", "door-open", "dial-turn"}
     scaling = SUITES.get("scaling").cells(resolve(BenchConfig("scaling", seeds=1)))
     assert sorted({c.demos for c in scaling}) == [50, 100, 200, 400, 600] and {c.method for c in scaling} == {
         "lmls",
@@ -103,7 +103,7 @@ def test_tables_follow_the_papers_layout(tmp_path: Path) -> None:
     }
     write_report(tmp_path, {**base, "suite": "table1", "aggregates": [row("lmls", "push", 9), row("bc", "push", 4)]})
     tables = (tmp_path / "tables.md").read_text()
-    assert "| Pushing | 9/20 (45%, 10–50) (85%) | 4/20 (20%, 10–50) (70%) | — (70%) | — (65%) |" in tables
+    assert "| Pushing | 9/20 (45%, 10–50) (85%) | 4/20 (20%, 10–50) (70%) | — (70%) | — (65%) | — (—) |" in tables
     sides = {"left": 5, "right": 4, "neither": 11}
     write_report(tmp_path, {**base, "suite": "multimodal", "aggregates": [row("bc", "obstacle-push", 2, sides=sides)]})
     assert "| BC | 2/20 (10%, 10–50) (0%) | 5 / 4 / 11 |" in (tmp_path / "tables.md").read_text()

@@ -140,7 +140,7 @@ def _grid(methods: tuple[str, ...], tasks: tuple[str, ...], demos: tuple[int, ..
 
 
 def _table1(c: BenchConfig) -> list[Cell]:
-    return _grid(("lmls", "bc", "ibc", "iql"), PAPER_TASKS, (100,), c.representation, c.seeds)
+    return _grid(("lmls", "bc", "ibc", "iql", "random"), PAPER_TASKS, (100,), c.representation, c.seeds)
 
 
 def _scaling(c: BenchConfig) -> list[Cell]:
@@ -155,7 +155,7 @@ def _ablation(c: BenchConfig) -> list[Cell]:
 
 
 def _multimodal(c: BenchConfig) -> list[Cell]:
-    return _grid(("lmls", "bc", "iql"), ("obstacle-push",), (100,), c.representation, c.seeds)
+    return _grid(("lmls", "bc", "iql", "random"), ("obstacle-push",), (100,), c.representation, c.seeds)
 
 
 def _smoke(c: BenchConfig) -> list[Cell]:

@@ -57,6 +57,10 @@ def _cell(row: dict | None) -> str:
     return f"{row['successes']}/{row['episodes']} ({100 * row['rate']:.0f}%, {100 * low:.0f}–{100 * high:.0f})"
 
 
+def _paper(value: int | None) -> str:
+    return "—" if value is None else f"{value}%"
+
+
 def _find(rows: list[dict], **match: object) -> dict | None:
     for row in rows:
         if all(row[k] == v for k, v in match.items()):
@@ -70,13 +74,15 @@ def _main_representation(rows: list[dict], record: dict) -> str:
 
 def _table1(rows: list[dict], record: dict) -> list[str]:
     rep = _main_representation(rows, record)
-    methods = ["lmls", "bc", "ibc", "iql"]
+    methods = ["lmls", "bc", "ibc", "iql", "random"]
     lines = [
         "| task | " + " | ".join(f"{METHOD_NAMES[m]} (paper)" for m in methods) + " |",
         "|---|" + "---|" * len(methods),
     ]
     for task, paper in PAPER["table1"].items():
-        cells = [f"{_cell(_find(rows, method=m, task=task, representation=rep))} ({paper[m]}%)" for m in methods]
+        cells = [
+            f"{_cell(_find(rows, method=m, task=task, representation=rep))} ({_paper(paper.get(m))})" for m in methods
+        ]
         lines.append(f"| {TASK_NAMES[task]} | " + " | ".join(cells) + " |")
     return lines
 
@@ -121,11 +127,12 @@ def _ablation(rows: list[dict], record: dict) -> list[str]:
 def _multimodal(rows: list[dict], record: dict) -> list[str]:
     rep = _main_representation(rows, record)
     lines = ["| method | success (paper) | episodes passing left / right / neither |", "|---|---|---|"]
-    for method, paper in PAPER["multimodal"].items():
+    for method in ("lmls", "bc", "iql", "random"):
         row = _find(rows, method=method, task="obstacle-push", representation=rep)
         sides = row.get("sides") if row else None
         side_text = f"{sides['left']} / {sides['right']} / {sides['neither']}" if sides else "—"
-        lines.append(f"| {METHOD_NAMES[method]} | {_cell(row)} ({paper}%) | {side_text} |")
+        paper = _paper(PAPER["multimodal"].get(method))
+        lines.append(f"| {METHOD_NAMES[method]} | {_cell(row)} ({paper}) | {side_text} |")
     return lines
 
 
