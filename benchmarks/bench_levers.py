@@ -59,6 +59,8 @@ class Cell:
     """Extra `lmls eval` arguments (planner settings)."""
     checkpoint: str = "best"
     """Which checkpoint of the run to evaluate: best (lowest validation InfoNCE) or last."""
+    revision: str = ""
+    """A code change the run needs that its arguments do not show (it enters the run's folder name)."""
 
 
 CELLS: dict[str, Cell] = {
@@ -159,6 +161,12 @@ CELLS: dict[str, Cell] = {
         [*FROZEN, "--epochs", "30", "--pool-grid", "4"],
         ["--horizon", "3", "--sequences", "1024"],
     ),
+    "grid4-clean-floor": Cell(
+        "standardisation: trunk-feature std floored at 1% of the mean (was 1e-6: dead features blew up)",
+        "push100-clean",
+        [*FROZEN, "--epochs", "30", "--pool-grid", "4"],
+        revision="stdfloor",
+    ),
     "grid4-clean-grasp10": Cell(
         "execution: a blocking grasp (hand held still for 10 steps while the gripper changes) on clean demos",
         "push100-clean",
@@ -193,7 +201,8 @@ def run_key(cell: Cell) -> str:
     args = list(cell.train)
     if "--epochs" in args:
         del args[args.index("--epochs") : args.index("--epochs") + 2]
-    return f"{cell.dataset}-" + hashlib.sha1(json.dumps(args).encode()).hexdigest()[:8]
+    key = f"{cell.dataset}-" + hashlib.sha1(json.dumps(args).encode()).hexdigest()[:8]
+    return f"{key}-{cell.revision}" if cell.revision else key
 
 
 def run_cell(name: str, cell: Cell, work: Path, episodes: int, max_steps: int, workers: int) -> dict[str, object]:

@@ -153,3 +153,19 @@ def test_pool_grid_keeps_where_things_are(images) -> None:
     assert not torch.allclose(cells, mirrored, atol=1e-3)
     with pytest.raises(ConfigError, match="pool_grid"):
         EncoderConfig(pool_grid=0)
+
+
+def test_standardisation_floors_dead_features() -> None:
+    from lmls.models.encoder import std_floor
+    from lmls.models.policies import GoalInputs
+
+    std = torch.tensor([1.0, 2.0, 3.0, 0.0])  # the last feature never varied in the statistics' frames
+    floored = std_floor(std)
+    assert floored[:3].tolist() == [1.0, 2.0, 3.0] and floored[3] == pytest.approx(0.015)
+    head = ProjectionHead(4, 4)
+    head.set_feature_stats(torch.zeros(4), std)
+    goal_inputs = GoalInputs(4)
+    goal_inputs.set_feature_stats(torch.zeros(4), std)
+    spike = torch.tensor([[0.0, 0.0, 0.0, 1.0]])  # an augmented view where the dead feature fires
+    assert goal_inputs.standardize(spike).abs().max() < 100  # not 10^6
+    assert torch.equal(head.feature_std, goal_inputs.feature_std)

@@ -105,6 +105,17 @@ def make_trunk(
     return trunk
 
 
+def std_floor(std: torch.Tensor) -> torch.Tensor:
+    """Per-feature std for standardising, floored at 1% of the mean std.
+
+    A trunk feature that is (nearly) constant in the frames the statistics come from, e.g. a
+    ReLU cell that is zero there, would otherwise be divided by ~0: measured on push with a 4 x 4
+    pooled random-init trunk, 879 of 8,192 features had std 0 and augmented views then reached
+    z-scores of 10^6, so a single feature decided the embedding.
+    """
+    return std.clamp_min(max(1e-6, 0.01 * float(std.mean())))
+
+
 class ProjectionHead(nn.Module):
     """Trunk features (B, F) -> L2-normalised embeddings (B, D): [standardise] -> ReLU -> Linear."""
 
@@ -118,7 +129,7 @@ class ProjectionHead(nn.Module):
     def set_feature_stats(self, mean: torch.Tensor, std: torch.Tensor) -> None:
         """Uses these per-feature statistics to standardise inputs (ignored if not `standardize`)."""
         self.feature_mean.copy_(mean)
-        self.feature_std.copy_(std.clamp_min(1e-6))
+        self.feature_std.copy_(std_floor(std))
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         if self.standardize:

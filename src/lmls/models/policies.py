@@ -22,7 +22,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from lmls.models.encoder import Trunk
+from lmls.models.encoder import Trunk, std_floor
 from lmls.models.gripper import GripperClassifier
 
 __all__ = ["BCPolicy", "GoalInputs", "IBCEnergy"]
@@ -38,8 +38,9 @@ class GoalInputs(nn.Module):
         self.register_buffer("feature_std", torch.ones(feature_dim))
 
     def set_feature_stats(self, mean: torch.Tensor, std: torch.Tensor) -> None:
+        """Standardise with these statistics (std floored: `std_floor`)."""
         self.feature_mean.copy_(mean)
-        self.feature_std.copy_(std.clamp_min(1e-6))
+        self.feature_std.copy_(std_floor(std))
 
     def standardize(self, features: torch.Tensor) -> torch.Tensor:
         return (features - self.feature_mean) / self.feature_std
