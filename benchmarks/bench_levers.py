@@ -167,6 +167,28 @@ CELLS: dict[str, Cell] = {
         [*FROZEN, "--epochs", "30", "--pool-grid", "4"],
         revision="stdfloor",
     ),
+    "grid4-clean-floor-s1": Cell(
+        "standardisation floor 1% (training seed 1)",
+        "push100-clean",
+        [*FROZEN, "--epochs", "30", "--pool-grid", "4", "--seed", "1"],
+        revision="stdfloor",
+    ),
+    "grid4-clean-nofloor-s1": Cell(
+        "standardisation floor 1e-6 only (as before; training seed 1)",
+        "push100-clean",
+        [*FROZEN, "--epochs", "30", "--pool-grid", "4", "--seed", "1", "--std-floor", "0"],
+    ),
+    "grid4-clean-floor-s2": Cell(
+        "standardisation floor 1% (training seed 2)",
+        "push100-clean",
+        [*FROZEN, "--epochs", "30", "--pool-grid", "4", "--seed", "2"],
+        revision="stdfloor",
+    ),
+    "grid4-clean-nofloor-s2": Cell(
+        "standardisation floor 1e-6 only (as before; training seed 2)",
+        "push100-clean",
+        [*FROZEN, "--epochs", "30", "--pool-grid", "4", "--seed", "2", "--std-floor", "0"],
+    ),
     "grid4-clean-grasp10": Cell(
         "execution: a blocking grasp (hand held still for 10 steps while the gripper changes) on clean demos",
         "push100-clean",

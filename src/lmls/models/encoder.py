@@ -46,6 +46,8 @@ class EncoderConfig:
     """Size of the L2-normalised embedding i (paper: 128)."""
     standardize_features: bool = True
     """Z-score trunk features with dataset statistics before the head (needed for frozen trunks)."""
+    std_floor: float = 0.01
+    """Floor of each feature's std when z-scoring, as a fraction of the mean std (0: only 1e-6)."""
     pool_grid: int = 1
     """Trunk output pooling: 1 is the global average (paper, 512-d); k keeps a k x k grid (512 k^2-d)."""
     # Weights
@@ -58,6 +60,8 @@ class EncoderConfig:
         self.weights = TrunkWeights.parse(self.weights)
         if self.embedding_dim < 1:
             raise ConfigError(f"embedding_dim must be >= 1, got {self.embedding_dim}")
+        if self.std_floor < 0:
+            raise ConfigError(f"std_floor must be >= 0, got {self.std_floor}")
         if not 1 <= self.pool_grid <= 8:
             raise ConfigError(f"pool_grid must be in [1, 8], got {self.pool_grid}")
         if self.weights is TrunkWeights.RANDOM and self.weights_path is not None:
@@ -105,15 +109,15 @@ def make_trunk(
     return trunk
 
 
-def std_floor(std: torch.Tensor) -> torch.Tensor:
-    """Per-feature std for standardising, floored at 1% of the mean std.
+def std_floor(std: torch.Tensor, fraction: float = 0.01) -> torch.Tensor:
+    """Per-feature std for standardising, floored at `fraction` of the mean std (0: at 1e-6 only).
 
     A trunk feature that is (nearly) constant in the frames the statistics come from, e.g. a
     ReLU cell that is zero there, would otherwise be divided by ~0: measured on push with a 4 x 4
     pooled random-init trunk, 879 of 8,192 features had std 0 and augmented views then reached
     z-scores of 10^6, so a single feature decided the embedding.
     """
-    return std.clamp_min(max(1e-6, 0.01 * float(std.mean())))
+    return std.clamp_min(max(1e-6, fraction * float(std.mean())))
 
 
 class ProjectionHead(nn.Module):
@@ -126,10 +130,10 @@ class ProjectionHead(nn.Module):
         self.register_buffer("feature_std", torch.ones(in_dim))
         self.linear = nn.Linear(in_dim, embedding_dim)
 
-    def set_feature_stats(self, mean: torch.Tensor, std: torch.Tensor) -> None:
+    def set_feature_stats(self, mean: torch.Tensor, std: torch.Tensor, floor: float = 0.01) -> None:
         """Uses these per-feature statistics to standardise inputs (ignored if not `standardize`)."""
         self.feature_mean.copy_(mean)
-        self.feature_std.copy_(std_floor(std))
+        self.feature_std.copy_(std_floor(std, floor))
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         if self.standardize:

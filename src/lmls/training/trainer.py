@@ -217,12 +217,14 @@ def _gripper_loss(
     return F.binary_cross_entropy_with_logits(logits, target), accuracy
 
 
-def _set_statistics(model: LMLSModel, embedder: _Embedder, train_index: TransitionIndex, seed: int) -> None:
+def _set_statistics(
+    model: LMLSModel, embedder: _Embedder, train_index: TransitionIndex, seed: int, floor: float = 0.01
+) -> None:
     """Action statistics for F and trunk-feature statistics for the head and G, from training data."""
     actions = torch.from_numpy(train_index.actions)
     model.dynamics.set_action_stats(actions.mean(0).to(embedder.device), actions.std(0).to(embedder.device))
     mean, std = embedder.features.statistics(np.concatenate([train_index.frame, train_index.next_frame]), seed)
-    model.head.set_feature_stats(mean, std)
+    model.head.set_feature_stats(mean, std, floor)
 
 
 def describe_model(config: TrainConfig, ds: EpisodeDataset, train_index: TransitionIndex) -> dict[str, object]:
@@ -279,7 +281,7 @@ def train(config: TrainConfig) -> TrainResult:
         trunk, config.encoder.embedding_dim, geometry.action_dim(config.encoding), config.encoder.standardize_features
     ).to(device)
     embedder = _Embedder(config, ds, model, device)
-    _set_statistics(model, embedder, train_index, config.seed)
+    _set_statistics(model, embedder, train_index, config.seed, config.encoder.std_floor)
     sampler = TransitionSampler(train_index, config.sampler, config.batch_size, config.seed)
     rng = np.random.default_rng([config.seed, 47])
     candidates = torch.from_numpy(
