@@ -48,7 +48,8 @@ def test_unknown_command_and_format_list_the_valid_ones(capsys: pytest.CaptureFi
     code, _, err = run(capsys, "colect")
     assert (
         code == 2
-        and "unknown command 'colect'; available: baseline, collect, demo, eval, import, inspect, pretrain, train"
+        and "unknown command 'colect'; available: "
+        "baseline, bench, collect, demo, eval, import, inspect, pretrain, train"
         in err
     )
     code, _, err = run(capsys, "import", "rosbag")
