@@ -235,6 +235,20 @@ def _negatives(
     return actions[rng.integers(0, len(actions), size=shape)]
 
 
+def _score(
+    method: PolicyMethod,
+    model: torch.nn.Module,
+    f_t: torch.Tensor,
+    f_g: torch.Tensor,
+    actions: np.ndarray,
+    negatives: np.ndarray | None,
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """The method's loss on a batch of features, with its actions and counter-examples moved to the device."""
+    device = f_t.device
+    to = None if negatives is None else torch.from_numpy(negatives).to(device)
+    return method.loss(model, f_t, f_g, torch.from_numpy(actions).to(device), to)
+
+
 def _check_resume(run_dir: Path, config: PolicyTrainConfig) -> dict | None:
     last = run_dir / "checkpoints" / "last"
     if not (last / "config.json").is_file():
@@ -329,13 +343,7 @@ def train_policy(config: PolicyTrainConfig) -> TrainResult:
             goals = train_index.goal_frames(batch, config.goal, epoch_rng)
             f_t, f_g = features(np.concatenate([train_index.frame[batch], goals]), generator, True).split(len(batch))
             negatives = _negatives(config, train_index.actions, len(batch), epoch_rng)
-            loss, parts = method.loss(
-                model,
-                f_t,
-                f_g,
-                torch.from_numpy(train_index.actions[batch]).to(device),
-                None if negatives is None else torch.from_numpy(negatives).to(device),
-            )
+            loss, parts = _score(method, model, f_t, f_g, train_index.actions[batch], negatives)
             if len(gripper_frames):
                 pick = epoch_rng.integers(0, len(gripper_frames), size=config.batch_size)
                 g_features = features(gripper_frames[pick], generator, True)
@@ -417,13 +425,7 @@ def _validate(
                 negatives = batch.negatives
                 if negatives is not None and negatives.ndim == 3:
                     negatives = negatives[part]
-                _, parts = method.loss(
-                    model,
-                    f_t,
-                    f_g,
-                    torch.from_numpy(batch.actions[part]).to(device),
-                    None if negatives is None else torch.from_numpy(negatives).to(device),
-                )
+                _, parts = _score(method, model, f_t, f_g, batch.actions[part], negatives)
                 weight = len(f_t) / len(batch.frames)
                 for key, value in parts.items():
                     name = "val/loss" if key == "loss_action" else f"val/{key}"
