@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -40,7 +41,7 @@ def test_smoke_suite_runs_every_method_on_the_same_starts_then_resumes(tmp_path:
     tables = (out / "tables.md").read_text()
     assert "| LMLS, no dynamics | push | 4 | pretrain | 1 | " in tables and (out / "per_task.png").is_file()
     checkpoints = {run["checkpoint"]: Path(run["checkpoint"]).stat().st_mtime_ns for run in runs}
-    run_bench(config)  # finished cells are reused, not retrained
+    run_bench(replace(config, progress=True))  # finished cells are reused, not retrained (progress is not identity)
     assert {c: Path(c).stat().st_mtime_ns for c in checkpoints} == checkpoints
     with pytest.raises(ConfigError, match="made with different episodes"):
         run_bench(BenchConfig("smoke", out=tmp_path / "results", work=tmp_path / "work", episodes=3, progress=False))

@@ -274,21 +274,17 @@ def _train(config: BenchConfig, cell: Cell, dataset: Path) -> Path:
     encoder = EncoderConfig(weights=weights, weights_path=path, pool_grid=config.pool_grid)
     augment = AugmentConfig(input_size=min(128, int(config.image_size)))
     common = {"dataset": dataset, "stride": config.stride, "seed": cell.seed, "progress": config.progress}
-    method = "lmls" if cell.method == "random" else cell.method
-    settings = {"method": method, "encoder": asdict(encoder), "augment": asdict(augment), **common}
-    if method in ("lmls", "lmls-nodyn"):
-        settings.update(epochs=config.lmls_epochs, negatives=config.negatives, temperature=config.temperature)
-    elif method == "bc":
-        settings.update(epochs=config.bc_epochs)
-    elif method == "ibc":
-        settings.update(epochs=config.ibc_epochs, negatives=config.ibc_negatives, temperature=config.temperature)
-    else:
-        settings.update(steps=config.iql_steps)
+    method = "lmls" if cell.method == "random" else cell.method  # random actions use the LMLS run's candidates
+    trainer = TRAINERS.get(method)
+    budget = trainer.budget(config)
+    identity = {k: v for k, v in common.items() if k != "progress"}  # what the run is, not how it reports
+    settings = {"method": method, "encoder": asdict(encoder), "augment": asdict(augment), **identity, **budget}
     out = config.work / "runs" / f"{dataset.name}-{method}-s{cell.seed}-{_digest(settings)}"
     last = out / "checkpoints" / "last" / "config.json"
-    finished = last.is_file() and (method == "iql" or json.loads(last.read_text())["epoch"] >= settings["epochs"])
+    # epoch-based runs resume to their budget; a step-based (IQL) run is finished once it has a checkpoint
+    finished = last.is_file() and json.loads(last.read_text())["epoch"] >= budget.get("epochs", 0)
     if not finished:
-        TRAINERS.get(method)(config, settings, out, encoder, augment, common)
+        trainer.train(config, settings, out, encoder, augment, common)
     best = out / "checkpoints" / "best"
     return best if (best / "config.json").is_file() else out / "checkpoints" / "last"
 
@@ -339,12 +335,31 @@ def _train_iql(config: BenchConfig, s: dict, out: Path, encoder: Any, augment: A
     train_iql(IQLTrainConfig(out=out, steps=s["steps"], encoder=encoder, augment=augment, **common))
 
 
-TRAINERS: Registry[Callable[..., None]] = Registry("bench method")
-TRAINERS.add("lmls", _train_lmls)
-TRAINERS.add("lmls-nodyn", _train_lmls)
-TRAINERS.add("bc", _train_bc)
-TRAINERS.add("ibc", _train_ibc)
-TRAINERS.add("iql", _train_iql)
+@dataclass(frozen=True)
+class BenchMethod:
+    """How the bench trains one method: its budget from the bench config, and the training call."""
+
+    budget: Callable[[BenchConfig], dict[str, Any]]
+    """The settings that size the run (they enter the run's folder name, so a new budget is a new run)."""
+    train: Callable[..., None]
+    """(config, settings, out, encoder, augment, common) -> None; trains into `out`."""
+
+
+def _lmls_budget(c: BenchConfig) -> dict[str, Any]:
+    return {"epochs": c.lmls_epochs, "negatives": c.negatives, "temperature": c.temperature}
+
+
+TRAINERS: Registry[BenchMethod] = Registry("bench method")
+TRAINERS.add("lmls", BenchMethod(_lmls_budget, _train_lmls))
+TRAINERS.add("lmls-nodyn", BenchMethod(_lmls_budget, _train_lmls))
+TRAINERS.add("bc", BenchMethod(lambda c: {"epochs": c.bc_epochs}, _train_bc))
+TRAINERS.add(
+    "ibc",
+    BenchMethod(
+        lambda c: {"epochs": c.ibc_epochs, "negatives": c.ibc_negatives, "temperature": c.temperature}, _train_ibc
+    ),
+)
+TRAINERS.add("iql", BenchMethod(lambda c: {"steps": c.iql_steps}, _train_iql))
 
 
 def _evaluate(config: BenchConfig, cell: Cell, checkpoint: Path) -> dict:
