@@ -44,7 +44,7 @@ from lmls.training.checkpoint import (
 )
 from lmls.training.frame_features import FrameFeatures
 from lmls.training.sampler import GoalMode, TransitionIndex, labelled_frames, split_episodes
-from lmls.training.trainer import TrainMode, TrainResult, describe_model
+from lmls.training.trainer import TrainMode, TrainResult, describe_model, resolve_device
 
 __all__ = ["POLICY_METHODS", "BCConfig", "IBCConfig", "PolicyTrainConfig", "load_policy", "train_policy"]
 
@@ -220,10 +220,6 @@ _RESUME_FIELDS = (
 )
 
 
-def _device(name: str) -> torch.device:
-    return torch.device("cuda" if name == "auto" and torch.cuda.is_available() else "cpu" if name == "auto" else name)
-
-
 def _negatives(
     config: PolicyTrainConfig, actions: np.ndarray, count: int, rng: np.random.Generator
 ) -> np.ndarray | None:
@@ -273,7 +269,7 @@ def train_policy(config: PolicyTrainConfig) -> TrainResult:
     from tqdm import tqdm
 
     method = POLICY_METHODS.get(config.method)
-    device = _device(config.device)
+    device = resolve_device(config.device)
     torch.manual_seed(config.seed)
     ds = EpisodeDataset(
         config.dataset, stride=config.stride, frame_cache=True, cache_dir=config.cache_dir, progress=config.progress

@@ -49,7 +49,7 @@ from lmls.training.sampler import (
     split_episodes,
 )
 
-__all__ = ["TrainConfig", "TrainMode", "TrainResult", "describe_model", "train"]
+__all__ = ["TrainConfig", "TrainMode", "TrainResult", "describe_model", "resolve_device", "train"]
 
 log = logging.getLogger(__name__)
 
@@ -157,7 +157,8 @@ _RESUME_FIELDS = (
 )
 
 
-def _device(name: str) -> torch.device:
+def resolve_device(name: str) -> torch.device:
+    """The torch device of cuda, cpu or auto (cuda when present)."""
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     return torch.device(name)
@@ -266,7 +267,7 @@ def train(config: TrainConfig) -> TrainResult:
     from torch.utils.tensorboard import SummaryWriter
     from tqdm import tqdm
 
-    device = _device(config.device)
+    device = resolve_device(config.device)
     torch.manual_seed(config.seed)
     ds = EpisodeDataset(
         config.dataset, stride=config.stride, frame_cache=True, cache_dir=config.cache_dir, progress=config.progress
