@@ -140,6 +140,16 @@ CELLS: dict[str, Cell] = {
         "push100-wide-clean",
         [*FROZEN, "--epochs", "30", "--pool-grid", "4"],
     ),
+    "grid4-wide-clean-s1": Cell(
+        "camera (wide) on clean demonstrations (training seed 1)",
+        "push100-wide-clean",
+        [*FROZEN, "--epochs", "30", "--pool-grid", "4", "--seed", "1"],
+    ),
+    "grid4-wide-clean-s2": Cell(
+        "camera (wide) on clean demonstrations (training seed 2)",
+        "push100-wide-clean",
+        [*FROZEN, "--epochs", "30", "--pool-grid", "4", "--seed", "2"],
+    ),
     "grid4-clean200": Cell(
         "data: 200 clean demonstrations instead of 100",
         "push200-clean",

@@ -37,9 +37,11 @@ __all__ = [
     "action_dim",
     "camera_motion_to_robot_motion",
     "check_se3",
+    "clamp_motion",
     "compose",
     "decode_action",
     "encode_action",
+    "from_rotation_vector",
     "identity",
     "interpolate_poses",
     "inverse",
@@ -55,7 +57,11 @@ __all__ = [
     "relative_transforms",
     "robot_motion_to_camera_motion",
     "rotation_angle",
+    "rotation_distance",
+    "rotation_vector",
     "to_opencv_camera",
+    "translation_distance",
+    "with_translation",
 ]
 
 QuatOrder = Literal["xyzw", "wxyz"]
@@ -198,6 +204,51 @@ def rotation_angle(transform: np.ndarray) -> np.ndarray:
     rotation = transform[..., :3, :3]
     cos = (np.trace(rotation, axis1=-2, axis2=-1) - 1.0) / 2.0
     return np.arccos(np.clip(cos, -1.0, 1.0))
+
+
+def rotation_vector(transform: np.ndarray) -> np.ndarray:
+    """Axis-angle vector (..., 3) of each (..., 4, 4) transform's rotation: unit axis times angle (radians)."""
+    rotation = np.asarray(transform, dtype=np.float64)[..., :3, :3]
+    flat = Rotation.from_matrix(rotation.reshape(-1, 3, 3)).as_rotvec()
+    return flat.reshape(*rotation.shape[:-2], 3)
+
+
+def from_rotation_vector(rotvec: np.ndarray, translation: np.ndarray | None = None) -> np.ndarray:
+    """The (..., 4, 4) transform rotating by axis-angle `rotvec` (radians) and translating by `translation`."""
+    rotvec = np.asarray(rotvec, dtype=np.float64)
+    rotation = Rotation.from_rotvec(rotvec.reshape(-1, 3)).as_matrix().reshape(*rotvec.shape[:-1], 3, 3)
+    shift = np.zeros(rotvec.shape) if translation is None else np.asarray(translation, dtype=np.float64)
+    return make_transform(rotation, shift)
+
+
+def clamp_motion(motion: np.ndarray, max_translation: float, max_rotation: float) -> np.ndarray:
+    """A relative motion (4, 4) shortened to at most `max_translation` metres and `max_rotation`
+    radians: the translation is scaled along its direction and the rotation about its axis."""
+    motion = np.asarray(motion, dtype=np.float64)
+    translation = motion[:3, 3]
+    length = float(np.linalg.norm(translation))
+    if length > max_translation:
+        translation = translation * (max_translation / length)
+    rotvec = rotation_vector(motion)
+    angle = float(np.linalg.norm(rotvec))
+    if angle > max_rotation:
+        rotvec = rotvec * (max_rotation / angle)
+    return from_rotation_vector(rotvec, translation)
+
+
+def translation_distance(pose_a: np.ndarray, pose_b: np.ndarray) -> np.ndarray:
+    """Distance in metres between the origins of two (..., 4, 4) poses."""
+    return np.linalg.norm(np.asarray(pose_a)[..., :3, 3] - np.asarray(pose_b)[..., :3, 3], axis=-1)
+
+
+def rotation_distance(pose_a: np.ndarray, pose_b: np.ndarray) -> np.ndarray:
+    """Angle in radians of the rotation between two (..., 4, 4) poses."""
+    return rotation_angle(relative_transform(pose_a, pose_b))
+
+
+def with_translation(pose: np.ndarray, translation: np.ndarray) -> np.ndarray:
+    """`pose` (4, 4) with its translation replaced by `translation` (3,), its rotation kept."""
+    return make_transform(np.asarray(pose, dtype=np.float64)[:3, :3], translation)
 
 
 # --- Frame changes ---------------------------------------------------------------------------
@@ -366,3 +417,50 @@ def decode_action(
     unit = np.where(length > _MIN_STEP, action / np.maximum(length, _MIN_STEP), 0.0)
     step = np.asarray(step_size, dtype=np.float64)[..., None]
     return make_transform(np.broadcast_to(np.eye(3), (*batch, 3, 3)), unit * step)
+
+
+# --- Similarity transforms: scale-free reconstructions (structure from motion) ---------------
+
+__all__ += ["apply_similarity", "compute_similarity_alignment", "scale_translations"]
+
+
+def scale_translations(transform: np.ndarray, scale: float | np.ndarray) -> np.ndarray:
+    """(..., 4, 4) transforms with their translations multiplied by `scale`, rotations kept.
+
+    A change of length unit, e.g. structure-from-motion units to metres: relative
+    transforms of scaled poses are the scaled relative transforms.
+    """
+    transform = np.asarray(transform, dtype=np.float64)
+    scale = np.asarray(scale, dtype=np.float64)
+    return make_transform(transform[..., :3, :3], transform[..., :3, 3] * scale[..., None])
+
+
+def compute_similarity_alignment(
+    source_points: np.ndarray, target_points: np.ndarray, use_scale: bool = True
+) -> tuple[float, np.ndarray]:
+    """Least-squares similarity from (N, 3) `source_points` to (N, 3) `target_points`
+    (Umeyama 1991, eq. 40-42): returns (s, transform_source_to_target) minimising
+    sum |target - (R s source + t)|^2. With `use_scale=False`, s is 1 (a rigid fit).
+    Needs N >= 3 points not all on one line; raises GeometryError otherwise.
+    """
+    source = np.asarray(source_points, dtype=np.float64)
+    target = np.asarray(target_points, dtype=np.float64)
+    if source.ndim != 2 or source.shape[1] != 3 or source.shape != target.shape or len(source) < 3:
+        raise GeometryError(f"alignment needs two (N, 3) point sets with N >= 3, got {source.shape}, {target.shape}")
+    source_mean, target_mean = source.mean(axis=0), target.mean(axis=0)
+    source_centred, target_centred = source - source_mean, target - target_mean
+    covariance = target_centred.T @ source_centred / len(source)  # (3, 3)
+    u, singular, vt = np.linalg.svd(covariance)
+    if singular[1] < 1e-12 * max(singular[0], 1e-300):
+        raise GeometryError("alignment is undetermined: the points lie on a line or coincide")
+    sign = np.array([1.0, 1.0, np.sign(np.linalg.det(u) * np.linalg.det(vt)) or 1.0])
+    rotation = (u * sign) @ vt
+    variance = float(np.mean(np.sum(source_centred**2, axis=1)))
+    scale = float(np.sum(singular * sign) / variance) if use_scale else 1.0
+    return scale, make_transform(rotation, target_mean - scale * rotation @ source_mean)
+
+
+def apply_similarity(poses: np.ndarray, scale: float, transform_source_to_target: np.ndarray) -> np.ndarray:
+    """(..., 4, 4) poses camera->source re-expressed as camera->target after the similarity
+    p_target = R s p_source + t: T_source_to_target · scale_translations(P, s)."""
+    return np.asarray(transform_source_to_target, dtype=np.float64) @ scale_translations(poses, scale)

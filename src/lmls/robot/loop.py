@@ -1,0 +1,414 @@
+"""`lmls run CHECKPOINT --robot NAME`: a controller driving an arm, within safety limits.
+
+At every control tick (5 Hz, the paper's rate) the loop reads the wrist camera
+and the flange pose, asks the controller for an action, and turns it into joint
+set-points:
+
+    camera motion T_c  ->  flange motion T_r = T_cr^-1 T_c T_cr   (lmls.geometry)
+    target = commanded flange pose @ T_r  ->  SafetyFilter.filter_pose
+    joints = IK(target) from the last commanded joints (mink)  ->  SafetyFilter.filter_joints
+    set-points = linear interpolation to `joints` at 100 Hz over one control period
+
+The commanded pose is the forward kinematics of the last queued set-point: a
+position-controlled arm lags its set-points a little, and basing each motion on
+the measured pose would shorten every step by that lag. A set-point thread sends
+the set-points at their deadlines and records how late each one was. Every
+set-point is checked again just before it is sent (`SafetyFilter.check_setpoint`);
+the e-stop (Ctrl-C, space, q or Esc) stops the arm at the next set-point.
+`--no-realtime` (simulated arms only) runs as fast as the computer can and
+reports no timing.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated, Any
+
+import numpy as np
+import tyro
+
+from lmls import geometry
+from lmls.config_io import config_to_dict, save_config
+from lmls.errors import ConfigError, LmlsError
+from lmls.registry import Registry
+from lmls.robot.protocol import Camera, Robot, RobotError, SafetyViolation, UnreachablePoseError
+from lmls.robot.safety import EStop, SafetyFilter, SafetyLimits
+
+__all__ = ["ROBOTS", "RobotSetup", "RunConfig", "RunResult", "SetpointStreamer", "drive", "run_robot", "timing_summary"]
+
+log = logging.getLogger("lmls.robot")
+
+
+@dataclass
+class RobotSetup:
+    """What an adapter provides: the arm, its camera, its kinematics model and (sim) the true hand-eye."""
+
+    robot: Robot
+    camera: Camera
+    kinematics_model: Any
+    """MjModel with the arm's joints and flange site (lmls.robot.panda_scene names)."""
+    hand_eye: np.ndarray | None = None
+    """T_cr known without calibration (simulated arms), else None."""
+    close: Callable[[], None] = lambda: None
+    realtime_only: bool = False
+    """A real arm: --no-realtime is refused."""
+
+
+def _sim_panda(config: RunConfig) -> RobotSetup:
+    from lmls.robot.panda_scene import PandaSceneConfig
+    from lmls.robot.sim_arm import SimArm
+
+    arm = SimArm(PandaSceneConfig(image_size=config.image_size), setpoint_hz=config.setpoint_hz)
+    arm.reset(knob_angle=np.deg2rad(config.sim_knob_deg))
+    return RobotSetup(arm, arm, arm.model, arm.hand_eye(), arm.close)
+
+
+def _franka(config: RunConfig) -> RobotSetup:
+    from lmls.robot.franka import FrankyRobot, OpenCVCamera
+    from lmls.robot.panda_scene import PandaSceneConfig, build_panda
+
+    if config.robot_host is None:
+        raise ConfigError("--robot franka needs --robot-host (the arm's FCI address, e.g. 172.16.0.2)")
+    robot = FrankyRobot(config.robot_host)
+    camera = OpenCVCamera(config.camera, config.image_size)
+    return RobotSetup(robot, camera, build_panda(PandaSceneConfig(with_knob=False)), None, realtime_only=True)
+
+
+ROBOTS: Registry[Callable[[Any], RobotSetup]] = Registry("robot")
+ROBOTS.add("sim-panda", _sim_panda)
+ROBOTS.add("franka", _franka)
+
+
+@dataclass
+class RunConfig:
+    """Run a checkpoint's controller on an arm towards a goal image, within safety limits."""
+
+    checkpoint: Annotated[Path, tyro.conf.Positional]
+    """Checkpoint folder, or a run folder (its checkpoints/last)."""
+    goal: Path
+    """Goal image (PNG or JPEG), from the wrist camera; resized to the checkpoint's image size."""
+    robot: str = "sim-panda"
+    """Arm adapter: sim-panda (MuJoCo Franka Panda with a wrist camera) or franka (franky-control)."""
+    robot_host: str | None = None
+    """franka: the arm's FCI address."""
+    camera: str = "0"
+    """franka: the wrist camera, an OpenCV device index or stream URL."""
+    hand_eye: Path | None = None
+    """JSON from `lmls calibrate` holding T_cr (default for sim-panda: the simulated mount's true one)."""
+    controller: str | None = None
+    """None: the checkpoint's method; random: random training actions."""
+    control_hz: float = 5.0
+    """Controller rate, Hz (the paper's)."""
+    setpoint_hz: float = 100.0
+    """Joint set-point rate, Hz."""
+    max_steps: int = 100
+    """Control steps before the run stops."""
+    realtime: bool = True
+    """Send set-points at their wall-clock deadlines (False: simulated arms only, as fast as possible)."""
+    sim_knob_deg: float = 0.0
+    """sim-panda: the knob's starting angle, degrees."""
+    limits: SafetyLimits = field(default_factory=SafetyLimits)
+    """Safety limits (workspace box, keep-out height, per-step motion, joint speed, clamp or refuse)."""
+    out: Path | None = None
+    """Output folder for run_info.json and the config (default: <run>/robot-<robot>)."""
+    keys: bool = True
+    """Trip the e-stop on space, q or Esc when run from a terminal (Ctrl-C always trips it)."""
+
+    def __post_init__(self) -> None:
+        ROBOTS.get(self.robot)
+        if self.control_hz <= 0 or self.setpoint_hz < self.control_hz:
+            raise ConfigError(
+                f"control_hz must be > 0 and setpoint_hz >= control_hz, got {self.control_hz}, {self.setpoint_hz}"
+            )
+        if self.max_steps < 1:
+            raise ConfigError(f"max_steps must be >= 1, got {self.max_steps}")
+
+    @property
+    def setpoints_per_step(self) -> int:
+        return max(1, round(self.setpoint_hz / self.control_hz))
+
+    @property
+    def image_size(self) -> int:
+        """The checkpoint's image side, pixels (the camera is rendered or resized to it)."""
+        from lmls.training.checkpoint import load_checkpoint_config
+
+        return int(load_checkpoint_config(self.checkpoint)["model"]["image_shape"][0])
+
+
+@dataclass
+class RunResult:
+    steps: int
+    """Control steps taken."""
+    stopped_by: str
+    """done (the controller judged the goal reached), max_steps, e-stop or error."""
+    safety_events: int
+    timing: dict[str, float]
+    out: Path
+
+
+class SetpointStreamer:
+    """Sends queued joint set-points to the robot, each checked by the safety filter first.
+
+    Real time: a thread sends one set-point every period at an absolute deadline
+    (holding the last one when the queue is empty) and records its lateness.
+    Otherwise `drain()` sends everything queued at once.
+    """
+
+    def __init__(self, robot: Robot, safety: SafetyFilter, period: float, estop: EStop, start: np.ndarray) -> None:
+        self.robot = robot
+        self.safety = safety
+        self.period = period
+        self.estop = estop
+        self.last_sent = np.asarray(start, dtype=np.float64)
+        self.last_queued = self.last_sent.copy()
+        self._queue: queue.SimpleQueue[np.ndarray] = queue.SimpleQueue()
+        self.lateness: list[float] = []
+        """Seconds each set-point went out after its deadline (real time only)."""
+        self.holds = 0
+        """Periods with nothing queued, the last set-point held."""
+        self.error: BaseException | None = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def queue(self, setpoints: np.ndarray) -> None:
+        for setpoint in setpoints:
+            self._queue.put(np.asarray(setpoint, dtype=np.float64))
+        if len(setpoints):
+            self.last_queued = np.asarray(setpoints[-1], dtype=np.float64)
+
+    def pending(self) -> int:
+        return self._queue.qsize()
+
+    def _send(self, setpoint: np.ndarray) -> None:
+        self.safety.check_setpoint(self.last_sent, setpoint, self.period)
+        self.robot.send_joint_setpoint(setpoint)
+        self.last_sent = setpoint
+
+    def drain(self) -> None:
+        while not self._queue.empty() and not self.estop.tripped:
+            self._send(self._queue.get())
+
+    def start(self) -> None:
+        self._thread = threading.Thread(target=self._run, name="lmls-setpoints", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        deadline = time.perf_counter()
+        try:
+            while not self._stop.is_set() and not self.estop.tripped:
+                deadline += self.period
+                wait = deadline - time.perf_counter()
+                if wait > 0:
+                    time.sleep(wait)
+                self.lateness.append(max(0.0, time.perf_counter() - deadline))
+                if self._queue.empty():
+                    self.holds += 1
+                    self._send(self.last_sent)
+                else:
+                    self._send(self._queue.get())
+        except BaseException as err:  # a violation or a robot fault: stop the arm, report to the loop
+            self.error = err
+            self.estop.trip(f"set-point thread: {err}")
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+
+
+def timing_summary(
+    lateness: list[float], period: float, control_late: list[float], compute: list[float]
+) -> dict[str, float]:
+    """Jitter and missed deadlines of the set-point and control loops, milliseconds and counts.
+
+    A set-point misses its deadline when it goes out more than half a period late;
+    a control step misses when its computation takes longer than the control period.
+    """
+    late = np.asarray(lateness, dtype=np.float64) * 1e3
+    control = np.asarray(control_late, dtype=np.float64) * 1e3
+    compute_ms = np.asarray(compute, dtype=np.float64) * 1e3
+
+    def stats(values: np.ndarray, prefix: str) -> dict[str, float]:
+        if values.size == 0:
+            return {}
+        return {
+            f"{prefix}_mean_ms": float(values.mean()),
+            f"{prefix}_p50_ms": float(np.percentile(values, 50)),
+            f"{prefix}_p99_ms": float(np.percentile(values, 99)),
+            f"{prefix}_max_ms": float(values.max()),
+        }
+
+    return {
+        "setpoints": int(late.size),
+        "setpoint_missed": int(np.sum(late > period * 1e3 / 2)),
+        **stats(late, "setpoint_lateness"),
+        **stats(control, "control_lateness"),
+        **stats(compute_ms, "control_compute"),
+    }
+
+
+def _load_goal(path: Path, size: int) -> np.ndarray:
+    import av  # noqa: F401 - PyAV is a dependency anyway; images go through OpenCV
+    import cv2
+
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise LmlsError(f"{path}: cannot read the goal image (PNG or JPEG expected)")
+    if image.shape[:2] != (size, size):
+        image = cv2.resize(image, (size, size), interpolation=cv2.INTER_AREA)
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
+def load_hand_eye(path: Path) -> np.ndarray:
+    """T_cr from a `lmls calibrate` JSON (key transform_flange_to_camera)."""
+    try:
+        record = json.loads(Path(path).read_text())
+        return geometry.check_se3(np.asarray(record["transform_flange_to_camera"], dtype=np.float64), str(path))
+    except (OSError, KeyError, ValueError, TypeError) as err:
+        raise LmlsError(f"{path}: not a `lmls calibrate` result with transform_flange_to_camera ({err})") from None
+
+
+def run_robot(config: RunConfig) -> RunResult:
+    """Loads the checkpoint's controller, the goal image and the arm, then `drive`s it."""
+    from lmls.control.loading import load_controller
+
+    goal = _load_goal(config.goal, config.image_size)
+    controller = load_controller(config.checkpoint, config.controller)
+    setup = ROBOTS.get(config.robot)(config)
+    out = config.out or (config.checkpoint.parent / f"robot-{config.robot}")
+    return drive(config, controller, setup, goal, out)
+
+
+def drive(config: RunConfig, controller: Any, setup: RobotSetup, goal: np.ndarray, out: Path) -> RunResult:
+    """Runs `controller` on `setup`'s arm towards `goal` until done, max_steps or the e-stop; writes run_info.json."""
+    from lmls.robot.kinematics import ArmKinematics
+    from lmls.robot.panda_scene import ARM_JOINTS, FLANGE_SITE
+
+    if setup.realtime_only and not config.realtime:
+        setup.close()
+        raise ConfigError(f"--no-realtime is for simulated arms; {config.robot} is a real one")
+    hand_eye = load_hand_eye(config.hand_eye) if config.hand_eye is not None else setup.hand_eye
+    if hand_eye is None:
+        setup.close()
+        raise ConfigError(f"--robot {config.robot} needs --hand-eye (run `lmls calibrate` first)")
+    robot = setup.robot
+    kinematics = ArmKinematics(setup.kinematics_model, ARM_JOINTS, FLANGE_SITE)
+    safety = SafetyFilter(config.limits, robot.joint_lower, robot.joint_upper)
+    try:
+        safety.check_start(kinematics.forward(robot.joint_positions()))
+    except SafetyViolation:
+        setup.close()
+        raise
+    out.mkdir(parents=True, exist_ok=True)
+    save_config(out / "run_config.json", "run", config)
+    period = 1.0 / config.setpoint_hz
+    control_period = 1.0 / config.control_hz
+    records: list[dict[str, object]] = []
+    control_late: list[float] = []
+    compute: list[float] = []
+    stopped_by = "max_steps"
+    gripper: bool | None = None
+    finished = False
+    controller.reset(0)
+    with EStop(keys=config.keys) as estop:
+        streamer = SetpointStreamer(robot, safety, period, estop, robot.joint_positions())
+        if config.realtime:
+            streamer.start()
+        started = time.perf_counter()
+        try:
+            for step in range(config.max_steps):
+                if config.realtime:
+                    tick = started + step * control_period
+                    wait = tick - time.perf_counter()
+                    if wait > 0:
+                        time.sleep(wait)
+                    control_late.append(max(0.0, time.perf_counter() - tick))
+                if estop.tripped:
+                    break
+                began = time.perf_counter()
+                record = _control_step(controller, setup, kinematics, safety, streamer, goal, hand_eye, config)
+                compute.append(time.perf_counter() - began)
+                close = record.pop("gripper_close")
+                if close is not None and close != gripper:
+                    robot.set_gripper(bool(close))
+                    gripper = bool(close)
+                records.append(record)
+                if not config.realtime:
+                    streamer.drain()
+                if record["done"]:
+                    stopped_by = "done"
+                    break
+            while config.realtime and streamer.pending() and not estop.tripped:
+                time.sleep(period)
+            finished = not estop.tripped
+        finally:
+            streamer.close()
+            if not finished:  # e-stop, a fault or an exception: stop where the arm is
+                robot.stop()
+            setup.close()  # otherwise the arm holds its last set-point
+    if estop.tripped:
+        stopped_by = "error" if streamer.error is not None else "e-stop"
+    timing = timing_summary(streamer.lateness, period, control_late, compute) if config.realtime else {}
+    timing["holds"] = streamer.holds
+    info = {
+        "config": config_to_dict(config),
+        "stopped_by": stopped_by,
+        "estop_reason": estop.reason,
+        "steps": len(records),
+        "timing": timing,
+        "safety_events": [e.as_dict() for e in safety.events],
+        "steps_detail": records,
+        "hand_eye": hand_eye.tolist(),
+    }
+    (out / "run_info.json").write_text(json.dumps(info, indent=2) + "\n")
+    if stopped_by == "error":
+        raise RobotError(f"the set-point thread stopped the arm: {streamer.error}; see {out / 'run_info.json'}")
+    return RunResult(len(records), stopped_by, len(safety.events), timing, out)
+
+
+def _control_step(
+    controller: Any,
+    setup: RobotSetup,
+    kinematics: Any,
+    safety: SafetyFilter,
+    streamer: SetpointStreamer,
+    goal: np.ndarray,
+    hand_eye: np.ndarray,
+    config: RunConfig,
+) -> dict[str, object]:
+    """One control tick: image -> action -> safe target -> IK -> queued set-points. Returns its record."""
+    image = setup.camera.read()
+    start = streamer.last_queued
+    pose = kinematics.forward(start)  # the commanded flange pose: a position-controlled arm is heading there
+    action = controller.act(image, goal)
+    record: dict[str, object] = {"done": bool(action.done), "gripper_close": action.gripper_close, "sent": False}
+    record.update({k: float(v) for k, v in action.info.items() if isinstance(v, int | float)})
+    if action.done:
+        return record
+    motion = geometry.camera_motion_to_robot_motion(action.motion, hand_eye)
+    verdict = safety.filter_pose(pose, geometry.compose(pose, motion))
+    record["clamped"] = bool(verdict.events)
+    if verdict.pose is None:
+        return record
+    try:
+        joints = kinematics.inverse(verdict.pose, start)
+    except UnreachablePoseError as err:
+        log.warning("%s", err)
+        record["unreachable"] = True
+        return record
+    checked = safety.filter_joints(start, joints, 1.0 / config.control_hz)
+    if checked.joints is None:
+        return record
+    per_step = config.setpoints_per_step
+    fractions = np.arange(1, per_step + 1)[:, None] / per_step
+    streamer.queue(start + (checked.joints - start) * fractions)
+    record["sent"] = True
+    record["target_xyz"] = np.round(verdict.pose[:3, 3], 5).tolist()
+    return record

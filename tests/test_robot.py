@@ -1,0 +1,398 @@
+"""The robot path: safety limits (fuzzed), kinematics, the simulated Panda, the run loop, hand-eye calibration."""
+
+from __future__ import annotations
+
+import json
+import sys
+import types
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from lmls import geometry
+from lmls.control.controller import Action
+from lmls.errors import SourceError
+from lmls.robot.calibration import CalibrateConfig, calibrate, detect_board, solve_hand_eye
+from lmls.robot.kinematics import ArmKinematics
+from lmls.robot.loop import RobotSetup, RunConfig, drive, timing_summary
+from lmls.robot.panda_scene import ARM_JOINTS, FLANGE_SITE, HOME_JOINTS, build_panda
+from lmls.robot.protocol import Robot, SafetyViolation, UnreachablePoseError
+from lmls.robot.safety import OnViolation, SafetyFilter, SafetyLimits
+
+LIMITS = SafetyLimits()
+JOINT_LOWER = -np.ones(7) * 2.5
+JOINT_UPPER = np.ones(7) * 2.5
+
+
+def _inside(pose: np.ndarray, limits: SafetyLimits) -> bool:
+    p = pose[:3, 3]
+    return bool(np.all(p >= limits.box_min - 1e-9) and np.all(p <= limits.box_max + 1e-9))
+
+
+finite = st.floats(-1e3, 1e3, allow_nan=False)
+adversarial = st.one_of(finite, st.sampled_from([np.nan, np.inf, -np.inf, 1e300, -1e300, 0.0]))
+
+
+@st.composite
+def current_poses(draw: st.DrawFn) -> np.ndarray:
+    low, high = LIMITS.box_min, LIMITS.box_max
+    position = [draw(st.floats(float(a), float(b))) for a, b in zip(low, high, strict=True)]
+    rotvec = [draw(st.floats(-3.0, 3.0)) for _ in range(3)]
+    return geometry.from_rotation_vector(np.array(rotvec), np.array(position))
+
+
+@st.composite
+def targets(draw: st.DrawFn, current: np.ndarray) -> np.ndarray:
+    kind = draw(st.sampled_from(["small", "large", "garbage", "non_rigid"]))
+    if kind == "garbage":
+        return np.array([[draw(adversarial) for _ in range(4)] for _ in range(4)])
+    scale = 0.02 if kind == "small" else 2.0
+    rotvec = np.array([draw(st.floats(-scale * 3, scale * 3)) for _ in range(3)])
+    shift = np.array([draw(st.floats(-scale, scale)) for _ in range(3)])
+    target = geometry.compose(current, geometry.from_rotation_vector(rotvec, shift))
+    if kind == "non_rigid":
+        target[:3, :3] *= draw(st.floats(0.5, 2.0).filter(lambda s: abs(s - 1) > 0.01))
+    return target
+
+
+@settings(max_examples=300, deadline=None)
+@given(data=st.data(), refuse=st.booleans())
+def test_fuzzed_pose_targets_never_leave_the_limits(data: st.DataObject, refuse: bool) -> None:
+    limits = SafetyLimits(on_violation=OnViolation.REFUSE if refuse else OnViolation.CLAMP)
+    current = data.draw(current_poses())
+    target = data.draw(targets(current))
+    verdict = SafetyFilter(limits, JOINT_LOWER, JOINT_UPPER).filter_pose(current, target)
+    if verdict.pose is None:
+        assert verdict.events, "a refusal is always logged"
+        return
+    pose = verdict.pose
+    assert np.all(np.isfinite(pose)) and geometry.is_se3(pose, atol=1e-6)
+    assert _inside(pose, limits)
+    assert geometry.translation_distance(current, pose) <= limits.max_translation + 1e-9
+    assert geometry.rotation_distance(current, pose) <= limits.max_rotation + 1e-6
+    if refuse:
+        np.testing.assert_allclose(pose, target)  # refuse mode never alters a command, it only drops it
+        assert not verdict.events
+    elif not verdict.events:
+        np.testing.assert_allclose(pose, target)
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    start=st.lists(st.floats(-2.4, 2.4), min_size=7, max_size=7),
+    target=st.lists(adversarial, min_size=7, max_size=7),
+    refuse=st.booleans(),
+)
+def test_fuzzed_joint_targets_respect_limits_and_speed(start: list[float], target: list[float], refuse: bool) -> None:
+    limits = SafetyLimits(on_violation=OnViolation.REFUSE if refuse else OnViolation.CLAMP)
+    safety = SafetyFilter(limits, JOINT_LOWER, JOINT_UPPER)
+    verdict = safety.filter_joints(np.array(start), np.array(target), duration=0.2)
+    if verdict.joints is None:
+        assert verdict.events
+        return
+    joints = verdict.joints
+    assert np.all(np.isfinite(joints)) and np.all(joints >= JOINT_LOWER) and np.all(joints <= JOINT_UPPER)
+    assert np.max(np.abs(joints - np.array(start))) / 0.2 <= limits.max_joint_velocity + 1e-9
+    safety.check_setpoint(np.array(start), np.array(start) + (joints - np.array(start)) / 20, 0.01)  # never raises
+
+
+def test_safety_clamps_known_cases_and_the_last_check_refuses() -> None:
+    safety = SafetyFilter(SafetyLimits(), JOINT_LOWER, JOINT_UPPER)
+    current = geometry.make_transform(np.diag([1.0, -1, -1]), np.array([0.5, 0.0, 0.05]))
+    down = geometry.compose(current, geometry.make_transform(np.eye(3), np.array([0.0, 0.0, 0.04])))  # camera z: down
+    verdict = safety.filter_pose(current, down)
+    assert verdict.pose[2, 3] == pytest.approx(LIMITS.min_height) and verdict.events[0].limit == "workspace"
+    far = geometry.with_translation(current, np.array([0.5, 0.3, 0.05]))
+    clamped = safety.filter_pose(current, far).pose
+    assert geometry.translation_distance(current, clamped) == pytest.approx(LIMITS.max_translation)
+    with pytest.raises(SafetyViolation, match="rad/s"):
+        safety.check_setpoint(np.zeros(7), np.full(7, 0.5), 0.01)
+    with pytest.raises(SafetyViolation, match="joint limits"):
+        safety.check_setpoint(np.zeros(7), np.full(7, 3.0), 10.0)
+    with pytest.raises(SafetyViolation, match="outside the workspace"):
+        safety.check_start(geometry.with_translation(current, np.array([1.5, 0.0, 0.3])))
+    with pytest.raises(Exception, match="min_height"):
+        SafetyLimits(min_height=-1.0)
+
+
+@pytest.fixture(scope="module")
+def panda():
+    return build_panda()
+
+
+def test_kinematics_round_trip_and_unreachable(panda) -> None:
+    kinematics = ArmKinematics(panda, ARM_JOINTS, FLANGE_SITE)
+    home = kinematics.forward(HOME_JOINTS)
+    np.testing.assert_allclose(home[:3, 3], [0.55, 0.0, 0.20], atol=2e-3)
+    assert geometry.rotation_distance(home, geometry.make_transform(np.diag([1.0, -1, -1]), home[:3, 3])) < 0.01
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        goal = kinematics.forward(HOME_JOINTS + rng.uniform(-0.2, 0.2, 7))
+        solution = kinematics.inverse(goal, HOME_JOINTS)
+        reached = kinematics.forward(solution)
+        assert geometry.translation_distance(reached, goal) < 1e-3
+        assert geometry.rotation_distance(reached, goal) < 1e-2
+        assert np.all(solution >= kinematics.joint_lower) and np.all(solution <= kinematics.joint_upper)
+    with pytest.raises(UnreachablePoseError, match="the arm was not moved"):
+        kinematics.inverse(geometry.with_translation(home, np.array([2.0, 0.0, 0.2])), HOME_JOINTS)
+
+
+class Scripted:
+    """A controller that asks for the same camera motion every step, optionally tripping something at step k."""
+
+    def __init__(self, motion: np.ndarray, done_at: int | None = None, hook=None) -> None:
+        self.motion, self.done_at, self.hook, self.steps = motion, done_at, hook, 0
+
+    def reset(self, seed: int | None = None) -> None:
+        self.steps = 0
+
+    def act(self, image: np.ndarray, goal: np.ndarray) -> Action:
+        assert image.shape == (48, 48, 3) and image.dtype == np.uint8
+        self.steps += 1
+        if self.hook is not None:
+            self.hook(self.steps)
+        return Action(self.motion, gripper_close=self.steps > 2, done=self.steps == self.done_at)
+
+
+@pytest.fixture
+def arm():
+    from lmls.robot.panda_scene import PandaSceneConfig
+    from lmls.robot.sim_arm import SimArm
+
+    arm = SimArm(PandaSceneConfig(image_size=48))
+    yield arm
+    arm.close()
+
+
+def _config(tmp_path: Path, **kwargs: object) -> RunConfig:
+    return RunConfig(checkpoint=tmp_path / "unused", goal=tmp_path / "unused.png", keys=False, **kwargs)
+
+
+def test_drive_moves_the_camera_by_the_commanded_camera_motion(arm, tmp_path: Path) -> None:
+    assert isinstance(arm, Robot)
+    camera_before = arm.camera_pose()
+    step = geometry.make_transform(np.eye(3), np.array([0.01, -0.005, 0.0]))  # camera frame: right and up
+    setup = RobotSetup(arm, arm, arm.model, arm.hand_eye())
+    result = drive(
+        _config(tmp_path, max_steps=6, realtime=False),
+        Scripted(step),
+        setup,
+        np.zeros((48, 48, 3), np.uint8),
+        tmp_path / "out",
+    )
+    arm.settle(50)
+    moved = geometry.relative_transform(camera_before, arm.camera_pose())
+    np.testing.assert_allclose(moved[:3, 3], [0.06, -0.03, 0.0], atol=4e-3)  # 6 steps, in the camera's own frame
+    assert geometry.rotation_angle(moved) < np.deg2rad(1.0)
+    assert arm.gripper_closed and result.stopped_by == "max_steps" and result.safety_events == 0
+    info = json.loads((tmp_path / "out" / "run_info.json").read_text())
+    assert info["steps"] == 6 and all(s["sent"] for s in info["steps_detail"])
+
+
+def test_realtime_drive_reports_timing_and_stops_when_done(arm, tmp_path: Path) -> None:
+    step = geometry.make_transform(np.eye(3), np.array([0.005, 0.0, 0.0]))
+    setup = RobotSetup(arm, arm, arm.model, arm.hand_eye())
+    result = drive(
+        _config(tmp_path, max_steps=20),
+        Scripted(step, done_at=4),
+        setup,
+        np.zeros((48, 48, 3), np.uint8),
+        tmp_path / "rt",
+    )
+    assert result.stopped_by == "done" and result.steps == 4
+    timing = result.timing
+    assert timing["setpoints"] >= 3 * 20 and 0 <= timing["setpoint_missed"] <= timing["setpoints"]
+    assert timing["setpoint_lateness_p99_ms"] >= timing["setpoint_lateness_p50_ms"] >= 0
+    assert timing["control_compute_mean_ms"] > 0
+
+
+def test_estop_and_limits_stop_the_arm(arm, tmp_path: Path) -> None:
+    import os
+    import signal
+
+    from lmls.robot import loop
+
+    def ctrl_c(step: int) -> None:
+        if step == 3:
+            os.kill(os.getpid(), signal.SIGINT)  # Ctrl-C: the e-stop's handler trips it
+
+    step = geometry.make_transform(np.eye(3), np.array([0.0, 0.0, 0.2]))  # 20 cm towards the table per step
+    setup = RobotSetup(arm, arm, arm.model, arm.hand_eye())
+    goal = np.zeros((48, 48, 3), np.uint8)
+    previous = signal.getsignal(signal.SIGINT)
+    result = drive(
+        _config(tmp_path, max_steps=10, realtime=False), Scripted(step, hook=ctrl_c), setup, goal, tmp_path / "e"
+    )
+    assert signal.getsignal(signal.SIGINT) is previous  # the e-stop's handler is removed afterwards
+    assert result.stopped_by == "e-stop" and result.steps == 3
+    info = json.loads((tmp_path / "e" / "run_info.json").read_text())
+    assert info["estop_reason"] == "Ctrl-C" and not info["steps_detail"][-1]["done"]
+    np.testing.assert_allclose(arm.data.ctrl[:7], arm.joint_positions())  # stopped where it was
+    # Clamping: every step shortened to max_translation, and the flange never below the keep-out height.
+    arm.reset()
+    kinematics = ArmKinematics(arm.model, ARM_JOINTS, FLANGE_SITE)
+    limits = SafetyLimits(max_translation=0.03, min_height=0.12)
+    result = drive(
+        _config(tmp_path, max_steps=6, realtime=False, limits=limits), Scripted(step), setup, goal, tmp_path / "c"
+    )
+    arm.settle(50)
+    assert result.safety_events >= 6
+    assert kinematics.forward(arm.joint_positions())[2, 3] > 0.12 - 5e-3
+    # A start outside the workspace: refused before anything is sent.
+    arm.reset()
+    before = arm.joint_positions()
+    with pytest.raises(SafetyViolation, match="outside the workspace"):
+        drive(
+            _config(tmp_path, limits=SafetyLimits(min_height=0.3)),
+            Scripted(step),
+            setup,
+            np.zeros((48, 48, 3), np.uint8),
+            tmp_path / "s",
+        )
+    np.testing.assert_array_equal(arm.joint_positions(), before)
+    assert loop.ROBOTS.names() == ["sim-panda", "franka"]
+
+
+def test_timing_summary_counts_missed_deadlines() -> None:
+    summary = timing_summary([0.0, 0.001, 0.006, 0.02], 0.01, [0.0], [0.05])
+    assert summary["setpoints"] == 4 and summary["setpoint_missed"] == 2
+    assert summary["setpoint_lateness_max_ms"] == pytest.approx(20.0)
+
+
+def test_franky_adapter_maps_calls_and_says_how_to_install(monkeypatch: pytest.MonkeyPatch) -> None:
+    from lmls.robot.franka import FrankyRobot
+    from lmls.robot.protocol import RobotError
+
+    monkeypatch.setitem(sys.modules, "franky", None)
+    with pytest.raises(RobotError, match="pip install franky-control"):
+        FrankyRobot("172.16.0.2")
+    calls: list[tuple] = []
+
+    class FakeRobot:
+        relative_dynamics_factor = 1.0
+
+        def __init__(self, host: str) -> None:
+            calls.append(("connect", host))
+            self.current_joint_state = types.SimpleNamespace(position=list(HOME_JOINTS))
+            pose = types.SimpleNamespace(matrix=np.eye(4))
+            self.current_cartesian_state = types.SimpleNamespace(pose=types.SimpleNamespace(end_effector_pose=pose))
+
+        def recover_from_errors(self) -> None:
+            calls.append(("recover",))
+
+        def move(self, motion, asynchronous: bool = False) -> None:
+            calls.append(("move", type(motion).__name__, asynchronous, getattr(motion, "q", None)))
+
+    class FakeGripper:
+        def __init__(self, host: str) -> None:
+            pass
+
+        def grasp_async(self, width, speed, force, epsilon_outer=0.0) -> None:
+            calls.append(("grasp", force))
+
+        def open_async(self, speed) -> None:
+            calls.append(("open",))
+
+    fake = types.SimpleNamespace(
+        Robot=FakeRobot,
+        Gripper=FakeGripper,
+        JointMotion=lambda q: types.SimpleNamespace(q=q),
+        JointStopMotion=lambda: types.SimpleNamespace(),
+    )
+    monkeypatch.setitem(sys.modules, "franky", fake)
+    robot = FrankyRobot("172.16.0.2", dynamics_factor=0.05)
+    assert isinstance(robot, Robot)
+    np.testing.assert_allclose(robot.joint_positions(), HOME_JOINTS)
+    robot.send_joint_setpoint(HOME_JOINTS)
+    robot.set_gripper(True)
+    robot.stop()
+    assert calls[0] == ("connect", "172.16.0.2") and ("grasp", 20.0) in calls
+    assert calls[2][2] is True and calls[2][3] == pytest.approx(list(HOME_JOINTS))
+
+
+# --- hand-eye calibration ------------------------------------------------------------------
+
+
+def _synthetic_pairs(rng: np.random.Generator, count: int, noise_mm: float, noise_deg: float):
+    camera_to_flange = geometry.from_rotation_vector(np.array([0.1, -0.2, 1.4]), np.array([0.03, 0.08, 0.02]))
+    target_in_base = geometry.from_rotation_vector(np.array([3.0, 0.1, 0.0]), np.array([0.6, 0.05, 0.0]))
+    flange, target = [], []
+    for _ in range(count):
+        g = geometry.from_rotation_vector(
+            rng.uniform(-0.5, 0.5, 3) + np.array([np.pi, 0, 0]), rng.uniform([0.4, -0.2, 0.3], [0.7, 0.2, 0.5])
+        )
+        c = geometry.compose(geometry.inverse(camera_to_flange), geometry.inverse(g), target_in_base)
+        jitter = geometry.from_rotation_vector(
+            rng.normal(scale=np.deg2rad(noise_deg), size=3), rng.normal(scale=noise_mm / 1e3, size=3)
+        )
+        flange.append(g)
+        target.append(geometry.compose(c, jitter))
+    return np.array(flange), np.array(target), geometry.inverse(camera_to_flange)
+
+
+@pytest.mark.parametrize("method", ["tsai", "park", "horaud", "andreff", "daniilidis"])
+def test_hand_eye_recovers_the_mount_from_noisy_pairs(method: str) -> None:
+    flange, target, truth = _synthetic_pairs(np.random.default_rng(1), 15, noise_mm=0.5, noise_deg=0.1)
+    result = solve_hand_eye(flange, target, method)
+    error_mm = geometry.translation_distance(result.transform_flange_to_camera, truth) * 1e3
+    error_deg = np.rad2deg(geometry.rotation_distance(result.transform_flange_to_camera, truth))
+    assert error_mm < 3.0 and error_deg < 0.5, (method, error_mm, error_deg)
+    assert 0.1 < result.residual_mm < 5.0  # the noise shows in the residual, and it is not zero
+    exact = solve_hand_eye(*_synthetic_pairs(np.random.default_rng(1), 15, 0.0, 0.0)[:2], method)
+    assert exact.residual_mm < 1e-3
+
+
+def test_hand_eye_refuses_degenerate_pairs(tmp_path: Path) -> None:
+    flange, target, _ = _synthetic_pairs(np.random.default_rng(2), 10, 0.0, 0.0)
+    with pytest.raises(SourceError, match="at least 3"):
+        solve_hand_eye(flange[:2], target[:2])
+    translated = flange.copy()
+    translated[:, :3, :3] = flange[0, :3, :3]
+    with pytest.raises(SourceError, match="barely rotates"):
+        solve_hand_eye(translated, target)
+    one_axis = np.array(
+        [geometry.compose(flange[0], geometry.from_rotation_vector(np.array([0, 0, a]))) for a in np.linspace(0, 1, 6)]
+    )
+    with pytest.raises(SourceError, match="same axis"):
+        solve_hand_eye(one_axis, target[:6])
+    pairs = tmp_path / "pairs.json"
+    pairs.write_text(
+        json.dumps(
+            [{"flange_pose": g.tolist(), "target_pose": c.tolist()} for g, c in zip(flange, target, strict=True)]
+        )
+    )
+    result, out, _ = calibrate(CalibrateConfig(pairs, method="all"))
+    saved = json.loads(out.read_text())
+    assert set(saved["all_methods"]) == {"tsai", "park", "horaud", "andreff", "daniilidis"}
+    assert saved["method"] == result.method and np.array(saved["transform_flange_to_camera"]).shape == (4, 4)
+
+
+def test_checkerboard_detection_recovers_the_board_pose() -> None:
+    config = CalibrateConfig(
+        Path("unused"), board_cols=8, board_rows=5, square_size=0.03, intrinsics=(500.0, 500.0, 320.0, 240.0)
+    )
+    squares = np.kron((np.indices((6, 9)).sum(0) % 2), np.ones((60, 60))).astype(np.uint8) * 255
+    board = np.pad(
+        squares, 60, constant_values=255
+    )  # a white margin round 9 x 6 squares (8 x 5 inner corners: not symmetric)
+    truth = geometry.from_rotation_vector(np.array([0.2, -0.15, 0.05]), np.array([-0.09, -0.05, 0.45]))
+    metres_per_pixel = 0.03 / 60
+    board_points = np.array([[0, 0], [board.shape[1], 0], [board.shape[1], board.shape[0]], [0, board.shape[0]]], float)
+    # The first inner corner is the board frame's origin: 2 squares in from the image's corner (margin + 1 square).
+    local = (board_points - 120.0) * metres_per_pixel
+    projected, _ = cv2.projectPoints(
+        np.c_[local, np.zeros(4)], geometry.rotation_vector(truth), truth[:3, 3], config.camera_matrix, None
+    )
+    homography = cv2.getPerspectiveTransform(
+        board_points.astype(np.float32), projected.reshape(4, 2).astype(np.float32)
+    )
+    image = cv2.warpPerspective(board, homography, (640, 480), borderValue=200)
+    found = detect_board(np.repeat(image[..., None], 3, axis=-1), config)
+    assert found is not None
+    assert geometry.translation_distance(found, truth) < 3e-3
+    assert np.rad2deg(geometry.rotation_distance(found, truth)) < 1.0
+    assert detect_board(np.full((480, 640, 3), 128, np.uint8), config) is None
