@@ -200,3 +200,39 @@ def test_bad_names_and_quaternions_are_rejected() -> None:
         g.pose_from_position_quat([np.nan, 0, 0], [0, 0, 0, 1], "xyzw")
     with pytest.raises(GeometryError, match="12 components"):
         g.decode_action(np.zeros(3), "matrix")
+
+
+# --- Similarity transforms -------------------------------------------------------------------
+
+point_sets = arrays(np.float64, (6, 3), elements=finite).filter(
+    lambda p: np.linalg.svd(p - p.mean(0), compute_uv=False)[1] > 0.5
+)
+
+
+@given(point_sets, transforms(), st.floats(0.1, 10.0))
+def test_similarity_alignment_recovers_a_similarity(points: np.ndarray, t: np.ndarray, scale: float) -> None:
+    moved = (t[:3, :3] @ (scale * points).T).T + t[:3, 3]
+    fitted_scale, fitted = g.compute_similarity_alignment(points, moved)
+    assert fitted_scale == pytest.approx(scale, rel=1e-6)
+    np.testing.assert_allclose(fitted, t, atol=1e-6 * max(1.0, scale * np.abs(points).max()))
+    rigid_scale, rigid = g.compute_similarity_alignment(points, moved / scale, use_scale=False)
+    assert rigid_scale == 1.0
+    assert g.is_se3(rigid)
+    np.testing.assert_allclose(rigid[:3, :3], t[:3, :3], atol=1e-6)
+
+
+@given(transforms(), transforms(), transforms(), st.floats(0.1, 10.0))
+def test_similarity_scales_relative_motion(a: np.ndarray, b: np.ndarray, t: np.ndarray, scale: float) -> None:
+    moved = g.apply_similarity(np.stack([a, b]), scale, t)
+    assert g.is_se3(moved)
+    np.testing.assert_allclose(moved[:, :3, 3], (t[:3, :3] @ (scale * np.stack([a, b])[:, :3, 3]).T).T + t[:3, 3])
+    expected = g.scale_translations(g.relative_transform(a, b), scale)
+    np.testing.assert_allclose(g.relative_transform(moved[0], moved[1]), expected, atol=1e-8 * max(1.0, scale * 30))
+
+
+def test_similarity_alignment_rejects_degenerate_points() -> None:
+    with pytest.raises(GeometryError, match="N >= 3"):
+        g.compute_similarity_alignment(np.zeros((2, 3)), np.zeros((2, 3)))
+    line = np.outer(np.arange(5.0), [1.0, 2.0, 3.0])
+    with pytest.raises(GeometryError, match="on a line"):
+        g.compute_similarity_alignment(line, line)

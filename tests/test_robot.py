@@ -396,3 +396,43 @@ def test_checkerboard_detection_recovers_the_board_pose() -> None:
     assert geometry.translation_distance(found, truth) < 3e-3
     assert np.rad2deg(geometry.rotation_distance(found, truth)) < 1.0
     assert detect_board(np.full((480, 640, 3), 128, np.uint8), config) is None
+
+
+# --- the knob task on the simulated Panda (rotation actions) -------------------------------
+
+
+def test_knob_expert_turns_the_knob_and_the_camera_executes_rotations(tmp_path: Path) -> None:
+    from lmls.data.dataset import EpisodeDataset
+    from lmls.sources.collect import CollectConfig, collect
+    from lmls.sources.metaworld_tasks import make_sim_task
+    from lmls.sources.sim_camera import SimCameraConfig
+
+    with make_sim_task("knob", SimCameraConfig(image_size=32)) as task:
+        for seed in (0, 1):
+            step = task.reset(seed)
+            assert not step.success
+            for _ in range(task.spec.max_steps):
+                step = task.step(task.expert_action(), render=False)
+                if step.success:
+                    break
+            assert step.success and step.info["knob_error_deg"] < 8.0
+        task.reset(2)
+        before = task.camera_pose()
+        turn = geometry.from_rotation_vector(np.array([0.0, 0.0, np.deg2rad(10.0)]), np.array([0.01, 0.0, 0.0]))
+        step, _ = task.move_camera(turn, False)
+        moved = geometry.relative_transform(before, step.camera_pose)
+        assert np.rad2deg(geometry.rotation_distance(moved, turn)) < 1.0
+        assert geometry.translation_distance(moved, turn) < 3e-3
+    result = collect(
+        CollectConfig(
+            task="knob", episodes=2, out=tmp_path / "knob", camera=SimCameraConfig(image_size=32), progress=False
+        )
+    )
+    assert result.kept == 2
+    with EpisodeDataset(tmp_path / "knob") as ds:
+        actions = ds.actions(0, "matrix")
+        assert actions.shape[1] == 12
+        rotations = geometry.rotation_angle(geometry.decode_action(actions, "matrix"))
+        assert np.rad2deg(rotations.max()) > 5.0  # the wrist turns: rotation actions are in the data
+    info = json.loads((tmp_path / "knob" / "meta" / "info.json").read_text())
+    assert info["robot_type"] == "panda"

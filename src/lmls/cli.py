@@ -171,15 +171,95 @@ def _run_demo(config: Any) -> None:
     print(f"wrote {report}")
 
 
+# --- label ---------------------------------------------------------------------------------
+
+
+def _run_label(config: Any) -> None:
+    from lmls.data.label_server import make_labeller_server
+    from lmls.data.labels import format_summary, label_dataset
+
+    if not config.interactive:
+        changed, summaries = label_dataset(config)
+        print(format_summary(summaries))
+        if changed:
+            print(f"wrote the labels of episodes {', '.join(map(str, changed))} -> {config.dataset}")
+        return
+    server = make_labeller_server(config.dataset, config.port, config.display_px, config.episode or 0, config.user)
+    host, port = server.server_address[:2]
+    print(
+        f"labelling {config.dataset} at http://{host}:{port}/ (on a remote machine, first "
+        f"`ssh -L {port}:{host}:{port} <machine>`); Ctrl-C stops"
+    )
+    try:
+        server.serve_forever()
+    except KeyboardInterrupt:
+        print("stopped; saved labels are in the dataset")
+    finally:
+        server.server_close()
+
+
+# --- run / calibrate -----------------------------------------------------------------------
+
+
+def _run_run(config: Any) -> None:
+    from lmls.robot.loop import run_robot
+
+    result = run_robot(config)
+    timing = result.timing
+    late = timing.get("setpoint_lateness_p99_ms")
+    shown = f", set-point lateness p99 {late:.1f} ms, {timing['setpoint_missed']} missed" if late is not None else ""
+    print(
+        f"{result.steps} control steps, stopped by {result.stopped_by}, {result.safety_events} safety events"
+        f"{shown} -> {result.out / 'run_info.json'}"
+    )
+
+
+def _run_calibrate(config: Any) -> None:
+    from lmls.robot.calibration import calibrate
+
+    result, out, notes = calibrate(config)
+    for note in notes:
+        print(note)
+    print(
+        f"T_cr by {result.method} from {result.pairs} pairs: target spread {result.residual_mm:.2f} mm, "
+        f"{result.residual_deg:.3f} deg (RMS) -> {out}"
+    )
+
+
+# --- sfm -----------------------------------------------------------------------------------
+
+
+def _run_sfm(config: Any) -> None:
+    from lmls.sources.sfm import run_sfm
+
+    result = run_sfm(config)
+    for video in result.videos:
+        unit = "m" if video.scale_method != "none" else "SfM units (NOT metres: no scale given)"
+        spread = f" (spread {100 * video.scale_spread:.1f}%)" if video.scale_spread is not None else ""
+        print(
+            f"{video.source}: {video.registered_frames}/{video.total_frames} frames registered, "
+            f"{len(video.interpolated)} interpolated, {len(video.dropped)} dropped (--missing {result.missing.value}); "
+            f"scale by {video.scale_method} {video.scale:.4g}{spread}, translations in {unit}; "
+            f"reprojection error {video.reprojection_error:.2f} px"
+        )
+        if video.dropped or video.interpolated:
+            print(f"  dropped frames: {video.dropped}; interpolated frames: {video.interpolated}")
+    print(f"structure from motion of {len(result.videos)} videos in {result.seconds:.1f} s -> {result.root}")
+
+
 # --- registry --------------------------------------------------------------------------------
 
 
 def _commands() -> dict[str, Command]:
+    from lmls.data.labels import LabelConfig
     from lmls.evaluation.bench import BenchConfig
     from lmls.evaluation.demo import DemoConfig
     from lmls.evaluation.rollout import EvalConfig
+    from lmls.robot.calibration import CalibrateConfig
+    from lmls.robot.loop import RunConfig
     from lmls.sources.collect import CollectConfig
     from lmls.sources.importers import IMPORTERS
+    from lmls.sources.sfm import SfmConfig
     from lmls.training.baselines import BASELINES
     from lmls.training.pretrain import PretrainConfig
     from lmls.training.trainer import TrainConfig
@@ -200,6 +280,18 @@ def _commands() -> dict[str, Command]:
     )
     commands["demo"] = Command(
         DemoConfig, _run_demo, "collect, train, evaluate and report on push (what make demo runs)"
+    )
+    commands["label"] = Command(
+        LabelConfig, _run_label, "mark gripper close/open frames of a dataset (web page or frame indices)"
+    )
+    commands["calibrate"] = Command(
+        CalibrateConfig, _run_calibrate, "hand-eye calibration (AX = XB, OpenCV) from flange poses and board views"
+    )
+    commands["run"] = Command(
+        RunConfig, _run_run, "drive an arm (simulated Panda or a Franka) with a checkpoint, within safety limits"
+    )
+    commands["sfm"] = Command(
+        SfmConfig, _run_sfm, "camera poses for every frame of a video by structure from motion (pycolmap)"
     )
     for name in IMPORTERS:
         importer = IMPORTERS.get(name)

@@ -38,7 +38,7 @@ from lmls.errors import ConfigError, LmlsError
 from lmls.evaluation.statistics import wilson_interval
 from lmls.registry import Registry
 from lmls.sources.collect import episode_seed
-from lmls.sources.metaworld_tasks import TASKS, SimTask
+from lmls.sources.metaworld_tasks import TASKS, SimTask, make_sim_task
 from lmls.sources.sim_camera import SimCameraConfig
 
 __all__ = ["CONTROLLERS", "EXECUTORS", "EvalConfig", "EvalResult", "Execution", "evaluate", "run_episode"]
@@ -129,7 +129,7 @@ def _camera_for(checkpoint: Path) -> SimCameraConfig:
 
     saved = load_checkpoint_config(checkpoint)  # the controller has the weights; only the config is needed
     source = saved["model"].get("source", {})
-    camera = source.get("camera") if source.get("kind") == "metaworld" else None
+    camera = source.get("camera") if source.get("kind") in ("metaworld", "panda") else None
     shape = saved["model"]["image_shape"]
     if camera is None:
         return SimCameraConfig(image_size=int(shape[0]))
@@ -233,7 +233,7 @@ def _start_worker(config: EvalConfig, camera: SimCameraConfig, out: Path, thread
     _WORKER["controller"] = load_controller(
         Path(config.checkpoint), config.controller, config.planner, config.policy, config.seed
     )
-    _WORKER["task"] = SimTask(config.task, camera)
+    _WORKER["task"] = make_sim_task(config.task, camera)
     _WORKER["config"], _WORKER["out"] = config, out
 
 

@@ -24,6 +24,7 @@ from __future__ import annotations
 import json
 import logging
 import queue
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -38,7 +39,7 @@ from lmls import geometry
 from lmls.config_io import config_to_dict, save_config
 from lmls.errors import ConfigError, LmlsError
 from lmls.registry import Registry
-from lmls.robot.protocol import Camera, Robot, RobotError, SafetyViolation, UnreachablePoseError
+from lmls.robot.protocol import Camera, Robot, RobotError, UnreachablePoseError
 from lmls.robot.safety import EStop, SafetyFilter, SafetyLimits
 
 __all__ = ["ROBOTS", "RobotSetup", "RunConfig", "RunResult", "SetpointStreamer", "drive", "run_robot", "timing_summary"]
@@ -59,15 +60,31 @@ class RobotSetup:
     close: Callable[[], None] = lambda: None
     realtime_only: bool = False
     """A real arm: --no-realtime is refused."""
+    goal: np.ndarray | None = None
+    """A goal image the adapter renders itself (simulated arms), used when no --goal is given."""
+    outcome: Callable[[], dict[str, object]] | None = None
+    """Simulated arms: whether the task was achieved, read after the run."""
 
 
 def _sim_panda(config: RunConfig) -> RobotSetup:
-    from lmls.robot.panda_scene import PandaSceneConfig
-    from lmls.robot.sim_arm import SimArm
+    """The knob scene from `sim_seed`'s start; without --goal, the goal image is the scripted expert's end view."""
+    from lmls.sources.panda_knob import KnobTask
+    from lmls.sources.sim_camera import SimCameraConfig
 
-    arm = SimArm(PandaSceneConfig(image_size=config.image_size), setpoint_hz=config.setpoint_hz)
-    arm.reset(knob_angle=np.deg2rad(config.sim_knob_deg))
-    return RobotSetup(arm, arm, arm.model, arm.hand_eye(), arm.close)
+    task = KnobTask("knob", SimCameraConfig(image_size=config.image_size), setpoint_hz=config.setpoint_hz)
+    goal = None
+    if config.goal is None:
+        goal, solved = task.expert_goal(config.sim_seed, task.spec.max_steps)
+        if not solved:
+            task.close()
+            raise RobotError(f"the scripted knob expert did not solve start {config.sim_seed}; pick another --sim-seed")
+    task.reset(config.sim_seed)
+    arm = task.arm
+
+    def outcome() -> dict[str, object]:
+        return {"success": task.success(), "knob_error_deg": task.knob_error_deg()}
+
+    return RobotSetup(arm, arm, arm.model, arm.hand_eye(), task.close, goal=goal, outcome=outcome)
 
 
 def _franka(config: RunConfig) -> RobotSetup:
@@ -92,8 +109,9 @@ class RunConfig:
 
     checkpoint: Annotated[Path, tyro.conf.Positional]
     """Checkpoint folder, or a run folder (its checkpoints/last)."""
-    goal: Path
-    """Goal image (PNG or JPEG), from the wrist camera; resized to the checkpoint's image size."""
+    goal: Path | None = None
+    """Goal image (PNG or JPEG), from the wrist camera, resized to the checkpoint's image size
+    (sim-panda without one: the scripted knob expert's final view from --sim-seed's start)."""
     robot: str = "sim-panda"
     """Arm adapter: sim-panda (MuJoCo Franka Panda with a wrist camera) or franka (franky-control)."""
     robot_host: str | None = None
@@ -112,8 +130,8 @@ class RunConfig:
     """Control steps before the run stops."""
     realtime: bool = True
     """Send set-points at their wall-clock deadlines (False: simulated arms only, as fast as possible)."""
-    sim_knob_deg: float = 0.0
-    """sim-panda: the knob's starting angle, degrees."""
+    sim_seed: int = 1000
+    """sim-panda: the knob task's start (knob angle, goal turn, hand offset) drawn from this seed."""
     limits: SafetyLimits = field(default_factory=SafetyLimits)
     """Safety limits (workspace box, keep-out height, per-step motion, joint speed, clamp or refuse)."""
     out: Path | None = None
@@ -144,6 +162,8 @@ class RunConfig:
 
 @dataclass
 class RunResult:
+    """What a run did."""
+
     steps: int
     """Control steps taken."""
     stopped_by: str
@@ -151,6 +171,8 @@ class RunResult:
     safety_events: int
     timing: dict[str, float]
     out: Path
+    outcome: dict[str, object] | None = None
+    """Simulated arms: the task's success and error after the run."""
 
 
 class SetpointStreamer:
@@ -173,6 +195,8 @@ class SetpointStreamer:
         """Seconds each set-point went out after its deadline (real time only)."""
         self.holds = 0
         """Periods with nothing queued, the last set-point held."""
+        self.overruns = 0
+        """Times the thread fell more than a period behind and re-anchored its clock instead of catching up."""
         self.error: BaseException | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -200,14 +224,20 @@ class SetpointStreamer:
         self._thread.start()
 
     def _run(self) -> None:
-        deadline = time.perf_counter()
+        deadline = sent_at = time.perf_counter()
         try:
             while not self._stop.is_set() and not self.estop.tripped:
                 deadline += self.period
-                wait = deadline - time.perf_counter()
+                # Never closer than one period to the previous set-point: the safety check assumes that spacing.
+                wait = max(deadline, sent_at + self.period) - time.perf_counter()
                 if wait > 0:
                     time.sleep(wait)
-                self.lateness.append(max(0.0, time.perf_counter() - deadline))
+                now = time.perf_counter()
+                self.lateness.append(max(0.0, now - deadline))
+                if now - deadline > self.period:  # a stall: re-anchor the clock rather than burst to catch up
+                    self.overruns += 1
+                    deadline = now
+                sent_at = now
                 if self._queue.empty():
                     self.holds += 1
                     self._send(self.last_sent)
@@ -279,33 +309,39 @@ def run_robot(config: RunConfig) -> RunResult:
     """Loads the checkpoint's controller, the goal image and the arm, then `drive`s it."""
     from lmls.control.loading import load_controller
 
-    goal = _load_goal(config.goal, config.image_size)
+    goal = _load_goal(config.goal, config.image_size) if config.goal is not None else None
     controller = load_controller(config.checkpoint, config.controller)
     setup = ROBOTS.get(config.robot)(config)
+    goal = goal if goal is not None else setup.goal
+    if goal is None:
+        setup.close()
+        raise ConfigError(f"--robot {config.robot} needs --goal (a goal image from its wrist camera)")
     out = config.out or (config.checkpoint.parent / f"robot-{config.robot}")
     return drive(config, controller, setup, goal, out)
 
 
 def drive(config: RunConfig, controller: Any, setup: RobotSetup, goal: np.ndarray, out: Path) -> RunResult:
-    """Runs `controller` on `setup`'s arm towards `goal` until done, max_steps or the e-stop; writes run_info.json."""
+    """Runs `controller` on `setup`'s arm towards `goal` until done, max_steps or the e-stop; writes run_info.json.
+    The setup is closed afterwards, whatever happens."""
+    try:
+        return _drive(config, controller, setup, goal, out)
+    finally:
+        setup.close()
+
+
+def _drive(config: RunConfig, controller: Any, setup: RobotSetup, goal: np.ndarray, out: Path) -> RunResult:
     from lmls.robot.kinematics import ArmKinematics
     from lmls.robot.panda_scene import ARM_JOINTS, FLANGE_SITE
 
     if setup.realtime_only and not config.realtime:
-        setup.close()
         raise ConfigError(f"--no-realtime is for simulated arms; {config.robot} is a real one")
     hand_eye = load_hand_eye(config.hand_eye) if config.hand_eye is not None else setup.hand_eye
     if hand_eye is None:
-        setup.close()
         raise ConfigError(f"--robot {config.robot} needs --hand-eye (run `lmls calibrate` first)")
     robot = setup.robot
     kinematics = ArmKinematics(setup.kinematics_model, ARM_JOINTS, FLANGE_SITE)
     safety = SafetyFilter(config.limits, robot.joint_lower, robot.joint_upper)
-    try:
-        safety.check_start(kinematics.forward(robot.joint_positions()))
-    except SafetyViolation:
-        setup.close()
-        raise
+    safety.check_start(kinematics.forward(robot.joint_positions()))
     out.mkdir(parents=True, exist_ok=True)
     save_config(out / "run_config.json", "run", config)
     period = 1.0 / config.setpoint_hz
@@ -317,6 +353,9 @@ def drive(config: RunConfig, controller: Any, setup: RobotSetup, goal: np.ndarra
     gripper: bool | None = None
     finished = False
     controller.reset(0)
+    switch_interval = sys.getswitchinterval()
+    if config.realtime:
+        sys.setswitchinterval(min(switch_interval, period / 10))  # the set-point thread gets the GIL promptly
     with EStop(keys=config.keys) as estop:
         streamer = SetpointStreamer(robot, safety, period, estop, robot.joint_positions())
         if config.realtime:
@@ -350,13 +389,17 @@ def drive(config: RunConfig, controller: Any, setup: RobotSetup, goal: np.ndarra
             finished = not estop.tripped
         finally:
             streamer.close()
-            if not finished:  # e-stop, a fault or an exception: stop where the arm is
+            if (
+                not finished
+            ):  # e-stop, a fault or an exception: stop where the arm is (else it holds its last set-point)
                 robot.stop()
-            setup.close()  # otherwise the arm holds its last set-point
+            sys.setswitchinterval(switch_interval)
     if estop.tripped:
         stopped_by = "error" if streamer.error is not None else "e-stop"
+    outcome = setup.outcome() if setup.outcome is not None else None
     timing = timing_summary(streamer.lateness, period, control_late, compute) if config.realtime else {}
     timing["holds"] = streamer.holds
+    timing["overruns"] = streamer.overruns
     info = {
         "config": config_to_dict(config),
         "stopped_by": stopped_by,
@@ -366,11 +409,12 @@ def drive(config: RunConfig, controller: Any, setup: RobotSetup, goal: np.ndarra
         "safety_events": [e.as_dict() for e in safety.events],
         "steps_detail": records,
         "hand_eye": hand_eye.tolist(),
+        "outcome": outcome,
     }
     (out / "run_info.json").write_text(json.dumps(info, indent=2) + "\n")
     if stopped_by == "error":
         raise RobotError(f"the set-point thread stopped the arm: {streamer.error}; see {out / 'run_info.json'}")
-    return RunResult(len(records), stopped_by, len(safety.events), timing, out)
+    return RunResult(len(records), stopped_by, len(safety.events), timing, out, outcome)
 
 
 def _control_step(

@@ -28,7 +28,8 @@ ARM_JOINTS = tuple(f"robot:panda0_joint{k}" for k in range(1, 8))
 """The Panda's seven arm joints, base to wrist."""
 FINGER_ACTUATORS = ("r_gripper_finger_joint", "l_gripper_finger_joint")
 FLANGE_SITE = "end_effector"
-"""The site lmls treats as the flange (TCP): between the fingertips, z along the fingers."""
+"""The site lmls treats as the flange (TCP): on the fingers' axis, about 5 cm above the fingertips, z along the
+fingers; the fingers open along its y."""
 WRIST_CAMERA = "wrist"
 KNOB_JOINT = "knob"
 HOME_JOINTS = np.array([0.0, 0.177, 0.0, -2.199, 0.0, 0.806, 0.0])
@@ -44,12 +45,14 @@ class PandaSceneConfig:
 
     image_size: int = 128
     """Wrist-camera image side, pixels."""
-    fov_deg: float = 75.0
+    fov_deg: float = 55.0
     """Wrist-camera vertical field of view, degrees."""
-    camera_offset: tuple[float, float, float] = (0.0, 0.09, 0.03)
-    """Wrist-camera position in the last link's frame, metres (beside the hand, behind the fingertips)."""
-    camera_tilt_deg: float = 20.0
-    """Tilt of the wrist camera towards the fingers' axis, degrees."""
+    camera_distance: float = 0.10
+    """Wrist camera's distance from the fingers' axis, metres, across the gap between the fingers."""
+    camera_height: float = 0.04
+    """Wrist camera's position along the last link's axis, metres (the fingertips are at about 0.25)."""
+    camera_tilt_deg: float = 28.0
+    """Tilt of the wrist camera's view towards the fingers' axis, degrees (25: aimed at the fingertips)."""
     knob_position: tuple[float, float] = (0.55, 0.0)
     """Knob centre on the table, x and y in metres (robot base frame)."""
     with_knob: bool = True
@@ -97,12 +100,36 @@ _KNOB = """
       <joint name="knob" type="hinge" axis="0 0 1" damping="0.02" frictionloss="0.004"/>
       <geom name="knob_base" type="cylinder" size="0.05 0.015" pos="0 0 0.015" material="dial" contype="1"
             conaffinity="1" mass="0.3"/>
-      <geom name="knob_fin" type="box" size="0.045 0.006 0.02" pos="0 0 0.05" rgba=".95 .8 .1 1" contype="1"
+      <geom name="knob_fin" type="box" size="0.045 0.006 0.03" pos="0 0 0.06" rgba=".95 .8 .1 1" contype="1"
             conaffinity="1" mass="0.05"/>
-      <geom name="knob_mark" type="box" size="0.01 0.01 0.002" pos="0.035 0 0.031" rgba=".1 .1 .8 1" contype="0"
+      <geom name="knob_mark" type="box" size="0.008 0.008 0.002" pos="0.038 0.02 0.031" rgba=".1 .1 .8 1" contype="0"
             conaffinity="0" mass="0"/>
     </body>
 """
+
+
+def _camera_mount(config: PandaSceneConfig) -> tuple[list[float], list[float]]:
+    """Position and quaternion (w, x, y, z) of the wrist camera in link 7's frame.
+
+    In the flange-aligned frame F (link 7 turned -45 deg about its z, as the hand is; the
+    fingers open along F's y) the camera sits at (distance, 0, height) and looks towards the
+    fingers' axis, tilted by `camera_tilt_deg` from F's z; the fingers appear left and right.
+    """
+    import mujoco
+
+    tilt = np.deg2rad(config.camera_tilt_deg)
+    view = np.array([-np.sin(tilt), 0.0, np.cos(tilt)])
+    x_cam = np.array([0.0, 1.0, 0.0])
+    z_cam = -view  # MuJoCo cameras look along their -z
+    y_cam = np.cross(z_cam, x_cam)
+    in_flange = np.stack([x_cam, y_cam, z_cam], axis=1)
+    turn = np.array(
+        [[np.cos(-np.pi / 4), -np.sin(-np.pi / 4), 0.0], [np.sin(-np.pi / 4), np.cos(-np.pi / 4), 0.0], [0, 0, 1]]
+    )
+    quat = np.zeros(4)
+    mujoco.mju_mat2Quat(quat, (turn @ in_flange).reshape(-1))
+    position = turn @ np.array([config.camera_distance, 0.0, config.camera_height])
+    return position.tolist(), quat.tolist()
 
 
 def build_panda(config: PandaSceneConfig | None = None):
@@ -115,12 +142,8 @@ def build_panda(config: PandaSceneConfig | None = None):
     knob = _KNOB.format(x=config.knob_position[0], y=config.knob_position[1]) if config.with_knob else ""
     spec = mujoco.MjSpec.from_string(_SCENE.replace("{knob}", knob), include=includes)
     spec.meshdir = str(folder / "meshes")
-    hand = spec.body("panda0_link7")
-    # The camera looks along the fingers (link 7's +z; MuJoCo cameras look along their -z), tilted by
-    # `camera_tilt_deg` about link 7's x towards the fingers' axis.
-    half = np.deg2rad(180.0 + config.camera_tilt_deg) / 2
-    quat = [float(np.cos(half)), float(np.sin(half)), 0.0, 0.0]
-    hand.add_camera(name=WRIST_CAMERA, pos=list(config.camera_offset), quat=quat, fovy=config.fov_deg)
+    position, quat = _camera_mount(config)
+    spec.body("panda0_link7").add_camera(name=WRIST_CAMERA, pos=position, quat=quat, fovy=config.fov_deg)
     for k in range(8):
         spec.body(f"panda0_link{k}").gravcomp = 1.0
     for name in ("panda0_leftfinger", "panda0_rightfinger"):

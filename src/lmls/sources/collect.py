@@ -21,7 +21,7 @@ from lmls.data.episode import Episode
 from lmls.data.video import VideoSettings
 from lmls.data.writer import DatasetWriter
 from lmls.errors import ConfigError, SourceError
-from lmls.sources.metaworld_tasks import TASKS, SimTask
+from lmls.sources.metaworld_tasks import TASKS, SimTask, make_sim_task
 from lmls.sources.sim_camera import SimCameraConfig
 
 __all__ = ["CollectConfig", "CollectResult", "collect", "episode_seed", "record_episode"]
@@ -130,7 +130,7 @@ def record_episode(
             break
     final_command = task.expert_action()
     expert.append(final_command)
-    executed.append(np.zeros(4))
+    executed.append(np.zeros_like(final_command))
     rewards.append(0.0)
     successes.append(successes[-1] if successes else False)
     length = len(images)
@@ -167,17 +167,22 @@ def collect(config: CollectConfig) -> CollectResult:
     from tqdm import tqdm
 
     start = time.perf_counter()
-    with SimTask(config.task, config.camera) as task:
+    with make_sim_task(config.task, config.camera) as task:
         max_steps = config.max_steps or task.spec.max_steps
         source = {
-            "kind": "metaworld",
+            "kind": task.spec.kind,
             "task": config.task,
             "env": task.spec.env_name,
             "camera": config_to_dict(config.camera),
             "expert": task.spec.policy,
         }
         writer = DatasetWriter(
-            config.out, fps=task.fps, video=config.video, robot_type="sawyer", overwrite=config.overwrite, source=source
+            config.out,
+            fps=task.fps,
+            video=config.video,
+            robot_type=task.spec.robot,
+            overwrite=config.overwrite,
+            source=source,
         )
         writer.attach_json("lmls_config.json", config_record("collect", config))
         kept = discarded = frames = 0

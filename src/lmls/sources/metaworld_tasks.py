@@ -49,6 +49,12 @@ class SimTaskSpec:
     """A name for each of `experts` (stored with every episode)."""
     prepare: Callable[[Any], None] | None = None
     """Changes to the environment's model made once, before the first reset."""
+    make: Callable[[str, SimCameraConfig | None], Any] | None = None
+    """A task not built on Meta-World: makes it (with SimTask's interface) from the name and camera."""
+    robot: str = "sawyer"
+    """The simulated arm (the dataset's robot_type)."""
+    kind: str = "metaworld"
+    """The simulator family, recorded as the dataset's source kind."""
 
 
 TASKS: Registry[SimTaskSpec] = Registry("task")
@@ -68,6 +74,26 @@ TASKS.add(
         experts=(partial(ObstacleExpert, -1), partial(ObstacleExpert, 1)),
         expert_names=("left", "right"),
         prepare=centre_the_wall,
+    ),
+)
+
+
+def _make_knob(name: str, camera: SimCameraConfig | None) -> Any:
+    from lmls.sources.panda_knob import KnobTask
+
+    return KnobTask(name, camera)
+
+
+TASKS.add(
+    "knob",
+    SimTaskSpec(
+        "panda-knob",
+        "lmls.sources.panda_knob.KnobExpert",
+        "turn the knob to the goal angle",
+        max_steps=60,
+        make=_make_knob,
+        robot="panda",
+        kind="panda",
     ),
 )
 
@@ -265,6 +291,7 @@ class SimTask:
 
 
 def make_sim_task(name: str, camera: SimCameraConfig | None = None) -> SimTask:
-    """The registered simulated task `name` (raises UnknownNameError listing the tasks)."""
-    TASKS.get(name)
-    return SimTask(name, camera)
+    """The registered simulated task `name` (raises UnknownNameError listing the tasks): a Meta-World
+    `SimTask`, or the task's own class with the same interface (e.g. the Panda's knob)."""
+    spec = TASKS.get(name)
+    return spec.make(name, camera) if spec.make is not None else SimTask(name, camera)

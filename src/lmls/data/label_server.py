@@ -1,0 +1,242 @@
+"""The labelling web page of `lmls label`: one frame at a time, keyboard shortcuts, a label timeline.
+
+Served by the standard library's http.server on 127.0.0.1; saving goes through
+`lmls.data.labels.write_labels`, the same path as the non-interactive form.
+Endpoints: GET /, /api/episodes, /api/labels/<ep>, /api/frame/<ep>/<frame>.png|jpg;
+POST /api/labels/<ep> with {"labels": [...]}.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import re
+import threading
+from collections import OrderedDict
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
+
+import numpy as np
+
+from lmls.data.labels import episode_length, read_labels, summarize_labels, write_labels
+from lmls.errors import ConfigError, DatasetError, LmlsError
+
+__all__ = ["make_labeller_server"]
+
+log = logging.getLogger(__name__)
+
+
+class _Labeller:
+    """What the web page's requests read and change: frames, the labels held in memory, saving."""
+
+    def __init__(self, root: Path, display_px: int, start_episode: int, user: str | None) -> None:
+        from lmls.data.dataset import EpisodeDataset
+
+        self.ds = EpisodeDataset(root, progress=False)
+        self.root = self.ds.root
+        self.labels = read_labels(self.root)
+        episode_length(self.root, self.labels, start_episode, "--episode")
+        self.display_px = display_px
+        self.start = start_episode
+        self.user = user
+        self.lock = threading.Lock()
+        self._images: OrderedDict[tuple[int, int, str], bytes] = OrderedDict()
+
+    def episodes(self) -> dict[str, object]:
+        with self.lock:
+            summaries = summarize_labels(self.labels)
+            tasks = [self.ds.task(e) for e in range(self.ds.num_episodes)]
+        rows = [{**s.as_dict(), "task": t} for s, t in zip(summaries, tasks, strict=True)]
+        return {"dataset": self.root.name, "start": self.start, "episodes": rows}
+
+    def episode_labels(self, episode: int) -> dict[str, object]:
+        episode_length(self.root, self.labels, episode, "/api/labels")
+        return {"episode": episode, "labels": self.labels[episode].tolist()}
+
+    def save(self, episode: int, values: object) -> dict[str, object]:
+        if not isinstance(values, list) or not all(isinstance(v, int) for v in values):
+            raise DatasetError('POST /api/labels/<episode> takes {"labels": [one -1, 0 or 1 per frame]}')
+        labels = np.asarray(values, dtype=np.int64)
+        with self.lock:
+            write_labels(self.root, {episode: labels}, "web", self.user)
+            self.labels[episode] = labels
+        return {"saved": True, **summarize_labels([labels], [episode])[0].as_dict()}
+
+    def image(self, episode: int, frame: int, kind: str) -> bytes:
+        """The frame as PNG or JPEG bytes, scaled to display_px (the last 256 are kept)."""
+        import cv2
+
+        key = (episode, frame, kind)
+        with self.lock:
+            if key not in self._images:
+                episode_length(self.root, self.labels, episode, "/api/frame")
+                rgb = self.ds.reader.frame(episode, frame, self.ds.camera_key)
+                scale = self.display_px / max(rgb.shape[:2])
+                size = (round(rgb.shape[1] * scale), round(rgb.shape[0] * scale))
+                resized = cv2.resize(rgb, size, interpolation=cv2.INTER_NEAREST if scale > 1 else cv2.INTER_AREA)
+                self._images[key] = cv2.imencode(f".{kind}", np.ascontiguousarray(resized[..., ::-1]))[1].tobytes()
+                while len(self._images) > 256:
+                    self._images.popitem(last=False)
+            self._images.move_to_end(key)
+            return self._images[key]
+
+
+class _Handler(BaseHTTPRequestHandler):
+    """GET /, /api/episodes, /api/labels/<ep>, /api/frame/<ep>/<frame>.png|jpg; POST /api/labels/<ep>."""
+
+    labeller: _Labeller
+
+    def _route(self, method: str, path: str, body: dict) -> object:
+        """The answer: a JSON-ready object or (content type, bytes); None when nothing is there."""
+        lab = self.labeller
+        if method == "GET" and path == "/":
+            return "text/html; charset=utf-8", _PAGE.encode()
+        if method == "GET" and path == "/api/episodes":
+            return lab.episodes()
+        if match := re.fullmatch(r"/api/labels/(\d+)", path):
+            return (
+                lab.save(int(match[1]), body.get("labels")) if method == "POST" else lab.episode_labels(int(match[1]))
+            )
+        if method == "GET" and (match := re.fullmatch(r"/api/frame/(\d+)/(\d+)\.(png|jpg)", path)):
+            return f"image/{'png' if match[3] == 'png' else 'jpeg'}", lab.image(int(match[1]), int(match[2]), match[3])
+        return None
+
+    def do_GET(self) -> None:
+        self._answer("GET")
+
+    def do_POST(self) -> None:
+        self._answer("POST")
+
+    def _answer(self, method: str) -> None:
+        path = self.path.split("?", 1)[0]
+        try:
+            body = json.loads(self.rfile.read(int(self.headers.get("Content-Length") or 0)) or b"{}")
+            if not isinstance(body, dict):
+                raise DatasetError("the request body must be a JSON object")
+            answer = self._route(method, path, body)
+        except json.JSONDecodeError as err:
+            return self._send(400, {"error": f"the request body is not JSON ({err})"})
+        except LmlsError as err:
+            return self._send(400, {"error": str(err)})
+        self._send(404, {"error": f"no {method} {path}"}) if answer is None else self._send(200, answer)
+
+    def _send(self, status: int, payload: object) -> None:
+        kind, data = payload if isinstance(payload, tuple) else ("application/json", json.dumps(payload).encode())
+        self.send_response(status)
+        self.send_header("Content-Type", kind)
+        self.send_header("Content-Length", str(len(data)))
+        self.send_header("Cache-Control", "no-store")
+        self.end_headers()
+        self.wfile.write(data)
+
+    def log_message(self, format: str, *args: object) -> None:
+        log.debug("%s " + format, self.address_string(), *args)
+
+
+def make_labeller_server(
+    root: Path, port: int = 0, display_px: int = 512, start_episode: int = 0, user: str | None = None
+) -> ThreadingHTTPServer:
+    """The labelling web page's server on 127.0.0.1:`port` (0: a free port), not yet serving; its
+    `server_address` gives the port. Saving goes through `write_labels`."""
+    handler = type("LabelHandler", (_Handler,), {"labeller": _Labeller(Path(root), display_px, start_episode, user)})
+    try:
+        server = ThreadingHTTPServer(("127.0.0.1", port), handler)
+    except OSError as err:
+        raise ConfigError(f"port {port}: cannot listen on 127.0.0.1 ({err}); choose another with --port") from None
+    server.daemon_threads = True
+    return server
+
+
+_PAGE = """<!doctype html>
+<html><head><meta charset="utf-8"><title>lmls label</title><style>
+body { font: 14px sans-serif; background: #1e1e1e; color: #ddd; margin: 16px; }
+#frame { image-rendering: pixelated; display: block; }
+#strip { width: 100%; height: 28px; cursor: pointer; display: block; margin: 8px 0; }
+.dirty { color: #fb4; }  kbd { color: #9cf; }
+</style></head><body>
+<div id="head">loading</div>
+<img id="frame" alt="frame">
+<canvas id="strip" height="28"></canvas>
+<div id="status"></div>
+<p><kbd>&larr;</kbd> <kbd>&rarr;</kbd> frame (<kbd>shift</kbd>: 10) &middot; <kbd>c</kbd> closed, <kbd>o</kbd> open,
+<kbd>u</kbd> unlabelled from here to the end (<kbd>shift</kbd>: this frame only) &middot; <kbd>n</kbd> <kbd>p</kbd>
+next, previous episode &middot; <kbd>s</kbd> save &middot; click the strip to jump. Strip:
+<span style="color:#e0573f">closed</span>, <span style="color:#4caf50">open</span>, grey unlabelled.</p>
+<script>
+const COLOUR = {"1": "#e0573f", "0": "#4caf50", "-1": "#555"};
+const NAME = {"1": "closed", "0": "open", "-1": "unlabelled"};
+const edits = {}, saved = {}, $ = (id) => document.getElementById(id);
+let episodes = [], ep = 0, i = 0, labels = [];
+
+async function api(url, options) {
+  const response = await fetch(url, options), body = await response.json();
+  if (!response.ok) throw new Error(body.error);
+  return body;
+}
+const dirty = (e) => edits[e].some((v, k) => v !== saved[e][k]);
+
+async function load(e) {
+  if (!(e in edits)) {
+    const body = await api(`/api/labels/${e}`);
+    edits[e] = body.labels;
+    saved[e] = body.labels.slice();
+  }
+  ep = e; labels = edits[e]; i = Math.min(i, labels.length - 1);
+  show();
+}
+function show() {
+  $("frame").src = `/api/frame/${ep}/${i}.png`;
+  for (let k = i + 1; k < Math.min(i + 4, labels.length); k++) new Image().src = `/api/frame/${ep}/${k}.png`;
+  draw();
+}
+function draw() {
+  const strip = $("strip"), g = strip.getContext("2d"), n = labels.length;
+  strip.width = strip.clientWidth;
+  const w = strip.width / n;
+  labels.forEach((v, k) => { g.fillStyle = COLOUR[v]; g.fillRect(k * w, 0, Math.ceil(w), strip.height); });
+  g.fillStyle = "#fff"; g.fillRect(i * w, 0, Math.max(2, w), strip.height);
+  const unsaved = Object.keys(edits).filter(dirty);
+  $("head").textContent = `episode ${ep} (${ep + 1} of ${episodes.length}, ${episodes[ep].task}): ` +
+    `frame ${i} of 0..${n - 1}, ${NAME[labels[i]]}`;
+  $("status").textContent = unsaved.length ? `unsaved: episode ${unsaved.join(", ")} (press s)` : "all saved";
+  $("status").className = unsaved.length ? "dirty" : "";
+}
+function mark(value, thisFrameOnly) {
+  for (let k = i; k < (thisFrameOnly ? i + 1 : labels.length); k++) labels[k] = value;
+  draw();
+}
+async function save() {
+  for (const e of Object.keys(edits).filter(dirty)) {
+    const request = {method: "POST", headers: {"Content-Type": "application/json"},
+                     body: JSON.stringify({labels: edits[e]})};
+    try { await api(`/api/labels/${e}`, request); saved[e] = edits[e].slice(); }
+    catch (err) { alert(`episode ${e} not saved: ${err.message}`); }
+  }
+  draw();
+}
+const KEYS = {
+  arrowright: (ev) => { i = Math.min(i + (ev.shiftKey ? 10 : 1), labels.length - 1); show(); },
+  arrowleft: (ev) => { i = Math.max(i - (ev.shiftKey ? 10 : 1), 0); show(); },
+  c: (ev) => mark(1, ev.shiftKey), o: (ev) => mark(0, ev.shiftKey), u: (ev) => mark(-1, ev.shiftKey),
+  n: () => { if (ep + 1 < episodes.length) { i = 0; load(ep + 1); } },
+  p: () => { if (ep > 0) { i = 0; load(ep - 1); } },
+  s: () => save(),
+};
+document.addEventListener("keydown", (ev) => {
+  const action = KEYS[ev.key.toLowerCase()];
+  if (!action || ev.ctrlKey || ev.metaKey || ev.altKey) return;
+  ev.preventDefault();
+  action(ev);
+});
+$("strip").addEventListener("click", (ev) => {
+  i = Math.floor(ev.offsetX / ev.currentTarget.clientWidth * labels.length);
+  show();
+});
+addEventListener("beforeunload", (ev) => { if (Object.keys(edits).some(dirty)) ev.preventDefault(); });
+api("/api/episodes").then((body) => {
+  episodes = body.episodes;
+  document.title = `lmls label ${body.dataset}`;
+  load(body.start);
+});
+</script></body></html>
+"""
