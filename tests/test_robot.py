@@ -257,6 +257,19 @@ def test_estop_and_limits_stop_the_arm(arm, tmp_path: Path) -> None:
     assert loop.ROBOTS.names() == ["sim-panda", "franka"]
 
 
+def test_an_unreachable_target_is_refused_and_the_arm_holds(arm, tmp_path: Path) -> None:
+    far = geometry.make_transform(np.eye(3), np.array([2.0, 0.0, 0.0]))  # 2 m to the camera's right
+    wide = SafetyLimits(workspace_min=(-5.0, -5.0, 0.0), workspace_max=(5.0, 5.0, 5.0), max_translation=5.0)
+    before = arm.joint_positions()
+    setup = RobotSetup(arm, arm, arm.model, arm.hand_eye())
+    config = _config(tmp_path, max_steps=2, realtime=False, limits=wide)
+    result = drive(config, Scripted(far), setup, np.zeros((48, 48, 3), np.uint8), tmp_path / "u")
+    info = json.loads((result.out / "run_info.json").read_text())
+    assert [s.get("unreachable") for s in info["steps_detail"]] == [True, True]
+    assert not any(s["sent"] for s in info["steps_detail"])
+    np.testing.assert_allclose(arm.joint_positions(), before, atol=1e-6)
+
+
 def test_timing_summary_counts_missed_deadlines() -> None:
     summary = timing_summary([0.0, 0.001, 0.006, 0.02], 0.01, [0.0], [0.05])
     assert summary["setpoints"] == 4 and summary["setpoint_missed"] == 2
@@ -436,3 +449,71 @@ def test_knob_expert_turns_the_knob_and_the_camera_executes_rotations(tmp_path: 
         assert np.rad2deg(rotations.max()) > 5.0  # the wrist turns: rotation actions are in the data
     info = json.loads((tmp_path / "knob" / "meta" / "info.json").read_text())
     assert info["robot_type"] == "panda"
+    # A matrix-encoded checkpoint drives the simulated Panda through `lmls run` and `lmls eval`.
+    from lmls.cli import main
+    from lmls.models.encoder import EncoderConfig
+    from lmls.training.augment import AugmentConfig
+    from lmls.training.sampler import SamplerConfig
+    from lmls.training.trainer import TrainConfig, train
+
+    train(
+        TrainConfig(
+            dataset=tmp_path / "knob",
+            out=tmp_path / "run",
+            epochs=1,
+            batch_size=16,
+            views=1,
+            candidates=32,
+            encoding="matrix",
+            progress=False,
+            cache_dir=tmp_path / "cache",
+            augment=AugmentConfig(input_size=32),
+            sampler=SamplerConfig(negatives=8),
+            encoder=EncoderConfig(embedding_dim=16),
+        )
+    )
+    out = tmp_path / "robot"
+    args = ["run", str(tmp_path / "run"), "--robot", "sim-panda", "--sim-seed", "3", "--max-steps", "3"]
+    assert main([*args, "--no-realtime", "--no-keys", "--out", str(out)]) == 0
+    info = json.loads((out / "run_info.json").read_text())
+    assert info["steps"] == 3 and set(info["outcome"]) == {"success", "knob_error_deg"}
+    assert (
+        main(
+            [
+                "eval",
+                str(tmp_path / "run"),
+                "--task",
+                "knob",
+                "--episodes",
+                "1",
+                "--max-steps",
+                "2",
+                "--videos",
+                "0",
+                "--no-progress",
+                "--out",
+                str(tmp_path / "eval"),
+            ]
+        )
+        == 0
+    )
+    record = json.loads((tmp_path / "eval" / "eval_info.json").read_text())["records"][0]
+    assert "knob_error_deg" in record["final_info"]
+
+
+def test_calibrate_command_writes_the_transform(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from lmls.cli import main
+
+    flange, target, truth = _synthetic_pairs(np.random.default_rng(4), 8, 0.0, 0.0)
+    pairs = tmp_path / "pairs.json"
+    pairs.write_text(
+        json.dumps(
+            [{"flange_pose": g.tolist(), "target_pose": c.tolist()} for g, c in zip(flange, target, strict=True)]
+        )
+    )
+    assert main(["calibrate", str(pairs), "--out", str(tmp_path / "he.json")]) == 0
+    assert "T_cr by park from 8 pairs" in capsys.readouterr().out
+    from lmls.robot.loop import load_hand_eye
+
+    np.testing.assert_allclose(load_hand_eye(tmp_path / "he.json"), truth, atol=1e-6)
+    assert main(["calibrate", str(pairs), "--board-cols", "8", "--board-rows", "6"]) == 2  # a symmetric board

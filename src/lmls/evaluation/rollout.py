@@ -217,6 +217,7 @@ def run_episode(
         "expert_solved": expert_solved,
         "expert": task.expert_name,
         "object_x_range": [min(object_x), max(object_x)],
+        "final_info": {k: float(v) for k, v in step.info.items() if isinstance(v, int | float | np.floating)},
         "seconds": time.perf_counter() - started,
     }
 

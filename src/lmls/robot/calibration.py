@@ -30,6 +30,7 @@ import tyro
 from lmls import geometry
 from lmls.errors import ConfigError, SourceError
 from lmls.registry import Registry
+from lmls.sources import boards
 
 __all__ = [
     "BOARDS",
@@ -156,31 +157,13 @@ def solve_hand_eye(flange_poses: np.ndarray, target_poses: np.ndarray, method: s
 
 
 def _checkerboard(image: np.ndarray, config: CalibrateConfig) -> tuple[np.ndarray, np.ndarray] | None:
-    import cv2
-
-    gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
-    size = (config.board_cols, config.board_rows)
-    found, corners = cv2.findChessboardCorners(gray, size, cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
-    if not found:
-        return None
-    criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-4)
-    corners = cv2.cornerSubPix(gray, corners, (5, 5), (-1, -1), criteria)
-    grid = np.mgrid[: config.board_cols, : config.board_rows].T.reshape(-1, 2) * config.square_size
-    return np.c_[grid, np.zeros(len(grid))].astype(np.float64), corners.reshape(-1, 2).astype(np.float64)
+    return boards.checkerboard_points(image, config.board_cols, config.board_rows, config.square_size)
 
 
 def _charuco(image: np.ndarray, config: CalibrateConfig) -> tuple[np.ndarray, np.ndarray] | None:
-    import cv2
-
-    dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, config.aruco_dictionary))
-    board = cv2.aruco.CharucoBoard(
-        (config.board_cols + 1, config.board_rows + 1), config.square_size, config.marker_size, dictionary
+    return boards.charuco_points(
+        image, config.board_cols, config.board_rows, config.square_size, config.marker_size, config.aruco_dictionary
     )
-    corners, ids, _, _ = cv2.aruco.CharucoDetector(board).detectBoard(cv2.cvtColor(image, cv2.COLOR_RGB2GRAY))
-    if ids is None or len(ids) < 6:
-        return None
-    object_points, image_points = board.matchImagePoints(corners, ids)
-    return object_points.reshape(-1, 3).astype(np.float64), image_points.reshape(-1, 2).astype(np.float64)
 
 
 BOARDS = Registry("calibration board")
@@ -190,16 +173,10 @@ BOARDS.add("charuco", _charuco)
 
 def detect_board(image: np.ndarray, config: CalibrateConfig) -> np.ndarray | None:
     """The board's pose in the camera frame (4, 4, OpenCV convention), or None where it is not found."""
-    import cv2
-
     found = BOARDS.get(config.board)(image, config)
     if found is None:
         return None
-    object_points, image_points = found
-    ok, rvec, tvec = cv2.solvePnP(object_points, image_points, config.camera_matrix, config.distortion_array)
-    if not ok:
-        return None
-    return geometry.from_rotation_vector(rvec.reshape(3), tvec.reshape(3))
+    return boards.pose_from_points(*found, config.camera_matrix, config.distortion_array)
 
 
 # --- the command ---------------------------------------------------------------------------
@@ -217,8 +194,8 @@ class CalibrateConfig:
     """OpenCV's solver; all: run every one and keep the smallest residual."""
     board: Literal["checkerboard", "charuco"] = "checkerboard"
     """Target in the images: checkerboard or ChArUco."""
-    board_cols: int = 8
-    """Inner corners along the board's width (ChArUco: squares - 1)."""
+    board_cols: int = 9
+    """Inner corners along the board's width (ChArUco: squares - 1); a checkerboard needs cols + rows odd."""
     board_rows: int = 6
     """Inner corners along the board's height (ChArUco: squares - 1)."""
     square_size: float = 0.025
@@ -235,6 +212,11 @@ class CalibrateConfig:
     def __post_init__(self) -> None:
         if min(self.board_cols, self.board_rows) < 2 or self.square_size <= 0 or self.marker_size <= 0:
             raise ConfigError("board_cols and board_rows must be >= 2, square_size and marker_size > 0 (metres)")
+        if self.board == "checkerboard" and boards.is_symmetric_checkerboard(self.board_cols, self.board_rows):
+            raise ConfigError(
+                f"a {self.board_cols} x {self.board_rows} checkerboard looks the same turned by 180 degrees, so its "
+                "pose flips between views; use one with board_cols + board_rows odd (e.g. 9 x 6) or a ChArUco board"
+            )
         if self.board == "charuco" and self.marker_size >= self.square_size:
             raise ConfigError(f"marker_size {self.marker_size} must be smaller than square_size {self.square_size}")
 

@@ -136,8 +136,12 @@ class JointVerdict:
 class SafetyFilter:
     """Checks, clamps or refuses commands against `SafetyLimits` and the robot's joint limits."""
 
-    def __init__(self, limits: SafetyLimits, joint_lower: np.ndarray, joint_upper: np.ndarray) -> None:
+    def __init__(
+        self, limits: SafetyLimits, joint_lower: np.ndarray, joint_upper: np.ndarray, log_events: bool = True
+    ) -> None:
         self.limits = limits
+        self.log_events = log_events
+        """Log every event as a warning (the run loop); a simulated task's own limits stay quiet."""
         self.joint_lower = np.asarray(joint_lower, dtype=np.float64)
         self.joint_upper = np.asarray(joint_upper, dtype=np.float64)
         self.events: list[SafetyEvent] = []
@@ -238,7 +242,7 @@ class SafetyFilter:
             )
 
     def _verdict(self, verdict: PoseVerdict | JointVerdict) -> PoseVerdict | JointVerdict:
-        for event in verdict.events:
+        for event in verdict.events if self.log_events else ():
             log.warning("safety: %s %s (%s)", event.limit, event.action, event.detail)
         self.events.extend(verdict.events)
         return verdict

@@ -27,6 +27,7 @@ from lmls.robot.panda_scene import (
     build_panda,
 )
 from lmls.robot.protocol import RobotError
+from lmls.sources.sim_camera import load_triton_before_mesa
 
 __all__ = ["SimArm"]
 
@@ -36,6 +37,7 @@ class SimArm:
 
     def __init__(self, config: PandaSceneConfig | None = None, setpoint_hz: float = 100.0) -> None:
         os.environ.setdefault("MUJOCO_GL", "egl")
+        load_triton_before_mesa()
         import mujoco
 
         self._mujoco = mujoco

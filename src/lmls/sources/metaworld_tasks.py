@@ -23,7 +23,7 @@ from lmls import geometry
 from lmls.errors import SourceError
 from lmls.registry import Registry
 from lmls.sources.obstacle_push import ObstacleExpert, centre_the_wall
-from lmls.sources.sim_camera import SimCameraConfig, apply_camera_config
+from lmls.sources.sim_camera import SimCameraConfig, apply_camera_config, load_triton_before_mesa
 
 __all__ = ["CAMERA_NAME", "TASKS", "SimStep", "SimTask", "SimTaskSpec", "make_sim_task"]
 
@@ -116,22 +116,12 @@ class SimStep:
     """Meta-World's info dict (near_object, grasp_success, obj_to_target, ...)."""
 
 
-def _load_triton_before_mesa() -> None:
-    """Mesa's software renderer (llvmpipe, behind EGL and OSMesa) and Triton (imported by
-    torch/torchvision) each carry their own LLVM; loading Triton's after Mesa's crashes the
-    process. Loading Triton first, when it is installed, keeps both working."""
-    import importlib.util
-
-    if importlib.util.find_spec("triton") is not None:
-        importlib.import_module("triton")
-
-
 class SimTask:
     """One Meta-World environment rendered from the wrist camera."""
 
     def __init__(self, name: str, camera: SimCameraConfig | None = None) -> None:
         os.environ.setdefault("MUJOCO_GL", "egl")
-        _load_triton_before_mesa()
+        load_triton_before_mesa()
         self.name = name
         self.spec = TASKS.get(name)
         self.camera = camera or SimCameraConfig()

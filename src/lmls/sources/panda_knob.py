@@ -118,7 +118,7 @@ class KnobTask:
         self.arm = SimArm(PandaSceneConfig(image_size=self.camera.image_size), setpoint_hz=setpoint_hz)
         self.kinematics = ArmKinematics(self.arm.model, ARM_JOINTS, FLANGE_SITE)
         limits = SafetyLimits(min_height=0.085, max_translation=0.03, max_rotation_deg=15.0, max_joint_velocity=2.0)
-        self.safety = SafetyFilter(limits, self.arm.joint_lower, self.arm.joint_upper)
+        self.safety = SafetyFilter(limits, self.arm.joint_lower, self.arm.joint_upper, log_events=False)
         self.expert = KnobExpert()
         self.experts = [self.expert]
         self.expert_name = "knob"
@@ -144,6 +144,7 @@ class KnobTask:
             joints = HOME_JOINTS
         self.arm.reset(joints=joints, knob_angle=knob)
         self.expert.reset()
+        self.safety.events.clear()
         return self._observe()
 
     def select_expert(self, k: int) -> str:

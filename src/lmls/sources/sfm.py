@@ -27,6 +27,7 @@ import tyro
 from lmls import geometry
 from lmls.data.episode import GRIPPER_UNLABELLED, Episode
 from lmls.errors import ConfigError, SourceError
+from lmls.sources import boards
 from lmls.sources.import_common import OutputConfig, natural_key, write_episodes
 from lmls.sources.import_frames import IMAGE_SUFFIXES
 
@@ -431,28 +432,21 @@ def _board_poses(
     OpenCV may order a board's corners from either end; each detection takes the order
     whose board rotation in the SfM world agrees with the first detection's.
     """
-    import cv2
-
     cols, rows, square = board
-    grid = np.zeros((cols * rows, 3), np.float32)
-    grid[:, :2] = np.mgrid[:cols, :rows].T.reshape(-1, 2) * square
     candidates = sorted(recon.poses)
     chosen = [candidates[i] for i in np.unique(np.linspace(0, len(candidates) - 1, limit).round().astype(int))]
-    flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_FAST_CHECK
-    criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 30, 1e-3)
     poses: dict[int, np.ndarray] = {}
     reference = None  # transform_board_to_world (SfM units) of the first detection
     for k in chosen:
-        gray = cv2.cvtColor(frames[k], cv2.COLOR_RGB2GRAY)
-        found, corners = cv2.findChessboardCorners(gray, (cols, rows), flags=flags)
-        if not found:
+        found = boards.checkerboard_points(frames[k], cols, rows, square, fast=True)
+        if found is None:
             continue
-        corners = cv2.cornerSubPix(gray, corners, (5, 5), (-1, -1), criteria)
-        options = []
-        for ordered in (corners, corners[::-1].copy()):
-            ok, rvec, tvec = cv2.solvePnP(grid, ordered, recon.camera_matrix, recon.distortion)
-            if ok:
-                options.append(geometry.make_transform(cv2.Rodrigues(rvec)[0], tvec.ravel()))
+        grid, corners = found
+        options = [
+            pose
+            for ordered in (corners, corners[::-1].copy())
+            if (pose := boards.pose_from_points(grid, ordered, recon.camera_matrix, recon.distortion)) is not None
+        ]
         if not options:
             continue
         if reference is None:

@@ -14,7 +14,7 @@ import numpy as np
 
 from lmls.errors import ConfigError
 
-__all__ = ["SimCameraConfig", "TableTexture", "apply_camera_config", "table_texture_image"]
+__all__ = ["SimCameraConfig", "TableTexture", "apply_camera_config", "load_triton_before_mesa", "table_texture_image"]
 
 
 class TableTexture(str, enum.Enum):
@@ -100,3 +100,14 @@ def _table_texture_id(model) -> int | None:
 
     texture_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_TEXTURE, "T_table")
     return None if texture_id < 0 else int(texture_id)
+
+
+def load_triton_before_mesa() -> None:
+    """Call before making a MuJoCo renderer. Mesa's software renderer (llvmpipe, behind EGL and
+    OSMesa) and Triton (imported by torch/torchvision) each carry their own LLVM; loading Triton's
+    after Mesa's crashes the process. Loading Triton first, when it is installed, keeps both working."""
+    import importlib
+    import importlib.util
+
+    if importlib.util.find_spec("triton") is not None:
+        importlib.import_module("triton")
