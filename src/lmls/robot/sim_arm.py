@@ -26,8 +26,7 @@ from lmls.robot.panda_scene import (
     PandaSceneConfig,
     build_panda,
 )
-from lmls.robot.protocol import RobotError
-from lmls.sources.sim_camera import load_triton_before_mesa
+from lmls.sources.sim_camera import make_renderer
 
 __all__ = ["SimArm"]
 
@@ -37,7 +36,6 @@ class SimArm:
 
     def __init__(self, config: PandaSceneConfig | None = None, setpoint_hz: float = 100.0) -> None:
         os.environ.setdefault("MUJOCO_GL", "egl")
-        load_triton_before_mesa()
         import mujoco
 
         self._mujoco = mujoco
@@ -58,14 +56,7 @@ class SimArm:
         self.substeps = max(1, round(1.0 / (setpoint_hz * model.opt.timestep)))
         """Physics steps per set-point."""
         self._lock = threading.Lock()
-        size = self.config.image_size
-        try:
-            self._renderer = mujoco.Renderer(model, size, size)
-        except Exception as err:  # mujoco raises plain Exceptions when no GL context can be made
-            raise RobotError(
-                f"cannot render the wrist camera off-screen with MUJOCO_GL={os.environ.get('MUJOCO_GL')} ({err}); "
-                "install libegl1 libgl1-mesa-dri (or libosmesa6 and MUJOCO_GL=osmesa): `make gl`"
-            ) from None
+        self._renderer = make_renderer(model, self.config.image_size, self.config.image_size)
         self.gripper_closed = False
         self.reset()
 

@@ -23,7 +23,7 @@ from lmls import geometry
 from lmls.errors import SourceError
 from lmls.registry import Registry
 from lmls.sources.obstacle_push import ObstacleExpert, centre_the_wall
-from lmls.sources.sim_camera import SimCameraConfig, apply_camera_config, load_triton_before_mesa
+from lmls.sources.sim_camera import SimCameraConfig, apply_camera_config, load_triton_before_mesa, make_renderer
 
 __all__ = ["CAMERA_NAME", "TASKS", "SimStep", "SimTask", "SimTaskSpec", "make_sim_task"]
 
@@ -146,14 +146,7 @@ class SimTask:
         model = self.env.model
         self.camera_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, CAMERA_NAME)
         apply_camera_config(model, self.camera_id, self.camera)
-        size = self.camera.image_size
-        try:
-            self._renderer = mujoco.Renderer(model, size, size)
-        except Exception as err:  # mujoco raises plain Exceptions when no GL context can be made
-            raise SourceError(
-                f"cannot render off-screen with MUJOCO_GL={os.environ.get('MUJOCO_GL')} ({err}); "
-                "install libegl1 libgl1-mesa-dri (or libosmesa6 and set MUJOCO_GL=osmesa): `make gl`"
-            ) from None
+        self._renderer = make_renderer(model, self.camera.image_size, self.camera.image_size)
         self._state = np.zeros(39)
 
     @property

@@ -8,13 +8,21 @@ field of view and the table's texture are configurable here.
 from __future__ import annotations
 
 import enum
+import os
 from dataclasses import dataclass
 
 import numpy as np
 
-from lmls.errors import ConfigError
+from lmls.errors import ConfigError, SourceError
 
-__all__ = ["SimCameraConfig", "TableTexture", "apply_camera_config", "load_triton_before_mesa", "table_texture_image"]
+__all__ = [
+    "SimCameraConfig",
+    "TableTexture",
+    "apply_camera_config",
+    "load_triton_before_mesa",
+    "make_renderer",
+    "table_texture_image",
+]
 
 
 class TableTexture(str, enum.Enum):
@@ -111,3 +119,17 @@ def load_triton_before_mesa() -> None:
 
     if importlib.util.find_spec("triton") is not None:
         importlib.import_module("triton")
+
+
+def make_renderer(model, height: int, width: int):
+    """A MuJoCo off-screen renderer (Triton loaded first); SourceError saying how to install GL if none can be made."""
+    import mujoco
+
+    load_triton_before_mesa()
+    try:
+        return mujoco.Renderer(model, height, width)
+    except Exception as err:  # mujoco raises plain Exceptions when no GL context can be made
+        raise SourceError(
+            f"cannot render off-screen with MUJOCO_GL={os.environ.get('MUJOCO_GL')} ({err}); "
+            "install libegl1 libgl1-mesa-dri (or libosmesa6 and set MUJOCO_GL=osmesa): `make gl`"
+        ) from None
