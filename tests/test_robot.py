@@ -384,31 +384,62 @@ def test_hand_eye_refuses_degenerate_pairs(tmp_path: Path) -> None:
     assert saved["method"] == result.method and np.array(saved["transform_flange_to_camera"]).shape == (4, 4)
 
 
-def test_checkerboard_detection_recovers_the_board_pose() -> None:
-    config = CalibrateConfig(
-        Path("unused"), board_cols=8, board_rows=5, square_size=0.03, intrinsics=(500.0, 500.0, 320.0, 240.0)
-    )
-    squares = np.kron((np.indices((6, 9)).sum(0) % 2), np.ones((60, 60))).astype(np.uint8) * 255
-    board = np.pad(
-        squares, 60, constant_values=255
-    )  # a white margin round 9 x 6 squares (8 x 5 inner corners: not symmetric)
-    truth = geometry.from_rotation_vector(np.array([0.2, -0.15, 0.05]), np.array([-0.09, -0.05, 0.45]))
-    metres_per_pixel = 0.03 / 60
-    board_points = np.array([[0, 0], [board.shape[1], 0], [board.shape[1], board.shape[0]], [0, board.shape[0]]], float)
-    # The first inner corner is the board frame's origin: 2 squares in from the image's corner (margin + 1 square).
-    local = (board_points - 120.0) * metres_per_pixel
+BOARD_CONFIG = dict(board_cols=8, board_rows=5, square_size=0.03, intrinsics=(500.0, 500.0, 320.0, 240.0))
+
+
+def _board_image(board_to_camera: np.ndarray, config: CalibrateConfig) -> np.ndarray:
+    """A 640 x 480 RGB view of a 9 x 6-square (8 x 5 inner corners) 3 cm checkerboard at `board_to_camera`."""
+    squares = np.kron(np.indices((6, 9)).sum(0) % 2, np.ones((60, 60))).astype(np.uint8) * 255
+    board = np.pad(squares, 60, constant_values=255)  # a white margin of one square
+    corners = np.array([[0, 0], [board.shape[1], 0], [board.shape[1], board.shape[0]], [0, board.shape[0]]], float)
+    # The board frame's origin is the first inner corner: two squares in from the image's corner.
+    local = (corners - 120.0) * (0.03 / 60)
     projected, _ = cv2.projectPoints(
-        np.c_[local, np.zeros(4)], geometry.rotation_vector(truth), truth[:3, 3], config.camera_matrix, None
+        np.c_[local, np.zeros(4)],
+        geometry.rotation_vector(board_to_camera),
+        board_to_camera[:3, 3],
+        config.camera_matrix,
+        None,
     )
-    homography = cv2.getPerspectiveTransform(
-        board_points.astype(np.float32), projected.reshape(4, 2).astype(np.float32)
-    )
-    image = cv2.warpPerspective(board, homography, (640, 480), borderValue=200)
-    found = detect_board(np.repeat(image[..., None], 3, axis=-1), config)
+    homography = cv2.getPerspectiveTransform(corners.astype(np.float32), projected.reshape(4, 2).astype(np.float32))
+    return np.repeat(cv2.warpPerspective(board, homography, (640, 480), borderValue=200)[..., None], 3, axis=-1)
+
+
+def test_checkerboard_detection_recovers_the_board_pose() -> None:
+    config = CalibrateConfig(Path("unused"), **BOARD_CONFIG)
+    truth = geometry.from_rotation_vector(np.array([0.2, -0.15, 0.05]), np.array([-0.09, -0.05, 0.45]))
+    found = detect_board(_board_image(truth, config), config)
     assert found is not None
     assert geometry.translation_distance(found, truth) < 3e-3
     assert np.rad2deg(geometry.rotation_distance(found, truth)) < 1.0
     assert detect_board(np.full((480, 640, 3), 128, np.uint8), config) is None
+
+
+def test_calibrate_from_board_images_recovers_the_mount(tmp_path: Path) -> None:
+    """End to end: images of a board from a camera on a moving flange, with poses.json, to T_cr."""
+    camera_to_flange = geometry.from_rotation_vector(np.array([0.0, 0.0, 0.3]), np.array([0.05, 0.0, 0.02]))
+    rng = np.random.default_rng(5)
+    board_in_base = geometry.make_transform(np.eye(3), np.array([0.45, -0.1, 0.0]))
+    records = []
+    for k in range(12):
+        view = geometry.from_rotation_vector(
+            rng.uniform(-0.25, 0.25, 3), np.r_[-0.105, -0.06, 0.5] + rng.uniform(-0.02, 0.02, 3)
+        )
+        board_to_camera = view  # the board seen from the camera
+        flange = geometry.compose(board_in_base, geometry.inverse(board_to_camera), geometry.inverse(camera_to_flange))
+        name = f"{k:03d}.png"
+        config = CalibrateConfig(tmp_path, **BOARD_CONFIG)
+        cv2.imwrite(str(tmp_path / name), _board_image(board_to_camera, config)[..., ::-1])
+        records.append({"image": name, "flange_pose": flange.tolist()})
+    cv2.imwrite(str(tmp_path / "blank.png"), np.full((480, 640, 3), 128, np.uint8))
+    records.append({"image": "blank.png", "flange_pose": np.eye(4).tolist()})
+    (tmp_path / "poses.json").write_text(json.dumps(records))
+    result, out, notes = calibrate(CalibrateConfig(tmp_path, **BOARD_CONFIG))
+    assert notes == ["blank.png: no checkerboard found, skipped"] and result.pairs == 12
+    truth = geometry.inverse(camera_to_flange)
+    assert geometry.translation_distance(result.transform_flange_to_camera, truth) < 3e-3
+    assert np.rad2deg(geometry.rotation_distance(result.transform_flange_to_camera, truth)) < 0.5
+    assert result.residual_mm < 3.0 and out == tmp_path / "hand_eye.json"
 
 
 # --- the knob task on the simulated Panda (rotation actions) -------------------------------
