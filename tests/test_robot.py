@@ -548,3 +548,26 @@ def test_calibrate_command_writes_the_transform(tmp_path: Path, capsys: pytest.C
 
     np.testing.assert_allclose(load_hand_eye(tmp_path / "he.json"), truth, atol=1e-6)
     assert main(["calibrate", str(pairs), "--board-cols", "8", "--board-rows", "6"]) == 2  # a symmetric board
+
+
+def test_charuco_detection_recovers_the_board_pose() -> None:
+    config = CalibrateConfig(
+        Path("unused"), board="charuco", board_cols=6, board_rows=4, square_size=0.04, marker_size=0.03,
+        intrinsics=(600.0, 600.0, 320.0, 240.0),
+    )  # fmt: skip
+    dictionary = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, config.aruco_dictionary))
+    board = cv2.aruco.CharucoBoard((7, 5), 0.04, 0.03, dictionary)
+    pixels_per_square = 80
+    image = board.generateImage((7 * pixels_per_square, 5 * pixels_per_square), marginSize=0)
+    truth = geometry.from_rotation_vector(np.array([0.25, 0.1, -0.1]), np.array([-0.12, -0.08, 0.55]))
+    corners = np.array([[0, 0], [image.shape[1], 0], [image.shape[1], image.shape[0]], [0, image.shape[0]]], float)
+    local = corners * (0.04 / pixels_per_square)  # OpenCV's ChArUco board frame: origin at the board's corner
+    projected, _ = cv2.projectPoints(
+        np.c_[local, np.zeros(4)], geometry.rotation_vector(truth), truth[:3, 3], config.camera_matrix, None
+    )
+    homography = cv2.getPerspectiveTransform(corners.astype(np.float32), projected.reshape(4, 2).astype(np.float32))
+    view = cv2.warpPerspective(image, homography, (640, 480), borderValue=255)
+    found = detect_board(np.repeat(view[..., None], 3, axis=-1), config)
+    assert found is not None
+    assert geometry.translation_distance(found, truth) < 3e-3
+    assert np.rad2deg(geometry.rotation_distance(found, truth)) < 1.0
