@@ -16,7 +16,7 @@ import torch.nn.functional as F
 
 from lmls.errors import ConfigError
 
-__all__ = ["AugmentConfig", "augment", "center_view", "to_float_images"]
+__all__ = ["AugmentConfig", "apply_augment", "augment", "augment_params", "center_view", "to_float_images"]
 
 
 @dataclass
@@ -62,28 +62,47 @@ def _gray(x: torch.Tensor) -> torch.Tensor:
     return (0.299 * x[:, 0:1] + 0.587 * x[:, 1:2] + 0.114 * x[:, 2:3]).expand_as(x)
 
 
-def augment(images: torch.Tensor, config: AugmentConfig, generator: torch.Generator) -> torch.Tensor:
-    """A random training view of each image (uint8 (B, H, W, 3) -> float (B, 3, S, S))."""
+def augment_params(batch: int, config: AugmentConfig, generator: torch.Generator) -> dict[str, torch.Tensor]:
+    """The random draws of `batch` training views: crop offsets, jitter factors, grayscale choices.
+
+    Drawn for a whole batch at once, so data-parallel processes can each apply
+    their share of one global batch's draws (`apply_augment` on rows of these)."""
+    params: dict[str, torch.Tensor] = {}
+    if config.crop and config.resize_size > config.input_size:
+        span = config.resize_size - config.input_size + 1
+        params["top"] = torch.randint(0, span, (batch,), generator=generator)
+        params["left"] = torch.randint(0, span, (batch,), generator=generator)
+    if config.jitter > 0:
+        low, high = 1.0 - config.jitter, 1.0 + config.jitter
+        params["factors"] = torch.rand(batch, 3, generator=generator) * (high - low) + low  # brightness, contrast, sat.
+    if config.grayscale_p > 0:
+        params["gray"] = torch.rand(batch, generator=generator) < config.grayscale_p
+    return params
+
+
+def apply_augment(images: torch.Tensor, config: AugmentConfig, params: dict[str, torch.Tensor]) -> torch.Tensor:
+    """Training views of uint8 (B, H, W, 3) images from `augment_params` draws -> float (B, 3, S, S)."""
     x = to_float_images(images, config.resize_size)
-    batch, size = len(x), config.input_size
-    if config.crop and config.resize_size > size:
-        span = config.resize_size - size + 1
-        top = torch.randint(0, span, (batch,), generator=generator)
-        left = torch.randint(0, span, (batch,), generator=generator)
-        x = torch.stack([x[b, :, top[b] : top[b] + size, left[b] : left[b] + size] for b in range(batch)])
+    size = config.input_size
+    if "top" in params:
+        top, left = params["top"], params["left"]
+        x = torch.stack([x[b, :, top[b] : top[b] + size, left[b] : left[b] + size] for b in range(len(x))])
     else:
         offset = (config.resize_size - size) // 2
         x = x[..., offset : offset + size, offset : offset + size]
-    if config.jitter > 0:
-        low, high = 1.0 - config.jitter, 1.0 + config.jitter
-        factors = torch.rand(batch, 3, generator=generator) * (high - low) + low  # brightness, contrast, saturation
+    if "factors" in params:
+        factors = params["factors"]
         x = x * factors[:, 0].view(-1, 1, 1, 1)
         mean = _gray(x).mean(dim=(1, 2, 3), keepdim=True)
         x = (x - mean) * factors[:, 1].view(-1, 1, 1, 1) + mean
         gray = _gray(x)
         x = (x - gray) * factors[:, 2].view(-1, 1, 1, 1) + gray
         x = x.clamp(0.0, 1.0)
-    if config.grayscale_p > 0:
-        chosen = (torch.rand(batch, generator=generator) < config.grayscale_p).view(-1, 1, 1, 1)
-        x = torch.where(chosen, _gray(x), x)
+    if "gray" in params:
+        x = torch.where(params["gray"].view(-1, 1, 1, 1), _gray(x), x)
     return x.contiguous()
+
+
+def augment(images: torch.Tensor, config: AugmentConfig, generator: torch.Generator) -> torch.Tensor:
+    """A random training view of each image (uint8 (B, H, W, 3) -> float (B, 3, S, S))."""
+    return apply_augment(images, config, augment_params(len(images), config, generator))

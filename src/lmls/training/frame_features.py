@@ -16,7 +16,7 @@ import torch
 
 from lmls.data.dataset import EpisodeDataset
 from lmls.models.encoder import Trunk
-from lmls.training.augment import AugmentConfig, augment, center_view
+from lmls.training.augment import AugmentConfig, apply_augment, augment_params, center_view
 from lmls.training.feature_cache import TrunkFeatureCache
 
 __all__ = ["FrameFeatures"]
@@ -38,24 +38,40 @@ class FrameFeatures:
         progress: bool = True,
     ) -> None:
         self.ds, self.trunk, self.augment, self.views, self.device = ds, trunk, augment_config, views, device
+        self.channels_last = False
+        """Fine-tune mode on CUDA: feed the trunk channels-last images (set by the trainer)."""
         self.cache = (
             TrunkFeatureCache(ds, trunk, augment_config, views, seed, device, cache_dir, progress=progress)
             if frozen
             else None
         )
 
-    def __call__(self, frames: np.ndarray, generator: torch.Generator, train: bool) -> torch.Tensor:
-        """(B,) global frame indices -> (B, F) features of a random training view (or the centre view)."""
+    def __call__(
+        self, frames: np.ndarray, generator: torch.Generator, train: bool, rows: np.ndarray | None = None
+    ) -> torch.Tensor:
+        """(B,) global frame indices -> features of a random training view (or the centre view).
+
+        The random draws are made for all B frames; with `rows`, only those frames are
+        encoded (a data-parallel process's share of a global batch): (len(rows), F)."""
         if self.cache is not None:
             views = (
                 torch.randint(1, self.views + 1, (len(frames),), generator=generator).numpy()
                 if train
                 else np.zeros(len(frames), dtype=np.int64)
             )
+            if rows is not None:
+                frames, views = frames[rows], views[rows]
             return self.cache.lookup(frames, views).to(self.device)
+        params = augment_params(len(frames), self.augment, generator) if train else None
+        if rows is not None:
+            frames = frames[rows]
+            params = None if params is None else {k: v[torch.from_numpy(rows)] for k, v in params.items()}
         images = torch.from_numpy(np.stack([self.ds.image_at(int(f)) for f in frames]))
-        x = augment(images, self.augment, generator) if train else center_view(images, self.augment)
-        return self.trunk(x.to(self.device))
+        x = apply_augment(images, self.augment, params) if params is not None else center_view(images, self.augment)
+        x = x.to(self.device)
+        if self.channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)
+        return self.trunk(x)
 
     def statistics(self, frames: np.ndarray, seed: int, limit: int = 2048) -> tuple[torch.Tensor, torch.Tensor]:
         """Per-feature (mean, std) of centre-view features of up to `limit` of `frames`."""

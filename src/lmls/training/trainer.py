@@ -19,6 +19,7 @@ from __future__ import annotations
 import enum
 import json
 import logging
+import os
 import shutil
 import time
 from dataclasses import dataclass, field
@@ -36,6 +37,7 @@ from lmls.data.dataset import EpisodeDataset
 from lmls.errors import ConfigError
 from lmls.models.encoder import EncoderConfig, make_trunk
 from lmls.models.lmls_model import LMLSModel
+from lmls.training import distributed
 from lmls.training.augment import AugmentConfig
 from lmls.training.checkpoint import CANDIDATES_KEY, load_training_state, save_checkpoint
 from lmls.training.frame_features import FrameFeatures
@@ -49,9 +51,16 @@ from lmls.training.sampler import (
     split_episodes,
 )
 
-__all__ = ["TrainConfig", "TrainMode", "TrainResult", "describe_model", "resolve_device", "train"]
+__all__ = ["Precision", "TrainConfig", "TrainMode", "TrainResult", "describe_model", "resolve_device", "train"]
 
 log = logging.getLogger(__name__)
+
+
+class Precision(str, enum.Enum):
+    FP32 = "fp32"
+    """Float32 everywhere."""
+    BF16 = "bf16"
+    """Autocast to bfloat16 in forward passes (weights and optimiser state stay float32)."""
 
 
 class TrainMode(str, enum.Enum):
@@ -101,6 +110,17 @@ class TrainConfig:
     """Also keep checkpoints/best: the epoch with the lowest validation InfoNCE loss (needs validation episodes)."""
     device: str = "auto"
     """cuda, cpu, or auto (cuda when present)."""
+    # Scale
+    processes: int = 1
+    """Local data-parallel processes lmls starts itself (DDP; gloo on CPU, NCCL on GPUs). Under torchrun: 1."""
+    dist_timeout: float = 300.0
+    """Seconds a collective waits for the other processes before the run fails with an error (never hangs)."""
+    precision: Precision = Precision.FP32
+    """fp32, or bf16 (autocast; GPUs with bfloat16)."""
+    channels_last: bool = False
+    """Fine-tune mode on CUDA: channels-last memory format for the trunk's convolutions."""
+    compile: bool = False
+    """torch.compile the trunk, head and dynamics (in place; checkpoints are unchanged)."""
     progress: bool = True
     """Show progress bars."""
     cache_dir: Path | None = None
@@ -122,6 +142,9 @@ class TrainConfig:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.lr <= 0:
             raise ConfigError(f"lr must be > 0, got {self.lr}")
+        self.precision = Precision(self.precision)
+        if self.processes < 1 or self.dist_timeout <= 0:
+            raise ConfigError(f"processes must be >= 1 and dist_timeout > 0, got {self.processes}, {self.dist_timeout}")
         if self.gripper_frames is not None and self.gripper_frames < 1:
             raise ConfigError(f"gripper_frames must be >= 1 or None, got {self.gripper_frames}")
 
@@ -167,7 +190,9 @@ def resolve_device(name: str) -> torch.device:
 class _Embedder:
     """Embeddings of frame addresses: head(trunk features), the features from `FrameFeatures`."""
 
-    def __init__(self, config: TrainConfig, ds: EpisodeDataset, model: LMLSModel, device: torch.device) -> None:
+    def __init__(
+        self, config: TrainConfig, ds: EpisodeDataset, model: LMLSModel, device: torch.device, progress: bool = False
+    ) -> None:
         self.model, self.device = model, device
         self.features = FrameFeatures(
             ds,
@@ -178,11 +203,13 @@ class _Embedder:
             config.seed,
             device,
             config.cache_dir,
-            config.progress,
+            progress,
         )
 
-    def embed(self, frames: np.ndarray, generator: torch.Generator, train: bool) -> tuple[torch.Tensor, torch.Tensor]:
-        features = self.features(frames, generator, train)
+    def embed(
+        self, frames: np.ndarray, generator: torch.Generator, train: bool, rows: np.ndarray | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        features = self.features(frames, generator, train, rows)
         return self.model.head(features), features
 
 
@@ -193,26 +220,37 @@ def _batch_loss(
     config: TrainConfig,
     generator: torch.Generator,
     train: bool,
+    rows: np.ndarray | None = None,
 ) -> tuple[torch.Tensor, dict[str, float]]:
+    """The LMLS loss of `batch`, or of its `rows` (a data-parallel share; the random draws are the whole batch's)."""
     device = embedder.device
+    count = len(batch.frames)
     everything = np.concatenate([batch.frames, batch.next_frames, batch.goal_frames])
-    z, _ = embedder.embed(everything, generator, train)
-    z_t, z_next, z_goal = z.split(len(batch.frames))
-    actions = torch.from_numpy(batch.actions).to(device)
+    picked = None if rows is None else np.concatenate([rows, rows + count, rows + 2 * count])
+    z, _ = embedder.embed(everything, generator, train, picked)
+    z_t, z_next, z_goal = z.split(count if rows is None else len(rows))
+    local = slice(None) if rows is None else rows
+    actions = torch.from_numpy(batch.actions[local]).to(device)
     if batch.negatives is not None:
-        negatives = {"negatives": torch.from_numpy(batch.negatives).to(device)}
+        negatives = {"negatives": torch.from_numpy(batch.negatives[local]).to(device)}
     else:
         negatives = {
             "pool": torch.from_numpy(sampler.pool).to(device),
-            "pool_labels": torch.from_numpy(batch.pool_labels).to(device),
+            "pool_labels": torch.from_numpy(batch.pool_labels[local]).to(device),
         }
     return lmls_loss(embedder.model.dynamics, z_t, actions, z_next, z_goal, config.loss, **negatives)
 
 
 def _gripper_loss(
-    embedder: _Embedder, frames: np.ndarray, labels: np.ndarray, generator: torch.Generator, train: bool
+    embedder: _Embedder,
+    frames: np.ndarray,
+    labels: np.ndarray,
+    generator: torch.Generator,
+    train: bool,
+    rows: np.ndarray | None = None,
 ) -> tuple[torch.Tensor, float]:
-    logits = embedder.model.gripper_logits(embedder.features(frames, generator, train))
+    logits = embedder.model.gripper_logits(embedder.features(frames, generator, train, rows))
+    labels = labels if rows is None else labels[rows]
     target = torch.from_numpy(labels.astype(np.float32)).to(embedder.device)
     accuracy = ((logits > 0).float() == target).float().mean().item()
     return F.binary_cross_entropy_with_logits(logits, target), accuracy
@@ -226,6 +264,21 @@ def _set_statistics(
     model.dynamics.set_action_stats(actions.mean(0).to(embedder.device), actions.std(0).to(embedder.device))
     mean, std = embedder.features.statistics(np.concatenate([train_index.frame, train_index.next_frame]), seed)
     model.head.set_feature_stats(mean, std, floor)
+
+
+def _accelerate(model: LMLSModel, embedder: _Embedder, config: TrainConfig, world: distributed.World) -> None:
+    """GPU options: channels-last convolutions, SyncBatchNorm across processes, torch.compile (in place)."""
+    finetune = config.mode is TrainMode.FINETUNE
+    if finetune and world.device.type == "cuda":
+        if config.channels_last:
+            model.trunk.to(memory_format=torch.channels_last)
+            embedder.features.channels_last = True
+        if world.distributed:
+            model.trunk = torch.nn.SyncBatchNorm.convert_sync_batchnorm(model.trunk)
+            embedder.features.trunk = model.trunk
+    if config.compile:
+        for module in (model.trunk, model.head, model.dynamics):
+            module.compile()
 
 
 def describe_model(config: TrainConfig, ds: EpisodeDataset, train_index: TransitionIndex) -> dict[str, object]:
@@ -263,15 +316,55 @@ def _check_resume(run_dir: Path, config: TrainConfig) -> dict | None:
 
 
 def train(config: TrainConfig) -> TrainResult:
-    """Trains (or resumes) the run in config.out; returns where the checkpoint is."""
+    """Trains (or resumes) the run in config.out; returns where the checkpoint is.
+
+    Under torchrun (or with `processes` > 1, which starts the processes) every process
+    trains its share of each global batch with DistributedDataParallel (`lmls.training.distributed`)."""
+    if config.processes > 1 and int(os.environ.get("WORLD_SIZE", "1")) <= 1:
+        distributed.launch_local(config, config.processes)
+        return _result_on_disk(config)
+    world = distributed.setup_world(config.device, config.dist_timeout)
+    try:
+        return _train(config, world)
+    except distributed.DistributedError:
+        raise
+    except RuntimeError as err:
+        if world.distributed and ("gloo" in str(err).lower() or "nccl" in str(err).lower()):
+            raise distributed.DistributedError(
+                f"rank {world.rank} of {world.size}: a collective failed ({str(err).splitlines()[0]}); another "
+                "process probably died or stopped answering: see its log; resume from checkpoints/last"
+            ) from None
+        raise
+    finally:
+        distributed.finish(world)
+
+
+def _result_on_disk(config: TrainConfig) -> TrainResult:
+    """The TrainResult of a run the child processes finished (read from checkpoints/last)."""
+    run_dir = Path(config.out)
+    saved = json.loads((run_dir / "checkpoints" / "last" / "config.json").read_text())
+    lines = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines() if line]
+    seconds = sum(m.get("train/epoch_seconds", 0.0) for m in lines)
+    rate = saved.get("samples_seen", 0) / max(seconds, 1e-9)
+    return TrainResult(run_dir, run_dir / "checkpoints" / "last", int(saved["epoch"]), saved["metrics"], seconds, rate)
+
+
+def _train(config: TrainConfig, world: distributed.World) -> TrainResult:
     from torch.utils.tensorboard import SummaryWriter
     from tqdm import tqdm
 
-    device = resolve_device(config.device)
+    device = world.device
+    if world.distributed and config.batch_size < world.size:
+        raise ConfigError(f"batch_size {config.batch_size} is smaller than the {world.size} processes; raise it")
     torch.manual_seed(config.seed)
-    ds = EpisodeDataset(
-        config.dataset, stride=config.stride, frame_cache=True, cache_dir=config.cache_dir, progress=config.progress
-    )
+    with distributed.main_first(world):  # rank 0 builds the frame and feature caches, the others then read them
+        ds = EpisodeDataset(
+            config.dataset,
+            stride=config.stride,
+            frame_cache=True,
+            cache_dir=config.cache_dir,
+            progress=config.progress and world.main,
+        )
     train_episodes, val_episodes = split_episodes(ds.num_episodes, config.sampler.val_fraction, config.seed)
     train_index = TransitionIndex(ds, train_episodes, config.encoding)
     val_index = TransitionIndex(ds, val_episodes, config.encoding) if len(val_episodes) else None
@@ -281,8 +374,10 @@ def train(config: TrainConfig) -> TrainResult:
     model = LMLSModel(
         trunk, config.encoder.embedding_dim, geometry.action_dim(config.encoding), config.encoder.standardize_features
     ).to(device)
-    embedder = _Embedder(config, ds, model, device)
+    with distributed.main_first(world):
+        embedder = _Embedder(config, ds, model, device, progress=config.progress and world.main)
     _set_statistics(model, embedder, train_index, config.seed, config.encoder.std_floor)
+    _accelerate(model, embedder, config, world)
     sampler = TransitionSampler(train_index, config.sampler, config.batch_size, config.seed)
     rng = np.random.default_rng([config.seed, 47])
     candidates = torch.from_numpy(
@@ -298,6 +393,7 @@ def train(config: TrainConfig) -> TrainResult:
         model.trunk.eval()
     parameters = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.Adam(parameters, lr=config.lr)
+    objective = distributed.wrap(model, world, unused_parameters=not len(gripper_frames))
     generator = torch.Generator().manual_seed(config.seed)
     start_epoch, metrics, best = 0, {}, {"epoch": 0, "val/loss_distance": float("inf")}
     if state is not None:
@@ -315,18 +411,21 @@ def train(config: TrainConfig) -> TrainResult:
         log.info("resuming %s from epoch %d", run_dir, start_epoch)
     elif (run_dir / "checkpoints").exists():
         raise ConfigError(f"{run_dir}: has checkpoints but no checkpoints/last to resume; choose another --out")
-    run_dir.mkdir(parents=True, exist_ok=True)
+    distributed.check(world, start_epoch, "the epoch to resume from")
     record = config_record("train", config)
-    (run_dir / "config.json").write_text(json.dumps(record, indent=2) + "\n")
+    record["world_size"] = world.size
+    if world.main:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / "config.json").write_text(json.dumps(record, indent=2) + "\n")
     model_info = describe_model(config, ds, train_index)
     val_batch = _validation_batch(val_index, config, sampler) if val_index is not None else None
-    writer = SummaryWriter(str(run_dir / "tensorboard"))
+    writer = SummaryWriter(str(run_dir / "tensorboard")) if world.main else None
     seconds, samples = 0.0, 0
     epochs = tqdm(
         range(start_epoch, config.epochs),
         desc="train",
         unit="epoch",
-        disable=not config.progress,
+        disable=not (config.progress and world.main),
         initial=start_epoch,
         total=config.epochs,
     )
@@ -336,21 +435,37 @@ def train(config: TrainConfig) -> TrainResult:
             model.trunk.eval()
         started, totals, count = time.perf_counter(), {}, 0
         for batch in sampler.epoch_batches():
-            loss, parts = _batch_loss(embedder, batch, sampler, config, generator, train=True)
-            if len(gripper_frames):
-                pick = torch.randint(0, len(gripper_frames), (config.batch_size,), generator=generator).numpy()
-                g_loss, g_acc = _gripper_loss(embedder, gripper_frames[pick], gripper_labels[pick], generator, True)
-                loss = loss + config.gripper_weight * g_loss
-                parts.update(gripper_loss=g_loss.item(), gripper_accuracy=g_acc)
+            rows = distributed.share(len(batch.frames), world) if world.distributed else None
+            share = 1.0 if rows is None else len(rows) / len(batch.frames)
+
+            def step(batch: Batch = batch, rows: np.ndarray | None = rows) -> tuple[torch.Tensor, dict[str, float]]:
+                with torch.autocast(device.type, torch.bfloat16, enabled=config.precision is Precision.BF16):
+                    loss, parts = _batch_loss(embedder, batch, sampler, config, generator, True, rows)
+                    loss = loss * (1.0 if rows is None else len(rows) * world.size / len(batch.frames))
+                    if len(gripper_frames):
+                        pick = torch.randint(0, len(gripper_frames), (config.batch_size,), generator=generator).numpy()
+                        mine = distributed.share(len(pick), world) if rows is not None else None
+                        g_loss, g_acc = _gripper_loss(
+                            embedder, gripper_frames[pick], gripper_labels[pick], generator, True, mine
+                        )
+                        g_scale = 1.0 if mine is None else len(mine) * world.size / len(pick)
+                        loss = loss + config.gripper_weight * g_loss * g_scale
+                        parts.update(gripper_loss=g_loss.item(), gripper_accuracy=g_acc)
+                return loss, parts
+
+            loss, parts = objective(step)
             optimizer.zero_grad(set_to_none=True)
-            loss.backward()
+            distributed.guarded(world, loss.backward, "the gradient all-reduce")
             optimizer.step()
+            parts = distributed.mean_over_world(parts, share, world)
             for key, value in parts.items():
                 totals[key] = totals.get(key, 0.0) + value
             count += 1
             samples += len(batch.frames)
         epoch_seconds = time.perf_counter() - started
         seconds += epoch_seconds
+        if not world.main:
+            continue  # rank 0 validates, logs and writes checkpoints
         metrics = {f"train/{k}": v / count for k, v in totals.items()}
         metrics["train/epoch_seconds"] = epoch_seconds
         metrics.update(_validate(embedder, val_batch, sampler, config))
@@ -363,7 +478,7 @@ def train(config: TrainConfig) -> TrainResult:
         if improved:
             best = {"epoch": epoch + 1, "val/loss_distance": metrics["val/loss_distance"]}
         for key, value in metrics.items():
-            if key != "epoch":
+            if key != "epoch" and writer is not None:
                 writer.add_scalar(key, value, epoch + 1)
         with (run_dir / "metrics.jsonl").open("a") as handle:
             handle.write(json.dumps(metrics) + "\n")
@@ -376,6 +491,7 @@ def train(config: TrainConfig) -> TrainResult:
             "metrics": metrics,
             "best": best,
             "dataset_frames": ds.num_frames,
+            "samples_seen": int(samples),
         }
         training_state = {
             "optimizer": optimizer.state_dict(),
@@ -388,7 +504,8 @@ def train(config: TrainConfig) -> TrainResult:
             _keep_epoch_copy(run_dir, epoch + 1, config.keep_checkpoints)
         if improved and config.keep_best:
             save_checkpoint(run_dir / "checkpoints" / "best", model, candidates, checkpoint_config)
-    writer.close()
+    if writer is not None:
+        writer.close()
     return TrainResult(
         run_dir, run_dir / "checkpoints" / "last", config.epochs, metrics, seconds, samples / max(seconds, 1e-9)
     )
