@@ -123,6 +123,31 @@ def test_loss_matches_the_written_formula() -> None:
     assert dynamics.action_in.weight.grad is not None
 
 
+def test_shared_and_chunked_negatives_give_the_same_loss_and_gradients() -> None:
+    torch.manual_seed(1)
+    dynamics = Dynamics(embedding_dim=8, action_dim=3, hidden_dim=16)
+    z_t, z_next, z_goal = unit(torch.randn(4, 8)), unit(torch.randn(4, 8)), unit(torch.randn(4, 8))
+    actions, shared = torch.randn(4, 3), torch.randn(10, 3)
+    config = LossConfig(temperature=0.5)
+
+    def loss_and_grad(negatives: torch.Tensor, chunk: int | None) -> tuple[torch.Tensor, torch.Tensor]:
+        dynamics.zero_grad()
+        loss, _ = lmls_loss(
+            dynamics, z_t, actions, z_next, z_goal, LossConfig(temperature=0.5, chunk=chunk), negatives=negatives
+        )
+        loss.backward()
+        return loss.detach(), dynamics.embed_in.weight.grad.clone()
+
+    per_sample, grad = loss_and_grad(shared.expand(4, 10, 3).contiguous(), None)  # the same set for every sample
+    for negatives, chunk in ((shared, None), (shared, 3), (shared.expand(4, 10, 3).contiguous(), 4)):
+        loss, chunk_grad = loss_and_grad(negatives, chunk)
+        torch.testing.assert_close(loss, per_sample)
+        torch.testing.assert_close(chunk_grad, grad)
+    assert config.chunk is None
+    with pytest.raises(Exception, match="chunk must be >= 1"):
+        LossConfig(chunk=0)
+
+
 def test_top1_is_one_when_the_positive_wins_and_pool_mode_works() -> None:
     dynamics = Dynamics(embedding_dim=8, action_dim=3)
     z_t = unit(torch.randn(5, 8))

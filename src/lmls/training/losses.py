@@ -23,6 +23,27 @@ from lmls.models.dynamics import Dynamics
 __all__ = ["LossConfig", "lmls_loss"]
 
 
+def _chunk_scores(dynamics: Dynamics, z_t: torch.Tensor, features: torch.Tensor, z_goal: torch.Tensor) -> torch.Tensor:
+    """cos(F(i_t, a), i_g) for candidate action features (N, hidden) or (B, N, hidden): (B, N)."""
+    return torch.einsum("bnd,bd->bn", dynamics.forward_candidates(z_t, features), z_goal)
+
+
+def _scores(
+    dynamics: Dynamics, z_t: torch.Tensor, features: torch.Tensor, z_goal: torch.Tensor, chunk: int | None
+) -> torch.Tensor:
+    """`_chunk_scores` of all candidates, `chunk` at a time with activation checkpointing when given."""
+    count = features.shape[-2]
+    if chunk is None or chunk >= count:
+        return _chunk_scores(dynamics, z_t, features, z_goal)
+    from torch.utils.checkpoint import checkpoint
+
+    parts = [
+        checkpoint(_chunk_scores, dynamics, z_t, features[..., start : start + chunk, :], z_goal, use_reentrant=False)
+        for start in range(0, count, chunk)
+    ]
+    return torch.cat(parts, dim=1)
+
+
 @dataclass
 class LossConfig:
     """Weights and temperature of the LMLS loss."""
@@ -33,10 +54,15 @@ class LossConfig:
     """lambda_F, weight of the dynamics MSE (paper: 1; 0 is the no-dynamics ablation's training)."""
     temperature: float = 1.0
     """tau dividing the cosine logits (1: raw cosines, as the paper and the authors' code)."""
+    chunk: int | None = None
+    """Score negatives this many at a time, recomputing each chunk in the backward pass, so memory is bounded
+    by batch x chunk x hidden instead of batch x M x hidden (None: all at once)."""
 
     def __post_init__(self) -> None:
         if self.temperature <= 0:
             raise ConfigError(f"temperature must be > 0, got {self.temperature}")
+        if self.chunk is not None and self.chunk < 1:
+            raise ConfigError(f"chunk must be >= 1 or None, got {self.chunk}")
         if self.distance_weight < 0 or self.dynamics_weight < 0:
             raise ConfigError("distance_weight and dynamics_weight must be >= 0")
 
@@ -55,21 +81,21 @@ def lmls_loss(
     """The LMLS loss of one batch and its parts as floats.
 
     z_t, z_next, z_goal: (B, D) unit embeddings; actions: (B, |a|). Either
-    negatives (B, M, |a|) (dataset mode) or pool (P, |a|) with pool_labels (B,).
+    negatives (B, M, |a|), or (M, |a|) shared by the batch (dataset mode), or
+    pool (P, |a|) with pool_labels (B,) (pool mode).
     """
     if (negatives is None) == (pool is None):
         raise ValueError("pass either negatives (dataset mode) or pool + pool_labels (pool mode)")
+    positive = dynamics(z_t, actions)  # (B, D)
     if negatives is not None:
-        candidates = torch.cat([actions[:, None, :], negatives], dim=1)  # (B, 1+M, |a|)
-        predicted = dynamics.forward_candidates(z_t, dynamics.action_features(candidates))  # (B, 1+M, D)
+        scores = _scores(dynamics, z_t, dynamics.action_features(negatives), z_goal, config.chunk)  # (B, M)
+        logits = torch.cat([(positive * z_goal).sum(-1, keepdim=True), scores], dim=1)  # (B, 1+M)
         labels = torch.zeros(len(z_t), dtype=torch.long, device=z_t.device)
-        positive = predicted[:, 0]
     else:
         assert pool_labels is not None
-        predicted = dynamics.forward_candidates(z_t, dynamics.action_features(pool))  # (B, P, D)
+        logits = _scores(dynamics, z_t, dynamics.action_features(pool), z_goal, config.chunk)  # (B, P)
         labels = pool_labels
-        positive = dynamics(z_t, actions)
-    logits = torch.einsum("bmd,bd->bm", predicted, z_goal) / config.temperature  # (B, 1+M) or (B, P)
+    logits = logits / config.temperature
     loss_distance = F.cross_entropy(logits, labels)
     loss_dynamics = F.mse_loss(positive, z_next)
     loss = config.distance_weight * loss_distance + config.dynamics_weight * loss_dynamics

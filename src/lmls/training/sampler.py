@@ -63,6 +63,8 @@ class SamplerConfig:
     """M, negative actions per sample (paper: 4096); the pool size in pool mode."""
     negative_mode: NegativeMode = NegativeMode.DATASET
     """Where negatives come from: dataset (paper) or pool (authors' code)."""
+    shared_negatives: bool = False
+    """Dataset mode: one draw of M negatives for the whole batch (F's action share is computed M times, not B x M)."""
     val_fraction: float = 0.1
     """Share of episodes held out for validation (split by episode)."""
 
@@ -138,7 +140,7 @@ class Batch:
     actions: np.ndarray
     """(B, |a|) the true actions a_t."""
     negatives: np.ndarray | None
-    """(B, M, |a|) negative actions (dataset mode)."""
+    """(B, M, |a|) negative actions (dataset mode), or (M, |a|) shared by the batch (shared_negatives)."""
     pool_labels: np.ndarray | None
     """(B,) index of the pool member nearest a_t (pool mode)."""
 
@@ -186,8 +188,8 @@ class TransitionSampler:
         actions = self.index.actions[rows]
         negatives = labels = None
         if self.pool is None:
-            draw = self.rng.integers(0, len(self.index), size=(len(rows), self.config.negatives))
-            negatives = self.index.actions[draw]
+            shape = (self.config.negatives,) if self.config.shared_negatives else (len(rows), self.config.negatives)
+            negatives = self.index.actions[self.rng.integers(0, len(self.index), size=shape)]
         else:
             labels = self.pool_labels(actions)
         return Batch(

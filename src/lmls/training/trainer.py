@@ -232,7 +232,8 @@ def _batch_loss(
     local = slice(None) if rows is None else rows
     actions = torch.from_numpy(batch.actions[local]).to(device)
     if batch.negatives is not None:
-        negatives = {"negatives": torch.from_numpy(batch.negatives[local]).to(device)}
+        shared = batch.negatives.ndim == 2  # one set for the whole batch
+        negatives = {"negatives": torch.from_numpy(batch.negatives if shared else batch.negatives[local]).to(device)}
     else:
         negatives = {
             "pool": torch.from_numpy(sampler.pool).to(device),
@@ -526,7 +527,9 @@ def _validation_batch(index: TransitionIndex, config: TrainConfig, train_sampler
     negatives = labels = None
     if train_sampler.pool is None:
         pool = train_sampler.index.actions
-        negatives = pool[rng.integers(0, len(pool), size=(len(rows), config.sampler.negatives))]
+        count = config.sampler.negatives
+        shape = (count,) if config.sampler.shared_negatives else (len(rows), count)
+        negatives = pool[rng.integers(0, len(pool), size=shape)]
     else:
         labels = train_sampler.pool_labels(index.actions[rows])
     return Batch(
@@ -554,7 +557,7 @@ def _validate(
                 batch.next_frames[part],
                 batch.goal_frames[part],
                 batch.actions[part],
-                None if batch.negatives is None else batch.negatives[part],
+                batch.negatives if batch.negatives is None or batch.negatives.ndim == 2 else batch.negatives[part],
                 None if batch.pool_labels is None else batch.pool_labels[part],
             )
             _, parts = _batch_loss(embedder, sub, sampler, config, torch.Generator(), train=False)
