@@ -161,3 +161,32 @@ def test_weighted_shares_of_a_batch_add_up_to_its_loss(dataset: Path, tmp_path: 
         total += part.item() * len(rows) / len(batch.frames)
     assert total == pytest.approx(full.item(), rel=1e-5)
     assert len(rows) == 3 and not np.array_equal(rows, np.arange(9))
+
+
+def test_streaming_decode_in_loader_workers_matches_the_frame_cache(
+    dataset: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Fine-tune mode without the decoded-frame cache: DataLoader workers decode each batch's frames."""
+    from lmls.data.frame_loader import FrameLoader
+    from lmls.training import trainer as trainer_module
+    from lmls.training.trainer import TrainMode
+
+    served: list[int] = []
+
+    class CountingLoader(FrameLoader):
+        def batches(self, lists):
+            for images in super().batches(lists):
+                served.append(len(images))
+                yield images
+
+    monkeypatch.setattr(trainer_module, "FrameLoader", CountingLoader)
+
+    common = dict(mode=TrainMode.FINETUNE, epochs=1, gripper_frames=20)
+    cached = tmp_path / "cached"
+    train(_config(dataset, cached, cache_dir=tmp_path / "cache1", **common))
+    assert list((tmp_path / "cache1").glob("frames/*/frames.npy"))  # the reference decoded every frame once
+    streamed = tmp_path / "streamed"
+    train(_config(dataset, streamed, frame_cache=False, loader_workers=2, cache_dir=tmp_path / "cache2", **common))
+    assert not (tmp_path / "cache2" / "frames").exists()  # nothing decoded to disk: frames were streamed
+    assert len(served) >= 2 and sum(served) >= 3 * 8  # the workers decoded every batch (and G's frames)
+    _assert_same_weights(cached, streamed, atol=1e-6)

@@ -40,6 +40,9 @@ class FrameFeatures:
         self.ds, self.trunk, self.augment, self.views, self.device = ds, trunk, augment_config, views, device
         self.channels_last = False
         """Fine-tune mode on CUDA: feed the trunk channels-last images (set by the trainer)."""
+        self.decoded: dict[int, np.ndarray] = {}
+        """Fine-tune mode: frames decoded elsewhere (a streaming FrameLoader, or kept in memory), by global index."""
+        self._kept: set[int] = set()
         self.cache = (
             TrunkFeatureCache(ds, trunk, augment_config, views, seed, device, cache_dir, progress=progress)
             if frozen
@@ -66,12 +69,25 @@ class FrameFeatures:
         if rows is not None:
             frames = frames[rows]
             params = None if params is None else {k: v[torch.from_numpy(rows)] for k, v in params.items()}
-        images = torch.from_numpy(np.stack([self.ds.image_at(int(f)) for f in frames]))
+        images = torch.from_numpy(np.stack([self._image(int(f)) for f in frames]))
         x = apply_augment(images, self.augment, params) if params is not None else center_view(images, self.augment)
         x = x.to(self.device)
         if self.channels_last:
             x = x.contiguous(memory_format=torch.channels_last)
         return self.trunk(x)
+
+    def _image(self, index: int) -> np.ndarray:
+        decoded = self.decoded.get(index)
+        return decoded if decoded is not None else self.ds.image_at(index)
+
+    def provide(self, frames: np.ndarray, images: np.ndarray, keep: bool = False) -> None:
+        """Frames decoded elsewhere for the next steps: replaces the previous batch's unless `keep`."""
+        if not keep:
+            self.decoded = {k: v for k, v in self.decoded.items() if k in self._kept}
+        for index, image in zip(frames, images, strict=True):
+            self.decoded[int(index)] = image
+            if keep:
+                self._kept.add(int(index))
 
     def statistics(self, frames: np.ndarray, seed: int, limit: int = 2048) -> tuple[torch.Tensor, torch.Tensor]:
         """Per-feature (mean, std) of centre-view features of up to `limit` of `frames`."""

@@ -22,6 +22,7 @@ import logging
 import os
 import shutil
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated
@@ -34,6 +35,7 @@ import tyro
 from lmls import geometry
 from lmls.config_io import config_record, config_to_dict
 from lmls.data.dataset import EpisodeDataset
+from lmls.data.frame_loader import FrameLoader
 from lmls.errors import ConfigError
 from lmls.models.encoder import EncoderConfig, make_trunk
 from lmls.models.lmls_model import LMLSModel
@@ -125,6 +127,11 @@ class TrainConfig:
     """Show progress bars."""
     cache_dir: Path | None = None
     """Where frame and feature caches live (default $LMLS_CACHE_DIR or ~/.cache/lmls)."""
+    frame_cache: bool = True
+    """Decode every frame once into a memory-mapped cache on disk (fast random access); off: decode on demand."""
+    loader_workers: int = 0
+    """Fine-tune mode: DataLoader processes decoding the next batches' frames while the model trains (streaming;
+    use with --no-frame-cache for datasets too large to decode once)."""
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
     """Image encoder and its initial weights."""
     sampler: SamplerConfig = field(default_factory=SamplerConfig)
@@ -143,6 +150,8 @@ class TrainConfig:
         if self.lr <= 0:
             raise ConfigError(f"lr must be > 0, got {self.lr}")
         self.precision = Precision(self.precision)
+        if self.loader_workers < 0:
+            raise ConfigError(f"loader_workers must be >= 0, got {self.loader_workers}")
         if self.processes < 1 or self.dist_timeout <= 0:
             raise ConfigError(f"processes must be >= 1 and dist_timeout > 0, got {self.processes}, {self.dist_timeout}")
         if self.gripper_frames is not None and self.gripper_frames < 1:
@@ -362,7 +371,7 @@ def _train(config: TrainConfig, world: distributed.World) -> TrainResult:
         ds = EpisodeDataset(
             config.dataset,
             stride=config.stride,
-            frame_cache=True,
+            frame_cache=config.frame_cache,
             cache_dir=config.cache_dir,
             progress=config.progress and world.main,
         )
@@ -395,6 +404,10 @@ def _train(config: TrainConfig, world: distributed.World) -> TrainResult:
     parameters = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.Adam(parameters, lr=config.lr)
     objective = distributed.wrap(model, world, unused_parameters=not len(gripper_frames))
+    loader = None
+    if config.mode is TrainMode.FINETUNE and config.loader_workers > 0:
+        loader = FrameLoader(ds.root, config.loader_workers, ds.camera_key)
+        _keep_gripper_frames(embedder, loader, gripper_frames)
     generator = torch.Generator().manual_seed(config.seed)
     start_epoch, metrics, best = 0, {}, {"epoch": 0, "val/loss_distance": float("inf")}
     if state is not None:
@@ -435,7 +448,7 @@ def _train(config: TrainConfig, world: distributed.World) -> TrainResult:
         if frozen:
             model.trunk.eval()
         started, totals, count = time.perf_counter(), {}, 0
-        for batch in sampler.epoch_batches():
+        for batch in _streamed(sampler, embedder, loader, world):
             rows = distributed.share(len(batch.frames), world) if world.distributed else None
             share = 1.0 if rows is None else len(rows) / len(batch.frames)
 
@@ -510,6 +523,34 @@ def _train(config: TrainConfig, world: distributed.World) -> TrainResult:
     return TrainResult(
         run_dir, run_dir / "checkpoints" / "last", config.epochs, metrics, seconds, samples / max(seconds, 1e-9)
     )
+
+
+def _streamed(
+    sampler: TransitionSampler, embedder: _Embedder, loader: FrameLoader | None, world: distributed.World
+) -> Iterator[Batch]:
+    """The epoch's batches; with a loader, each one's frames (this process's share) decoded ahead by its workers."""
+    if loader is None:
+        yield from sampler.epoch_batches()
+        return
+    batches = list(sampler.epoch_batches())  # the sampler's state after the epoch is the same either way
+
+    def needed(batch: Batch) -> np.ndarray:
+        rows = distributed.share(len(batch.frames), world) if world.distributed else np.arange(len(batch.frames))
+        return np.concatenate([batch.frames[rows], batch.next_frames[rows], batch.goal_frames[rows]])
+
+    lists = [needed(b) for b in batches]
+    for batch, frames, images in zip(batches, lists, loader.batches(lists), strict=True):
+        embedder.features.provide(frames, images)
+        yield batch
+
+
+def _keep_gripper_frames(embedder: _Embedder, loader: FrameLoader, frames: np.ndarray, limit: int = 4096) -> None:
+    """Decodes G's labelled frames once, in memory, when there are at most `limit` (the paper: < 100)."""
+    unique = np.unique(frames)
+    if 0 < len(unique) <= limit:
+        chunks = np.array_split(unique, max(1, len(unique) // 256))
+        for chunk, images in zip(chunks, loader.batches(chunks), strict=True):
+            embedder.features.provide(chunk, images, keep=True)
 
 
 def _keep_epoch_copy(run_dir: Path, epoch: int, keep: int) -> None:
