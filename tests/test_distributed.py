@@ -113,6 +113,30 @@ def _dying_peer(rank: int, port: int, out: str) -> None:
         Path(out).write_text(str(err))
 
 
+def _disagreeing_peer(rank: int, port: int, out: str) -> None:
+    import datetime
+
+    import torch.distributed as dist
+
+    os.environ.update({"MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port)})
+    dist.init_process_group("gloo", rank=rank, world_size=2, timeout=datetime.timedelta(seconds=20))
+    world = distributed.World(torch.device("cpu"), rank, 2, rank)
+    try:
+        distributed.check(world, 3 + rank, "the epoch to resume from")  # e.g. started from different run folders
+    except distributed.DistributedError as err:
+        Path(f"{out}.{rank}").write_text(str(err))
+    dist.destroy_process_group()
+
+
+def test_processes_that_disagree_on_the_resume_epoch_are_refused(tmp_path: Path) -> None:
+    import torch.multiprocessing as mp
+
+    out = tmp_path / "error"
+    mp.start_processes(_disagreeing_peer, args=(distributed._free_port(), str(out)), nprocs=2, start_method="spawn")
+    for rank in (0, 1):
+        assert "disagree on the epoch to resume from: [3, 4]" in Path(f"{out}.{rank}").read_text()
+
+
 def test_a_dead_rank_makes_the_others_fail_instead_of_hanging(tmp_path: Path) -> None:
     import time
 

@@ -334,6 +334,12 @@ def train(config: TrainConfig) -> TrainResult:
         distributed.launch_local(config, config.processes)
         return _result_on_disk(config)
     world = distributed.setup_world(config.device, config.dist_timeout)
+    if config.processes > 1 and world.size != config.processes:
+        distributed.finish(world)
+        raise ConfigError(
+            f"--processes {config.processes}, but torchrun started {world.size} processes; "
+            "under torchrun leave --processes at 1 (torchrun's --nproc-per-node sets the count)"
+        )
     try:
         return _train(config, world)
     except distributed.DistributedError:
