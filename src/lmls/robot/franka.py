@@ -90,3 +90,6 @@ class OpenCVCamera:
         square = frame[top : top + side, left : left + side]
         resized = self._cv2.resize(square, (self.image_size, self.image_size), interpolation=self._cv2.INTER_AREA)
         return self._cv2.cvtColor(resized, self._cv2.COLOR_BGR2RGB)
+
+    def close(self) -> None:
+        self._capture.release()

@@ -93,9 +93,10 @@ def _franka(config: RunConfig) -> RobotSetup:
 
     if config.robot_host is None:
         raise ConfigError("--robot franka needs --robot-host (the arm's FCI address, e.g. 172.16.0.2)")
+    camera = OpenCVCamera(config.camera, config.image_size)  # before connecting: a missing camera moves nothing
     robot = FrankyRobot(config.robot_host)
-    camera = OpenCVCamera(config.camera, config.image_size)
-    return RobotSetup(robot, camera, build_panda(PandaSceneConfig(with_knob=False)), None, realtime_only=True)
+    model = build_panda(PandaSceneConfig(with_knob=False))
+    return RobotSetup(robot, camera, model, None, camera.close, realtime_only=True)
 
 
 ROBOTS: Registry[Callable[[Any], RobotSetup]] = Registry("robot")
