@@ -270,6 +270,29 @@ def test_an_unreachable_target_is_refused_and_the_arm_holds(arm, tmp_path: Path)
     np.testing.assert_allclose(arm.joint_positions(), before, atol=1e-6)
 
 
+def test_a_late_setpoint_thread_follows_the_path_schedule_instead_of_bursting(monkeypatch: pytest.MonkeyPatch) -> None:
+    import time
+
+    from lmls.robot.loop import SetpointStreamer
+    from lmls.robot.safety import EStop
+
+    clock = [100.0]
+    monkeypatch.setattr(time, "perf_counter", lambda: clock[0])
+    safety = SafetyFilter(SafetyLimits(max_joint_velocity=1.0), JOINT_LOWER, JOINT_UPPER)
+    streamer = SetpointStreamer(object(), safety, 0.01, EStop(keys=False), np.zeros(7))
+    streamer.realtime = True
+    streamer.queue(np.linspace(0.001, 0.005, 5)[:, None] * np.ones(7))  # 5 waypoints at 100.01 .. 100.05
+    np.testing.assert_allclose(streamer._position(100.005), 0.0005)  # between the start and the first
+    np.testing.assert_allclose(streamer._position(100.035), 0.0035)  # a late wake-up: where the path is now
+    assert streamer.pending() == 2
+    np.testing.assert_allclose(streamer._position(100.2), 0.005)  # the end, once
+    streamer.last_sent = np.full(7, 0.005)
+    assert streamer._position(100.3) is None  # then a hold
+    clock[0] = 101.0
+    streamer.queue(np.full((1, 7), 0.006))  # a new path starts from where the last ended, now
+    np.testing.assert_allclose(streamer._position(101.005), 0.0055)
+
+
 def test_timing_summary_counts_missed_deadlines() -> None:
     summary = timing_summary([0.0, 0.001, 0.006, 0.02], 0.01, [0.0], [0.05])
     assert summary["setpoints"] == 4 and summary["setpoint_missed"] == 2

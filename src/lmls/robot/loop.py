@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import json
 import logging
-import queue
 import sys
 import threading
 import time
@@ -179,9 +178,15 @@ class RunResult:
 class SetpointStreamer:
     """Sends queued joint set-points to the robot, each checked by the safety filter first.
 
-    Real time: a thread sends one set-point every period at an absolute deadline
-    (holding the last one when the queue is empty) and records its lateness.
-    Otherwise `drain()` sends everything queued at once.
+    Real time: queued set-points are waypoints of a time-parametrised path, one period
+    apart, starting when they are queued (or when the path queued before them ends).
+    A thread wakes at absolute deadlines every period and sends the path's position *at
+    that moment*, holding the last waypoint once the path is done. A late wake-up
+    therefore never bursts through missed waypoints: the arm stays on the path's
+    schedule, and the speed check uses the real time since the previous set-point.
+    Lateness of every wake-up is recorded; a wake-up more than a period late
+    re-anchors the clock (an overrun). Otherwise `drain()` sends every queued waypoint
+    in order, one simulated period apart.
     """
 
     def __init__(self, robot: Robot, safety: SafetyFilter, period: float, estop: EStop, start: np.ndarray) -> None:
@@ -191,36 +196,65 @@ class SetpointStreamer:
         self.estop = estop
         self.last_sent = np.asarray(start, dtype=np.float64)
         self.last_queued = self.last_sent.copy()
-        self._queue: queue.SimpleQueue[np.ndarray] = queue.SimpleQueue()
+        self._times: list[float] = []
+        self._points: list[np.ndarray] = []
+        self._anchor: tuple[float, np.ndarray] = (0.0, self.last_sent)
+        """(time, position) the path runs from: the last waypoint passed, or where it was when queued."""
+        self._lock = threading.Lock()
+        self.realtime = False
         self.lateness: list[float] = []
-        """Seconds each set-point went out after its deadline (real time only)."""
+        """Seconds each wake-up went out after its deadline (real time only)."""
         self.holds = 0
-        """Periods with nothing queued, the last set-point held."""
+        """Periods with the path finished, the last set-point held."""
         self.overruns = 0
-        """Times the thread fell more than a period behind and re-anchored its clock instead of catching up."""
+        """Wake-ups more than a period late, after which the clock was re-anchored."""
         self.error: BaseException | None = None
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
     def queue(self, setpoints: np.ndarray) -> None:
-        for setpoint in setpoints:
-            self._queue.put(np.asarray(setpoint, dtype=np.float64))
+        """Appends waypoints, one period apart, after the path queued so far (or from now, from where it ended)."""
+        with self._lock:
+            if not self._points:
+                now = time.perf_counter() if self.realtime else 0.0
+                self._anchor = (max(now, self._anchor[0]), self.last_queued)
+            start = self._times[-1] if self._times else self._anchor[0]
+            for k, setpoint in enumerate(setpoints, start=1):
+                self._times.append(start + k * self.period)
+                self._points.append(np.asarray(setpoint, dtype=np.float64))
         if len(setpoints):
             self.last_queued = np.asarray(setpoints[-1], dtype=np.float64)
 
     def pending(self) -> int:
-        return self._queue.qsize()
+        """Waypoints not yet reached."""
+        with self._lock:
+            return len(self._points)
 
-    def _send(self, setpoint: np.ndarray) -> None:
-        self.safety.check_setpoint(self.last_sent, setpoint, self.period)
+    def _position(self, now: float) -> np.ndarray | None:
+        """Where the path is at `now`: between the last waypoint passed and the next; None once it is finished
+        and its end has been sent."""
+        with self._lock:
+            while self._times and self._times[0] <= now:
+                self._anchor = (self._times.pop(0), self._points.pop(0))
+            start_time, start = self._anchor
+            if not self._points:
+                return None if np.array_equal(start, self.last_sent) else start
+            fraction = (now - start_time) / max(self._times[0] - start_time, 1e-9)
+            return start + (self._points[0] - start) * min(max(fraction, 0.0), 1.0)
+
+    def _send(self, setpoint: np.ndarray, elapsed: float) -> None:
+        self.safety.check_setpoint(self.last_sent, setpoint, elapsed)
         self.robot.send_joint_setpoint(setpoint)
         self.last_sent = setpoint
 
     def drain(self) -> None:
-        while not self._queue.empty() and not self.estop.tripped:
-            self._send(self._queue.get())
+        while self._points and not self.estop.tripped:
+            with self._lock:
+                self._anchor = (self._times.pop(0), self._points.pop(0))
+            self._send(self._anchor[1], self.period)
 
     def start(self) -> None:
+        self.realtime = True
         self._thread = threading.Thread(target=self._run, name="lmls-setpoints", daemon=True)
         self._thread.start()
 
@@ -229,21 +263,20 @@ class SetpointStreamer:
         try:
             while not self._stop.is_set() and not self.estop.tripped:
                 deadline += self.period
-                # Never closer than one period to the previous set-point: the safety check assumes that spacing.
-                wait = max(deadline, sent_at + self.period) - time.perf_counter()
+                wait = deadline - time.perf_counter()
                 if wait > 0:
                     time.sleep(wait)
                 now = time.perf_counter()
                 self.lateness.append(max(0.0, now - deadline))
-                if now - deadline > self.period:  # a stall: re-anchor the clock rather than burst to catch up
+                if now - deadline > self.period:
                     self.overruns += 1
                     deadline = now
-                sent_at = now
-                if self._queue.empty():
+                position = self._position(now)
+                if position is None:
                     self.holds += 1
-                    self._send(self.last_sent)
-                else:
-                    self._send(self._queue.get())
+                    position = self.last_sent
+                self._send(position, max(now - sent_at, 1e-6))
+                sent_at = now
         except BaseException as err:  # a violation or a robot fault: stop the arm, report to the loop
             self.error = err
             self.estop.trip(f"set-point thread: {err}")
