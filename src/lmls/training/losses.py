@@ -23,22 +23,23 @@ from lmls.models.dynamics import Dynamics
 __all__ = ["LossConfig", "lmls_loss"]
 
 
-def _chunk_scores(dynamics: Dynamics, z_t: torch.Tensor, features: torch.Tensor, z_goal: torch.Tensor) -> torch.Tensor:
-    """cos(F(i_t, a), i_g) for candidate action features (N, hidden) or (B, N, hidden): (B, N)."""
-    return torch.einsum("bnd,bd->bn", dynamics.forward_candidates(z_t, features), z_goal)
+def _chunk_scores(dynamics: Dynamics, z_t: torch.Tensor, actions: torch.Tensor, z_goal: torch.Tensor) -> torch.Tensor:
+    """cos(F(i_t, a), i_g) for candidate actions (N, |a|) or (B, N, |a|): (B, N)."""
+    return torch.einsum("bnd,bd->bn", dynamics.forward_candidates(z_t, dynamics.action_features(actions)), z_goal)
 
 
 def _scores(
-    dynamics: Dynamics, z_t: torch.Tensor, features: torch.Tensor, z_goal: torch.Tensor, chunk: int | None
+    dynamics: Dynamics, z_t: torch.Tensor, actions: torch.Tensor, z_goal: torch.Tensor, chunk: int | None
 ) -> torch.Tensor:
-    """`_chunk_scores` of all candidates, `chunk` at a time with activation checkpointing when given."""
-    count = features.shape[-2]
+    """`_chunk_scores` of all candidates, `chunk` at a time with activation checkpointing when given
+    (the action features too are made per chunk, so nothing of size B x M x hidden is held)."""
+    count = actions.shape[-2]
     if chunk is None or chunk >= count:
-        return _chunk_scores(dynamics, z_t, features, z_goal)
+        return _chunk_scores(dynamics, z_t, actions, z_goal)
     from torch.utils.checkpoint import checkpoint
 
     parts = [
-        checkpoint(_chunk_scores, dynamics, z_t, features[..., start : start + chunk, :], z_goal, use_reentrant=False)
+        checkpoint(_chunk_scores, dynamics, z_t, actions[..., start : start + chunk, :], z_goal, use_reentrant=False)
         for start in range(0, count, chunk)
     ]
     return torch.cat(parts, dim=1)
@@ -88,12 +89,12 @@ def lmls_loss(
         raise ValueError("pass either negatives (dataset mode) or pool + pool_labels (pool mode)")
     positive = dynamics(z_t, actions)  # (B, D)
     if negatives is not None:
-        scores = _scores(dynamics, z_t, dynamics.action_features(negatives), z_goal, config.chunk)  # (B, M)
+        scores = _scores(dynamics, z_t, negatives, z_goal, config.chunk)  # (B, M)
         logits = torch.cat([(positive * z_goal).sum(-1, keepdim=True), scores], dim=1)  # (B, 1+M)
         labels = torch.zeros(len(z_t), dtype=torch.long, device=z_t.device)
     else:
         assert pool_labels is not None
-        logits = _scores(dynamics, z_t, dynamics.action_features(pool), z_goal, config.chunk)  # (B, P)
+        logits = _scores(dynamics, z_t, pool, z_goal, config.chunk)  # (B, P)
         labels = pool_labels
     logits = logits / config.temperature
     loss_distance = F.cross_entropy(logits, labels)
