@@ -11,7 +11,7 @@ from lmls import geometry
 from lmls.data.dataset import EpisodeDataset
 from lmls.errors import SourceError, UnknownNameError
 from lmls.sources.collect import CollectConfig, collect, episode_seed, record_episode
-from lmls.sources.metaworld_tasks import TASKS, SimTask
+from lmls.sources.metaworld_tasks import TASKS, SimTask, make_sim_task
 from lmls.sources.sim_camera import SimCameraConfig, TableTexture
 
 
@@ -87,12 +87,13 @@ def test_camera_options_change_what_the_camera_sees() -> None:
 
 @pytest.mark.parametrize("name", TASKS.names())
 def test_every_registered_task_resets_and_steps(name: str) -> None:
-    with SimTask(name, SimCameraConfig(image_size=32)) as task:
+    with make_sim_task(name, SimCameraConfig(image_size=32)) as task:
         step = task.reset(0)
         assert step.image.shape == (32, 32, 3)
         assert geometry.is_se3(step.camera_pose)
         step = task.step(task.expert_action())
-        assert step.state.shape == (39,)
+        assert step.state.shape == ((39,) if TASKS.get(name).kind == "metaworld" else (7,))
+        assert step.image.shape == (32, 32, 3) and geometry.is_se3(step.camera_pose)
 
 
 def test_unknown_task_lists_the_tasks() -> None:
