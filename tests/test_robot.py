@@ -257,6 +257,22 @@ def test_estop_and_limits_stop_the_arm(arm, tmp_path: Path) -> None:
     assert loop.ROBOTS.names() == ["sim-panda", "franka"]
 
 
+def test_blocking_steps_hold_each_target_and_a_solved_task_stops_the_run(arm, tmp_path: Path) -> None:
+    sent: list[np.ndarray] = []
+    send = arm.send_joint_setpoint
+    arm.send_joint_setpoint = lambda joints: (sent.append(joints), send(joints))  # type: ignore[method-assign]
+    step = geometry.make_transform(np.eye(3), np.array([0.005, 0.0, 0.0]))
+    setup = RobotSetup(arm, arm, arm.model, arm.hand_eye())
+    config = _config(tmp_path, max_steps=2, realtime=False, settle_s=0.1)
+    drive(config, Scripted(step), setup, np.zeros((48, 48, 3), np.uint8), tmp_path / "b")
+    assert len(sent) == 2 * (20 + 10)  # 20 set-points to each target, then 10 holding it (0.1 s at 100 Hz)
+    np.testing.assert_array_equal(sent[20], sent[29])
+    solved = RobotSetup(arm, arm, arm.model, arm.hand_eye(), solved=lambda: True)
+    goal = np.zeros((48, 48, 3), np.uint8)
+    result = drive(_config(tmp_path, max_steps=5, realtime=False), Scripted(step), solved, goal, tmp_path / "v")
+    assert result.stopped_by == "solved" and result.steps == 1
+
+
 def test_an_unreachable_target_is_refused_and_the_arm_holds(arm, tmp_path: Path) -> None:
     far = geometry.make_transform(np.eye(3), np.array([2.0, 0.0, 0.0]))  # 2 m to the camera's right
     wide = SafetyLimits(workspace_min=(-5.0, -5.0, 0.0), workspace_max=(5.0, 5.0, 5.0), max_translation=5.0)

@@ -63,6 +63,8 @@ class RobotSetup:
     """A goal image the adapter renders itself (simulated arms), used when no --goal is given."""
     outcome: Callable[[], dict[str, object]] | None = None
     """Simulated arms: whether the task was achieved, read after the run."""
+    solved: Callable[[], bool] | None = None
+    """Simulated arms: whether the task is solved now; the run stops there, as `lmls eval` does."""
 
 
 def _sim_panda(config: RunConfig) -> RobotSetup:
@@ -83,7 +85,7 @@ def _sim_panda(config: RunConfig) -> RobotSetup:
     def outcome() -> dict[str, object]:
         return {"success": task.success(), "knob_error_deg": task.knob_error_deg()}
 
-    return RobotSetup(arm, arm, arm.model, arm.hand_eye(), task.close, goal=goal, outcome=outcome)
+    return RobotSetup(arm, arm, arm.model, arm.hand_eye(), task.close, goal=goal, outcome=outcome, solved=task.success)
 
 
 def _franka(config: RunConfig) -> RobotSetup:
@@ -130,6 +132,9 @@ class RunConfig:
     """Control steps before the run stops."""
     realtime: bool = True
     """Send set-points at their wall-clock deadlines (False: simulated arms only, as fast as possible)."""
+    settle_s: float = 0.0
+    """Blocking steps: after each step's set-points, hold the target this long and take the next image only
+    then (0: the paper's streaming 5 Hz loop; match how the demonstrations were executed)."""
     sim_seed: int = 1000
     """sim-panda: the knob task's start (knob angle, goal turn, hand offset) drawn from this seed."""
     limits: SafetyLimits = field(default_factory=SafetyLimits)
@@ -147,6 +152,8 @@ class RunConfig:
             )
         if self.max_steps < 1:
             raise ConfigError(f"max_steps must be >= 1, got {self.max_steps}")
+        if self.settle_s < 0:
+            raise ConfigError(f"settle_s must be >= 0 seconds, got {self.settle_s}")
 
     @property
     def setpoints_per_step(self) -> int:
@@ -167,7 +174,7 @@ class RunResult:
     steps: int
     """Control steps taken."""
     stopped_by: str
-    """done (the controller judged the goal reached), max_steps, e-stop or error."""
+    """done (the controller judged the goal reached), solved (a simulated task), max_steps, e-stop or error."""
     safety_events: int
     timing: dict[str, float]
     out: Path
@@ -396,9 +403,9 @@ def _drive(config: RunConfig, controller: Any, setup: RobotSetup, goal: np.ndarr
             streamer.start()
         started = time.perf_counter()
         try:
-            for step in range(config.max_steps):
+            tick = started
+            for _ in range(config.max_steps):
                 if config.realtime:
-                    tick = started + step * control_period
                     wait = tick - time.perf_counter()
                     if wait > 0:
                         time.sleep(wait)
@@ -418,6 +425,14 @@ def _drive(config: RunConfig, controller: Any, setup: RobotSetup, goal: np.ndarr
                 if record["done"]:
                     stopped_by = "done"
                     break
+                if setup.solved is not None and setup.solved():
+                    stopped_by = "solved"
+                    break
+                tick += control_period
+                if config.settle_s > 0:  # blocking: the next image once this step's motion has finished
+                    while config.realtime and streamer.pending() and not estop.tripped:
+                        time.sleep(period / 2)
+                    tick = max(tick, time.perf_counter())
             while config.realtime and streamer.pending() and not estop.tripped:
                 time.sleep(period)
             finished = not estop.tripped
@@ -486,7 +501,8 @@ def _control_step(
         return record
     per_step = config.setpoints_per_step
     fractions = np.arange(1, per_step + 1)[:, None] / per_step
-    streamer.queue(start + (checked.joints - start) * fractions)
+    hold = np.repeat(checked.joints[None], round(config.settle_s * config.setpoint_hz), axis=0)
+    streamer.queue(np.concatenate([start + (checked.joints - start) * fractions, hold]))
     record["sent"] = True
     record["target_xyz"] = np.round(verdict.pose[:3, 3], 5).tolist()
     return record
