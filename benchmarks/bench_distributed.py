@@ -19,7 +19,6 @@ import argparse
 import json
 import os
 import platform
-import resource
 import subprocess
 import sys
 import tempfile
@@ -62,9 +61,14 @@ def run(dataset: Path, work: Path, processes: int, mode: list[str], epochs: int)
     command += ["--processes", str(processes)] if processes > 1 else []
     threads = max(1, (os.cpu_count() or 1) // processes)
     env = dict(os.environ, OMP_NUM_THREADS=str(threads), LMLS_CACHE_DIR=str(work / "cache"))
-    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
-    subprocess.run(command, env=env, check=True, capture_output=True, text=True)
-    peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    # A fresh wrapper process per run, so the peak it reports is this run's (its largest descendant's).
+    wrapper = (
+        "import resource, subprocess, sys; subprocess.run(sys.argv[1:], check=True, capture_output=True); "
+        "print(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)"
+    )
+    wrapped = [sys.executable, "-c", wrapper, *command]
+    done = subprocess.run(wrapped, env=env, check=True, capture_output=True, text=True)
+    peak = int(done.stdout.split()[-1])
     lines = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines() if line]
     seconds = sum(m["train/epoch_seconds"] for m in lines[1:])  # the first epoch warms up
     saved = json.loads((out / "checkpoints" / "last" / "config.json").read_text())
@@ -73,7 +77,7 @@ def run(dataset: Path, work: Path, processes: int, mode: list[str], epochs: int)
         "processes": processes,
         "samples_per_s": per_epoch * (len(lines) - 1) / seconds,
         "epoch_seconds": seconds / (len(lines) - 1),
-        "peak_rss_mib_largest_process": max(before, peak) / 1024,
+        "peak_rss_mib_largest_process": peak / 1024,
         "final_train_loss": lines[-1]["train/loss"],
     }
 
