@@ -167,3 +167,20 @@ def test_best_checkpoint_is_the_lowest_validation_loss(small_dataset: Path, tmp_
     _, _, saved = load_checkpoint(tmp_path / "run" / "checkpoints" / "best")
     assert saved["epoch"] == best_line["epoch"]
     assert saved["best"] == {"epoch": best_line["epoch"], "val/loss_distance": best_line["val/loss_distance"]}
+
+
+def test_a_run_from_before_an_option_existed_still_resumes(small_dataset: Path, tmp_path: Path) -> None:
+    """A run saved before sampler.shared_negatives and loss.chunk existed resumes at their defaults only."""
+    from lmls.training.sampler import SamplerConfig
+
+    train(config(small_dataset, tmp_path / "run", epochs=1))
+    path = tmp_path / "run" / "checkpoints" / "last" / "config.json"
+    saved = json.loads(path.read_text())
+    del saved["config"]["sampler"]["shared_negatives"], saved["config"]["loss"]["chunk"]
+    path.write_text(json.dumps(saved))
+    shared = config(small_dataset, tmp_path / "run", epochs=2)
+    shared.sampler = SamplerConfig(negatives=shared.sampler.negatives, shared_negatives=True)
+    with pytest.raises(ConfigError, match="different sampler"):
+        train(shared)
+    train(config(small_dataset, tmp_path / "run", epochs=2))
+    assert json.loads(path.read_text())["epoch"] == 2
