@@ -38,7 +38,8 @@ from lmls import geometry
 from lmls.config_io import config_to_dict, save_config
 from lmls.errors import ConfigError, LmlsError
 from lmls.registry import Registry
-from lmls.robot.protocol import Camera, Robot, RobotError, UnreachablePoseError
+from lmls.robot.motion import plan_step, setpoints
+from lmls.robot.protocol import Camera, Robot, RobotError
 from lmls.robot.safety import EStop, SafetyFilter, SafetyLimits
 
 __all__ = ["ROBOTS", "RobotSetup", "RunConfig", "RunResult", "SetpointStreamer", "drive", "run_robot", "timing_summary"]
@@ -486,23 +487,15 @@ def _control_step(
     if action.done:
         return record
     motion = geometry.camera_motion_to_robot_motion(action.motion, hand_eye)
-    verdict = safety.filter_pose(pose, geometry.compose(pose, motion))
-    record["clamped"] = bool(verdict.events)
-    if verdict.pose is None:
-        return record
-    try:
-        joints = kinematics.inverse(verdict.pose, start)
-    except UnreachablePoseError as err:
-        log.warning("%s", err)
+    step = plan_step(safety, kinematics, start, pose, geometry.compose(pose, motion), 1.0 / config.control_hz)
+    record["clamped"] = step.clamped
+    if step.unreachable is not None:
+        log.warning("%s", step.unreachable)
         record["unreachable"] = True
+    if step.joints is None:
         return record
-    checked = safety.filter_joints(start, joints, 1.0 / config.control_hz)
-    if checked.joints is None:
-        return record
-    per_step = config.setpoints_per_step
-    fractions = np.arange(1, per_step + 1)[:, None] / per_step
-    hold = np.repeat(checked.joints[None], round(config.settle_s * config.setpoint_hz), axis=0)
-    streamer.queue(np.concatenate([start + (checked.joints - start) * fractions, hold]))
+    hold = round(config.settle_s * config.setpoint_hz)
+    streamer.queue(setpoints(start, step.joints, config.setpoints_per_step, hold))
     record["sent"] = True
-    record["target_xyz"] = np.round(verdict.pose[:3, 3], 5).tolist()
+    record["target_xyz"] = np.round(step.pose[:3, 3], 5).tolist()
     return record

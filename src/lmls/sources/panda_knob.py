@@ -24,6 +24,7 @@ import numpy as np
 
 from lmls import geometry
 from lmls.robot.kinematics import ArmKinematics
+from lmls.robot.motion import plan_step, setpoints
 from lmls.robot.panda_scene import ARM_JOINTS, FLANGE_SITE, HOME_JOINTS, PandaSceneConfig
 from lmls.robot.protocol import UnreachablePoseError
 from lmls.robot.safety import SafetyFilter, SafetyLimits
@@ -205,21 +206,12 @@ class KnobTask:
     def _drive_flange(self, target: np.ndarray) -> int:
         """Moves the flange towards `target` within the task's safety limits; returns the set-points sent."""
         start = self.arm.joint_positions()
-        verdict = self.safety.filter_pose(self.kinematics.forward(start), target)
-        joints = None
-        if verdict.pose is not None:
-            try:
-                joints = self.kinematics.inverse(verdict.pose, start)
-            except UnreachablePoseError:  # hold still this step
-                joints = None
-        if joints is not None:
-            checked = self.safety.filter_joints(start, joints, 1.0 / self.fps)
-            joints = checked.joints
-        if joints is None:
+        step = plan_step(self.safety, self.kinematics, start, self.kinematics.forward(start), target, 1.0 / self.fps)
+        if step.joints is None:  # refused or unreachable: hold still this step
             self.arm.settle(SETPOINTS_PER_STEP)
             return SETPOINTS_PER_STEP
-        for fraction in np.arange(1, SETPOINTS_PER_STEP + 1) / SETPOINTS_PER_STEP:
-            self.arm.send_joint_setpoint(start + (joints - start) * fraction)
+        for setpoint in setpoints(start, step.joints, SETPOINTS_PER_STEP):
+            self.arm.send_joint_setpoint(setpoint)
         self.arm.settle(SETTLE_SETPOINTS)
         return SETPOINTS_PER_STEP + SETTLE_SETPOINTS
 
@@ -237,9 +229,8 @@ class KnobTask:
         return float(np.rad2deg(abs(_wrap(self.arm.knob_angle() - self.goal_angle))))
 
     def success(self) -> bool:
-        error = abs(_wrap(self.arm.knob_angle() - self.goal_angle))
         lifted = self.arm.flange_pose()[2, 3] > LIFTED_HEIGHT
-        return bool(error < np.deg2rad(SUCCESS_DEG) and not self.arm.gripper_closed and lifted)
+        return bool(self.knob_error_deg() < SUCCESS_DEG and not self.arm.gripper_closed and lifted)
 
     def _observe(self, render: bool = True):
         from lmls.sources.metaworld_tasks import SimStep

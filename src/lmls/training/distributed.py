@@ -23,6 +23,7 @@ import contextlib
 import datetime
 import logging
 import os
+import re
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
@@ -106,11 +107,17 @@ def check(world: World, value: int, what: str) -> None:
         raise DistributedError(f"the processes disagree on {what}: {values}; start them from the same run folder")
 
 
+_COMMUNICATION = re.compile(r"gloo|nccl|timed? ?out|connection|peer|socket|store", re.IGNORECASE)
+"""What torch's messages say when a collective failed because of another process."""
+
+
 def guarded(world: World, call, what: str):
     """Runs a collective; a peer that died or stopped answering becomes a DistributedError naming the rank."""
     try:
         return call()
     except (RuntimeError, dist.DistBackendError) as err:
+        if not isinstance(err, dist.DistBackendError) and not _COMMUNICATION.search(str(err)):
+            raise  # an error of the step itself, not of the other processes
         raise DistributedError(
             f"rank {world.rank} of {world.size}: {what} failed ({str(err).splitlines()[0]}); another process "
             "probably died or stopped answering: see its log; the run can resume from checkpoints/last"
@@ -151,8 +158,12 @@ def wrap(
     from torch.nn.parallel import DistributedDataParallel
 
     device_ids = [world.device.index] if world.device.type == "cuda" else None
-    ddp = DistributedDataParallel(
-        _Objective(model), device_ids=device_ids, broadcast_buffers=False, find_unused_parameters=unused_parameters
+    ddp = guarded(
+        world,
+        lambda: DistributedDataParallel(
+            _Objective(model), device_ids=device_ids, broadcast_buffers=False, find_unused_parameters=unused_parameters
+        ),
+        "broadcasting the initial weights",
     )
     return lambda step: guarded(world, lambda: ddp(step), "the forward pass")
 
@@ -165,7 +176,8 @@ def main_first(world: World, hours: float = 6.0) -> Iterator[None]:
     if not world.distributed:
         yield
         return
-    group = dist.new_group(backend="gloo", timeout=datetime.timedelta(hours=hours))
+    timeout = datetime.timedelta(hours=hours)
+    group = guarded(world, lambda: dist.new_group(backend="gloo", timeout=timeout), "making the cache-wait group")
     if not world.main:
         guarded(world, lambda: dist.barrier(group=group), "waiting for rank 0's caches")
     yield

@@ -40,9 +40,10 @@ class FrameFeatures:
         self.ds, self.trunk, self.augment, self.views, self.device = ds, trunk, augment_config, views, device
         self.channels_last = False
         """Fine-tune mode on CUDA: feed the trunk channels-last images (set by the trainer)."""
-        self.decoded: dict[int, np.ndarray] = {}
-        """Fine-tune mode: frames decoded elsewhere (a streaming FrameLoader, or kept in memory), by global index."""
-        self._kept: set[int] = set()
+        self._batch: dict[int, np.ndarray] = {}
+        """Fine-tune mode: the current batch's frames, decoded elsewhere (a streaming FrameLoader), by global index."""
+        self._kept: dict[int, np.ndarray] = {}
+        """Fine-tune mode: frames decoded once and kept for the whole run (G's labelled frames)."""
         self.cache = (
             TrunkFeatureCache(ds, trunk, augment_config, views, seed, device, cache_dir, progress=progress)
             if frozen
@@ -77,17 +78,18 @@ class FrameFeatures:
         return self.trunk(x)
 
     def _image(self, index: int) -> np.ndarray:
-        decoded = self.decoded.get(index)
+        decoded = self._batch.get(index)
+        if decoded is None:
+            decoded = self._kept.get(index)
         return decoded if decoded is not None else self.ds.image_at(index)
 
     def provide(self, frames: np.ndarray, images: np.ndarray, keep: bool = False) -> None:
-        """Frames decoded elsewhere for the next steps: replaces the previous batch's unless `keep`."""
-        if not keep:
-            self.decoded = {k: v for k, v in self.decoded.items() if k in self._kept}
-        for index, image in zip(frames, images, strict=True):
-            self.decoded[int(index)] = image
-            if keep:
-                self._kept.add(int(index))
+        """Frames decoded elsewhere: the next batch's (replacing the previous batch's), or kept for the run."""
+        decoded = {int(index): image for index, image in zip(frames, images, strict=True)}
+        if keep:
+            self._kept.update(decoded)
+        else:
+            self._batch = decoded
 
     def statistics(self, frames: np.ndarray, seed: int, limit: int = 2048) -> tuple[torch.Tensor, torch.Tensor]:
         """Per-feature (mean, std) of centre-view features of up to `limit` of `frames`."""

@@ -355,16 +355,7 @@ def train(config: TrainConfig) -> TrainResult:
             "under torchrun leave --processes at 1 (torchrun's --nproc-per-node sets the count)"
         )
     try:
-        return _train(config, world)
-    except distributed.DistributedError:
-        raise
-    except RuntimeError as err:
-        if world.distributed and ("gloo" in str(err).lower() or "nccl" in str(err).lower()):
-            raise distributed.DistributedError(
-                f"rank {world.rank} of {world.size}: a collective failed ({str(err).splitlines()[0]}); another "
-                "process probably died or stopped answering: see its log; resume from checkpoints/last"
-            ) from None
-        raise
+        return _train(config, world)  # every collective in it goes through distributed.guarded
     finally:
         distributed.finish(world)
 
