@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from lmls.errors import ConfigError, UnknownNameError
-from lmls.evaluation.bench import SUITES, BenchConfig, resolve, run_bench
+from lmls.evaluation.bench import SUITES, BenchConfig, resolve, run_bench, select_cells
 from lmls.evaluation.bench_report import write_report
 
 
@@ -43,8 +43,34 @@ def test_smoke_suite_runs_every_method_on_the_same_starts_then_resumes(tmp_path:
     checkpoints = {run["checkpoint"]: Path(run["checkpoint"]).stat().st_mtime_ns for run in runs}
     run_bench(replace(config, progress=True))  # finished cells are reused, not retrained (progress is not identity)
     assert {c: Path(c).stat().st_mtime_ns for c in checkpoints} == checkpoints
+    # a filtered rerun redoes only its cells and keeps the folder's other runs
+    run_bench(replace(config, methods=("bc",), tasks=("obstacle-push",)))
+    again = json.loads((out / "results.json").read_text())
+    assert sorted(map(_key, again["runs"])) == sorted(map(_key, runs)) and again["suite_cells"] == 8
+    assert (
+        again["wall_seconds"] > record["wall_seconds"] and "8 of the suite's 8 runs" in (out / "tables.md").read_text()
+    )
     with pytest.raises(ConfigError, match="made with different episodes"):
         run_bench(BenchConfig("smoke", out=tmp_path / "results", work=tmp_path / "work", episodes=3, progress=False))
+
+
+def _key(run: dict) -> tuple:
+    return run["method"], run["task"], run["demos"], run["representation"], run["seed"]
+
+
+def test_cell_filters_choose_cells_and_refuse_names_the_suite_lacks() -> None:
+    cells = select_cells(resolve(BenchConfig("table1", tasks=("push",), methods=("lmls", "iql"), seeds=2)))
+    assert [(c.method, c.task, c.seed) for c in cells] == [
+        ("lmls", "push", 0),
+        ("lmls", "push", 1),
+        ("iql", "push", 0),
+        ("iql", "push", 1),
+    ]
+    assert {c.demos for c in select_cells(resolve(BenchConfig("scaling", demos=(50, 200))))} == {50, 200}
+    with pytest.raises(ConfigError, match="--methods lmls-nodyn: not in suite table1; its methods are lmls, bc"):
+        select_cells(resolve(BenchConfig("table1", methods=("lmls-nodyn",))))
+    with pytest.raises(ConfigError, match="--demos 300: not in suite scaling; its demos are 50, 100, 200, 400, 600"):
+        select_cells(resolve(BenchConfig("scaling", demos=(300,))))
 
 
 def first_records(runs: list[dict]) -> list[dict]:

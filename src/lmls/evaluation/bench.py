@@ -43,7 +43,7 @@ from lmls.evaluation.statistics import wilson_interval
 from lmls.models.weights import TrunkWeights
 from lmls.registry import Registry
 
-__all__ = ["SUITES", "BenchConfig", "Cell", "run_bench"]
+__all__ = ["SUITES", "BenchConfig", "Cell", "run_bench", "select_cells"]
 
 PAPER_TASKS = ("push", "pick-place", "door-open", "dial-turn")
 # Tasks too close to another to pre-train on it: the obstacle push is a push.
@@ -97,6 +97,12 @@ class BenchConfig:
     """LMLS InfoNCE negatives."""
     temperature: float = 0.1
     """InfoNCE temperature of LMLS and IBC (the prototype needed 0.1; 1 is raw cosines)."""
+    tasks: tuple[str, ...] = ()
+    """Run only the suite's cells on these tasks (default: all); finished cells of the folder are kept."""
+    methods: tuple[str, ...] = ()
+    """Run only the suite's cells of these methods (default: all)."""
+    demos: tuple[int, ...] = ()
+    """Run only the suite's cells with these demonstration counts (default: all)."""
     workers: int = 2
     """Evaluation processes."""
     progress: bool = True
@@ -391,8 +397,26 @@ def _evaluate(config: BenchConfig, cell: Cell, checkpoint: Path) -> dict:
 
 # --- the whole suite --------------------------------------------------------------------------------------------
 
-# Fields that make a different experiment (a results folder holds one).
-_IDENTITY = [f for f in BenchConfig.__dataclass_fields__ if f not in ("out", "work", "workers", "progress")]
+# Fields that make a different experiment (a results folder holds one); the cell filters only choose what to run.
+_FILTERS = {"tasks": "task", "methods": "method", "demos": "demos"}  # option -> the Cell field it filters
+_IDENTITY = [f for f in BenchConfig.__dataclass_fields__ if f not in ("out", "work", "workers", "progress", *_FILTERS)]
+
+
+def select_cells(config: BenchConfig) -> list[Cell]:
+    """The suite's cells that pass --tasks, --methods and --demos; a filter naming nothing in the suite is refused."""
+    cells = SUITES.get(config.suite).cells(config)
+    for name, field_name in _FILTERS.items():
+        wanted = getattr(config, name)
+        offered = list(dict.fromkeys(getattr(c, field_name) for c in cells))
+        unknown = [w for w in wanted if w not in offered]
+        if unknown:
+            raise ConfigError(
+                f"--{name} {' '.join(map(str, unknown))}: not in suite {config.suite}; "
+                f"its {name} are {', '.join(map(str, offered))}"
+            )
+        if wanted:
+            cells = [c for c in cells if getattr(c, field_name) in wanted]
+    return cells
 
 
 def _check_folder(out: Path, config: BenchConfig) -> None:
@@ -456,12 +480,14 @@ def run_bench(config: BenchConfig) -> Path:
     from lmls.evaluation.bench_report import write_report
 
     config = resolve(config)
+    cells = select_cells(config)
     out = config.out or Path("results") / config.suite
     _check_folder(out, config)
     os.environ.setdefault("MUJOCO_GL", "egl")
     started = time.perf_counter()
-    runs = []
-    for cell in SUITES.get(config.suite).cells(config):
+    earlier = _earlier(out)
+    runs = [r for r in earlier.get("runs", []) if _key(r) not in {_key(asdict(c)) for c in cells}]
+    for cell in cells:
         t0 = time.perf_counter()
         dataset = _dataset(config, cell.task, cell.demos)
         checkpoint = _train(config, cell, dataset)
@@ -485,15 +511,26 @@ def run_bench(config: BenchConfig) -> Path:
             "suite": config.suite,
             "config": config_to_dict(config),
             "machine": {"platform": platform.platform(), "cpus": os.cpu_count()},
-            "wall_seconds": time.perf_counter() - started,
-            "peak_rss_mb": _peak_rss_mb(),
+            "wall_seconds": earlier.get("wall_seconds", 0.0) + time.perf_counter() - started,
+            "peak_rss_mb": max(earlier.get("peak_rss_mb", 0.0), _peak_rss_mb()),
             "finished_cells": len(runs),
+            "suite_cells": len(SUITES.get(config.suite).cells(config)),
             "runs": runs,
             "aggregates": _aggregate(runs),
         }
         (out / "results.json").write_text(json.dumps(record, indent=2) + "\n")
-    write_report(out, record)
+        write_report(out, record)  # after every cell, so a long suite can be read while it runs
     return out
+
+
+def _key(run: dict) -> tuple:
+    return run["method"], run["task"], run["demos"], run["representation"], run["seed"]
+
+
+def _earlier(out: Path) -> dict:
+    """The folder's record from an earlier (perhaps filtered) invocation: its runs are kept unless redone."""
+    saved = out / "results.json"
+    return json.loads(saved.read_text()) if saved.is_file() else {}
 
 
 def _peak_rss_mb() -> float:

@@ -221,7 +221,8 @@ def write_report(out: Path, record: dict) -> Path:
     lines = [
         f"# lmls bench {suite}",
         "",
-        f"{record['finished_cells']} runs on {record['machine']['platform']} ({record['machine']['cpus']} CPUs), "
+        f"{record['finished_cells']} of the suite's {record.get('suite_cells', record['finished_cells'])} runs "
+        f"on {record['machine']['platform']} ({record['machine']['cpus']} CPUs), "
         f"{record['wall_seconds'] / 60:.1f} min wall, peak memory {record['peak_rss_mb']:.0f} MiB. "
         f"Trunk: {config['representation']}, frozen, {config['image_size']} px demos, pool grid {config['pool_grid']}, "
         f"stride {config['stride']}; {config['seeds']} training seed(s) x {config['episodes']} evaluation episodes "
