@@ -486,7 +486,9 @@ def run_bench(config: BenchConfig) -> Path:
     os.environ.setdefault("MUJOCO_GL", "egl")
     started = time.perf_counter()
     earlier = _earlier(out)
-    runs = [r for r in earlier.get("runs", []) if _key(r) not in {_key(asdict(c)) for c in cells}]
+    redone = {_key(asdict(c)) for c in cells}
+    runs = [r for r in earlier.get("runs", []) if _key(r) not in redone]
+    suite_cells = len(SUITES.get(config.suite).cells(config))
     for cell in cells:
         t0 = time.perf_counter()
         dataset = _dataset(config, cell.task, cell.demos)
@@ -514,7 +516,7 @@ def run_bench(config: BenchConfig) -> Path:
             "wall_seconds": earlier.get("wall_seconds", 0.0) + time.perf_counter() - started,
             "peak_rss_mb": max(earlier.get("peak_rss_mb", 0.0), _peak_rss_mb()),
             "finished_cells": len(runs),
-            "suite_cells": len(SUITES.get(config.suite).cells(config)),
+            "suite_cells": suite_cells,
             "runs": runs,
             "aggregates": _aggregate(runs),
         }
