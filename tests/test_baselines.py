@@ -105,6 +105,21 @@ def test_bc_resume_gives_the_same_weights_as_an_uninterrupted_run(dataset: Path,
         train_policy(ibc_config(dataset, tmp_path / "resumed"))
 
 
+def test_a_bc_run_from_before_an_option_existed_still_resumes(dataset: Path, tmp_path: Path) -> None:
+    """BC and IBC share `lmls train`'s resume rule: an option added later must be at its default."""
+    from lmls.models.encoder import EncoderConfig
+
+    train_policy(bc_config(dataset, tmp_path / "bc", epochs=1))
+    path = tmp_path / "bc" / "checkpoints" / "last" / "config.json"
+    saved = json.loads(path.read_text())
+    del saved["config"]["encoder"]["std_floor"]
+    path.write_text(json.dumps(saved))
+    with pytest.raises(ConfigError, match="different encoder"):
+        train_policy(bc_config(dataset, tmp_path / "bc", epochs=2, encoder=EncoderConfig(std_floor=0.5)))
+    train_policy(bc_config(dataset, tmp_path / "bc", epochs=2))
+    assert json.loads(path.read_text())["epoch"] == 2
+
+
 def test_ibc_learns_and_dfo_finds_low_energy_actions(dataset: Path, tmp_path: Path) -> None:
     train_policy(ibc_config(dataset, tmp_path / "ibc", epochs=30, lr=3e-3))
     lines = [json.loads(line) for line in (tmp_path / "ibc" / "metrics.jsonl").read_text().splitlines()]

@@ -20,7 +20,7 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file, save_file
 
-from lmls.errors import LmlsError
+from lmls.errors import ConfigError, LmlsError
 from lmls.models.encoder import Trunk
 from lmls.models.lmls_model import LMLSModel
 
@@ -31,6 +31,7 @@ __all__ = [
     "load_training_state",
     "load_weights",
     "resolve_checkpoint",
+    "resume_state",
     "save_checkpoint",
 ]
 
@@ -126,3 +127,35 @@ def load_training_state(path: Path) -> dict | None:
     if not file.is_file():
         return None
     return torch.load(file, map_location="cpu", weights_only=True)
+
+
+def _same_setting(saved: object, current: object, default: object) -> bool:
+    """Whether a saved setting equals the current one. A sub-config field the saved run does not
+    have (added to lmls later) must be at its default, which keeps the old behaviour, so older
+    runs still resume unless the new option is used."""
+    if isinstance(saved, dict) and isinstance(current, dict):
+        defaults = default if isinstance(default, dict) else {}
+        return all(
+            _same_setting(saved[key], value, defaults.get(key)) if key in saved else value == defaults.get(key)
+            for key, value in current.items()
+        )
+    return saved == current
+
+
+def resume_state(run_dir: Path, current: dict, defaults: dict, fields: tuple[str, ...]) -> dict | None:
+    """The training state in `run_dir`/checkpoints/last to resume from, or None for a fresh run.
+
+    `current` and `defaults` are the run's config and the config's defaults as dicts; every
+    field in `fields` must match the saved run's (see `_same_setting`), or the run is refused
+    rather than continued with other settings."""
+    last = Path(run_dir) / "checkpoints" / "last"
+    if not (last / "config.json").is_file():
+        return None
+    saved = json.loads((last / "config.json").read_text())["config"]
+    different = [k for k in fields if not _same_setting(saved.get(k), current.get(k), defaults.get(k))]
+    if different:
+        raise ConfigError(
+            f"{run_dir}: holds a run with different {', '.join(different)}; resume it with the same "
+            "settings or choose another --out"
+        )
+    return load_training_state(last)

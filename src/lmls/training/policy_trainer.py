@@ -37,9 +37,9 @@ from lmls.registry import Registry
 from lmls.training.augment import AugmentConfig
 from lmls.training.checkpoint import (
     CANDIDATES_KEY,
-    load_training_state,
     load_weights,
     resolve_checkpoint,
+    resume_state,
     save_checkpoint,
 )
 from lmls.training.frame_features import FrameFeatures
@@ -252,16 +252,10 @@ def _check_resume(run_dir: Path, config: PolicyTrainConfig) -> dict | None:
             raise ConfigError(f"{run_dir}: has checkpoints but no checkpoints/last to resume; choose another --out")
         return None
     saved = json.loads((last / "config.json").read_text())
-    current = config_to_dict(config)
     if saved.get("method") != config.method:
         raise ConfigError(f"{run_dir}: holds a {saved.get('method')} run, not {config.method}; choose another --out")
-    different = [k for k in _RESUME_FIELDS if saved["config"].get(k) != current.get(k)]
-    if different:
-        raise ConfigError(
-            f"{run_dir}: holds a run with different {', '.join(different)}; resume it with the same "
-            "settings or choose another --out"
-        )
-    return load_training_state(last)
+    defaults = config_to_dict(type(config)(dataset=config.dataset))
+    return resume_state(run_dir, config_to_dict(config), defaults, _RESUME_FIELDS)
 
 
 def train_policy(config: PolicyTrainConfig) -> TrainResult:

@@ -41,7 +41,7 @@ from lmls.models.encoder import EncoderConfig, make_trunk
 from lmls.models.lmls_model import LMLSModel
 from lmls.training import distributed
 from lmls.training.augment import AugmentConfig
-from lmls.training.checkpoint import CANDIDATES_KEY, load_training_state, save_checkpoint
+from lmls.training.checkpoint import CANDIDATES_KEY, resume_state, save_checkpoint
 from lmls.training.frame_features import FrameFeatures
 from lmls.training.losses import LossConfig, lmls_loss
 from lmls.training.sampler import (
@@ -310,33 +310,9 @@ def describe_model(config: TrainConfig, ds: EpisodeDataset, train_index: Transit
     }
 
 
-def _same_setting(saved: object, current: object, default: object) -> bool:
-    """Whether a saved setting equals the current one. A sub-config field the saved run does not
-    have (added to lmls later) must be at its default, which keeps the old behaviour, so older
-    runs still resume unless the new option is used."""
-    if isinstance(saved, dict) and isinstance(current, dict):
-        defaults = default if isinstance(default, dict) else {}
-        return all(
-            _same_setting(saved[key], value, defaults.get(key)) if key in saved else value == defaults.get(key)
-            for key, value in current.items()
-        )
-    return saved == current
-
-
 def _check_resume(run_dir: Path, config: TrainConfig) -> dict | None:
-    last = run_dir / "checkpoints" / "last"
-    if not (last / "config.json").is_file():
-        return None
-    saved = json.loads((last / "config.json").read_text())["config"]
-    current = config_to_dict(config)
     defaults = config_to_dict(TrainConfig(dataset=config.dataset))
-    different = [k for k in _RESUME_FIELDS if not _same_setting(saved.get(k), current.get(k), defaults.get(k))]
-    if different:
-        raise ConfigError(
-            f"{run_dir}: holds a run with different {', '.join(different)}; resume it with the same "
-            "settings or choose another --out"
-        )
-    return load_training_state(last)
+    return resume_state(run_dir, config_to_dict(config), defaults, _RESUME_FIELDS)
 
 
 def train(config: TrainConfig) -> TrainResult:
