@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from lmls.errors import ConfigError, UnknownNameError
-from lmls.evaluation.bench import SUITES, BenchConfig, resolve, run_bench, select_cells
+from lmls.evaluation.bench import SUITES, BenchConfig, resolve, run_bench, run_key, select_cells
 from lmls.evaluation.bench_report import write_report
 
 
@@ -46,16 +46,12 @@ def test_smoke_suite_runs_every_method_on_the_same_starts_then_resumes(tmp_path:
     # a filtered rerun redoes only its cells and keeps the folder's other runs
     run_bench(replace(config, methods=("bc",), tasks=("obstacle-push",)))
     again = json.loads((out / "results.json").read_text())
-    assert sorted(map(_key, again["runs"])) == sorted(map(_key, runs)) and again["suite_cells"] == 8
+    assert sorted(map(run_key, again["runs"])) == sorted(map(run_key, runs)) and again["suite_cells"] == 8
     assert (
         again["wall_seconds"] > record["wall_seconds"] and "8 of the suite's 8 runs" in (out / "tables.md").read_text()
     )
     with pytest.raises(ConfigError, match="made with different episodes"):
         run_bench(BenchConfig("smoke", out=tmp_path / "results", work=tmp_path / "work", episodes=3, progress=False))
-
-
-def _key(run: dict) -> tuple:
-    return run["method"], run["task"], run["demos"], run["representation"], run["seed"]
 
 
 def test_cell_filters_choose_cells_and_refuse_names_the_suite_lacks() -> None:

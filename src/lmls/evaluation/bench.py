@@ -43,7 +43,7 @@ from lmls.evaluation.statistics import wilson_interval
 from lmls.models.weights import TrunkWeights
 from lmls.registry import Registry
 
-__all__ = ["SUITES", "BenchConfig", "Cell", "run_bench", "select_cells"]
+__all__ = ["SUITES", "BenchConfig", "Cell", "run_bench", "run_key", "select_cells"]
 
 PAPER_TASKS = ("push", "pick-place", "door-open", "dial-turn")
 # Tasks too close to another to pre-train on it: the obstacle push is a push.
@@ -486,8 +486,8 @@ def run_bench(config: BenchConfig) -> Path:
     os.environ.setdefault("MUJOCO_GL", "egl")
     started = time.perf_counter()
     earlier = _earlier(out)
-    redone = {_key(asdict(c)) for c in cells}
-    runs = [r for r in earlier.get("runs", []) if _key(r) not in redone]
+    redone = {run_key(asdict(c)) for c in cells}
+    runs = [r for r in earlier.get("runs", []) if run_key(r) not in redone]
     suite_cells = len(SUITES.get(config.suite).cells(config))
     for cell in cells:
         t0 = time.perf_counter()
@@ -525,7 +525,8 @@ def run_bench(config: BenchConfig) -> Path:
     return out
 
 
-def _key(run: dict) -> tuple:
+def run_key(run: dict) -> tuple:
+    """What identifies a run within a suite's folder: a later run with the same key replaces it."""
     return run["method"], run["task"], run["demos"], run["representation"], run["seed"]
 
 

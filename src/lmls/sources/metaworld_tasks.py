@@ -22,6 +22,7 @@ import numpy as np
 from lmls import geometry
 from lmls.errors import SourceError
 from lmls.registry import Registry
+from lmls.sources.carry_expert import CarryExpert
 from lmls.sources.obstacle_push import ObstacleExpert, centre_the_wall
 from lmls.sources.sim_camera import SimCameraConfig, apply_camera_config, load_triton_before_mesa, make_renderer
 
@@ -59,6 +60,16 @@ class SimTaskSpec:
 
 TASKS: Registry[SimTaskSpec] = Registry("task")
 TASKS.add("push", SimTaskSpec("push-v3", "SawyerPushV3Policy", "push the puck to the goal"))
+TASKS.add(
+    "push-carry",
+    SimTaskSpec(
+        "push-v3",
+        "lmls.sources.carry_expert.CarryExpert",
+        "push the puck to the goal (the expert grips it, holds still, then carries it)",
+        experts=(CarryExpert,),
+        expert_names=("carry",),
+    ),
+)
 TASKS.add(
     "pick-place", SimTaskSpec("pick-place-v3", "SawyerPickPlaceV3Policy", "pick up the puck and place it at the goal")
 )

@@ -16,6 +16,8 @@ from typing import Any
 
 import numpy as np
 
+from lmls.sources.carry_expert import CarryExpert
+
 __all__ = ["WALL_CLEARANCE_X", "ObstacleExpert", "centre_the_wall"]
 
 WALL_HALF_LENGTH = 0.08
@@ -28,10 +30,6 @@ WALL_CLEARANCE_X = 0.15
 """|x| at which the puck passes the wall's end (half-length + puck + fingers)."""
 PAST_WALL_Y = 0.82
 """y the puck reaches on the side before turning to the goal."""
-CARRY_Z = 0.05
-"""Hand height while carrying the puck (its height when gripping the puck on the table)."""
-GRIPPED_OPENING = 0.8
-"""Finger opening (Meta-World's obs[3], 1 = open) below which the puck counts as held."""
 
 
 def centre_the_wall(env: Any) -> None:
@@ -51,7 +49,7 @@ def centre_the_wall(env: Any) -> None:
             model.geom_size[geom][2] = WALL_HEIGHT / 2
 
 
-class ObstacleExpert:
+class ObstacleExpert(CarryExpert):
     """Grips the puck, then carries it around the wall on one side (`side` -1: -x, +1: +x)."""
 
     def __init__(self, side: int) -> None:
@@ -59,7 +57,7 @@ class ObstacleExpert:
             raise ValueError(f"side must be -1 or +1, got {side}")
         self.side = side
 
-    def _puck_waypoint(self, obj: np.ndarray, goal: np.ndarray) -> np.ndarray:
+    def waypoint(self, obj: np.ndarray, goal: np.ndarray) -> np.ndarray:
         """Where the puck should head next: the side lane, up the lane past the wall, then the goal."""
         lane_x = self.side * WALL_CLEARANCE_X
         on_lane = self.side * obj[0] >= WALL_CLEARANCE_X - 0.02
@@ -68,22 +66,3 @@ class ObstacleExpert:
                 return np.array([lane_x, obj[1], obj[2]])
             return np.array([lane_x, PAST_WALL_Y, obj[2]])
         return goal
-
-    def get_action(self, obs: np.ndarray) -> np.ndarray:
-        """Meta-World action [dx, dy, dz, grab] from Meta-World's 39-d observation."""
-        hand, opening, obj, goal = obs[:3], obs[3], obs[4:7], obs[-3:]
-        aligned = np.linalg.norm(hand[:2] - obj[:2]) <= 0.02
-        low = abs(hand[2] - obj[2]) <= 0.04
-        grab = 1.0 if aligned and low else -1.0  # open on the way down, close around the puck
-        if not aligned:
-            target = obj + np.array([0.0, 0.0, 0.2])  # above the puck
-        elif not low:
-            target = obj + np.array([0.0, 0.0, 0.03])  # down around it
-        elif opening > GRIPPED_OPENING:
-            target = hand  # wait for the fingers to close
-        else:
-            waypoint = self._puck_waypoint(obj, goal)
-            step = waypoint[:2] - obj[:2]
-            target = np.array([hand[0] + step[0], hand[1] + step[1], CARRY_Z])
-        delta = np.clip(10.0 * (target - hand), -1.0, 1.0)
-        return np.concatenate([delta, [grab]]).astype(np.float32)
