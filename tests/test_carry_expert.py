@@ -1,0 +1,49 @@
+"""push-carry: Meta-World's push with an expert that holds still while it grips, then carries the puck."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lmls.sources.carry_expert import GRIPPED_OPENING
+from lmls.sources.collect import episode_seed
+from lmls.sources.metaworld_tasks import SimTask
+from lmls.sources.sim_camera import SimCameraConfig
+
+
+def hand_motion_while_gripping(task: SimTask, seed: int, steps: int = 300) -> tuple[bool, float]:
+    """(solved, largest motion command while the expert closes the fingers and they are still open)."""
+    step = task.reset(seed)
+    largest = 0.0
+    for _ in range(steps):
+        action = task.expert_action()
+        if action[3] > 0 and step.state[3] > GRIPPED_OPENING:
+            largest = max(largest, float(np.abs(action[:3]).max()))
+        step = task.step(action, render=False)
+        if step.success:
+            break
+    return step.success, largest
+
+
+@pytest.fixture(scope="module")
+def task() -> SimTask:
+    with SimTask("push-carry", SimCameraConfig(image_size=32)) as sim:
+        yield sim
+
+
+def test_the_carry_expert_solves_push_and_holds_still_while_it_grips(task: SimTask) -> None:
+    assert task.expert_name == "carry" and task.spec.env_name == "push-v3"
+    for k in range(3):
+        solved, largest = hand_motion_while_gripping(task, episode_seed(0, k))
+        assert solved and largest < 0.05  # commands under 0.5 mm: the hand waits for the fingers
+
+
+def test_meta_worlds_push_expert_still_descends_while_it_grips(task: SimTask) -> None:
+    from metaworld.policies import SawyerPushV3Policy
+
+    task.expert = SawyerPushV3Policy()
+    try:
+        moving = [hand_motion_while_gripping(task, episode_seed(0, k))[1] for k in range(3)]
+    finally:
+        task.select_expert(0)
+    assert min(moving) > 0.3  # it closes from about 10 cm above the puck, on the way down
