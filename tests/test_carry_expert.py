@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lmls.sources.carry_expert import GRIPPED_OPENING
+from lmls.sources.carry_expert import GRIPPED_OPENING, TIGHT_XY
 from lmls.sources.collect import episode_seed
 from lmls.sources.metaworld_tasks import SimTask
 from lmls.sources.sim_camera import SimCameraConfig
@@ -47,3 +47,28 @@ def test_meta_worlds_push_expert_still_descends_while_it_grips(task: SimTask) ->
     finally:
         task.select_expert(0)
     assert min(moving) > 0.3  # it closes from about 10 cm above the puck, on the way down
+
+
+def test_the_correcting_expert_arrives_beside_the_puck_and_slides_onto_it() -> None:
+    with SimTask("push-correct", SimCameraConfig(image_size=32)) as sim:
+        assert sim.expert_name == "correct"
+        offsets = []
+        for k in range(3):
+            step = sim.reset(episode_seed(0, k))
+            offsets.append(sim.expert.offset.copy())
+            at_grip_height, slid = None, 0.0
+            for _ in range(300):
+                action = sim.expert_action()
+                if sim.expert.phase == "slide":
+                    if at_grip_height is None:
+                        at_grip_height = float(np.linalg.norm(step.state[:2] - step.state[4:6]))
+                    slid = max(slid, float(np.abs(action[:2]).max()))
+                step = sim.step(action, render=False)
+                if step.success:
+                    break
+            assert step.success and np.linalg.norm(offsets[-1]) <= 0.015
+            assert at_grip_height is not None and at_grip_height > TIGHT_XY  # it arrived beside the puck
+            assert slid > 0.02  # and moved sideways onto it at grip height before gripping
+        sim.reset(episode_seed(0, 0))
+        np.testing.assert_array_equal(sim.expert.offset, offsets[0])  # drawn from the reset's seed
+        assert len({tuple(o) for o in offsets}) == 3

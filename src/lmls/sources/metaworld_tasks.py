@@ -22,7 +22,7 @@ import numpy as np
 from lmls import geometry
 from lmls.errors import SourceError
 from lmls.registry import Registry
-from lmls.sources.carry_expert import CarryExpert
+from lmls.sources.carry_expert import CarryExpert, CorrectingExpert
 from lmls.sources.obstacle_push import ObstacleExpert, centre_the_wall
 from lmls.sources.sim_camera import SimCameraConfig, apply_camera_config, load_triton_before_mesa, make_renderer
 
@@ -68,6 +68,16 @@ TASKS.add(
         "push the puck to the goal (the expert grips it, holds still, then carries it)",
         experts=(CarryExpert,),
         expert_names=("carry",),
+    ),
+)
+TASKS.add(
+    "push-correct",
+    SimTaskSpec(
+        "push-v3",
+        "lmls.sources.carry_expert.CorrectingExpert",
+        "push the puck to the goal (the expert approaches up to 1.5 cm off, slides onto the puck, grips, carries)",
+        experts=(CorrectingExpert,),
+        expert_names=("correct",),
     ),
 )
 TASKS.add(
@@ -174,6 +184,9 @@ class SimTask:
         self.env.seed(int(seed) % 2**32)
         state, info = self.env.reset()
         self._state = state
+        reset_expert = getattr(self.expert, "reset", None)  # lmls experts may draw per-episode choices
+        if reset_expert is not None:
+            reset_expert(seed)
         return self._observe(0.0, False, info)
 
     def step(self, action: np.ndarray, render: bool = True) -> SimStep:
