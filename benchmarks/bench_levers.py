@@ -37,6 +37,9 @@ DATASETS: dict[str, list[str]] = {
         "--task push --episodes 100 --image-size 128 --action-noise 0.0 --seed 0 --fov 120 --mount-offset 0 -0.1 0.1"
     ),
     "push200-clean": shlex.split("--task push --episodes 200 --image-size 128 --action-noise 0.0 --seed 0"),
+    # the same push-v3 starts, other scripted experts (src/lmls/sources/carry_expert.py)
+    "push-carry100": shlex.split("--task push-carry --episodes 100 --image-size 128 --seed 0"),
+    "push-correct100": shlex.split("--task push-correct --episodes 100 --image-size 128 --seed 0"),
 }
 
 FROZEN = shlex.split("--stride 2 --input-size 128 --negatives 256 --temperature 0.1 --goal later")
@@ -61,6 +64,8 @@ class Cell:
     """Which checkpoint of the run to evaluate: best (lowest validation InfoNCE) or last."""
     revision: str = ""
     """A code change the run needs that its arguments do not show (it enters the run's folder name)."""
+    task: str = "push"
+    """The task evaluated: its starts and success test, and the expert that renders each goal image."""
 
 
 CELLS: dict[str, Cell] = {
@@ -213,6 +218,22 @@ CELLS: dict[str, Cell] = {
     ),
 }
 
+for _seed in (0, 1, 2):
+    _suffix = f"-s{_seed}" if _seed else ""
+    _seeded = ["--seed", str(_seed)] if _seed else []
+    CELLS[f"grid4-carry{_suffix}"] = Cell(
+        f"expert: descends open, holds still while it grips, carries (push-carry; training seed {_seed})",
+        "push-carry100",
+        [*FROZEN, "--epochs", "30", "--pool-grid", "4", *_seeded],
+        task="push-carry",
+    )
+    CELLS[f"grid4-correct{_suffix}"] = Cell(
+        f"expert: arrives up to 1.5 cm off, slides onto the puck, grips, carries (push-correct; training seed {_seed})",
+        "push-correct100",
+        [*FROZEN, "--epochs", "30", "--pool-grid", "4", *_seeded],
+        task="push-correct",
+    )
+
 
 def lmls(args: list[str], log: Path) -> None:
     """Runs one lmls command, its output appended to `log`; raises on failure."""
@@ -254,7 +275,7 @@ def run_cell(name: str, cell: Cell, work: Path, episodes: int, max_steps: int, w
         lmls(["train", *train], log)
     checkpoint = run / "checkpoints" / cell.checkpoint
     out = work / "evals" / f"{name}-{episodes}"
-    evaluate = [str(checkpoint), "--task", "push", "--episodes", str(episodes), "--max-steps", str(max_steps)]
+    evaluate = [str(checkpoint), "--task", cell.task, "--episodes", str(episodes), "--max-steps", str(max_steps)]
     evaluate += [*cell.planner, "--workers", str(workers), "--out", str(out), "--no-progress"]
     commands.append("lmls eval " + shlex.join(evaluate))
     if not (out / "eval_info.json").is_file():
@@ -270,6 +291,7 @@ def run_cell(name: str, cell: Cell, work: Path, episodes: int, max_steps: int, w
         "successes": info["successes"],
         "success_rate": info["success_rate"],
         "ci95": info["ci95"],
+        "task": cell.task,
         "eval_base_seed": info["seeds"]["base_seed"],
         "max_steps": max_steps,
         "executor": info.get("executor", "command"),  # evaluations older than the servo used one command

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from dataclasses import replace
 from pathlib import Path
 
@@ -43,13 +44,17 @@ def test_smoke_suite_runs_every_method_on_the_same_starts_then_resumes(tmp_path:
     checkpoints = {run["checkpoint"]: Path(run["checkpoint"]).stat().st_mtime_ns for run in runs}
     run_bench(replace(config, progress=True))  # finished cells are reused, not retrained (progress is not identity)
     assert {c: Path(c).stat().st_mtime_ns for c in checkpoints} == checkpoints
-    # a filtered rerun redoes only its cells and keeps the folder's other runs
-    run_bench(replace(config, methods=("bc",), tasks=("obstacle-push",)))
+    # a filtered --redo recomputes only its cells and keeps the folder's other runs
+    run_bench(replace(config, methods=("bc",), tasks=("obstacle-push",), redo=True))
     again = json.loads((out / "results.json").read_text())
     assert sorted(map(run_key, again["runs"])) == sorted(map(run_key, runs)) and again["suite_cells"] == 8
     assert (
         again["wall_seconds"] > record["wall_seconds"] and "8 of the suite's 8 runs" in (out / "tables.md").read_text()
     )
+    # a fresh clone has the results folder but not the work cache: recorded cells are kept, nothing is recomputed
+    shutil.rmtree(tmp_path / "work")
+    run_bench(config)
+    assert not (tmp_path / "work").exists() and json.loads((out / "results.json").read_text()) == again
     with pytest.raises(ConfigError, match="made with different episodes"):
         run_bench(BenchConfig("smoke", out=tmp_path / "results", work=tmp_path / "work", episodes=3, progress=False))
 

@@ -103,6 +103,9 @@ class BenchConfig:
     """Run only the suite's cells of these methods (default: all)."""
     demos: tuple[int, ...] = ()
     """Run only the suite's cells with these demonstration counts (default: all)."""
+    redo: bool = False
+    """Recompute the chosen cells that the results folder already records (default: keep and skip them, so a
+    committed results folder in a fresh clone resumes where it stopped, without the --work cache)."""
     workers: int = 2
     """Evaluation processes."""
     progress: bool = True
@@ -399,7 +402,8 @@ def _evaluate(config: BenchConfig, cell: Cell, checkpoint: Path) -> dict:
 
 # Fields that make a different experiment (a results folder holds one); the cell filters only choose what to run.
 _FILTERS = {"tasks": "task", "methods": "method", "demos": "demos"}  # option -> the Cell field it filters
-_IDENTITY = [f for f in BenchConfig.__dataclass_fields__ if f not in ("out", "work", "workers", "progress", *_FILTERS)]
+_HOW = ("out", "work", "redo", "workers", "progress")  # how the suite runs, not what it measures
+_IDENTITY = [f for f in BenchConfig.__dataclass_fields__ if f not in (*_HOW, *_FILTERS)]
 
 
 def select_cells(config: BenchConfig) -> list[Cell]:
@@ -486,6 +490,8 @@ def run_bench(config: BenchConfig) -> Path:
     os.environ.setdefault("MUJOCO_GL", "egl")
     started = time.perf_counter()
     earlier = _earlier(out)
+    recorded = {run_key(r) for r in earlier.get("runs", [])}
+    cells = [c for c in cells if config.redo or run_key(asdict(c)) not in recorded]
     redone = {run_key(asdict(c)) for c in cells}
     runs = [r for r in earlier.get("runs", []) if run_key(r) not in redone]
     suite_cells = len(SUITES.get(config.suite).cells(config))
@@ -522,6 +528,8 @@ def run_bench(config: BenchConfig) -> Path:
         }
         (out / "results.json").write_text(json.dumps(record, indent=2) + "\n")
         write_report(out, record)  # after every cell, so a long suite can be read while it runs
+    if not cells and earlier:
+        write_report(out, earlier)  # every chosen cell was recorded: only the report is refreshed
     return out
 
 
