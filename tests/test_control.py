@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import itertools
 import json
 from pathlib import Path
 
@@ -102,6 +104,31 @@ def test_planner_can_search_a_user_grid(checkpoint: Path) -> None:
     assert any(np.allclose(chosen, c, atol=1e-7) for c in controller.candidates.numpy())
 
 
+def test_stall_escape_leaves_out_the_directions_that_had_no_visible_effect(checkpoint: Path) -> None:
+    rng = np.random.default_rng(5)
+    still, moved, goal = (rng.integers(0, 255, (32, 32, 3), dtype=np.uint8) for _ in range(3))
+    paper = LMLSController.from_pretrained(checkpoint)
+    first = paper.act(still, goal).info["candidate"]
+    again = paper.act(still, goal).info
+    assert again["candidate"] == first and again["embedding_change"] == pytest.approx(0.0, abs=1e-6)
+    change = 1.0 - float(paper.encode(moved)[0][0] @ paper.encode(still)[0][0])
+    assert change > 0
+    escape = LMLSController.from_pretrained(checkpoint, PlannerConfig(stall_distance=change / 2, stall_angle=45.0))
+    assert escape.act(still, goal).info["candidate"] == first
+    stalled = escape.act(still, goal).info  # the same image: the last action did nothing visible
+    directions = escape._directions
+    assert stalled["candidate"] != first and stalled["excluded_candidates"] >= 1
+    assert float(directions[stalled["candidate"]] @ directions[first]) <= np.cos(np.radians(45.0)) + 1e-6
+    third = escape.act(still, goal).info  # stalled again: both earlier directions stay excluded
+    assert third["candidate"] not in (first, stalled["candidate"])
+    assert third["excluded_candidates"] >= stalled["excluded_candidates"]
+    # the image changed: every direction is open again, and the choice is the paper planner's
+    opened = escape.act(moved, goal).info
+    assert "excluded_candidates" not in opened and opened["candidate"] == paper.act(moved, goal).info["candidate"]
+    escape.reset()
+    assert "embedding_change" not in escape.act(still, goal).info
+
+
 def test_optimised_encoder_matches_the_model(checkpoint: Path) -> None:
     fast = LMLSController.from_pretrained(checkpoint)
     plain = LMLSController.from_pretrained(checkpoint, PlannerConfig(optimize_encoder=False))
@@ -147,6 +174,23 @@ def test_eval_writes_records_ci_and_videos(checkpoint: Path, tmp_path: Path) -> 
         r["seed"] for r in info["records"]
     ]  # identical starts: comparisons are paired
     assert again.episodes == 2
+
+
+def test_eval_trace_records_every_step(checkpoint: Path, tmp_path: Path) -> None:
+    config = EvalConfig(checkpoint=checkpoint, episodes=1, max_steps=3, videos=0, progress=False, trace=True)
+    evaluate(dataclasses.replace(config, out=tmp_path / "eval"))
+    record = json.loads((tmp_path / "eval" / "eval_info.json").read_text())["records"][0]
+    trace = record["trace"]
+    assert [t["step"] for t in trace] == list(range(1, record["steps"] + 1))
+    assert {"distance", "predicted_distance", "candidate", "gripper_close", "object_after"} <= set(trace[0])
+    candidates = LMLSController.from_pretrained(checkpoint).candidates.numpy()
+    for t in trace:  # the motion executed is the candidate chosen (translation encoding)
+        np.testing.assert_allclose(t["motion_m"], candidates[int(t["candidate"])], atol=1e-5)
+    for before, after in itertools.pairwise(trace):  # consecutive steps continue where the last ended
+        assert after["hand_before"] == before["hand_after"]
+    assert trace[-1]["hand_after"] != trace[0]["hand_before"]  # the hand moved
+    evaluate(dataclasses.replace(config, out=tmp_path / "plain", trace=False))
+    assert "trace" not in json.loads((tmp_path / "plain" / "eval_info.json").read_text())["records"][0]
 
 
 def test_camera_motion_becomes_the_hand_command() -> None:

@@ -61,6 +61,7 @@ __all__ = [
     "rotation_vector",
     "to_opencv_camera",
     "translation_distance",
+    "translations",
     "with_translation",
 ]
 
@@ -166,6 +167,11 @@ def project_to_so3(matrix: np.ndarray) -> np.ndarray:
 
 
 # --- Group operations ------------------------------------------------------------------------
+
+
+def translations(transform: np.ndarray) -> np.ndarray:
+    """The translation part of transforms: (..., 4, 4) -> (..., 3)."""
+    return np.asarray(transform)[..., :3, 3]
 
 
 def inverse(transform: np.ndarray) -> np.ndarray:

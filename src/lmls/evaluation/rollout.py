@@ -28,8 +28,9 @@ from typing import Annotated
 import numpy as np
 import tyro
 
+from lmls import geometry
 from lmls.config_io import config_record
-from lmls.control.controller import Controller
+from lmls.control.controller import Action, Controller
 from lmls.control.lmls_planner import PlannerConfig
 from lmls.control.loading import CONTROLLERS, checkpoint_method, load_controller
 from lmls.control.policies import PolicyConfig
@@ -99,6 +100,9 @@ class EvalConfig:
     gripper_steps: int = 0
     """Simulator steps the hand holds still while the gripper opens or closes, as a real gripper's blocking
     grasp (0: the gripper moves with the arm, Meta-World's default)."""
+    trace: bool = False
+    """Record every step in each episode's record (the controller's numbers, the commanded motion, the hand
+    and object positions), to diagnose where episodes fail."""
 
     def __post_init__(self) -> None:
         TASKS.get(self.task)
@@ -166,6 +170,8 @@ class Execution:
     """Simulator steps the hand holds still while the gripper changes state (0: move and grip at once)."""
     oracle_gripper: bool = False
     """Diagnostic: the scripted expert decides the gripper."""
+    trace: bool = False
+    """Record every step (the controller's numbers, the motion, the hand and object positions)."""
 
 
 def run_episode(
@@ -185,8 +191,9 @@ def run_episode(
     success, steps, distance, done, sim_steps = False, 0, float("nan"), False, 0
     object_x = [float(step.state[4])]  # Meta-World's object x: which way round an obstacle it went
     closed = False  # the gripper is open after a reset
+    trace: list[dict[str, object]] = []
     started = time.perf_counter()
-    for steps in range(1, max_steps + 1):  # noqa: B007 - steps is the episode length afterwards
+    for steps in range(1, max_steps + 1):  # steps is the episode length afterwards
         action = controller.act(step.image, goal)
         distance = float(action.info.get("distance", float("nan")))
         if frames is not None:
@@ -199,8 +206,11 @@ def run_episode(
             step, simulated = task.actuate_gripper(bool(close), execution.gripper_steps)
             sim_steps += simulated
         closed = bool(close)
+        before = step.state
         step, simulated = execute(task, action.motion, close, execution.substeps, execution.tolerance)
         sim_steps += simulated
+        if execution.trace:
+            trace.append(_trace_step(steps, action, bool(close), before, step.state))
         object_x.append(float(step.state[4]))
         success = success or step.success
         if success:
@@ -219,6 +229,21 @@ def run_episode(
         "object_x_range": [min(object_x), max(object_x)],
         "final_info": {k: float(v) for k, v in step.info.items() if isinstance(v, int | float | np.floating)},
         "seconds": time.perf_counter() - started,
+        **({"trace": trace} if execution.trace else {}),
+    }
+
+
+def _trace_step(index: int, action: Action, close: bool, before: np.ndarray, after: np.ndarray) -> dict[str, object]:
+    """One step of an episode's trace: what the controller reported and did, and where hand and object went."""
+    numbers = {k: float(v) for k, v in action.info.items() if isinstance(v, int | float | np.floating)}
+    return {
+        "step": index,
+        **numbers,
+        "gripper_close": close,
+        "motion_m": [round(float(v), 5) for v in geometry.translations(action.motion)],
+        "hand_before": [round(float(v), 4) for v in before[:3]],  # Meta-World's state: hand xyz first,
+        "hand_after": [round(float(v), 4) for v in after[:3]],
+        "object_after": [round(float(v), 4) for v in after[4:7]],  # then the gripper opening, then the object
     }
 
 
@@ -246,7 +271,7 @@ def _run_job(k: int) -> dict[str, object]:
     seed = episode_seed(config.seed, k)
     _WORKER["task"].select_expert(k)  # type: ignore[union-attr]  # the goal's expert, in turn as in collect
     execution = Execution(
-        config.executor, config.substeps, config.tolerance, config.gripper_steps, config.oracle_gripper
+        config.executor, config.substeps, config.tolerance, config.gripper_steps, config.oracle_gripper, config.trace
     )
     record = run_episode(_WORKER["task"], _WORKER["controller"], seed, config.max_steps, frames, execution)
     record["episode"] = k
