@@ -40,6 +40,7 @@ DATASETS: dict[str, list[str]] = {
     # the same push-v3 starts, other scripted experts (src/lmls/sources/carry_expert.py)
     "push-carry100": shlex.split("--task push-carry --episodes 100 --image-size 128 --seed 0"),
     "push-correct100": shlex.split("--task push-correct --episodes 100 --image-size 128 --seed 0"),
+    "push-correct100-tilt30": shlex.split("--task push-correct --episodes 100 --image-size 128 --seed 0 --tilt 30"),
 }
 
 FROZEN = shlex.split("--stride 2 --input-size 128 --negatives 256 --temperature 0.1 --goal later")
@@ -230,6 +231,12 @@ for _seed in (0, 1, 2):
     CELLS[f"grid4-correct{_suffix}"] = Cell(
         f"expert: arrives up to 1.5 cm off, slides onto the puck, grips, carries (push-correct; training seed {_seed})",
         "push-correct100",
+        [*FROZEN, "--epochs", "30", "--pool-grid", "4", *_seeded],
+        task="push-correct",
+    )
+    CELLS[f"grid4-correct-tilt30{_suffix}"] = Cell(
+        f"camera pitched 30 deg forward, so the goal stays in view (push-correct; training seed {_seed})",
+        "push-correct100-tilt30",
         [*FROZEN, "--epochs", "30", "--pool-grid", "4", *_seeded],
         task="push-correct",
     )

@@ -81,8 +81,31 @@ def test_camera_options_change_what_the_camera_sees() -> None:
     np.testing.assert_allclose(moved_pose[:3, 3] - base_pose[:3, 3], [0.0, -0.1, 0.1], atol=1e-6)
     wide_image, _ = first_frame(SimCameraConfig(image_size=48, fov=120))
     grid_image, _ = first_frame(SimCameraConfig(image_size=48, table_texture=TableTexture.GRID))
-    for other in (moved_image, wide_image, grid_image):
+    tilted_image, tilted_pose = first_frame(SimCameraConfig(image_size=48, tilt=30.0))
+    for other in (moved_image, wide_image, grid_image, tilted_image):
         assert np.abs(other.astype(float) - base_image).mean() > 5.0
+    # pitched 30 degrees about the world x axis, towards +y (away from the robot), from the same place
+    np.testing.assert_allclose(tilted_pose[:3, 3], base_pose[:3, 3], atol=1e-9)
+    turn = geometry.relative_transform(base_pose, tilted_pose)
+    assert np.degrees(float(geometry.rotation_angle(turn))) == pytest.approx(30.0, abs=1e-6)
+    view, base_view = tilted_pose[:3, 2], base_pose[:3, 2]  # camera poses are OpenCV's: the view is +z
+    assert view[1] - base_view[1] > 0.4 and view[0] == pytest.approx(base_view[0], abs=1e-9)
+
+
+def test_a_tilted_camera_still_executes_camera_frame_motions() -> None:
+    world_step = np.array([0.01, 0.008, -0.005])
+    reached = {}
+    for tilt in (0.0, 30.0):
+        with SimTask("push", SimCameraConfig(image_size=32, tilt=tilt)) as task:
+            task.reset(0)
+            pose = task.camera_pose()
+            motion = geometry.make_transform(np.eye(3), pose[:3, :3].T @ world_step)  # the step in this camera's frame
+            step, _ = task.move_camera(motion, gripper_close=False, substeps=8)
+            np.testing.assert_allclose(step.camera_pose[:3, :3], pose[:3, :3], atol=1e-9)  # orientation is fixed
+            reached[tilt] = step.camera_pose[:3, 3] - pose[:3, 3]
+    # the same world motion whichever way the camera looks, and close to the one asked for
+    np.testing.assert_allclose(reached[30.0], reached[0.0], atol=1e-4)
+    assert np.linalg.norm(reached[30.0] - world_step) < 0.007
 
 
 @pytest.mark.parametrize("name", TASKS.names())

@@ -141,6 +141,7 @@ def _camera_for(checkpoint: Path) -> SimCameraConfig:
         image_size=int(camera["image_size"]),
         fov=float(camera["fov"]),
         mount_offset=tuple(camera["mount_offset"]),
+        tilt=float(camera.get("tilt", 0.0)),  # datasets from before the option looked straight down
         table_texture=camera["table_texture"],
         shadows=bool(camera["shadows"]),
     )

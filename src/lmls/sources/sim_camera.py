@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lmls import geometry
 from lmls.errors import ConfigError, SourceError
 
 __all__ = [
@@ -47,6 +48,9 @@ class SimCameraConfig:
     """Vertical field of view, degrees (Meta-World's gripperPOV has 90)."""
     mount_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
     """Camera shift from the stock mount, metres, world frame (x right, y away from the robot, z up)."""
+    tilt: float = 0.0
+    """Pitch forward (away from the robot) from the stock, almost straight-down view, degrees: a camera
+    that looks along the gripper, as the paper's sat above its grabber, sees the scene ahead (e.g. the goal)."""
     table_texture: TableTexture = TableTexture.WOOD
     """Table top appearance."""
     shadows: bool = False
@@ -59,6 +63,8 @@ class SimCameraConfig:
             raise ConfigError(f"fov must be in [10, 170] degrees, got {self.fov}")
         if len(self.mount_offset) != 3 or max(abs(v) for v in self.mount_offset) > 0.5:
             raise ConfigError(f"mount_offset must be 3 numbers within +-0.5 m, got {self.mount_offset}")
+        if not -80.0 <= self.tilt <= 80.0:
+            raise ConfigError(f"tilt must be in [-80, 80] degrees, got {self.tilt}")
         object.__setattr__(self, "table_texture", TableTexture(self.table_texture))
 
 
@@ -86,6 +92,8 @@ def apply_camera_config(model, camera_id: int, config: SimCameraConfig) -> None:
     rendering fast."""
     model.cam_pos0[camera_id] = model.cam_pos0[camera_id] + np.asarray(config.mount_offset)
     model.cam_fovy[camera_id] = config.fov
+    if config.tilt:
+        model.cam_mat0[camera_id] = tilted_orientation(model.cam_mat0[camera_id].reshape(3, 3), config.tilt).ravel()
     if not config.shadows:
         model.light_castshadow[:] = 0
         model.vis.quality.offsamples = 0
@@ -101,6 +109,13 @@ def apply_camera_config(model, camera_id: int, config: SimCameraConfig) -> None:
     if pixels is not None:
         start = int(model.tex_adr[texture_id])
         model.tex_data[start : start + pixels.size] = pixels.reshape(-1)
+
+
+def tilted_orientation(rotation: np.ndarray, tilt: float) -> np.ndarray:
+    """A tracking camera's world orientation (3, 3) pitched `tilt` degrees about the world x axis, so that
+    its view (its -z axis) turns towards +y, away from the robot."""
+    pitch = geometry.from_rotation_vector(np.array([np.radians(tilt), 0.0, 0.0]))
+    return geometry.compose(pitch, geometry.make_transform(rotation, np.zeros(3)))[:3, :3]
 
 
 def _table_texture_id(model) -> int | None:
