@@ -234,6 +234,13 @@ for _seed in (0, 1, 2):
         [*FROZEN, "--epochs", "30", "--pool-grid", "4", *_seeded],
         task="push-correct",
     )
+    CELLS[f"grid4-correct-stall{_suffix}"] = Cell(
+        f"planner: stall escape, --stall-distance 0.0005 (push-correct; training seed {_seed})",
+        "push-correct100",
+        [*FROZEN, "--epochs", "30", "--pool-grid", "4", *_seeded],
+        ["--stall-distance", "0.0005"],
+        task="push-correct",
+    )
     CELLS[f"grid4-correct-tilt30{_suffix}"] = Cell(
         f"camera pitched 30 deg forward, so the goal stays in view (push-correct; training seed {_seed})",
         "push-correct100-tilt30",
