@@ -12,6 +12,7 @@ GL_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1 libosmesa6
 GL_STAMP := $(VENV)/.gl-packages
 
 DEMO_DIR ?= runs/demo
+DEMO_TASK ?= push-correct
 
 .PHONY: all venv gl test test-slow test-lerobot lint format demo bench clean
 
@@ -69,8 +70,8 @@ format: venv
 	$(VENV)/bin/ruff check --fix src tests benchmarks
 
 demo: venv
-	$(VENV)/bin/lmls demo --out $(DEMO_DIR)
-	$(VENV)/bin/lmls inspect $(DEMO_DIR)/push-demos --out $(DEMO_DIR)/push-inspect.png --stride 2
+	$(VENV)/bin/lmls demo --out $(DEMO_DIR) --task $(DEMO_TASK)
+	$(VENV)/bin/lmls inspect $(DEMO_DIR)/$(DEMO_TASK)-demos --out $(DEMO_DIR)/$(DEMO_TASK)-inspect.png --stride 2
 
 bench: venv
 	$(PY) benchmarks/bench_data.py --out results/bench_data.json

@@ -41,6 +41,8 @@ DATASETS: dict[str, list[str]] = {
     "push-carry100": shlex.split("--task push-carry --episodes 100 --image-size 128 --seed 0"),
     "push-correct100": shlex.split("--task push-correct --episodes 100 --image-size 128 --seed 0"),
     "push-correct100-tilt30": shlex.split("--task push-correct --episodes 100 --image-size 128 --seed 0 --tilt 30"),
+    "push-correct100-tilt15": shlex.split("--task push-correct --episodes 100 --image-size 128 --seed 0 --tilt 15"),
+    "push-correct200": shlex.split("--task push-correct --episodes 200 --image-size 128 --seed 0"),
 }
 
 FROZEN = shlex.split("--stride 2 --input-size 128 --negatives 256 --temperature 0.1 --goal later")
@@ -239,6 +241,18 @@ for _seed in (0, 1, 2):
         "push-correct100",
         [*FROZEN, "--epochs", "30", "--pool-grid", "4", *_seeded],
         ["--stall-distance", "0.0005"],
+        task="push-correct",
+    )
+    CELLS[f"grid4-correct200{_suffix}"] = Cell(
+        f"data: 200 demonstrations instead of 100 (push-correct; training seed {_seed})",
+        "push-correct200",
+        [*FROZEN, "--epochs", "30", "--pool-grid", "4", *_seeded],
+        task="push-correct",
+    )
+    CELLS[f"grid4-correct-tilt15{_suffix}"] = Cell(
+        f"camera pitched 15 deg forward (push-correct; training seed {_seed})",
+        "push-correct100-tilt15",
+        [*FROZEN, "--epochs", "30", "--pool-grid", "4", *_seeded],
         task="push-correct",
     )
     CELLS[f"grid4-correct-tilt30{_suffix}"] = Cell(

@@ -223,8 +223,10 @@ def test_demo_runs_end_to_end_and_reports(tmp_path: Path) -> None:
     report = run_demo(tiny)
     text = report.read_text()
     assert "| lmls | " in text and "| random | " in text and "95% CI" in text
+    assert "slides onto the puck" in text  # the default demonstrator, push-correct's expert, is named
+    assert (tmp_path / "demo" / "push-correct-demos" / "meta" / "info.json").is_file()
     assert (tmp_path / "demo" / "losses.png").is_file()
-    assert (tmp_path / "demo" / "run" / "eval-push-lmls" / "rollout-000.mp4").is_file()
+    assert (tmp_path / "demo" / "run" / "eval-push-correct-lmls" / "rollout-000.mp4").is_file()
     rerun = run_demo(tiny)  # resumes: nothing is collected or trained again
     assert "Final validation metrics: {'val/" in rerun.read_text()
 

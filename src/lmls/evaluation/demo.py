@@ -1,6 +1,7 @@
 """`lmls demo`: the whole method on a fresh machine, with no downloads, and a report.
 
-collect push demonstrations -> train LMLS -> evaluate it and the random-action
+collect push demonstrations (Meta-World's push-v3, from an expert that corrects a
+small miss at the puck: task push-correct) -> train LMLS -> evaluate it and the random-action
 baseline on the same held-out starts -> report.md with success rates and 95%
 Wilson intervals, loss curves (PNG) and a rollout video. Each stage is skipped
 when its output already exists, so a rerun only repeats what is missing.
@@ -17,6 +18,7 @@ from lmls.control.lmls_planner import PlannerConfig
 from lmls.evaluation.rollout import EvalConfig, evaluate
 from lmls.models.encoder import EncoderConfig
 from lmls.sources.collect import CollectConfig, collect
+from lmls.sources.metaworld_tasks import TASKS
 from lmls.sources.sim_camera import SimCameraConfig
 from lmls.training.augment import AugmentConfig
 from lmls.training.losses import LossConfig
@@ -32,8 +34,10 @@ class DemoConfig:
 
     out: Path = Path("runs/demo")
     """Folder for the dataset, the run, the evaluations and report.md."""
-    task: str = "push"
-    """Simulated task."""
+    task: str = "push-correct"
+    """Simulated task. push-correct is Meta-World's push with an expert that arrives beside the puck and
+    slides onto it: 32/50 and 33/50 (two seeds) against 9/50 for Meta-World's own push expert, 100 demos
+    each (docs/LEARNING.md). `--task push` uses Meta-World's expert."""
     demos: int = 60
     """Demonstrations to collect."""
     action_noise: float = 0.0
@@ -143,6 +147,8 @@ def run_demo(config: DemoConfig) -> Path:
     seconds = time.perf_counter() - started
     lines = [
         f"# lmls demo: {config.task}",
+        "",
+        f"Task: {TASKS.get(config.task).description} (`{config.task}`).",
         "",
         f"{config.demos} scripted demonstrations at {config.image_size} px (action noise {config.action_noise}), "
         f"frozen random-init ResNet-18 trunk ({pooling}), {config.epochs} epochs of head + dynamics, "
