@@ -221,46 +221,40 @@ CELLS: dict[str, Cell] = {
     ),
 }
 
-for _seed in (0, 1, 2):
-    _suffix = f"-s{_seed}" if _seed else ""
-    _seeded = ["--seed", str(_seed)] if _seed else []
-    CELLS[f"grid4-carry{_suffix}"] = Cell(
-        f"expert: descends open, holds still while it grips, carries (push-carry; training seed {_seed})",
-        "push-carry100",
-        [*FROZEN, "--epochs", "30", "--pool-grid", "4", *_seeded],
-        task="push-carry",
-    )
-    CELLS[f"grid4-correct{_suffix}"] = Cell(
-        f"expert: arrives up to 1.5 cm off, slides onto the puck, grips, carries (push-correct; training seed {_seed})",
+# Push-v3's starts demonstrated by other scripted experts, or seen by another camera; each cell is evaluated
+# on its dataset's task, whose expert renders the goal images. name -> (lever, dataset, task, eval arguments)
+PUSH_VARIANTS: dict[str, tuple[str, str, str, list[str]]] = {
+    "grid4-carry": ("expert: descends open, holds still while it grips, carries", "push-carry100", "push-carry", []),
+    "grid4-correct": (
+        "expert: arrives up to 1.5 cm off, slides onto the puck, grips, carries",
         "push-correct100",
-        [*FROZEN, "--epochs", "30", "--pool-grid", "4", *_seeded],
-        task="push-correct",
-    )
-    CELLS[f"grid4-correct-stall{_suffix}"] = Cell(
-        f"planner: stall escape, --stall-distance 0.0005 (push-correct; training seed {_seed})",
+        "push-correct",
+        [],
+    ),
+    "grid4-correct-stall": (
+        "planner: stall escape, --stall-distance 0.0005",
         "push-correct100",
-        [*FROZEN, "--epochs", "30", "--pool-grid", "4", *_seeded],
+        "push-correct",
         ["--stall-distance", "0.0005"],
-        task="push-correct",
-    )
-    CELLS[f"grid4-correct200{_suffix}"] = Cell(
-        f"data: 200 demonstrations instead of 100 (push-correct; training seed {_seed})",
-        "push-correct200",
-        [*FROZEN, "--epochs", "30", "--pool-grid", "4", *_seeded],
-        task="push-correct",
-    )
-    CELLS[f"grid4-correct-tilt15{_suffix}"] = Cell(
-        f"camera pitched 15 deg forward (push-correct; training seed {_seed})",
-        "push-correct100-tilt15",
-        [*FROZEN, "--epochs", "30", "--pool-grid", "4", *_seeded],
-        task="push-correct",
-    )
-    CELLS[f"grid4-correct-tilt30{_suffix}"] = Cell(
-        f"camera pitched 30 deg forward, so the goal stays in view (push-correct; training seed {_seed})",
+    ),
+    "grid4-correct200": ("data: 200 demonstrations instead of 100", "push-correct200", "push-correct", []),
+    "grid4-correct-tilt15": ("camera pitched 15 deg forward", "push-correct100-tilt15", "push-correct", []),
+    "grid4-correct-tilt30": (
+        "camera pitched 30 deg forward, so the goal stays in view",
         "push-correct100-tilt30",
-        [*FROZEN, "--epochs", "30", "--pool-grid", "4", *_seeded],
-        task="push-correct",
-    )
+        "push-correct",
+        [],
+    ),
+}
+for _seed in (0, 1, 2):
+    for _name, (_lever, _dataset, _task, _planner) in PUSH_VARIANTS.items():
+        CELLS[_name + (f"-s{_seed}" if _seed else "")] = Cell(
+            f"{_lever} ({_task}; training seed {_seed})",
+            _dataset,
+            [*FROZEN, "--epochs", "30", "--pool-grid", "4", *(["--seed", str(_seed)] if _seed else [])],
+            list(_planner),
+            task=_task,
+        )
 
 
 def lmls(args: list[str], log: Path) -> None:
