@@ -231,12 +231,6 @@ PUSH_VARIANTS: dict[str, tuple[str, str, str, list[str]]] = {
         "push-correct",
         [],
     ),
-    "grid4-correct-stall": (
-        "planner: stall escape, --stall-distance 0.0005",
-        "push-correct100",
-        "push-correct",
-        ["--stall-distance", "0.0005"],
-    ),
     "grid4-correct200": ("data: 200 demonstrations instead of 100", "push-correct200", "push-correct", []),
     "grid4-correct-tilt15": ("camera pitched 15 deg forward", "push-correct100-tilt15", "push-correct", []),
     "grid4-correct-tilt30": (

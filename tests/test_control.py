@@ -104,31 +104,6 @@ def test_planner_can_search_a_user_grid(checkpoint: Path) -> None:
     assert any(np.allclose(chosen, c, atol=1e-7) for c in controller.candidates.numpy())
 
 
-def test_stall_escape_leaves_out_the_directions_that_had_no_visible_effect(checkpoint: Path) -> None:
-    rng = np.random.default_rng(5)
-    still, moved, goal = (rng.integers(0, 255, (32, 32, 3), dtype=np.uint8) for _ in range(3))
-    paper = LMLSController.from_pretrained(checkpoint)
-    first = paper.act(still, goal).info["candidate"]
-    again = paper.act(still, goal).info
-    assert again["candidate"] == first and again["embedding_change"] == pytest.approx(0.0, abs=1e-6)
-    change = 1.0 - float(paper.encode(moved)[0][0] @ paper.encode(still)[0][0])
-    assert change > 0
-    escape = LMLSController.from_pretrained(checkpoint, PlannerConfig(stall_distance=change / 2, stall_angle=45.0))
-    assert escape.act(still, goal).info["candidate"] == first
-    stalled = escape.act(still, goal).info  # the same image: the last action did nothing visible
-    directions = escape._directions
-    assert stalled["candidate"] != first and stalled["excluded_candidates"] >= 1
-    assert float(directions[stalled["candidate"]] @ directions[first]) <= np.cos(np.radians(45.0)) + 1e-6
-    third = escape.act(still, goal).info  # stalled again: both earlier directions stay excluded
-    assert third["candidate"] not in (first, stalled["candidate"])
-    assert third["excluded_candidates"] >= stalled["excluded_candidates"]
-    # the image changed: every direction is open again, and the choice is the paper planner's
-    opened = escape.act(moved, goal).info
-    assert "excluded_candidates" not in opened and opened["candidate"] == paper.act(moved, goal).info["candidate"]
-    escape.reset()
-    assert "embedding_change" not in escape.act(still, goal).info
-
-
 def test_optimised_encoder_matches_the_model(checkpoint: Path) -> None:
     fast = LMLSController.from_pretrained(checkpoint)
     plain = LMLSController.from_pretrained(checkpoint, PlannerConfig(optimize_encoder=False))

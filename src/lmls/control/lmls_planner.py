@@ -52,12 +52,6 @@ class PlannerConfig:
     """Replace the candidates by a grid of grid^3 translations (odd counts include zero motion)."""
     grid_extent: float | None = None
     """Half-width of the grid, metres per axis (None: 1.5 x the median training step)."""
-    stall_distance: float | None = None
-    """Stall escape: when the image embedding moved less than this (1 - cos) over the last step, the
-    executed action had no visible effect (the table or a joint limit stopped it), and the candidates
-    moving within `stall_angle` of it are left out until the image changes (None: never, the paper)."""
-    stall_angle: float = 45.0
-    """Stall escape: candidates whose translation is within this many degrees of a stalled one are left out."""
 
     def __post_init__(self) -> None:
         if self.candidates is not None and self.candidates < 1:
@@ -68,10 +62,6 @@ class PlannerConfig:
             raise ConfigError(f"grid must be >= 2 points per axis, got {self.grid}")
         if not 0.0 < self.gripper_threshold < 1.0:
             raise ConfigError(f"gripper_threshold must be in (0, 1), got {self.gripper_threshold}")
-        if self.stall_distance is not None and not 0.0 < self.stall_distance < 2.0:
-            raise ConfigError(f"stall_distance is 1 - cos, in (0, 2); got {self.stall_distance}")
-        if not 0.0 <= self.stall_angle < 180.0:
-            raise ConfigError(f"stall_angle must be in [0, 180) degrees, got {self.stall_angle}")
 
 
 class LMLSController:
@@ -105,11 +95,6 @@ class LMLSController:
             self._candidate_features = model.dynamics.action_features(self.candidates)  # (N, hidden)
         self._rng = torch.Generator(device="cpu").manual_seed(config.candidate_seed)
         self.images = ImageFeatures(model.trunk, model_info, self.device, config.optimize_encoder)
-        motions = geometry.decode_action(self.candidates.cpu().numpy(), self.encoding, step_size=self.step_size)
-        moves = torch.from_numpy(geometry.translations(motions).astype(np.float32))
-        self._directions = torch.nn.functional.normalize(moves, dim=1).to(self.device)  # (N, 3); zero stays zero
-        self._previous: tuple[torch.Tensor, int] | None = None  # last step's embedding and executed candidate
-        self._stalled: list[int] = []  # candidates executed without a visible effect since the image last changed
 
     @staticmethod
     def _grid_candidates(config: PlannerConfig, model_info: dict) -> torch.Tensor:
@@ -136,7 +121,6 @@ class LMLSController:
 
     def reset(self, seed: int | None = None) -> None:
         self.images.reset()
-        self._previous, self._stalled = None, []
         if seed is not None:  # multi-step sequences drawn per episode, independent of episode order
             self._rng.manual_seed(int(np.random.SeedSequence([self.config.candidate_seed, seed]).generate_state(1)[0]))
 
@@ -158,15 +142,10 @@ class LMLSController:
         return -(predicted @ goal[0])
 
     @torch.no_grad()
-    def plan(
-        self, embedding: torch.Tensor, goal: torch.Tensor, excluded: torch.Tensor | None = None
-    ) -> tuple[int, float]:
-        """(index of the candidate to execute, its predicted distance to the goal); `excluded`: (N,) bool,
-        candidates that may not be executed now."""
+    def plan(self, embedding: torch.Tensor, goal: torch.Tensor) -> tuple[int, float]:
+        """(index of the candidate to execute, its predicted distance to the goal)."""
         if self.config.horizon == 1:
             scores = self.scores(embedding, goal)
-            if excluded is not None:
-                scores = scores.masked_fill(excluded, float("inf"))
             best = int(torch.argmin(scores))
             return best, float(scores[best])
         count, steps = self.config.sequences, self.config.horizon
@@ -175,33 +154,8 @@ class LMLSController:
         for step in range(steps):  # z_{k+1} = F(z_k, a_k), all sequences at once
             state = self.model.dynamics.forward_features(state, self._candidate_features[choices[:, step]])
         scores = -(state @ goal[0])  # (S,)
-        if excluded is not None:
-            scores = scores.masked_fill(excluded[choices[:, 0]], float("inf"))
         best = int(torch.argmin(scores))
         return int(choices[best, 0]), float(scores[best])
-
-    def _stall_exclusions(self, embedding: torch.Tensor, info: dict[str, float]) -> torch.Tensor | None:
-        """Updates the stalled candidates from the last step's effect; (N,) bool of those to leave out, or None."""
-        if self._previous is None:
-            return None
-        last_embedding, last_choice = self._previous
-        change = 1.0 - float(embedding[0] @ last_embedding[0])
-        info["embedding_change"] = change
-        if self.config.stall_distance is None:
-            return None
-        if change >= self.config.stall_distance:
-            self._stalled = []  # the image moved: every direction is open again
-            return None
-        self._stalled.append(last_choice)
-        stalled = torch.tensor(self._stalled, device=self.device)
-        similar = self._directions @ self._directions[stalled].T > float(np.cos(np.radians(self.config.stall_angle)))
-        excluded = similar.any(dim=1)
-        excluded[stalled] = True  # a zero motion has no direction but is excluded too
-        if bool(excluded.all()):  # every candidate has stalled: start again rather than stand still
-            self._stalled = []
-            return None
-        info["excluded_candidates"] = int(excluded.sum())
-        return excluded
 
     @torch.no_grad()
     def act(self, image: np.ndarray, goal_image: np.ndarray) -> Action:
@@ -209,15 +163,12 @@ class LMLSController:
         goal = self.goal_embedding(goal_image)
         embedding, features = self.encode(image)
         distance = float(-(embedding[0] @ goal[0]))
-        info: dict[str, float] = {"distance": distance}
-        excluded = self._stall_exclusions(embedding, info)
-        best, predicted = self.plan(embedding, goal, excluded)
-        self._previous = (embedding, best)
+        best, predicted = self.plan(embedding, goal)
         chosen = self.candidates[best].cpu().numpy().astype(np.float64)
         motion = geometry.decode_action(chosen, self.encoding, step_size=self.step_size)
         done = self.config.stop_distance is not None and distance < self.config.stop_distance
         gripper = None
-        info.update(predicted_distance=predicted, candidate=best)
+        info = {"distance": distance, "predicted_distance": predicted, "candidate": best}
         if self.gripper_trained:
             probability = float(torch.sigmoid(self.model.gripper_logits(features))[0])
             gripper = probability > self.config.gripper_threshold
