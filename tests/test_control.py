@@ -199,6 +199,9 @@ def test_demo_runs_end_to_end_and_reports(tmp_path: Path) -> None:
     text = report.read_text()
     assert "| lmls | " in text and "| random | " in text and "95% CI" in text
     assert "slides onto the puck" in text  # the default demonstrator, push-correct's expert, is named
+    assert "pitched 15 degrees forward" in text
+    saved = json.loads((tmp_path / "demo" / "push-correct-demos" / "meta" / "lmls_config.json").read_text())
+    assert saved["config"]["camera"]["tilt"] == 15.0
     assert (tmp_path / "demo" / "push-correct-demos" / "meta" / "info.json").is_file()
     assert (tmp_path / "demo" / "losses.png").is_file()
     assert (tmp_path / "demo" / "run" / "eval-push-correct-lmls" / "rollout-000.mp4").is_file()

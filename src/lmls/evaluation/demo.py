@@ -36,14 +36,17 @@ class DemoConfig:
     """Folder for the dataset, the run, the evaluations and report.md."""
     task: str = "push-correct"
     """Simulated task. push-correct is Meta-World's push with an expert that arrives beside the puck and
-    slides onto it: 32/50 and 33/50 (two seeds) against 9/50 for Meta-World's own push expert, 100 demos
-    each (docs/LEARNING.md). `--task push` uses Meta-World's expert."""
+    slides onto it: 86/150 (three seeds) against 9/50 for Meta-World's own push expert, 100 demos each
+    (docs/LEARNING.md). `--task push` uses Meta-World's expert."""
     demos: int = 60
     """Demonstrations to collect."""
     action_noise: float = 0.0
     """Noise on the expert's commands during collection (0.3 measured 15% vs 50% for clean; docs/LEARNING.md)."""
     image_size: int = 128
     """Wrist-camera resolution, pixels."""
+    tilt: float = 15.0
+    """Wrist camera pitched this many degrees forward of the stock, almost straight-down view: 43/50 at
+    15 against 32/50 at 0 (the carried puck's goal stays in view) and 14/50 at 30 (docs/LEARNING.md)."""
     epochs: int = 40
     """Training epochs (frozen trunk, cached features)."""
     negatives: int = 256
@@ -104,7 +107,7 @@ def run_demo(config: DemoConfig) -> Path:
                 out=dataset,
                 seed=config.seed,
                 action_noise=config.action_noise,
-                camera=SimCameraConfig(image_size=config.image_size),
+                camera=SimCameraConfig(image_size=config.image_size, tilt=config.tilt),
                 progress=config.progress,
                 overwrite=True,
             )
@@ -150,7 +153,8 @@ def run_demo(config: DemoConfig) -> Path:
         "",
         f"Task: {TASKS.get(config.task).description} (`{config.task}`).",
         "",
-        f"{config.demos} scripted demonstrations at {config.image_size} px (action noise {config.action_noise}), "
+        f"{config.demos} scripted demonstrations at {config.image_size} px (action noise {config.action_noise}, "
+        f"wrist camera pitched {config.tilt:g} degrees forward), "
         f"frozen random-init ResNet-18 trunk ({pooling}), {config.epochs} epochs of head + dynamics, "
         f"checkpoint `{checkpoint.name}` (epoch {epoch}, lowest validation InfoNCE), "
         f"{config.episodes} evaluation episodes per controller on the same held-out starts (base seed 1000), "
