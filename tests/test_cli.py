@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 
 from lmls.cli import _commands, main
+from lmls.sources.metaworld_tasks import TASKS
 
 
 def run(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str, str]:
@@ -73,7 +74,8 @@ def test_bad_input_is_one_line_without_traceback(tmp_path: Path) -> None:
 def test_unknown_task_is_rejected_before_anything_runs(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
     code, _, err = run(capsys, "collect", "--task", "pusj", "--out", str(tmp_path / "x"))
     assert code == 2
-    assert "unknown task 'pusj'; available: push, pick-place, door-open, dial-turn" in err
+    assert f"unknown task 'pusj'; available: {', '.join(TASKS.names())}" in err
+    assert "push, push-carry, push-correct, pick-place, door-open, dial-turn" in err
     assert not (tmp_path / "x").exists()
 
 
