@@ -38,8 +38,8 @@ class DemoConfig:
     """Simulated task. push-correct is Meta-World's push with an expert that arrives beside the puck and
     slides onto it: 86/150 (three seeds) against 9/50 for Meta-World's own push expert, 100 demos each
     (docs/LEARNING.md). `--task push` uses Meta-World's expert."""
-    demos: int = 60
-    """Demonstrations to collect."""
+    demos: int = 100
+    """Demonstrations to collect (the paper's push used 100; 60 gave 13/20 here, docs/LEARNING.md)."""
     action_noise: float = 0.0
     """Noise on the expert's commands during collection (0.3 measured 15% vs 50% for clean; docs/LEARNING.md)."""
     image_size: int = 128
