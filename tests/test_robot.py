@@ -15,7 +15,7 @@ from hypothesis import strategies as st
 
 from lmls import geometry
 from lmls.control.controller import Action
-from lmls.errors import SourceError
+from lmls.errors import ConfigError, SourceError
 from lmls.robot.calibration import CalibrateConfig, calibrate, detect_board, solve_hand_eye
 from lmls.robot.kinematics import ArmKinematics
 from lmls.robot.loop import RobotSetup, RunConfig, drive, timing_summary
@@ -482,6 +482,14 @@ def test_calibrate_from_board_images_recovers_the_mount(tmp_path: Path) -> None:
 
 
 # --- the knob task on the simulated Panda (rotation actions) -------------------------------
+
+
+def test_the_knob_task_refuses_camera_options_its_panda_camera_does_not_take() -> None:
+    from lmls.sources.metaworld_tasks import make_sim_task
+    from lmls.sources.sim_camera import SimCameraConfig
+
+    with pytest.raises(ConfigError, match="task knob: its Panda wrist camera takes only --image-size; tilt"):
+        make_sim_task("knob", SimCameraConfig(image_size=32, tilt=15.0))
 
 
 def test_knob_expert_turns_the_knob_and_the_camera_executes_rotations(tmp_path: Path) -> None:

@@ -23,6 +23,7 @@ from __future__ import annotations
 import numpy as np
 
 from lmls import geometry
+from lmls.errors import ConfigError
 from lmls.robot.kinematics import ArmKinematics
 from lmls.robot.motion import plan_step, setpoints
 from lmls.robot.panda_scene import ARM_JOINTS, FLANGE_SITE, HOME_JOINTS, PandaSceneConfig
@@ -116,6 +117,15 @@ class KnobTask:
         self.name = name
         self.spec = TASKS.get(name)
         self.camera = camera or SimCameraConfig()
+        stock = SimCameraConfig(image_size=self.camera.image_size, shadows=self.camera.shadows)
+        changed = [
+            f for f in ("fov", "mount_offset", "tilt", "table_texture") if getattr(self.camera, f) != getattr(stock, f)
+        ]
+        if changed:
+            raise ConfigError(
+                f"task {name}: its Panda wrist camera takes only --image-size; {', '.join(changed)} apply to the "
+                "Meta-World tasks (set the Panda camera in PandaSceneConfig)"
+            )
         self.arm = SimArm(PandaSceneConfig(image_size=self.camera.image_size), setpoint_hz=setpoint_hz)
         self.kinematics = ArmKinematics(self.arm.model, ARM_JOINTS, FLANGE_SITE)
         limits = SafetyLimits(min_height=0.085, max_translation=0.03, max_rotation_deg=15.0, max_joint_velocity=2.0)
