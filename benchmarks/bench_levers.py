@@ -222,31 +222,28 @@ CELLS: dict[str, Cell] = {
 }
 
 # Push-v3's starts demonstrated by other scripted experts, or seen by another camera; each cell is evaluated
-# on its dataset's task, whose expert renders the goal images. name -> (lever, dataset, task, eval arguments)
-PUSH_VARIANTS: dict[str, tuple[str, str, str, list[str]]] = {
-    "grid4-carry": ("expert: descends open, holds still while it grips, carries", "push-carry100", "push-carry", []),
+# on its dataset's task, whose expert renders the goal images. name -> (lever, dataset, task)
+PUSH_VARIANTS: dict[str, tuple[str, str, str]] = {
+    "grid4-carry": ("expert: descends open, holds still while it grips, carries", "push-carry100", "push-carry"),
     "grid4-correct": (
         "expert: arrives up to 1.5 cm off, slides onto the puck, grips, carries",
         "push-correct100",
         "push-correct",
-        [],
     ),
-    "grid4-correct200": ("data: 200 demonstrations instead of 100", "push-correct200", "push-correct", []),
-    "grid4-correct-tilt15": ("camera pitched 15 deg forward", "push-correct100-tilt15", "push-correct", []),
+    "grid4-correct200": ("data: 200 demonstrations instead of 100", "push-correct200", "push-correct"),
+    "grid4-correct-tilt15": ("camera pitched 15 deg forward", "push-correct100-tilt15", "push-correct"),
     "grid4-correct-tilt30": (
         "camera pitched 30 deg forward, so the goal stays in view",
         "push-correct100-tilt30",
         "push-correct",
-        [],
     ),
 }
 for _seed in (0, 1, 2):
-    for _name, (_lever, _dataset, _task, _planner) in PUSH_VARIANTS.items():
+    for _name, (_lever, _dataset, _task) in PUSH_VARIANTS.items():
         CELLS[_name + (f"-s{_seed}" if _seed else "")] = Cell(
             f"{_lever} ({_task}; training seed {_seed})",
             _dataset,
             [*FROZEN, "--epochs", "30", "--pool-grid", "4", *(["--seed", str(_seed)] if _seed else [])],
-            list(_planner),
             task=_task,
         )
 

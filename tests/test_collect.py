@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import dataclasses
+import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from lmls import geometry
+from lmls.config_io import config_to_dict
 from lmls.data.dataset import EpisodeDataset
 from lmls.errors import SourceError, UnknownNameError
 from lmls.sources.collect import CollectConfig, collect, episode_seed, record_episode
@@ -90,6 +93,14 @@ def test_camera_options_change_what_the_camera_sees() -> None:
     assert np.degrees(float(geometry.rotation_angle(turn))) == pytest.approx(30.0, abs=1e-6)
     view, base_view = tilted_pose[:3, 2], base_pose[:3, 2]  # camera poses are OpenCV's: the view is +z
     assert view[1] - base_view[1] > 0.4 and view[0] == pytest.approx(base_view[0], abs=1e-9)
+
+
+def test_a_recorded_camera_is_rebuilt_with_defaults_for_options_it_predates() -> None:
+    camera = SimCameraConfig(image_size=48, fov=100, mount_offset=(0.0, -0.05, 0.02), tilt=15.0, table_texture="grid")
+    record = json.loads(json.dumps(config_to_dict(camera)))  # as a dataset's lmls_config.json holds it
+    assert SimCameraConfig.from_record(record) == camera
+    del record["tilt"]  # a dataset collected before --tilt existed looked straight down
+    assert SimCameraConfig.from_record(record) == dataclasses.replace(camera, tilt=0.0)
 
 
 def test_a_tilted_camera_still_executes_camera_frame_motions() -> None:

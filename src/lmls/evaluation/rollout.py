@@ -137,14 +137,7 @@ def _camera_for(checkpoint: Path) -> SimCameraConfig:
     shape = saved["model"]["image_shape"]
     if camera is None:
         return SimCameraConfig(image_size=int(shape[0]))
-    return SimCameraConfig(
-        image_size=int(camera["image_size"]),
-        fov=float(camera["fov"]),
-        mount_offset=tuple(camera["mount_offset"]),
-        tilt=float(camera.get("tilt", 0.0)),  # datasets from before the option looked straight down
-        table_texture=camera["table_texture"],
-        shadows=bool(camera["shadows"]),
-    )
+    return SimCameraConfig.from_record(camera)
 
 
 def _default_out(checkpoint: Path, config: EvalConfig) -> Path:

@@ -7,6 +7,7 @@ field of view and the table's texture are configurable here.
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import os
 from dataclasses import dataclass
@@ -66,6 +67,14 @@ class SimCameraConfig:
         if not -80.0 <= self.tilt <= 80.0:
             raise ConfigError(f"tilt must be in [-80, 80] degrees, got {self.tilt}")
         object.__setattr__(self, "table_texture", TableTexture(self.table_texture))
+
+    @classmethod
+    def from_record(cls, record: dict) -> SimCameraConfig:
+        """The camera a dataset recorded (its saved config's `camera`); options it predates keep their defaults."""
+        values = {f.name: record[f.name] for f in dataclasses.fields(cls) if f.name in record}
+        if "mount_offset" in values:
+            values["mount_offset"] = tuple(values["mount_offset"])
+        return cls(**values)
 
 
 def table_texture_image(kind: TableTexture, height: int, width: int, channels: int) -> np.ndarray | None:
