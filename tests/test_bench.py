@@ -4,13 +4,23 @@ from __future__ import annotations
 
 import json
 import shutil
-from dataclasses import replace
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import pytest
 
 from lmls.errors import ConfigError, UnknownNameError
-from lmls.evaluation.bench import SUITES, BenchConfig, resolve, run_bench, run_key, select_cells
+from lmls.evaluation.bench import (
+    _IDENTITY,
+    SUITES,
+    BenchConfig,
+    _check_folder,
+    resolve,
+    run_bench,
+    run_key,
+    select_cells,
+    sim_task,
+)
 from lmls.evaluation.bench_report import write_report
 
 
@@ -38,7 +48,13 @@ def test_smoke_suite_runs_every_method_on_the_same_starts_then_resumes(tmp_path:
     assert record["wall_seconds"] > 0 and record["peak_rss_mb"] > 100
     # the pre-trained trunks never saw the cell's task: push's and obstacle-push's share one without push
     trunks = sorted(p.name for p in (tmp_path / "work" / "trunks").iterdir())
-    assert trunks == ["pick-place+door-open+dial-turn-1demos-2steps-32px"]
+    assert trunks == ["pick-place+door-open+dial-turn-1demos-2steps-32px-tilt15"]
+    # the paper's push runs on push-correct, every dataset with the camera pitched 15 degrees (and evaluation too)
+    data = sorted(p.name for p in (tmp_path / "work" / "data").iterdir())
+    assert "push-correct-4-32px-tilt15" in data and not any(n.startswith("push-4") for n in data)
+    for run in runs:
+        info = json.loads((Path(run["eval_dir"]) / "eval_info.json").read_text())
+        assert info["task"] == {"push": "push-correct"}.get(run["task"], run["task"])
     tables = (out / "tables.md").read_text()
     assert "| LMLS, no dynamics | push | 4 | pretrain | 1 | " in tables and (out / "per_task.png").is_file()
     checkpoints = {run["checkpoint"]: Path(run["checkpoint"]).stat().st_mtime_ns for run in runs}
@@ -55,8 +71,32 @@ def test_smoke_suite_runs_every_method_on_the_same_starts_then_resumes(tmp_path:
     shutil.rmtree(tmp_path / "work")
     run_bench(config)
     assert not (tmp_path / "work").exists() and json.loads((out / "results.json").read_text()) == again
-    with pytest.raises(ConfigError, match="made with different episodes"):
+    with pytest.raises(ConfigError, match=r"made with episodes=2 \(now 3\)"):
         run_bench(BenchConfig("smoke", out=tmp_path / "results", work=tmp_path / "work", episodes=3, progress=False))
+
+
+def test_a_folder_saved_before_push_task_and_tilt_existed_resumes_only_with_their_old_values(tmp_path: Path) -> None:
+    out = tmp_path / "results"
+    out.mkdir()
+    config = resolve(BenchConfig("smoke", out=out, work=tmp_path / "work", tasks=("push",), methods=("bc",)))
+    old = {k: v for k, v in json.loads(json.dumps(asdict(config), default=str)).items() if k in _IDENTITY}
+    del old["push_task"], old["tilt"]  # what bench_config.json held before the two fields existed
+    (out / "bench_config.json").write_text(json.dumps(old))
+    with pytest.raises(ConfigError, match=r"push_task='push' \(now 'push-correct'\), tilt=0.0 \(now 15.0\)"):
+        _check_folder(out, config)
+    _check_folder(out, replace(config, push_task="push", tilt=0.0))  # accepted, and saved with the fields now
+    assert json.loads((out / "bench_config.json").read_text())["push_task"] == "push"
+
+
+def test_push_task_must_be_a_push_and_maps_only_the_papers_push() -> None:
+    with pytest.raises(ConfigError, match=r"push-v3 task \(push, push-carry, push-correct\), got 'door-open'"):
+        BenchConfig("table1", push_task="door-open")
+    config = BenchConfig("table1", push_task="push-carry")
+    assert [sim_task(config, t) for t in ("push", "pick-place", "obstacle-push")] == [
+        "push-carry",
+        "pick-place",
+        "obstacle-push",
+    ]
 
 
 def test_cell_filters_choose_cells_and_refuse_names_the_suite_lacks() -> None:
@@ -68,6 +108,8 @@ def test_cell_filters_choose_cells_and_refuse_names_the_suite_lacks() -> None:
         ("iql", "push", 1),
     ]
     assert {c.demos for c in select_cells(resolve(BenchConfig("scaling", demos=(50, 200))))} == {50, 200}
+    only_random = select_cells(resolve(BenchConfig("ablation", tasks=("push",), representations=("random",))))
+    assert [(c.method, c.representation) for c in only_random] == [("lmls", "random")] * 3
     with pytest.raises(ConfigError, match="--methods lmls-nodyn: not in suite table1; its methods are lmls, bc"):
         select_cells(resolve(BenchConfig("table1", methods=("lmls-nodyn",))))
     with pytest.raises(ConfigError, match="--demos 300: not in suite scaling; its demos are 50, 100, 200, 400, 600"):
@@ -135,3 +177,28 @@ def test_tables_follow_the_papers_layout(tmp_path: Path) -> None:
     sides = {"left": 5, "right": 4, "neither": 11}
     write_report(tmp_path, {**base, "suite": "multimodal", "aggregates": [row("bc", "obstacle-push", 2, sides=sides)]})
     assert "| BC | 2/20 (10%, 10–50) (0%) | 5 / 4 / 11 |" in (tmp_path / "tables.md").read_text()
+
+
+def test_two_invocations_filling_one_folder_keep_each_others_runs(tmp_path: Path, monkeypatch) -> None:
+    from lmls.evaluation import bench
+
+    monkeypatch.setattr(bench, "_dataset", lambda config, task, demos: tmp_path / task)
+    monkeypatch.setattr(bench, "_train", lambda config, cell, dataset: tmp_path / cell.method)
+
+    def evaluate(config: BenchConfig, cell: bench.Cell, checkpoint: Path) -> dict:
+        if cell.method == "lmls":  # meanwhile a second invocation (the bc slice) records its run in the folder
+            run_bench(replace(config, methods=("bc",)))
+        successes = {"lmls": 3, "bc": 1}[cell.method]
+        return {"episodes": 4, "successes": successes, "success_rate": successes / 4, "ci95": [0.1, 0.9]} | {
+            "seeds": {"base_seed": 1000},
+            "eval_dir": str(tmp_path / "eval"),
+            "seconds": 1.0,
+            "records": [],
+        }
+
+    monkeypatch.setattr(bench, "_evaluate", evaluate)
+    config = BenchConfig("table1", out=tmp_path / "results", tasks=("push",), methods=("lmls",), seeds=1)
+    run_bench(replace(config, progress=False))
+    record = json.loads((tmp_path / "results" / "results.json").read_text())
+    assert sorted((r["method"], r["successes"]) for r in record["runs"]) == [("bc", 1), ("lmls", 3)]
+    assert record["finished_cells"] == 2 and record["suite_cells"] == 5 * 4 * 3  # the suite's default 3 seeds

@@ -15,6 +15,11 @@ scaling (50-600 demos on push and pick-place for LMLS, BC, IBC), ablation
 (no dynamics; a random-init trunk instead of the pre-trained one), multimodal
 (obstacle-push: LMLS, BC, IQL) and smoke (a tiny version of all of them).
 
+The paper's push runs on --push-task (default push-correct: an expert of ours
+that slides onto the puck, which Meta-World's push expert does not teach), and
+every cell's wrist camera is pitched --tilt degrees forward (default 15), both
+measured in docs/LEARNING.md.
+
 Representation: `pretrain` gives each task a trunk made by `lmls pretrain` on
 demonstrations of the *other* paper tasks only (cached per task), so no cell
 sees its own task before training; `random` is the random-init trunk; `file`
@@ -23,13 +28,15 @@ uses --weights/--weights-path (e.g. the user's R3M) for every cell.
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import json
 import os
 import platform
 import resource
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Annotated, Any
@@ -43,7 +50,7 @@ from lmls.evaluation.statistics import wilson_interval
 from lmls.models.weights import TrunkWeights
 from lmls.registry import Registry
 
-__all__ = ["SUITES", "BenchConfig", "Cell", "run_bench", "run_key", "select_cells"]
+__all__ = ["SUITES", "BenchConfig", "Cell", "run_bench", "run_key", "select_cells", "sim_task"]
 
 PAPER_TASKS = ("push", "pick-place", "door-open", "dial-turn")
 # Tasks too close to another to pre-train on it: the obstacle push is a push.
@@ -69,6 +76,12 @@ class BenchConfig:
     """Controller steps per evaluation episode (default: 150; smoke 4)."""
     image_size: int | None = None
     """Wrist-camera resolution of the demonstrations (default: 128; smoke 32)."""
+    push_task: str = "push-correct"
+    """The lmls task behind the paper's push: push-correct (an expert of ours that slides onto the puck; LMLS
+    57% against 18% on Meta-World's, docs/LEARNING.md) or push (Meta-World's scripted expert)."""
+    tilt: float = 15.0
+    """Wrist camera pitched forward, degrees, in every cell's demonstrations and evaluation (0: Meta-World's;
+    15 lifted LMLS on push-correct from 57% to 81%)."""
     stride: int = 2
     """Frame sub-sampling for every method."""
     pool_grid: int = 4
@@ -103,6 +116,8 @@ class BenchConfig:
     """Run only the suite's cells of these methods (default: all)."""
     demos: tuple[int, ...] = ()
     """Run only the suite's cells with these demonstration counts (default: all)."""
+    representations: tuple[str, ...] = ()
+    """Run only the suite's cells with these trunks (pretrain, random, file; default: all)."""
     redo: bool = False
     """Recompute the chosen cells that the results folder already records (default: keep and skip them, so a
     committed results folder in a fresh clone resumes where it stopped, without the --work cache)."""
@@ -118,6 +133,11 @@ class BenchConfig:
         if self.representation == "file" and self.weights_path is None:
             raise ConfigError("representation file needs --weights-path (and --weights r3m|torchvision|lmls)")
         self.weights = TrunkWeights(self.weights)
+        from lmls.sources.metaworld_tasks import TASKS
+
+        if TASKS.get(self.push_task).env_name != "push-v3":
+            pushes = [n for n in TASKS.names() if TASKS.get(n).env_name == "push-v3"]
+            raise ConfigError(f"push_task must be a push-v3 task ({', '.join(pushes)}), got {self.push_task!r}")
 
 
 @dataclass(frozen=True)
@@ -226,18 +246,28 @@ def _digest(value: object) -> str:
     return hashlib.sha1(json.dumps(value, sort_keys=True, default=str).encode()).hexdigest()[:8]
 
 
+def _tilt_tag(config: BenchConfig) -> str:
+    return f"-tilt{config.tilt:g}" if config.tilt else ""
+
+
+def sim_task(config: BenchConfig, task: str) -> str:
+    """The registered task a suite's task runs on: the paper's push is --push-task, the others themselves."""
+    return config.push_task if task == "push" else task
+
+
 def _dataset(config: BenchConfig, task: str, demos: int) -> Path:
     from lmls.sources.collect import CollectConfig, collect
     from lmls.sources.sim_camera import SimCameraConfig
 
-    out = config.work / "data" / f"{task}-{demos}-{config.image_size}px"
+    task = sim_task(config, task)
+    out = config.work / "data" / f"{task}-{demos}-{config.image_size}px{_tilt_tag(config)}"
     if not (out / "meta" / "info.json").is_file():
         collect(
             CollectConfig(
                 task=task,
                 episodes=demos,
                 out=out,
-                camera=SimCameraConfig(image_size=config.image_size),
+                camera=SimCameraConfig(image_size=config.image_size, tilt=config.tilt),
                 overwrite=True,
                 progress=config.progress,
             )
@@ -257,6 +287,7 @@ def _trunk(config: BenchConfig, cell: Cell) -> tuple[TrunkWeights, Path | None]:
     held_out = {cell.task, RELATED.get(cell.task, cell.task)}
     others = [t for t in PAPER_TASKS if t not in held_out]  # never the cell's own task (or its relative)
     name = "+".join(others) + f"-{config.pretrain_demos}demos-{config.pretrain_steps}steps-{config.image_size}px"
+    name += _tilt_tag(config)
     out = config.work / "trunks" / name
     trunk = out / "trunk.safetensors"
     if not trunk.is_file():
@@ -376,16 +407,16 @@ def _evaluate(config: BenchConfig, cell: Cell, checkpoint: Path) -> dict:
 
     controller = "random" if cell.method == "random" else None
     settings = {"episodes": config.episodes, "max_steps": config.max_steps, "checkpoint": str(checkpoint)}
+    task = sim_task(config, cell.task)
     out = (
-        config.work
-        / "evals"
-        / f"{cell.task}-{cell.demos}-{cell.method}-{cell.representation}-s{cell.seed}-{_digest(settings)}"
+        config.work / "evals" / f"{task}-{cell.demos}-{cell.method}-{cell.representation}-s{cell.seed}-"
+        f"{_digest(settings)}"
     )
     if not (out / "eval_info.json").is_file():
         evaluate(
             EvalConfig(
-                checkpoint=checkpoint,
-                task=cell.task,
+                checkpoint=checkpoint,  # the camera (with its tilt) is the one the checkpoint's data was collected with
+                task=task,
                 episodes=int(config.episodes),
                 max_steps=int(config.max_steps),
                 controller=controller,
@@ -401,9 +432,17 @@ def _evaluate(config: BenchConfig, cell: Cell, checkpoint: Path) -> dict:
 # --- the whole suite --------------------------------------------------------------------------------------------
 
 # Fields that make a different experiment (a results folder holds one); the cell filters only choose what to run.
-_FILTERS = {"tasks": "task", "methods": "method", "demos": "demos"}  # option -> the Cell field it filters
-_HOW = ("out", "work", "redo", "workers", "progress")  # how the suite runs, not what it measures
+_FILTERS = {
+    "tasks": "task",
+    "methods": "method",
+    "demos": "demos",
+    "representations": "representation",
+}  # option -> the Cell field it filters
+# How the suite runs, not what it measures (seeds: how many of each cell's seeds to run; runs are keyed by seed).
+_HOW = ("out", "work", "seeds", "redo", "workers", "progress")
 _IDENTITY = [f for f in BenchConfig.__dataclass_fields__ if f not in (*_HOW, *_FILTERS)]
+# What a folder saved before a field existed was made with (it is compared as if it had saved these).
+_BEFORE = {"push_task": "push", "tilt": 0.0}
 
 
 def select_cells(config: BenchConfig) -> list[Cell]:
@@ -427,12 +466,13 @@ def _check_folder(out: Path, config: BenchConfig) -> None:
     saved_file = out / "bench_config.json"
     identity = {k: v for k, v in config_to_dict(config).items() if k in _IDENTITY}
     if saved_file.is_file():
-        saved = json.loads(saved_file.read_text())
+        saved = _BEFORE | json.loads(saved_file.read_text())
         different = sorted(k for k in _IDENTITY if saved.get(k) != identity.get(k))
         if different:
+            was = ", ".join(f"{k}={saved.get(k)!r} (now {identity.get(k)!r})" for k in different)
             raise ConfigError(
-                f"{saved_file}: these results were made with different {', '.join(different)}; "
-                "pass --out to write a new results folder (results are never mixed)"
+                f"{saved_file}: these results were made with {was}; pass those values to add to them, "
+                "or --out to write a new results folder (results are never mixed)"
             )
     out.mkdir(parents=True, exist_ok=True)
     saved_file.write_text(json.dumps(identity, indent=2) + "\n")
@@ -492,15 +532,15 @@ def run_bench(config: BenchConfig) -> Path:
     earlier = _earlier(out)
     recorded = {run_key(r) for r in earlier.get("runs", [])}
     cells = [c for c in cells if config.redo or run_key(asdict(c)) not in recorded]
-    redone = {run_key(asdict(c)) for c in cells}
-    runs = [r for r in earlier.get("runs", []) if run_key(r) not in redone]
-    suite_cells = len(SUITES.get(config.suite).cells(config))
+    done: list[dict] = []  # the runs this invocation made
+    suite_seeds = max(int(config.seeds), SUITES.get(config.suite).defaults["seeds"])
+    suite_cells = len(SUITES.get(config.suite).cells(replace(config, seeds=suite_seeds)))
     for cell in cells:
         t0 = time.perf_counter()
         dataset = _dataset(config, cell.task, cell.demos)
         checkpoint = _train(config, cell, dataset)
         info = _evaluate(config, cell, checkpoint)
-        runs.append(
+        done.append(
             {
                 **asdict(cell),
                 "episodes": info["episodes"],
@@ -515,19 +555,24 @@ def run_bench(config: BenchConfig) -> Path:
                 **({"sides": _sides(info["records"])} if cell.task == "obstacle-push" else {}),
             }
         )
-        record = {
-            "suite": config.suite,
-            "config": config_to_dict(config),
-            "machine": {"platform": platform.platform(), "cpus": os.cpu_count()},
-            "wall_seconds": earlier.get("wall_seconds", 0.0) + time.perf_counter() - started,
-            "peak_rss_mb": max(earlier.get("peak_rss_mb", 0.0), _peak_rss_mb()),
-            "finished_cells": len(runs),
-            "suite_cells": suite_cells,
-            "runs": runs,
-            "aggregates": _aggregate(runs),
-        }
-        (out / "results.json").write_text(json.dumps(record, indent=2) + "\n")
-        write_report(out, record)  # after every cell, so a long suite can be read while it runs
+        with _locked(out):  # two invocations may fill one folder at once: each adds its runs to the latest record
+            latest = _earlier(out)
+            mine = {run_key(r) for r in done}  # they replace the folder's runs of the same cells (--redo)
+            runs = [r for r in latest.get("runs", []) if run_key(r) not in mine] + done
+            record = {
+                "suite": config.suite,
+                "config": config_to_dict(config),
+                "machine": {"platform": platform.platform(), "cpus": os.cpu_count()},
+                "wall_seconds": latest.get("wall_seconds", 0.0) + time.perf_counter() - started,
+                "peak_rss_mb": max(latest.get("peak_rss_mb", 0.0), _peak_rss_mb()),
+                "finished_cells": len(runs),
+                "suite_cells": suite_cells,
+                "runs": runs,
+                "aggregates": _aggregate(runs),
+            }
+            (out / "results.json").write_text(json.dumps(record, indent=2) + "\n")
+            write_report(out, record)  # after every cell, so a long suite can be read while it runs
+        started = time.perf_counter()  # the next write adds only the time since this one
     if not cells and earlier:
         write_report(out, earlier)  # every chosen cell was recorded: only the report is refreshed
     return out
@@ -542,6 +587,17 @@ def _earlier(out: Path) -> dict:
     """The folder's record from an earlier (perhaps filtered) invocation: its runs are kept unless redone."""
     saved = out / "results.json"
     return json.loads(saved.read_text()) if saved.is_file() else {}
+
+
+@contextmanager
+def _locked(out: Path) -> Iterator[None]:
+    """Holds an exclusive lock on the results folder (released when the block ends or the process dies)."""
+    with open(out / ".lock", "w") as handle:
+        fcntl.flock(handle, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(handle, fcntl.LOCK_UN)
 
 
 def _peak_rss_mb() -> float:

@@ -225,7 +225,9 @@ def write_report(out: Path, record: dict) -> Path:
         f"on {record['machine']['platform']} ({record['machine']['cpus']} CPUs), "
         f"{record['wall_seconds'] / 60:.1f} min wall, peak memory {record['peak_rss_mb']:.0f} MiB. "
         f"Trunk: {config['representation']}, frozen, {config['image_size']} px demos, pool grid {config['pool_grid']}, "
-        f"stride {config['stride']}; {config['seeds']} training seed(s) x {config['episodes']} evaluation episodes "
+        f"stride {config['stride']}; the paper's push runs on {config.get('push_task', 'push')}, the wrist camera "
+        f"pitched {config.get('tilt', 0.0):g} degrees forward; each group's training seeds (the seeds column) "
+        f"x {config['episodes']} evaluation episodes "
         f"(starts from base seed 1000, the same for every method), max {config['max_steps']} steps. "
         "Cells: k/n successes pooled over seeds (rate, 95% Wilson CI); in brackets the paper's real-robot rate.",
         "",
