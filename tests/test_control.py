@@ -205,8 +205,15 @@ def test_demo_runs_end_to_end_and_reports(tmp_path: Path) -> None:
     assert (tmp_path / "demo" / "push-correct-demos" / "meta" / "info.json").is_file()
     assert (tmp_path / "demo" / "losses.png").is_file()
     assert (tmp_path / "demo" / "run" / "eval-push-correct-lmls" / "rollout-000.mp4").is_file()
+    data = tmp_path / "demo" / "push-correct-demos" / "meta" / "info.json"
+    collected = data.stat().st_mtime_ns
     rerun = run_demo(tiny)  # resumes: nothing is collected or trained again
-    assert "Final validation metrics: {'val/" in rerun.read_text()
+    assert "Final validation metrics: {'val/" in rerun.read_text() and data.stat().st_mtime_ns == collected
+    other = run_demo(dataclasses.replace(tiny, tilt=0.0))  # other settings: collected and trained again
+    saved = json.loads((tmp_path / "demo" / "push-correct-demos" / "meta" / "lmls_config.json").read_text())
+    assert saved["config"]["camera"]["tilt"] == 0.0 and "pitched 0 degrees forward" in other.read_text()
+    trained_on = json.loads((tmp_path / "demo" / "run" / "checkpoints" / "last" / "config.json").read_text())
+    assert trained_on["model"]["source"]["camera"]["tilt"] == 0.0  # the model was trained on the new data
 
 
 def test_a_checkpoint_whose_config_does_not_match_its_weights_is_refused(checkpoint: Path, tmp_path: Path) -> None:

@@ -4,16 +4,21 @@ collect push demonstrations (Meta-World's push-v3, from an expert that corrects 
 small miss at the puck: task push-correct) -> train LMLS -> evaluate it and the random-action
 baseline on the same held-out starts -> report.md with success rates and 95%
 Wilson intervals, loss curves (PNG) and a rollout video. Each stage is skipped
-when its output already exists, so a rerun only repeats what is missing.
+when its output already exists, so a rerun only repeats what is missing; a
+dataset collected with other settings (--demos, --tilt, ...) is collected again
+and the run trained on it is discarded.
 """
 
 from __future__ import annotations
 
 import json
+import logging
+import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from lmls.config_io import config_to_dict
 from lmls.control.lmls_planner import PlannerConfig
 from lmls.evaluation.rollout import EvalConfig, evaluate
 from lmls.models.encoder import EncoderConfig
@@ -26,6 +31,8 @@ from lmls.training.sampler import GoalMode, SamplerConfig
 from lmls.training.trainer import TrainConfig, train
 
 __all__ = ["DemoConfig", "run_demo"]
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -94,24 +101,36 @@ def _plot_losses(metrics: Path, out: Path) -> Path:
     return out
 
 
+def _collected_as(dataset: Path, wanted: CollectConfig) -> bool:
+    """Whether `dataset` holds demonstrations collected with `wanted`'s settings (how it reported aside)."""
+    saved = dataset / "meta" / "lmls_config.json"
+    if not (dataset / "meta" / "info.json").is_file() or not saved.is_file():
+        return False
+    how = ("out", "progress", "overwrite")
+    have = {k: v for k, v in json.loads(saved.read_text())["config"].items() if k not in how}
+    return have == {k: v for k, v in config_to_dict(wanted).items() if k not in how}
+
+
 def run_demo(config: DemoConfig) -> Path:
     """Runs (or completes) the demo; returns the report's path."""
     started = time.perf_counter()
     out = Path(config.out)
     dataset, run = out / f"{config.task}-demos", out / "run"
-    if not (dataset / "meta" / "info.json").is_file():
-        collect(
-            CollectConfig(
-                task=config.task,
-                episodes=config.demos,
-                out=dataset,
-                seed=config.seed,
-                action_noise=config.action_noise,
-                camera=SimCameraConfig(image_size=config.image_size, tilt=config.tilt),
-                progress=config.progress,
-                overwrite=True,
-            )
-        )
+    wanted = CollectConfig(
+        task=config.task,
+        episodes=config.demos,
+        out=dataset,
+        seed=config.seed,
+        action_noise=config.action_noise,
+        camera=SimCameraConfig(image_size=config.image_size, tilt=config.tilt),
+        progress=config.progress,
+        overwrite=True,
+    )
+    if not _collected_as(dataset, wanted):
+        if (dataset / "meta" / "info.json").is_file():
+            log.warning("%s: collected with other settings; collecting again and retraining %s", dataset, run)
+        shutil.rmtree(run, ignore_errors=True)  # a run (and its evaluations) trained on other demonstrations
+        collect(wanted)
     train_config = TrainConfig(
         dataset=dataset,
         out=run,
