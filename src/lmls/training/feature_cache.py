@@ -95,7 +95,7 @@ class TrunkFeatureCache:
         from tqdm import tqdm
 
         folder.mkdir(parents=True, exist_ok=True)
-        partial = folder / "features.partial.npy"
+        partial = folder / f"features.partial-{os.getpid()}-{id(self)}.npy"  # builders of one key never share it
         out = np.lib.format.open_memmap(
             partial, mode="w+", dtype=np.float32, shape=(len(self.frames), self.views + 1, trunk.feature_dim)
         )
