@@ -57,6 +57,8 @@ def test_wilson_interval_known_values() -> None:
     low, high = wilson_interval(15, 80)
     assert (low, high) == (pytest.approx(0.11705, abs=1e-5), pytest.approx(0.28658, abs=1e-5))  # by hand
     assert wilson_interval(0, 0) == (0.0, 1.0)
+    for trials in range(1, 301):  # the interval holds the rate exactly at 0 and at 1 (0/150 once gave 1.7e-18)
+        assert wilson_interval(0, trials)[0] == 0.0 and wilson_interval(trials, trials)[1] == 1.0
 
 
 def test_planner_picks_the_candidate_whose_prediction_is_closest(checkpoint: Path) -> None:

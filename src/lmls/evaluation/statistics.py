@@ -17,4 +17,5 @@ def wilson_interval(successes: int, trials: int, z: float = 1.959964) -> tuple[f
     denominator = 1 + z * z / trials
     centre = (p + z * z / (2 * trials)) / denominator
     half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / denominator
-    return max(0.0, centre - half), min(1.0, centre + half)
+    # the interval always holds p: rounding can put centre - half a hair above 0 at p = 0 (or below 1 at p = 1)
+    return max(0.0, min(p, centre - half)), min(1.0, max(p, centre + half))
