@@ -57,7 +57,7 @@ class FrameCache:
         folder.mkdir(parents=True, exist_ok=True)
         height, width = reader.features[self.key]["shape"][:2]
         total = int(reader.lengths.sum())
-        partial = folder / "frames.partial.npy"
+        partial = folder / f"frames.partial-{os.getpid()}-{id(self)}.npy"  # builders of one key never share it
         out = np.lib.format.open_memmap(partial, mode="w+", dtype=np.uint8, shape=(total, height, width, 3))
         for episode in tqdm(
             range(reader.num_episodes), desc=f"decoding {self.key}", unit="episode", disable=not progress, leave=False
