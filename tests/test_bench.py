@@ -35,6 +35,7 @@ def test_smoke_suite_runs_every_method_on_the_same_starts_then_resumes(tmp_path:
         ("ibc", "push", "pretrain"),
         ("iql", "push", "pretrain"),
         ("lmls-nodyn", "push", "pretrain"),
+        ("distance-only", "push", "pretrain"),
         ("lmls", "push", "random"),
         ("lmls", "obstacle-push", "pretrain"),
         ("bc", "obstacle-push", "pretrain"),
@@ -43,7 +44,11 @@ def test_smoke_suite_runs_every_method_on_the_same_starts_then_resumes(tmp_path:
         assert run["episodes"] == 2 and run["eval_base_seed"] == 1000 and 0 <= run["successes"] <= 2
         info = json.loads((Path(run["eval_dir"]) / "eval_info.json").read_text())
         assert [r["seed"] for r in info["records"]] == [r["seed"] for r in first_records(runs)]  # identical starts
-        assert info["controller"] == run["method"].replace("lmls-nodyn", "lmls")
+        assert info["controller"] == {"lmls-nodyn": "lmls", "distance-only": "neighbours"}.get(
+            run["method"], run["method"]
+        )
+    pushes = {r["method"]: r for r in runs if r["task"] == "push" and r["representation"] == "pretrain"}
+    assert pushes["distance-only"]["checkpoint"] == pushes["lmls-nodyn"]["checkpoint"]  # one run, planned without F
     assert all("sides" in r for r in runs if r["task"] == "obstacle-push")
     assert record["wall_seconds"] > 0 and record["peak_rss_mb"] > 100
     # the pre-trained trunks never saw the cell's task: push's and obstacle-push's share one without push
@@ -56,16 +61,16 @@ def test_smoke_suite_runs_every_method_on_the_same_starts_then_resumes(tmp_path:
         info = json.loads((Path(run["eval_dir"]) / "eval_info.json").read_text())
         assert info["task"] == {"push": "push-correct"}.get(run["task"], run["task"])
     tables = (out / "tables.md").read_text()
-    assert "| LMLS, no dynamics | push | 4 | pretrain | 1 | " in tables and (out / "per_task.png").is_file()
+    assert "| LMLS, no dynamics loss | push | 4 | pretrain | 1 | " in tables and (out / "per_task.png").is_file()
     checkpoints = {run["checkpoint"]: Path(run["checkpoint"]).stat().st_mtime_ns for run in runs}
     run_bench(replace(config, progress=True))  # finished cells are reused, not retrained (progress is not identity)
     assert {c: Path(c).stat().st_mtime_ns for c in checkpoints} == checkpoints
     # a filtered --redo recomputes only its cells and keeps the folder's other runs
     run_bench(replace(config, methods=("bc",), tasks=("obstacle-push",), redo=True))
     again = json.loads((out / "results.json").read_text())
-    assert sorted(map(run_key, again["runs"])) == sorted(map(run_key, runs)) and again["suite_cells"] == 8
+    assert sorted(map(run_key, again["runs"])) == sorted(map(run_key, runs)) and again["suite_cells"] == 9
     assert (
-        again["wall_seconds"] > record["wall_seconds"] and "8 of the suite's 8 runs" in (out / "tables.md").read_text()
+        again["wall_seconds"] > record["wall_seconds"] and "9 of the suite's 9 runs" in (out / "tables.md").read_text()
     )
     # a fresh clone has the results folder but not the work cache: recorded cells are kept, nothing is recomputed
     shutil.rmtree(tmp_path / "work")
@@ -142,6 +147,7 @@ def test_suites_cover_the_paper_and_default_to_its_statistics() -> None:
     assert {(c.method, c.representation) for c in ablation} == {
         ("lmls", "pretrain"),
         ("lmls-nodyn", "pretrain"),
+        ("distance-only", "pretrain"),
         ("lmls", "random"),
     }
 
@@ -177,6 +183,12 @@ def test_tables_follow_the_papers_layout(tmp_path: Path) -> None:
     sides = {"left": 5, "right": 4, "neither": 11}
     write_report(tmp_path, {**base, "suite": "multimodal", "aggregates": [row("bc", "obstacle-push", 2, sides=sides)]})
     assert "| BC | 2/20 (10%, 10–50) (0%) | 5 / 4 / 11 |" in (tmp_path / "tables.md").read_text()
+    ablation = [row("lmls", "push", 9), row("lmls", "push", 5, "random"), row("distance-only", "push", 3)]
+    write_report(tmp_path, {**base, "suite": "ablation", "aggregates": ablation})
+    assert (
+        "| Pushing | 9/20 (45%, 10–50) (90%) | 5/20 (25%, 10–50) (40%) | — (60%) | 3/20 (15%, 10–50) (60%) |"
+        in (tmp_path / "tables.md").read_text()
+    )
 
 
 def test_two_invocations_filling_one_folder_keep_each_others_runs(tmp_path: Path, monkeypatch) -> None:

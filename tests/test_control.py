@@ -14,8 +14,9 @@ import torch
 from lmls import geometry
 from lmls.control.controller import Controller
 from lmls.control.lmls_planner import LMLSController, PlannerConfig
+from lmls.control.neighbour_planner import NeighbourController
 from lmls.control.random_actions import RandomController
-from lmls.errors import LmlsError
+from lmls.errors import ConfigError, LmlsError
 from lmls.evaluation.rollout import CONTROLLERS, EvalConfig, evaluate
 from lmls.evaluation.statistics import wilson_interval
 from lmls.models.encoder import EncoderConfig
@@ -129,7 +130,55 @@ def test_random_controller_uses_the_checkpoint_candidates(checkpoint: Path) -> N
     controller = RandomController.from_pretrained(checkpoint, seed=3)
     image = np.zeros((32, 32, 3), np.uint8)
     picks = {controller.act(image, image).info["candidate"] for _ in range(20)}
-    assert len(picks) > 5 and CONTROLLERS.names() == ["lmls", "bc", "ibc", "iql", "random"]
+    assert len(picks) > 5 and CONTROLLERS.names() == ["lmls", "bc", "ibc", "iql", "neighbours", "random"]
+
+
+def test_distance_only_planner_scores_recorded_next_states_without_dynamics(checkpoint: Path, monkeypatch) -> None:
+    from lmls.data.dataset import EpisodeDataset
+    from lmls.training.sampler import split_episodes
+
+    controller = NeighbourController.from_pretrained(checkpoint, PlannerConfig(neighbours=4))
+    memory = controller.memory
+    with EpisodeDataset(checkpoint.parent / "push", stride=2) as ds:  # the fixture's dataset
+        (episode,), _ = split_episodes(ds.num_episodes, 0.1, 0)  # the run's one training episode
+        assert len(memory) == ds.episode_length(int(episode)) - 1  # every training transition, nothing else
+        assert torch.allclose(memory.actions, torch.from_numpy(ds.actions(int(episode))).float())
+        image, after, goal = ds.image(int(episode), 0), ds.image(int(episode), 1), ds.goal_image(1 - int(episode))
+    with torch.no_grad():
+        embedding = controller.model.head(controller.images(image))[0]
+        goal_embedding = controller.model.head(controller.images(goal))[0]
+        after_embedding = controller.model.head(controller.images(after))[0]
+    # the memory's embeddings (from the trunk feature cache) are what the controller sees at run time
+    assert torch.allclose(memory.now[0], embedding, atol=1e-4) and torch.allclose(
+        memory.after[0], after_embedding, atol=1e-4
+    )
+
+    def no_dynamics(*args: object, **kwargs: object) -> None:
+        raise AssertionError("the distance-only planner called F")
+
+    monkeypatch.setattr(controller.model.dynamics, "forward", no_dynamics)
+    monkeypatch.setattr(controller.model.dynamics, "forward_features", no_dynamics)
+    action = controller.act(image, goal)
+    near = torch.topk(memory.now @ embedding, 4).indices
+    expected = int(near[torch.argmin(-(memory.after[near] @ goal_embedding))])  # by brute force
+    assert action.info["candidate"] == expected
+    assert action.info["predicted_distance"] == pytest.approx(float(-(memory.after[expected] @ goal_embedding)))
+    motion = geometry.decode_action(memory.actions[expected].numpy().astype(np.float64), controller.encoding)
+    assert np.allclose(action.motion, motion)
+
+
+def test_distance_only_planner_names_a_missing_dataset(checkpoint: Path, tmp_path: Path) -> None:
+    import shutil
+
+    moved = tmp_path / "checkpoint"
+    shutil.copytree(checkpoint / "checkpoints" / "last", moved)
+    saved = json.loads((moved / "config.json").read_text())
+    saved["config"]["dataset"] = str(tmp_path / "gone")
+    (moved / "config.json").write_text(json.dumps(saved))
+    with pytest.raises(ConfigError, match="gone .field config.dataset. is not an lmls dataset here"):
+        NeighbourController.from_pretrained(moved)
+    with pytest.raises(ConfigError, match="neighbours must be >= 1"):
+        PlannerConfig(neighbours=0)
 
 
 def test_eval_writes_records_ci_and_videos(checkpoint: Path, tmp_path: Path) -> None:

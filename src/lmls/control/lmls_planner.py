@@ -24,7 +24,7 @@ from lmls.errors import ConfigError
 from lmls.models.lmls_model import LMLSModel
 from lmls.training.checkpoint import load_checkpoint
 
-__all__ = ["LMLSController", "PlannerConfig"]
+__all__ = ["LMLSController", "PlannerConfig", "gripper_command"]
 
 
 @dataclass
@@ -52,6 +52,9 @@ class PlannerConfig:
     """Replace the candidates by a grid of grid^3 translations (odd counts include zero motion)."""
     grid_extent: float | None = None
     """Half-width of the grid, metres per axis (None: 1.5 x the median training step)."""
+    neighbours: int = 16
+    """Distance-only controller (`--controller neighbours`): recorded training states nearest the current one
+    whose recorded next states it scores against the goal."""
 
     def __post_init__(self) -> None:
         if self.candidates is not None and self.candidates < 1:
@@ -60,8 +63,18 @@ class PlannerConfig:
             raise ConfigError(f"horizon and sequences must be >= 1, got {self.horizon} and {self.sequences}")
         if self.grid is not None and self.grid < 2:
             raise ConfigError(f"grid must be >= 2 points per axis, got {self.grid}")
+        if self.neighbours < 1:
+            raise ConfigError(f"neighbours must be >= 1, got {self.neighbours}")
         if not 0.0 < self.gripper_threshold < 1.0:
             raise ConfigError(f"gripper_threshold must be in (0, 1), got {self.gripper_threshold}")
+
+
+@torch.no_grad()
+def gripper_command(model: LMLSModel, features: torch.Tensor, config: PlannerConfig, info: dict) -> bool:
+    """Close the gripper when G(i_t) > the threshold; records G's probability in `info`."""
+    probability = float(torch.sigmoid(model.gripper_logits(features))[0])
+    info["gripper_probability"] = probability
+    return probability > config.gripper_threshold
 
 
 class LMLSController:
@@ -167,10 +180,6 @@ class LMLSController:
         chosen = self.candidates[best].cpu().numpy().astype(np.float64)
         motion = geometry.decode_action(chosen, self.encoding, step_size=self.step_size)
         done = self.config.stop_distance is not None and distance < self.config.stop_distance
-        gripper = None
         info = {"distance": distance, "predicted_distance": predicted, "candidate": best}
-        if self.gripper_trained:
-            probability = float(torch.sigmoid(self.model.gripper_logits(features))[0])
-            gripper = probability > self.config.gripper_threshold
-            info["gripper_probability"] = probability
+        gripper = gripper_command(self.model, features, self.config, info) if self.gripper_trained else None
         return Action(motion=motion, gripper_close=gripper, done=done, info=info)

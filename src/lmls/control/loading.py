@@ -2,7 +2,8 @@
 
 The checkpoint's config names the method that trained it (lmls, bc, ibc,
 iql), so evaluation, benchmarks and the robot loop never special-case one.
-`random` (random stored training actions) works with any checkpoint.
+`random` (random stored training actions) works with any checkpoint;
+`neighbours` (the distance-only planner, no F) with any LMLS checkpoint.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ from pathlib import Path
 
 from lmls.control.controller import Controller
 from lmls.control.lmls_planner import LMLSController, PlannerConfig
+from lmls.control.neighbour_planner import NeighbourController
 from lmls.control.policies import BCController, IBCController, IQLController, PolicyConfig
 from lmls.control.random_actions import RandomController
 from lmls.registry import Registry
@@ -25,6 +27,7 @@ CONTROLLERS.add("lmls", lambda path, planner, policy, seed: LMLSController.from_
 CONTROLLERS.add("bc", lambda path, planner, policy, seed: BCController.from_pretrained(path, planner))
 CONTROLLERS.add("ibc", lambda path, planner, policy, seed: IBCController.from_pretrained(path, policy, planner))
 CONTROLLERS.add("iql", lambda path, planner, policy, seed: IQLController.from_pretrained(path, planner))
+CONTROLLERS.add("neighbours", lambda path, planner, policy, seed: NeighbourController.from_pretrained(path, planner))
 CONTROLLERS.add("random", lambda path, planner, policy, seed: RandomController.from_pretrained(path, seed))
 
 

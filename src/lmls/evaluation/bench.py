@@ -12,8 +12,9 @@ configuration is refused rather than mixed.
 
 Suites: table1 (all methods x push, pick-place, door-open, dial-turn),
 scaling (50-600 demos on push and pick-place for LMLS, BC, IBC), ablation
-(no dynamics; a random-init trunk instead of the pre-trained one), multimodal
-(obstacle-push: LMLS, BC, IQL) and smoke (a tiny version of all of them).
+(no dynamics loss; distance only, the no-dynamics run planned without F; a
+random-init trunk instead of the pre-trained one), multimodal (obstacle-push:
+LMLS, BC, IQL) and smoke (a tiny version of all of them).
 
 The paper's push runs on --push-task (default push-correct: an expert of ours
 that slides onto the puck, which Meta-World's push expert does not teach), and
@@ -55,7 +56,10 @@ __all__ = ["SUITES", "BenchConfig", "Cell", "run_bench", "run_key", "select_cell
 PAPER_TASKS = ("push", "pick-place", "door-open", "dial-turn")
 # Tasks too close to another to pre-train on it: the obstacle push is a push.
 RELATED = {"obstacle-push": "push"}
-METHODS = ("lmls", "lmls-nodyn", "bc", "ibc", "iql", "random")
+METHODS = ("lmls", "lmls-nodyn", "distance-only", "bc", "ibc", "iql", "random")
+# Methods that evaluate another method's run with their own controller (the rest use the run's own).
+RUN_OF = {"random": "lmls", "distance-only": "lmls-nodyn"}  # random actions draw from the LMLS run's candidates
+CONTROLLER_OF = {"random": "random", "distance-only": "neighbours"}
 
 
 @dataclass
@@ -177,7 +181,7 @@ def _scaling(c: BenchConfig) -> list[Cell]:
 
 
 def _ablation(c: BenchConfig) -> list[Cell]:
-    cells = _grid(("lmls", "lmls-nodyn"), PAPER_TASKS, (100,), c.representation, c.seeds)
+    cells = _grid(("lmls", "lmls-nodyn", "distance-only"), PAPER_TASKS, (100,), c.representation, c.seeds)
     if c.representation != "random":
         cells += _grid(("lmls",), PAPER_TASKS, (100,), "random", c.seeds)
     return cells
@@ -190,7 +194,7 @@ def _multimodal(c: BenchConfig) -> list[Cell]:
 def _smoke(c: BenchConfig) -> list[Cell]:
     return (
         _grid(("lmls", "bc", "ibc", "iql"), ("push",), (4,), c.representation, c.seeds)
-        + _grid(("lmls-nodyn",), ("push",), (4,), c.representation, c.seeds)
+        + _grid(("lmls-nodyn", "distance-only"), ("push",), (4,), c.representation, c.seeds)
         + _grid(("lmls",), ("push",), (4,), "random", c.seeds)
         + _grid(("lmls", "bc"), ("obstacle-push",), (2,), c.representation, c.seeds)
     )
@@ -314,7 +318,7 @@ def _train(config: BenchConfig, cell: Cell, dataset: Path) -> Path:
     encoder = EncoderConfig(weights=weights, weights_path=path, pool_grid=config.pool_grid)
     augment = AugmentConfig(input_size=min(128, int(config.image_size)))
     common = {"dataset": dataset, "stride": config.stride, "seed": cell.seed, "progress": config.progress}
-    method = "lmls" if cell.method == "random" else cell.method  # random actions use the LMLS run's candidates
+    method = RUN_OF.get(cell.method, cell.method)
     trainer = TRAINERS.get(method)
     budget = trainer.budget(config)
     identity = {k: v for k, v in common.items() if k != "progress"}  # what the run is, not how it reports
@@ -405,7 +409,7 @@ TRAINERS.add("iql", BenchMethod(lambda c: {"steps": c.iql_steps}, _train_iql))
 def _evaluate(config: BenchConfig, cell: Cell, checkpoint: Path) -> dict:
     from lmls.evaluation.rollout import EvalConfig, evaluate
 
-    controller = "random" if cell.method == "random" else None
+    controller = CONTROLLER_OF.get(cell.method)  # None: the checkpoint's own
     settings = {"episodes": config.episodes, "max_steps": config.max_steps, "checkpoint": str(checkpoint)}
     task = sim_task(config, cell.task)
     out = (

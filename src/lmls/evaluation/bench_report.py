@@ -21,7 +21,8 @@ TASK_NAMES = {
 }
 METHOD_NAMES = {
     "lmls": "LMLS",
-    "lmls-nodyn": "LMLS, no dynamics",
+    "lmls-nodyn": "LMLS, no dynamics loss",
+    "distance-only": "distance only (no F)",
     "bc": "BC",
     "ibc": "IBC",
     "iql": "IQL",
@@ -111,14 +112,16 @@ def _scaling(rows: list[dict], record: dict) -> list[str]:
 def _ablation(rows: list[dict], record: dict) -> list[str]:
     rep = _main_representation(rows, record)
     lines = [
-        f"| task | LMLS, {rep} trunk (paper) | random-init trunk (paper: ImageNet) | no dynamics (paper) |",
-        "|---|---|---|---|",
+        f"| task | LMLS, {rep} trunk (paper) | random-init trunk (paper: ImageNet) | no dynamics loss (paper: no "
+        "dynamics) | distance only, no F (paper: no dynamics) |",
+        "|---|---|---|---|---|",
     ]
     for task, (ours, weaker, nodyn) in PAPER["ablation"].items():
         cells = [
             f"{_cell(_find(rows, method='lmls', task=task, representation=rep))} ({ours}%)",
             f"{_cell(_find(rows, method='lmls', task=task, representation='random'))} ({weaker}%)",
             f"{_cell(_find(rows, method='lmls-nodyn', task=task, representation=rep))} ({nodyn}%)",
+            f"{_cell(_find(rows, method='distance-only', task=task, representation=rep))} ({nodyn}%)",
         ]
         lines.append(f"| {TASK_NAMES[task]} | " + " | ".join(cells) + " |")
     return lines

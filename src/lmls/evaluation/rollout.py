@@ -73,7 +73,8 @@ class EvalConfig:
     max_steps: int = 300
     """Controller steps before an episode counts as failed."""
     controller: str | None = None
-    """Controller: None for the checkpoint's own method (lmls, bc, ibc, iql), or random (random training actions)."""
+    """Controller: None for the checkpoint's own method (lmls, bc, ibc, iql), random (random training actions) or
+    neighbours (an LMLS checkpoint planned without F: recorded next states of its nearest training states)."""
     out: Path | None = None
     """Output folder (default: <run>/eval-<task>-<controller>)."""
     videos: int = 3

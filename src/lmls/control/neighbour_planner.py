@@ -1,0 +1,142 @@
+"""The distance-only planner of the no-dynamics ablation: candidate next states come from the data, not from F.
+
+    N(i_t) = the k training transitions (i_j, a_j, i_j+1) whose i_j is nearest i_t (cosine)
+    a*_t = a_j*,  j* = argmin over j in N(i_t) of d(i_j+1, i_g) = -cos(i_j+1, i_g)
+
+The planner never calls the dynamics model: it scores recorded next states
+with the distance directly (the issue's reading of the paper's "no dynamics"
+ablation, which is closest to Hahn et al.'s distance-only navigation). The
+memory is every transition of the checkpoint's training episodes, embedded
+once with the checkpoint's encoder (from the trunk feature cache when the run
+was frozen, so it costs a head pass).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from lmls import geometry
+from lmls.control.controller import Action, check_images
+from lmls.control.image_features import ImageFeatures
+from lmls.control.lmls_planner import PlannerConfig, gripper_command
+from lmls.errors import ConfigError
+from lmls.models.lmls_model import LMLSModel
+from lmls.training.checkpoint import load_checkpoint
+
+__all__ = ["NeighbourController", "TransitionMemory", "transition_memory"]
+
+
+class TransitionMemory:
+    """Embedded training transitions: now (M, D), next (M, D) unit embeddings and their actions (M, |a|)."""
+
+    def __init__(self, now: torch.Tensor, after: torch.Tensor, actions: torch.Tensor) -> None:
+        if not len(now) == len(after) == len(actions) or len(now) == 0:
+            raise ConfigError(
+                f"a transition memory needs as many (>= 1) current embeddings, next embeddings and actions; "
+                f"got {len(now)}, {len(after)} and {len(actions)}"
+            )
+        self.now, self.after, self.actions = now, after, actions
+
+    def __len__(self) -> int:
+        return len(self.now)
+
+
+@torch.no_grad()
+def transition_memory(model: LMLSModel, saved: dict, device: torch.device, batch: int = 512) -> TransitionMemory:
+    """The training transitions of a checkpoint (its config names the dataset), embedded with its model."""
+    from lmls.data.dataset import EpisodeDataset
+    from lmls.training.augment import AugmentConfig
+    from lmls.training.frame_features import FrameFeatures
+    from lmls.training.sampler import TransitionIndex, split_episodes
+
+    train = saved["config"]
+    dataset = Path(train["dataset"])
+    if not (dataset / "meta" / "info.json").is_file():
+        raise ConfigError(
+            f"config.json of the checkpoint: dataset {dataset} (field config.dataset) is not an lmls dataset here; "
+            "the distance-only planner reads the training transitions from it: run from the folder the run was "
+            "trained in, or restore the dataset at that path"
+        )
+    frozen = train["mode"] == "frozen"
+    cache_dir = Path(train["cache_dir"]) if train.get("cache_dir") else None
+    ds = EpisodeDataset(
+        dataset, stride=int(train["stride"]), frame_cache=bool(train["frame_cache"]) and not frozen,
+        cache_dir=cache_dir, progress=False,
+    )  # fmt: skip
+    episodes, _ = split_episodes(ds.num_episodes, float(train["sampler"]["val_fraction"]), int(train["seed"]))
+    index = TransitionIndex(ds, episodes, saved["model"]["encoding"])
+    features = FrameFeatures(
+        ds, model.trunk, AugmentConfig(**train["augment"]), frozen, int(train["views"]), int(train["seed"]),
+        device, cache_dir, progress=False,
+    )  # fmt: skip
+    frames = np.unique(np.concatenate([index.frame, index.next_frame]))
+    generator = torch.Generator().manual_seed(0)  # unused: the centre view has no random draws
+    embedded = torch.cat(
+        [model.head(features(frames[s : s + batch], generator, train=False)) for s in range(0, len(frames), batch)]
+    )
+    row = {int(f): i for i, f in enumerate(frames)}
+    now = embedded[[row[int(f)] for f in index.frame]]
+    after = embedded[[row[int(f)] for f in index.next_frame]]
+    ds.close()
+    return TransitionMemory(now, after, torch.from_numpy(index.actions).to(device))
+
+
+class NeighbourController:
+    """Plans without F over a TransitionMemory; answers the Controller interface."""
+
+    def __init__(
+        self,
+        model: LMLSModel,
+        memory: TransitionMemory,
+        model_info: dict,
+        config: PlannerConfig,
+        gripper_trained: bool = True,
+    ) -> None:
+        self.model = model.eval()
+        self.memory = memory
+        self.config = config
+        self.encoding = geometry.ActionEncoding.parse(model_info["encoding"])
+        self.device = next(model.parameters()).device
+        self.step_size = config.step_size if config.step_size is not None else float(model_info["median_step_m"])
+        self.image_shape = tuple(model_info["image_shape"])
+        self.gripper_trained = gripper_trained
+        self.images = ImageFeatures(model.trunk, model_info, self.device, config.optimize_encoder)
+
+    @classmethod
+    def from_pretrained(
+        cls, path: Path | str, config: PlannerConfig | None = None, device: str | torch.device = "cpu"
+    ) -> NeighbourController:
+        """The distance-only controller of an LMLS checkpoint, its memory read from the run's dataset."""
+        model, _, saved = load_checkpoint(Path(path), device)
+        memory = transition_memory(model, saved, torch.device(device))
+        return cls(model, memory, saved["model"], config or PlannerConfig(), bool(saved.get("gripper_trained", True)))
+
+    def reset(self, seed: int | None = None) -> None:
+        self.images.reset()
+
+    @torch.no_grad()
+    def plan(self, embedding: torch.Tensor, goal: torch.Tensor) -> tuple[int, float]:
+        """(memory row to execute, the distance of its recorded next state to the goal)."""
+        k = min(self.config.neighbours, len(self.memory))
+        near = torch.topk(self.memory.now @ embedding[0], k).indices  # the k most similar recorded states
+        scores = -(self.memory.after[near] @ goal[0])
+        best = int(torch.argmin(scores))
+        return int(near[best]), float(scores[best])
+
+    @torch.no_grad()
+    def act(self, image: np.ndarray, goal_image: np.ndarray) -> Action:
+        check_images(image, goal_image, self.image_shape)
+        goal = self.model.head(self.images.goal(goal_image))
+        features = self.images(image)
+        embedding = self.model.head(features)
+        distance = float(-(embedding[0] @ goal[0]))
+        row, predicted = self.plan(embedding, goal)
+        chosen = self.memory.actions[row].cpu().numpy().astype(np.float64)
+        motion = geometry.decode_action(chosen, self.encoding, step_size=self.step_size)
+        done = self.config.stop_distance is not None and distance < self.config.stop_distance
+        info = {"distance": distance, "predicted_distance": predicted, "candidate": row}
+        gripper = gripper_command(self.model, features, self.config, info) if self.gripper_trained else None
+        return Action(motion=motion, gripper_close=gripper, done=done, info=info)
