@@ -62,25 +62,23 @@ def transition_memory(model: LMLSModel, saved: dict, device: torch.device, batch
         )
     frozen = train["mode"] == "frozen"
     cache_dir = Path(train["cache_dir"]) if train.get("cache_dir") else None
-    ds = EpisodeDataset(
+    with EpisodeDataset(
         dataset, stride=int(train["stride"]), frame_cache=bool(train["frame_cache"]) and not frozen,
         cache_dir=cache_dir, progress=False,
-    )  # fmt: skip
-    episodes, _ = split_episodes(ds.num_episodes, float(train["sampler"]["val_fraction"]), int(train["seed"]))
-    index = TransitionIndex(ds, episodes, saved["model"]["encoding"])
-    features = FrameFeatures(
-        ds, model.trunk, AugmentConfig(**train["augment"]), frozen, int(train["views"]), int(train["seed"]),
-        device, cache_dir, progress=False,
-    )  # fmt: skip
-    frames = np.unique(np.concatenate([index.frame, index.next_frame]))
-    generator = torch.Generator().manual_seed(0)  # unused: the centre view has no random draws
-    embedded = torch.cat(
-        [model.head(features(frames[s : s + batch], generator, train=False)) for s in range(0, len(frames), batch)]
-    )
-    row = {int(f): i for i, f in enumerate(frames)}
-    now = embedded[[row[int(f)] for f in index.frame]]
-    after = embedded[[row[int(f)] for f in index.next_frame]]
-    ds.close()
+    ) as ds:  # fmt: skip
+        episodes, _ = split_episodes(ds.num_episodes, float(train["sampler"]["val_fraction"]), int(train["seed"]))
+        index = TransitionIndex(ds, episodes, saved["model"]["encoding"])
+        features = FrameFeatures(
+            ds, model.trunk, AugmentConfig(**train["augment"]), frozen, int(train["views"]), int(train["seed"]),
+            device, cache_dir, progress=False,
+        )  # fmt: skip
+        # every frame once (a transition's next frame is the following one's current frame)
+        frames, rows = np.unique(np.concatenate([index.frame, index.next_frame]), return_inverse=True)
+        generator = torch.Generator().manual_seed(0)  # unused: the centre view has no random draws
+        embedded = torch.cat(
+            [model.head(features(frames[s : s + batch], generator, train=False)) for s in range(0, len(frames), batch)]
+        )
+    now, after = embedded[torch.from_numpy(rows)].split(len(index))
     return TransitionMemory(now, after, torch.from_numpy(index.actions).to(device))
 
 
