@@ -1,0 +1,99 @@
+"""How the LMLS planner scores the held-out demonstrations of its own training run (no simulator).
+
+    python benchmarks/bench_planner_offline.py runs/bench/runs/<run>/checkpoints/best [...] \
+        --out results/bench_planner_offline.json
+
+For each checkpoint, on the episodes its training split held out for validation,
+with the goal image each episode's last frame (as in evaluation):
+- demo_rank: the fraction of the planner's candidate actions that F scores better than
+  the demonstrator's action at each demo state (0: the demo's action is the planner's pick);
+- translation_agreement: cosine between the translation of the candidate the planner
+  picks at a demo state and the demonstrator's translation there;
+- cos_rises: the fraction of demo steps at which the real cos(i_t, i_g) rises (the distance falls);
+- cos_to_goal: cos(i_t, i_g) at 0, 20, ..., 100% of each episode, averaged.
+High agreement on the demonstrations with a low closed-loop success says the failure is
+off the demonstrated states (compounding error), not the planner's choice on them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+
+def measure(checkpoint: Path) -> dict[str, object]:
+    import torch
+
+    from lmls.data.dataset import EpisodeDataset
+    from lmls.training.augment import AugmentConfig
+    from lmls.training.checkpoint import load_checkpoint
+    from lmls.training.frame_features import FrameFeatures
+    from lmls.training.sampler import TransitionIndex, split_episodes
+
+    model, candidates, saved = load_checkpoint(checkpoint)
+    train = saved["config"]
+    frozen = train["mode"] == "frozen"
+    cache_dir = Path(train["cache_dir"]) if train.get("cache_dir") else None
+    with EpisodeDataset(Path(train["dataset"]), stride=int(train["stride"]), cache_dir=cache_dir, progress=False) as ds:
+        _, held_out = split_episodes(ds.num_episodes, float(train["sampler"]["val_fraction"]), int(train["seed"]))
+        index = TransitionIndex(ds, held_out, saved["model"]["encoding"])
+        features = FrameFeatures(
+            ds, model.trunk, AugmentConfig(**train["augment"]), frozen, int(train["views"]), int(train["seed"]),
+            torch.device("cpu"), cache_dir, progress=False,
+        )  # fmt: skip
+        generator = torch.Generator().manual_seed(0)
+        with torch.no_grad():
+            now = model.head(features(index.frame, generator, train=False))
+            after = model.head(features(index.next_frame, generator, train=False))
+            actions = torch.from_numpy(index.actions)
+            candidate_features = model.dynamics.action_features(candidates)
+            demo_predicted = model.dynamics(now, actions)
+            ranks, agreement, rises, curves = [], [], [], []
+            for episode in np.unique(index.episode):
+                rows = np.flatnonzero(index.episode == episode)
+                goal = after[rows[-1]]  # the episode's last frame
+                scores = model.dynamics.forward_candidates(now[rows], candidate_features) @ goal  # (T, N)
+                demo = demo_predicted[rows] @ goal  # (T,)
+                ranks += (scores > demo[:, None]).float().mean(1).tolist()
+                picked = candidates[scores.argmax(1)][:, :3]
+                agreement += torch.nn.functional.cosine_similarity(picked, actions[rows, :3], dim=1).tolist()
+                curve = np.append((now[rows] @ goal).numpy(), 1.0)
+                rises.append(float(np.mean(np.diff(curve) > 0)))
+                curves.append(np.interp(np.linspace(0, 1, 6), np.linspace(0, 1, len(curve)), curve))
+    return {
+        "checkpoint": str(checkpoint),
+        "dataset": str(train["dataset"]),
+        "held_out_episodes": len(np.unique(index.episode)),
+        "transitions": len(index),
+        "demo_rank_mean": float(np.mean(ranks)),
+        "demo_rank_median": float(np.median(ranks)),
+        "translation_agreement_mean": float(np.mean(agreement)),
+        "cos_rises": float(np.mean(rises)),
+        "cos_to_goal": [round(float(v), 3) for v in np.mean(curves, 0)],
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("checkpoints", nargs="+", type=Path, help="LMLS checkpoints or run folders")
+    parser.add_argument("--out", type=Path, default=Path("results/bench_planner_offline.json"))
+    args = parser.parse_args()
+    rows = []
+    for checkpoint in args.checkpoints:
+        row = measure(checkpoint)
+        rows.append(row)
+        print(
+            f"{row['dataset']}: demo action ranked {row['demo_rank_mean']:.3f} (mean fraction better), "
+            f"translation agreement {row['translation_agreement_mean']:.3f}, real distance falls at "
+            f"{row['cos_rises']:.0%} of demo steps, cos to goal {row['cos_to_goal']}"
+        )
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps({"runs": rows}, indent=2) + "\n")
+    print(f"-> {args.out}")
+
+
+if __name__ == "__main__":
+    main()
