@@ -189,6 +189,11 @@ def test_tables_follow_the_papers_layout(tmp_path: Path) -> None:
         "| Pushing | 9/20 (45%, 10–50) (90%) | 5/20 (25%, 10–50) (40%) | — (60%) | 3/20 (15%, 10–50) (60%) |"
         in (tmp_path / "tables.md").read_text()
     )
+    # scaling: a curve over demo counts beside a method with one run (drawn as an error bar, not a band)
+    scaling = [row("lmls", "push", 9) | {"demos": d} for d in (50, 100)] + [row("bc", "push", 4)]
+    write_report(tmp_path, {**base, "suite": "scaling", "aggregates": scaling})
+    assert "| 50 | 9/20 (45%, 10–50) (70%) | — (50%) | — (40%) |" in (tmp_path / "tables.md").read_text()
+    assert (tmp_path / "success_vs_demos.png").stat().st_size > 0
 
 
 def test_two_invocations_filling_one_folder_keep_each_others_runs(tmp_path: Path, monkeypatch) -> None:

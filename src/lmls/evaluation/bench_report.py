@@ -176,12 +176,18 @@ def _plots(out: Path, rows: list[dict]) -> list[str]:
                     key=lambda r: r["demos"],
                 )
                 demos = [r["demos"] for r in series]
-                ax.plot(
-                    demos, [100 * r["rate"] for r in series], marker="o", label=f"{METHOD_NAMES[key[0]]} ({key[1]})"
-                )
-                ax.fill_between(
-                    demos, [100 * r["ci95"][0] for r in series], [100 * r["ci95"][1] for r in series], alpha=0.2
-                )
+                rates = [100 * r["rate"] for r in series]
+                low, high = [100 * r["ci95"][0] for r in series], [100 * r["ci95"][1] for r in series]
+                line = ax.plot(demos, rates, marker="o", label=f"{METHOD_NAMES[key[0]]} ({key[1]})")[0]
+                ax.fill_between(demos, low, high, alpha=0.2, color=line.get_color())
+                if len(series) == 1:  # a band needs two points: show a lone run's interval as a bar
+                    ax.errorbar(
+                        demos,
+                        rates,
+                        yerr=[[rates[0] - low[0]], [high[0] - rates[0]]],
+                        capsize=3,
+                        color=line.get_color(),
+                    )
             ax.set(title=TASK_NAMES.get(task, task), xlabel="demonstrations", ylabel="success (%)", ylim=(0, 100))
             ax.legend(fontsize=8)
         fig.tight_layout()
