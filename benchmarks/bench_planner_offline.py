@@ -27,45 +27,30 @@ import numpy as np
 def measure(checkpoint: Path) -> dict[str, object]:
     import torch
 
-    from lmls.data.dataset import EpisodeDataset
-    from lmls.training.augment import AugmentConfig
+    from lmls.control.neighbour_planner import embedded_transitions
     from lmls.training.checkpoint import load_checkpoint
-    from lmls.training.frame_features import FrameFeatures
-    from lmls.training.sampler import TransitionIndex, split_episodes
 
     model, candidates, saved = load_checkpoint(checkpoint)
-    train = saved["config"]
-    frozen = train["mode"] == "frozen"
-    cache_dir = Path(train["cache_dir"]) if train.get("cache_dir") else None
-    with EpisodeDataset(Path(train["dataset"]), stride=int(train["stride"]), cache_dir=cache_dir, progress=False) as ds:
-        _, held_out = split_episodes(ds.num_episodes, float(train["sampler"]["val_fraction"]), int(train["seed"]))
-        index = TransitionIndex(ds, held_out, saved["model"]["encoding"])
-        features = FrameFeatures(
-            ds, model.trunk, AugmentConfig(**train["augment"]), frozen, int(train["views"]), int(train["seed"]),
-            torch.device("cpu"), cache_dir, progress=False,
-        )  # fmt: skip
-        generator = torch.Generator().manual_seed(0)
-        with torch.no_grad():
-            now = model.head(features(index.frame, generator, train=False))
-            after = model.head(features(index.next_frame, generator, train=False))
-            actions = torch.from_numpy(index.actions)
-            candidate_features = model.dynamics.action_features(candidates)
-            demo_predicted = model.dynamics(now, actions)
-            ranks, agreement, rises, curves = [], [], [], []
-            for episode in np.unique(index.episode):
-                rows = np.flatnonzero(index.episode == episode)
-                goal = after[rows[-1]]  # the episode's last frame
-                scores = model.dynamics.forward_candidates(now[rows], candidate_features) @ goal  # (T, N)
-                demo = demo_predicted[rows] @ goal  # (T,)
-                ranks += (scores > demo[:, None]).float().mean(1).tolist()
-                picked = candidates[scores.argmax(1)][:, :3]
-                agreement += torch.nn.functional.cosine_similarity(picked, actions[rows, :3], dim=1).tolist()
-                curve = np.append((now[rows] @ goal).numpy(), 1.0)
-                rises.append(float(np.mean(np.diff(curve) > 0)))
-                curves.append(np.interp(np.linspace(0, 1, 6), np.linspace(0, 1, len(curve)), curve))
+    index, now, after = embedded_transitions(model, saved, torch.device("cpu"), held_out=True)
+    with torch.no_grad():
+        actions = torch.from_numpy(index.actions)
+        candidate_features = model.dynamics.action_features(candidates)
+        demo_predicted = model.dynamics(now, actions)
+        ranks, agreement, rises, curves = [], [], [], []
+        for episode in np.unique(index.episode):
+            rows = np.flatnonzero(index.episode == episode)
+            goal = after[rows[-1]]  # the episode's last frame
+            scores = model.dynamics.forward_candidates(now[rows], candidate_features) @ goal  # (T, N)
+            demo = demo_predicted[rows] @ goal  # (T,)
+            ranks += (scores > demo[:, None]).float().mean(1).tolist()
+            picked = candidates[scores.argmax(1)][:, :3]
+            agreement += torch.nn.functional.cosine_similarity(picked, actions[rows, :3], dim=1).tolist()
+            curve = np.append((now[rows] @ goal).numpy(), 1.0)
+            rises.append(float(np.mean(np.diff(curve) > 0)))
+            curves.append(np.interp(np.linspace(0, 1, 6), np.linspace(0, 1, len(curve)), curve))
     return {
         "checkpoint": str(checkpoint),
-        "dataset": str(train["dataset"]),
+        "dataset": str(saved["config"]["dataset"]),
         "held_out_episodes": len(np.unique(index.episode)),
         "transitions": len(index),
         "demo_rank_mean": float(np.mean(ranks)),

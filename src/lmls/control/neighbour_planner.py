@@ -14,6 +14,7 @@ was frozen, so it costs a head pass).
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -26,7 +27,10 @@ from lmls.errors import ConfigError
 from lmls.models.lmls_model import LMLSModel
 from lmls.training.checkpoint import load_checkpoint
 
-__all__ = ["NeighbourController", "TransitionMemory", "transition_memory"]
+if TYPE_CHECKING:
+    from lmls.training.sampler import TransitionIndex
+
+__all__ = ["NeighbourController", "TransitionMemory", "embedded_transitions", "transition_memory"]
 
 
 class TransitionMemory:
@@ -45,8 +49,13 @@ class TransitionMemory:
 
 
 @torch.no_grad()
-def transition_memory(model: LMLSModel, saved: dict, device: torch.device, batch: int = 512) -> TransitionMemory:
-    """The training transitions of a checkpoint (its config names the dataset), embedded with its model."""
+def embedded_transitions(
+    model: LMLSModel, saved: dict, device: torch.device, held_out: bool = False, batch: int = 512
+) -> tuple[TransitionIndex, torch.Tensor, torch.Tensor]:
+    """(index, now (M, D), next (M, D)): a checkpoint's training (or held-out) transitions, embedded with its model.
+
+    The episodes are the run's own split (its config names the dataset, seed and validation share).
+    """
     from lmls.data.dataset import EpisodeDataset
     from lmls.training.augment import AugmentConfig
     from lmls.training.frame_features import FrameFeatures
@@ -57,7 +66,7 @@ def transition_memory(model: LMLSModel, saved: dict, device: torch.device, batch
     if not (dataset / "meta" / "info.json").is_file():
         raise ConfigError(
             f"config.json of the checkpoint: dataset {dataset} (field config.dataset) is not an lmls dataset here; "
-            "the distance-only planner reads the training transitions from it: run from the folder the run was "
+            "the run's transitions are read from it: run from the folder the run was "
             "trained in, or restore the dataset at that path"
         )
     frozen = train["mode"] == "frozen"
@@ -66,8 +75,8 @@ def transition_memory(model: LMLSModel, saved: dict, device: torch.device, batch
         dataset, stride=int(train["stride"]), frame_cache=bool(train["frame_cache"]) and not frozen,
         cache_dir=cache_dir, progress=False,
     ) as ds:  # fmt: skip
-        episodes, _ = split_episodes(ds.num_episodes, float(train["sampler"]["val_fraction"]), int(train["seed"]))
-        index = TransitionIndex(ds, episodes, saved["model"]["encoding"])
+        split = split_episodes(ds.num_episodes, float(train["sampler"]["val_fraction"]), int(train["seed"]))
+        index = TransitionIndex(ds, split[1] if held_out else split[0], saved["model"]["encoding"])
         features = FrameFeatures(
             ds, model.trunk, AugmentConfig(**train["augment"]), frozen, int(train["views"]), int(train["seed"]),
             device, cache_dir, progress=False,
@@ -79,6 +88,12 @@ def transition_memory(model: LMLSModel, saved: dict, device: torch.device, batch
             [model.head(features(frames[s : s + batch], generator, train=False)) for s in range(0, len(frames), batch)]
         )
     now, after = embedded[torch.from_numpy(rows)].split(len(index))
+    return index, now, after
+
+
+def transition_memory(model: LMLSModel, saved: dict, device: torch.device, batch: int = 512) -> TransitionMemory:
+    """The training transitions of a checkpoint, embedded with its model (the distance-only planner's memory)."""
+    index, now, after = embedded_transitions(model, saved, device, batch=batch)
     return TransitionMemory(now, after, torch.from_numpy(index.actions).to(device))
 
 
