@@ -10,7 +10,11 @@ with the goal image each episode's last frame (as in evaluation):
 - translation_agreement: cosine between the translation of the candidate the planner
   picks at a demo state and the demonstrator's translation there;
 - cos_rises: the fraction of demo steps at which the real cos(i_t, i_g) rises (the distance falls);
-- cos_to_goal: cos(i_t, i_g) at 0, 20, ..., 100% of each episode, averaged.
+- cos_to_goal: cos(i_t, i_g) at 0, 20, ..., 100% of each episode, averaged;
+- predicted_next_cos / next_cos: the mean cosine between F(i_t, a_t) and the real i_{t+1}, and
+  between i_t and i_{t+1} (how far F's predictions sit from real embeddings: InfoNCE only
+  asks F to rank the true next frame above the negatives, so the planner's predicted
+  distances compare candidates with each other, not with real distances).
 High agreement on the demonstrations with a low closed-loop success says the failure is
 off the demonstrated states (compounding error), not the planner's choice on them.
 """
@@ -36,6 +40,9 @@ def measure(checkpoint: Path) -> dict[str, object]:
         actions = torch.from_numpy(index.actions)
         candidate_features = model.dynamics.action_features(candidates)
         demo_predicted = model.dynamics(now, actions)
+        cos = torch.nn.functional.cosine_similarity
+        predicted_next_cos = float(cos(demo_predicted, after, dim=1).mean())
+        next_cos = float(cos(now, after, dim=1).mean())
         ranks, agreement, rises, curves = [], [], [], []
         for episode in np.unique(index.episode):
             rows = np.flatnonzero(index.episode == episode)
@@ -44,7 +51,7 @@ def measure(checkpoint: Path) -> dict[str, object]:
             demo = demo_predicted[rows] @ goal  # (T,)
             ranks += (scores > demo[:, None]).float().mean(1).tolist()
             picked = candidates[scores.argmax(1)][:, :3]
-            agreement += torch.nn.functional.cosine_similarity(picked, actions[rows, :3], dim=1).tolist()
+            agreement += cos(picked, actions[rows, :3], dim=1).tolist()
             curve = np.append((now[rows] @ goal).numpy(), 1.0)
             rises.append(float(np.mean(np.diff(curve) > 0)))
             curves.append(np.interp(np.linspace(0, 1, 6), np.linspace(0, 1, len(curve)), curve))
@@ -58,6 +65,8 @@ def measure(checkpoint: Path) -> dict[str, object]:
         "translation_agreement_mean": float(np.mean(agreement)),
         "cos_rises": float(np.mean(rises)),
         "cos_to_goal": [round(float(v), 3) for v in np.mean(curves, 0)],
+        "predicted_next_cos": predicted_next_cos,
+        "next_cos": next_cos,
     }
 
 
@@ -73,7 +82,8 @@ def main() -> None:
         print(
             f"{row['dataset']}: demo action ranked {row['demo_rank_mean']:.3f} (mean fraction better), "
             f"translation agreement {row['translation_agreement_mean']:.3f}, real distance falls at "
-            f"{row['cos_rises']:.0%} of demo steps, cos to goal {row['cos_to_goal']}"
+            f"{row['cos_rises']:.0%} of demo steps, cos to goal {row['cos_to_goal']}, "
+            f"cos(F(i, a), i') {row['predicted_next_cos']:.3f} against cos(i, i') {row['next_cos']:.3f}"
         )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps({"runs": rows}, indent=2) + "\n")

@@ -167,6 +167,32 @@ def test_distance_only_planner_scores_recorded_next_states_without_dynamics(chec
     assert np.allclose(action.motion, motion)
 
 
+def test_offline_planner_benchmark_scores_the_held_out_episode(checkpoint: Path) -> None:
+    import importlib.util
+
+    from lmls.data.dataset import EpisodeDataset
+    from lmls.training.sampler import split_episodes
+
+    path = Path(__file__).parents[1] / "benchmarks" / "bench_planner_offline.py"
+    spec = importlib.util.spec_from_file_location("bench_planner_offline", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    row = bench.measure(checkpoint)
+    controller = LMLSController.from_pretrained(checkpoint)
+    with EpisodeDataset(checkpoint.parent / "push", stride=2) as ds:
+        _, (episode,) = split_episodes(ds.num_episodes, 0.1, 0)  # the run's one held-out episode
+        frames = [ds.image(int(episode), t) for t in range(ds.episode_length(int(episode)))]
+        actions = torch.from_numpy(ds.actions(int(episode))).float()
+    with torch.no_grad():
+        embedded = torch.cat([controller.model.head(controller.images(frame)) for frame in frames])
+        predicted = controller.model.dynamics(embedded[:-1], actions)
+    cos = torch.nn.functional.cosine_similarity
+    assert row["held_out_episodes"] == 1 and row["transitions"] == len(frames) - 1
+    assert row["next_cos"] == pytest.approx(float(cos(embedded[:-1], embedded[1:], dim=1).mean()), abs=1e-4)
+    assert row["predicted_next_cos"] == pytest.approx(float(cos(predicted, embedded[1:], dim=1).mean()), abs=1e-4)
+    assert 0 <= row["demo_rank_mean"] < 1 and row["cos_to_goal"][-1] == 1.0
+
+
 def test_distance_only_planner_names_a_missing_dataset(checkpoint: Path, tmp_path: Path) -> None:
     import shutil
 
