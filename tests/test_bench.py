@@ -20,6 +20,7 @@ from lmls.evaluation.bench import (
     run_key,
     select_cells,
     sim_task,
+    task_revisions,
 )
 from lmls.evaluation.bench_report import write_report
 
@@ -87,10 +88,24 @@ def test_a_folder_saved_before_push_task_and_tilt_existed_resumes_only_with_thei
     old = {k: v for k, v in json.loads(json.dumps(asdict(config), default=str)).items() if k in _IDENTITY}
     del old["push_task"], old["tilt"]  # what bench_config.json held before the two fields existed
     (out / "bench_config.json").write_text(json.dumps(old))
-    with pytest.raises(ConfigError, match=r"push_task='push' \(now 'push-correct'\), tilt=0.0 \(now 15.0\)"):
+    with pytest.raises(ConfigError, match=r"push_task='push' \(now 'push-correct'\), .*, tilt=0.0 \(now 15.0\)"):
         _check_folder(out, config)
+    # the smoke suite's obstacle push has changed since (test below); with its revision saved, the old values resume
+    (out / "bench_config.json").write_text(json.dumps(old | {"task_revisions": task_revisions(config)}))
     _check_folder(out, replace(config, push_task="push", tilt=0.0))  # accepted, and saved with the fields now
     assert json.loads((out / "bench_config.json").read_text())["push_task"] == "push"
+
+
+def test_a_folder_made_before_a_revision_of_the_experts_is_refused(tmp_path: Path) -> None:
+    out = tmp_path / "results"
+    out.mkdir()
+    config = resolve(BenchConfig("multimodal", out=out, work=tmp_path / "work"))
+    assert task_revisions(config) == {"obstacle-push": 1}
+    assert task_revisions(resolve(BenchConfig("table1"))) == {}  # the paper's tasks: folders resume as before
+    old = {k: v for k, v in json.loads(json.dumps(asdict(config), default=str)).items() if k in _IDENTITY}
+    (out / "bench_config.json").write_text(json.dumps(old))  # saved before task_revisions existed: revision 0
+    with pytest.raises(ConfigError, match=r"task_revisions=\{\} \(now \{'obstacle-push': 1\}\)"):
+        _check_folder(out, config)
 
 
 def test_push_task_must_be_a_push_and_maps_only_the_papers_push() -> None:

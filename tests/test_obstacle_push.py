@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from lmls.sources.collect import CollectConfig, collect, episode_seed
-from lmls.sources.metaworld_tasks import SimTask
-from lmls.sources.obstacle_push import WALL_CLEARANCE_X
+from lmls.sources.metaworld_tasks import SimTask, expert_finished
+from lmls.sources.obstacle_push import RETREAT_Z, WALL_CLEARANCE_X
 from lmls.sources.sim_camera import SimCameraConfig
 
 
@@ -40,6 +40,28 @@ def test_the_two_experts_solve_it_on_opposite_sides(task: SimTask) -> None:
         assert task.select_expert(1) == "right"
         solved, low, high = run_expert(task, seed)
         assert solved and high > WALL_CLEARANCE_X - 0.03 and low > -0.06
+
+
+def test_both_experts_end_in_the_same_view_above_the_goal(task: SimTask) -> None:
+    """The goal image must not say which way the puck went (revision 1: before it, each expert
+    stopped with the puck 2-3 cm off the goal on its own side, and BC followed the goal's side)."""
+    ends = []
+    for k in range(2):
+        task.select_expert(k)
+        step = task.reset(1000)
+        for _ in range(250):
+            step = task.step(task.expert_action(), render=False)
+            if step.success and expert_finished(task):
+                break
+        assert step.success and expert_finished(task), f"{task.expert_name} unfinished after 250 steps"
+        hand, puck, goal = step.state[:3], step.state[4:7], step.state[-3:]
+        assert np.linalg.norm(hand - [goal[0], goal[1], RETREAT_Z]) <= 0.01  # above the goal, fingers open
+        assert np.linalg.norm(puck[:2] - goal[:2]) <= 0.02 and puck[2] < 0.03  # put down on the goal
+        ends.append(hand)
+    assert np.linalg.norm(ends[0] - ends[1]) <= 0.01  # the same camera pose: the same view
+    # a start where the right expert dropped the puck when it slipped 2 cm in the grip, and then ran out of time
+    assert task.select_expert(1) == "right" and run_expert(task, 1001, 150)[0]
+    task.select_expert(0)
 
 
 def test_pushing_straight_at_the_goal_is_blocked_by_the_wall(task: SimTask) -> None:

@@ -261,10 +261,13 @@ def sim_task(config: BenchConfig, task: str) -> str:
 
 def _dataset(config: BenchConfig, task: str, demos: int) -> Path:
     from lmls.sources.collect import CollectConfig, collect
+    from lmls.sources.metaworld_tasks import TASKS
     from lmls.sources.sim_camera import SimCameraConfig
 
     task = sim_task(config, task)
-    out = config.work / "data" / f"{task}-{demos}-{config.image_size}px{_tilt_tag(config)}"
+    revision = TASKS.get(task).revision
+    tag = _tilt_tag(config) + (f"-r{revision}" if revision else "")  # a new revision of the experts: new data
+    out = config.work / "data" / f"{task}-{demos}-{config.image_size}px{tag}"
     if not (out / "meta" / "info.json").is_file():
         collect(
             CollectConfig(
@@ -446,7 +449,7 @@ _FILTERS = {
 _HOW = ("out", "work", "seeds", "redo", "workers", "progress")
 _IDENTITY = [f for f in BenchConfig.__dataclass_fields__ if f not in (*_HOW, *_FILTERS)]
 # What a folder saved before a field existed was made with (it is compared as if it had saved these).
-_BEFORE = {"push_task": "push", "tilt": 0.0}
+_BEFORE = {"push_task": "push", "tilt": 0.0, "task_revisions": {}}
 
 
 def select_cells(config: BenchConfig) -> list[Cell]:
@@ -466,12 +469,21 @@ def select_cells(config: BenchConfig) -> list[Cell]:
     return cells
 
 
+def task_revisions(config: BenchConfig) -> dict[str, int]:
+    """The expert revision of each of the suite's simulated tasks that has one (a folder holds one revision)."""
+    from lmls.sources.metaworld_tasks import TASKS
+
+    tasks = dict.fromkeys(sim_task(config, cell.task) for cell in SUITES.get(config.suite).cells(config))
+    return {task: TASKS.get(task).revision for task in tasks if TASKS.get(task).revision}
+
+
 def _check_folder(out: Path, config: BenchConfig) -> None:
     saved_file = out / "bench_config.json"
     identity = {k: v for k, v in config_to_dict(config).items() if k in _IDENTITY}
+    identity["task_revisions"] = task_revisions(config)
     if saved_file.is_file():
         saved = _BEFORE | json.loads(saved_file.read_text())
-        different = sorted(k for k in _IDENTITY if saved.get(k) != identity.get(k))
+        different = sorted(k for k in identity if saved.get(k) != identity.get(k))
         if different:
             was = ", ".join(f"{k}={saved.get(k)!r} (now {identity.get(k)!r})" for k in different)
             raise ConfigError(

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["CARRY_Z", "GRIPPED_OPENING", "TIGHT_XY", "CarryExpert", "CorrectingExpert"]
+__all__ = ["CARRY_Z", "GRIPPED_OPENING", "HELD_XY", "TIGHT_XY", "CarryExpert", "CorrectingExpert"]
 
 CARRY_Z = 0.05
 """Hand height while carrying the puck (its height when gripping the puck on the table)."""
@@ -19,6 +19,9 @@ GRIPPED_OPENING = 0.8
 """Finger opening (Meta-World's obs[3], 1 = open) below which the puck counts as held."""
 ALIGNED_XY = 0.02
 """Hand-to-puck distance in the plane, metres, at which the hand starts down around the puck."""
+HELD_XY = 0.04
+"""Hand-to-puck distance in the plane, metres, up to which a puck in closed fingers still counts as held
+(it slips up to about 2 cm in the fingers while carried; re-gripping at ALIGNED_XY dropped it)."""
 LOW_Z = 0.04
 """Hand-to-puck height, metres, at which the fingers close."""
 GAIN = 10.0
@@ -38,7 +41,8 @@ class CarryExpert:
     def get_action(self, obs: np.ndarray) -> np.ndarray:
         """Meta-World action [dx, dy, dz, grab] from Meta-World's 39-d observation."""
         hand, opening, obj, goal = obs[:3], obs[3], obs[4:7], obs[-3:]
-        aligned = np.linalg.norm(hand[:2] - obj[:2]) <= ALIGNED_XY
+        reach = HELD_XY if opening <= GRIPPED_OPENING else ALIGNED_XY  # closed fingers: the puck may have slipped
+        aligned = np.linalg.norm(hand[:2] - obj[:2]) <= reach
         low = abs(hand[2] - obj[2]) <= LOW_Z
         grab = 1.0 if aligned and low else -1.0  # open on the way down, close around the puck
         if not aligned:

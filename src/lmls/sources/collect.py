@@ -1,8 +1,9 @@
 """`lmls collect`: scripted-expert demonstrations from the simulated wrist camera.
 
 Each attempt k resets the task to the configuration drawn from (seed, k) and runs
-the expert until the task is solved, then `settle_steps` more, so the last frame
-(the goal image) shows the finished task. With `action_noise`, Gaussian noise is
+the expert until the task is solved (and the expert says it is finished, for experts
+that end with a move of their own), then `settle_steps` more, so the last frame (the
+goal image) shows the finished task. With `action_noise`, Gaussian noise is
 added to the expert's motion command and the camera poses record the motion that
 was actually executed; the gripper label stays the expert's command.
 """
@@ -21,7 +22,7 @@ from lmls.data.episode import Episode
 from lmls.data.video import VideoSettings
 from lmls.data.writer import DatasetWriter
 from lmls.errors import ConfigError, SourceError
-from lmls.sources.metaworld_tasks import TASKS, SimTask, make_sim_task
+from lmls.sources.metaworld_tasks import TASKS, SimTask, expert_finished, make_sim_task
 from lmls.sources.sim_camera import SimCameraConfig
 
 __all__ = ["CollectConfig", "CollectResult", "collect", "episode_seed", "record_episode"]
@@ -124,7 +125,7 @@ def record_episode(
         states.append(step.state)
         rewards.append(step.reward)
         successes.append(step.success)
-        if step.success and solved_at is None:
+        if step.success and solved_at is None and expert_finished(task):
             solved_at = t + 1
         if solved_at is not None and t + 1 - solved_at >= settle_steps:
             break

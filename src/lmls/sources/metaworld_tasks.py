@@ -26,7 +26,7 @@ from lmls.sources.carry_expert import CarryExpert, CorrectingExpert
 from lmls.sources.obstacle_push import ObstacleExpert, centre_the_wall
 from lmls.sources.sim_camera import SimCameraConfig, apply_camera_config, load_triton_before_mesa, make_renderer
 
-__all__ = ["CAMERA_NAME", "TASKS", "SimStep", "SimTask", "SimTaskSpec", "make_sim_task"]
+__all__ = ["CAMERA_NAME", "TASKS", "SimStep", "SimTask", "SimTaskSpec", "expert_finished", "make_sim_task"]
 
 CAMERA_NAME = "gripperPOV"
 """Meta-World's wrist camera: upright, tracking the hand with a fixed orientation."""
@@ -56,6 +56,8 @@ class SimTaskSpec:
     """The simulated arm (the dataset's robot_type)."""
     kind: str = "metaworld"
     """The simulator family, recorded as the dataset's source kind."""
+    revision: int = 0
+    """Bumped when the experts change what they demonstrate (lmls bench names its datasets by it)."""
 
 
 TASKS: Registry[SimTaskSpec] = Registry("task")
@@ -95,6 +97,7 @@ TASKS.add(
         experts=(partial(ObstacleExpert, -1), partial(ObstacleExpert, 1)),
         expert_names=("left", "right"),
         prepare=centre_the_wall,
+        revision=1,  # 1: both experts put the puck down on the goal and rise to the same view above it
     ),
 )
 
@@ -248,13 +251,14 @@ class SimTask:
 
     def expert_goal(self, seed: int, max_steps: int, settle_steps: int = 5) -> tuple[np.ndarray, bool]:
         """(goal image, solved): runs the expert from the configuration of `seed` without
-        rendering until the task is solved, then `settle_steps` more, and renders the final view."""
+        rendering until the task is solved (and the expert finished), then `settle_steps` more,
+        and renders the final view."""
         self.reset(seed)
         solved_at = None
         step = None
         for t in range(max_steps):
             step = self.step(self.expert_action(), render=False)
-            if step.success and solved_at is None:
+            if step.success and solved_at is None and expert_finished(self):
                 solved_at = t
             if solved_at is not None and t - solved_at >= settle_steps:
                 break
@@ -295,6 +299,12 @@ class SimTask:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def expert_finished(task: Any) -> bool:
+    """Whether the task's expert has nothing left to do (experts without a `finished()` are done once solved)."""
+    finished = getattr(task.expert, "finished", None)
+    return finished is None or bool(finished())
 
 
 def make_sim_task(name: str, camera: SimCameraConfig | None = None) -> SimTask:
