@@ -15,6 +15,7 @@ from lmls.evaluation.bench import (
     SUITES,
     BenchConfig,
     _check_folder,
+    _sides,
     resolve,
     run_bench,
     run_key,
@@ -108,6 +109,16 @@ def test_a_folder_made_before_a_revision_of_the_experts_is_refused(tmp_path: Pat
         _check_folder(out, config)
 
 
+def test_sides_count_the_way_round_and_whether_it_was_the_goal_experts() -> None:
+    records = [
+        {"object_x_range": [-0.15, 0.01], "expert": "left"},  # left, as the goal's expert went
+        {"object_x_range": [-0.02, 0.16], "expert": "left"},  # right, against the goal's expert
+        {"object_x_range": [-0.05, 0.05], "expert": "right"},  # into neither lane
+        {"object_x_range": [0.0, 0.12], "expert": "right"},  # right, as the goal's expert went
+    ]
+    assert _sides(records) == {"left": 1, "right": 2, "neither": 1, "goal_side": 2}
+
+
 def test_push_task_must_be_a_push_and_maps_only_the_papers_push() -> None:
     with pytest.raises(ConfigError, match=r"push-v3 task \(push, push-carry, push-correct\), got 'door-open'"):
         BenchConfig("table1", push_task="door-open")
@@ -195,9 +206,9 @@ def test_tables_follow_the_papers_layout(tmp_path: Path) -> None:
     write_report(tmp_path, {**base, "suite": "table1", "aggregates": [row("lmls", "push", 9), row("bc", "push", 4)]})
     tables = (tmp_path / "tables.md").read_text()
     assert "| Pushing | 9/20 (45%, 10–50) (85%) | 4/20 (20%, 10–50) (70%) | — (70%) | — (65%) | — (—) |" in tables
-    sides = {"left": 5, "right": 4, "neither": 11}
+    sides = {"left": 5, "right": 4, "neither": 11, "goal_side": 6}
     write_report(tmp_path, {**base, "suite": "multimodal", "aggregates": [row("bc", "obstacle-push", 2, sides=sides)]})
-    assert "| BC | 2/20 (10%, 10–50) (0%) | 5 / 4 / 11 |" in (tmp_path / "tables.md").read_text()
+    assert "| BC | 2/20 (10%, 10–50) (0%) | 5 / 4 / 11 | 6 |" in (tmp_path / "tables.md").read_text()
     ablation = [row("lmls", "push", 9), row("lmls", "push", 5, "random"), row("distance-only", "push", 3)]
     write_report(tmp_path, {**base, "suite": "ablation", "aggregates": ablation})
     assert (

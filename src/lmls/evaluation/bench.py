@@ -495,12 +495,14 @@ def _check_folder(out: Path, config: BenchConfig) -> None:
 
 
 def _sides(records: list[dict], past: float = 0.1) -> dict[str, int]:
-    """How many episodes took the object left (x < -past), right (x > past) or neither way round the wall."""
-    sides = {"left": 0, "right": 0, "neither": 0}
+    """How many episodes took the object left (x < -past), right (x > past) or neither way round the wall,
+    and how many went round on the side of the expert whose run made the goal image (goal_side)."""
+    sides = {"left": 0, "right": 0, "neither": 0, "goal_side": 0}
     for record in records:
         low, high = record["object_x_range"]
         side = "neither" if max(-low, high) < past else "left" if -low > high else "right"
         sides[side] += 1
+        sides["goal_side"] += int(side == record.get("expert"))
     return sides
 
 
@@ -515,7 +517,8 @@ def _aggregate(runs: list[dict]) -> list[dict]:
         low, high = wilson_interval(successes, episodes)
         rates = [r["rate"] for r in members]
         sides = [r["sides"] for r in members if "sides" in r]
-        extra = {"sides": {k: sum(s[k] for s in sides) for k in sides[0]}} if sides else {}
+        common = [k for k in sides[0] if all(k in s for s in sides)] if sides else []  # older runs lack goal_side
+        extra = {"sides": {k: sum(s[k] for s in sides) for k in common}} if sides else {}
         rows.append(
             {
                 **extra,

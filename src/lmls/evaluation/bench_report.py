@@ -129,13 +129,17 @@ def _ablation(rows: list[dict], record: dict) -> list[str]:
 
 def _multimodal(rows: list[dict], record: dict) -> list[str]:
     rep = _main_representation(rows, record)
-    lines = ["| method | success (paper) | episodes passing left / right / neither |", "|---|---|---|"]
+    lines = [
+        "| method | success (paper) | episodes passing left / right / neither | on the goal image's side |",
+        "|---|---|---|---|",
+    ]
     for method in ("lmls", "bc", "iql", "random"):
         row = _find(rows, method=method, task="obstacle-push", representation=rep)
         sides = row.get("sides") if row else None
         side_text = f"{sides['left']} / {sides['right']} / {sides['neither']}" if sides else "—"
+        goal_side = f"{sides['goal_side']}" if sides and "goal_side" in sides else "—"  # older folders lack it
         paper = _paper(PAPER["multimodal"].get(method))
-        lines.append(f"| {METHOD_NAMES[method]} | {_cell(row)} ({paper}) | {side_text} |")
+        lines.append(f"| {METHOD_NAMES[method]} | {_cell(row)} ({paper}) | {side_text} | {goal_side} |")
     return lines
 
 
