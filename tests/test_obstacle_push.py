@@ -87,3 +87,8 @@ def test_collect_alternates_the_experts(tmp_path: Path) -> None:
     assert [ds.episode_info(e)["expert"] for e in range(2)] == ["left", "right"]
     xs = [ds.feature(e, "observation.environment_state")[:, 4] for e in range(2)]
     assert np.min(xs[0]) < -0.1 and np.max(xs[1]) > 0.1
+    assert ds.reader.lmls_section()["source"]["expert_revision"] == 1  # which experts made the demonstrations
+    # both episodes end once the expert is finished: the hand above its start's goal, whichever the side
+    for e in range(2):
+        end = ds.feature(e, "observation.environment_state")[-1]
+        assert np.linalg.norm(end[:3] - [end[-3], end[-2], RETREAT_Z]) <= 0.01

@@ -176,6 +176,7 @@ def collect(config: CollectConfig) -> CollectResult:
             "env": task.spec.env_name,
             "camera": config_to_dict(config.camera),
             "expert": task.spec.policy,
+            "expert_revision": task.spec.revision,  # which version of the experts made the demonstrations
         }
         writer = DatasetWriter(
             config.out,
