@@ -15,6 +15,7 @@ from lmls.evaluation.bench import (
     SUITES,
     BenchConfig,
     _check_folder,
+    _locked,
     _sides,
     resolve,
     run_bench,
@@ -117,6 +118,21 @@ def test_sides_count_the_way_round_and_whether_it_was_the_goal_experts() -> None
         {"object_x_range": [0.0, 0.12], "expert": "right"},  # right, as the goal's expert went
     ]
     assert _sides(records) == {"left": 1, "right": 2, "neither": 1, "goal_side": 2}
+
+
+def test_the_folder_check_waits_for_another_invocation_holding_the_folder(tmp_path: Path) -> None:
+    import threading
+
+    out = tmp_path / "results"
+    out.mkdir()
+    config = resolve(BenchConfig("smoke", out=out, work=tmp_path / "work"))
+    checker = threading.Thread(target=_check_folder, args=(out, config))
+    with _locked(out):  # as another invocation writing bench_config.json would
+        checker.start()
+        checker.join(timeout=0.5)
+        assert checker.is_alive() and not (out / "bench_config.json").exists()
+    checker.join(timeout=10)
+    assert not checker.is_alive() and json.loads((out / "bench_config.json").read_text())["suite"] == "smoke"
 
 
 def test_push_task_must_be_a_push_and_maps_only_the_papers_push() -> None:

@@ -481,17 +481,18 @@ def _check_folder(out: Path, config: BenchConfig) -> None:
     saved_file = out / "bench_config.json"
     identity = {k: v for k, v in config_to_dict(config).items() if k in _IDENTITY}
     identity["task_revisions"] = task_revisions(config)
-    if saved_file.is_file():
-        saved = _BEFORE | json.loads(saved_file.read_text())
-        different = sorted(k for k in identity if saved.get(k) != identity.get(k))
-        if different:
-            was = ", ".join(f"{k}={saved.get(k)!r} (now {identity.get(k)!r})" for k in different)
-            raise ConfigError(
-                f"{saved_file}: these results were made with {was}; pass those values to add to them, "
-                "or --out to write a new results folder (results are never mixed)"
-            )
     out.mkdir(parents=True, exist_ok=True)
-    saved_file.write_text(json.dumps(identity, indent=2) + "\n")
+    with _locked(out):  # another invocation filling the folder may be writing the file (it read empty once)
+        if saved_file.is_file():
+            saved = _BEFORE | json.loads(saved_file.read_text())
+            different = sorted(k for k in identity if saved.get(k) != identity.get(k))
+            if different:
+                was = ", ".join(f"{k}={saved.get(k)!r} (now {identity.get(k)!r})" for k in different)
+                raise ConfigError(
+                    f"{saved_file}: these results were made with {was}; pass those values to add to them, "
+                    "or --out to write a new results folder (results are never mixed)"
+                )
+        saved_file.write_text(json.dumps(identity, indent=2) + "\n")
 
 
 def _sides(records: list[dict], past: float = 0.1) -> dict[str, int]:
