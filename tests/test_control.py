@@ -217,6 +217,7 @@ def test_eval_writes_records_ci_and_videos(checkpoint: Path, tmp_path: Path) -> 
     assert {"seed", "success", "steps", "final_distance"} <= set(info["records"][0])
     assert info["records"][0]["seed"] != info["records"][1]["seed"]
     assert (tmp_path / "eval" / "rollout-000.mp4").stat().st_size > 0
+    assert info["task_revision"] == 0 and info["revision_mismatch"] is None  # push's data and goals: revision 0
     assert not (tmp_path / "eval" / "rollout-001.mp4").exists()
     assert result.episodes == 2
     again = evaluate(
@@ -226,6 +227,20 @@ def test_eval_writes_records_ci_and_videos(checkpoint: Path, tmp_path: Path) -> 
         r["seed"] for r in info["records"]
     ]  # identical starts: comparisons are paired
     assert again.episodes == 2
+
+
+def test_eval_names_a_checkpoint_trained_on_older_experts() -> None:
+    from lmls.evaluation.rollout import revision_mismatch
+
+    source = {"kind": "metaworld", "task": "obstacle-push"}
+    message = revision_mismatch(Path("runs/old"), source | {"expert_revision": 0}, "obstacle-push")
+    assert message is not None and "runs/old" in message and "revision 0" in message and "revision 1" in message
+    assert "lmls collect --task obstacle-push" in message
+    assert revision_mismatch(Path("runs/new"), source | {"expert_revision": 1}, "obstacle-push") is None
+    unknown = revision_mismatch(Path("runs/unknown"), source, "obstacle-push")  # collected before it was recorded
+    assert unknown is not None and "does not record" in unknown and "revision 1" in unknown
+    assert revision_mismatch(Path("runs/push"), {"task": "push"}, "push") is None  # push was never revised
+    assert revision_mismatch(Path("runs/push"), {"task": "push"}, "obstacle-push") is None  # another task's data
 
 
 def test_eval_trace_records_every_step(checkpoint: Path, tmp_path: Path) -> None:

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -43,6 +44,8 @@ from lmls.sources.metaworld_tasks import TASKS, SimTask, make_sim_task
 from lmls.sources.sim_camera import SimCameraConfig
 
 __all__ = ["CONTROLLERS", "EXECUTORS", "EvalConfig", "EvalResult", "Execution", "evaluate", "run_episode"]
+
+log = logging.getLogger(__name__)
 
 
 def _servo(task: SimTask, motion: np.ndarray, close: bool | None, substeps: int, tolerance: float) -> tuple:
@@ -129,16 +132,42 @@ class EvalResult:
     controller: str
 
 
-def _camera_for(checkpoint: Path) -> SimCameraConfig:
-    from lmls.training.checkpoint import load_checkpoint_config
-
-    saved = load_checkpoint_config(checkpoint)  # the controller has the weights; only the config is needed
+def _camera_for(saved: dict) -> SimCameraConfig:
+    """The camera the checkpoint's data was recorded with (from its saved config)."""
     source = saved["model"].get("source", {})
     camera = source.get("camera") if source.get("kind") in ("metaworld", "panda") else None
     shape = saved["model"]["image_shape"]
     if camera is None:
         return SimCameraConfig(image_size=int(shape[0]))
     return SimCameraConfig.from_record(camera)
+
+
+def revision_mismatch(checkpoint: Path, source: dict, task: str) -> str | None:
+    """Why the checkpoint's demonstrations may come from other experts than this evaluation's goal images, or None.
+
+    Only a checkpoint trained on the evaluated task itself is compared. A dataset collected before
+    `expert_revision` was recorded cannot say which experts made it: that is reported when the task has
+    been revised since revision 0.
+    """
+    if source.get("task") != task:
+        return None
+    current = TASKS.get(task).revision
+    fix = f"collect the data again (lmls collect --task {task}) and retrain to compare like with like"
+    if "expert_revision" not in source:
+        if current == 0:
+            return None
+        return (
+            f"{checkpoint}: its {task} dataset does not record which revision of the experts made it (collected "
+            f"before lmls recorded that), and the goal images come from revision {current}; if the data is older "
+            f"than that revision, {fix}"
+        )
+    trained = int(source["expert_revision"])
+    if trained == current:
+        return None
+    return (
+        f"{checkpoint}: trained on {task} demonstrations of expert revision {trained}, but the goal images now "
+        f"come from revision {current}; {fix}"
+    )
 
 
 def _default_out(checkpoint: Path, config: EvalConfig) -> Path:
@@ -281,11 +310,17 @@ def evaluate(config: EvalConfig) -> EvalResult:
 
     from tqdm import tqdm
 
+    from lmls.training.checkpoint import load_checkpoint_config
+
     checkpoint = Path(config.checkpoint)
     config = dataclasses.replace(config, controller=config.controller or checkpoint_method(checkpoint))
     out = config.out or _default_out(checkpoint, config)
     out.mkdir(parents=True, exist_ok=True)
-    camera = _camera_for(checkpoint)
+    saved = load_checkpoint_config(checkpoint)  # the controller has the weights; only the config is needed
+    camera = _camera_for(saved)
+    mismatch = revision_mismatch(checkpoint, saved["model"].get("source", {}), config.task)
+    if mismatch:
+        log.warning("%s", mismatch)
     records: list[dict[str, object]] = []
     started = time.perf_counter()
     bar = tqdm(
@@ -324,6 +359,8 @@ def evaluate(config: EvalConfig) -> EvalResult:
         **config_record("eval", config),
         "task": config.task,
         "controller": config.controller,
+        "task_revision": TASKS.get(config.task).revision,  # the experts that made the goal images
+        "revision_mismatch": mismatch,
         "oracle_gripper": config.oracle_gripper,
         "executor": config.executor,
         "gripper_steps": config.gripper_steps,
