@@ -1,9 +1,11 @@
-"""The frame and trunk feature caches: two builders of one cache at once (two bench slices, one per core) both
-finish."""
+"""The frame and trunk feature caches: two builders of one cache at once (two bench jobs, one per core) compute
+it once; the second waits for the first and reads what it wrote."""
 
 from __future__ import annotations
 
 import copy
+import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -12,47 +14,85 @@ import torch
 from lmls.data.dataset import EpisodeDataset
 from lmls.data.frame_cache import FrameCache
 from lmls.data.lerobot_reader import LeRobotReader
+from lmls.file_lock import locked
 from lmls.models.encoder import make_trunk
 from lmls.training.augment import AugmentConfig
 from lmls.training.feature_cache import TrunkFeatureCache
 
 
-def test_a_second_builder_finishing_first_does_not_break_the_first(dataset_root: Path, tmp_path: Path) -> None:
+def _in_thread(build, results: list) -> threading.Thread:
+    thread = threading.Thread(target=lambda: results.append(build()))
+    thread.start()
+    return thread
+
+
+def test_a_lock_held_elsewhere_makes_the_next_holder_wait(tmp_path: Path) -> None:
+    order: list[str] = []
+    with locked(tmp_path / "deep" / ".lock"):  # the folder is made
+        waiter = threading.Thread(target=lambda: (locked(tmp_path / "deep" / ".lock").__enter__(), order.append("b")))
+        waiter.start()
+        time.sleep(0.3)
+        order.append("a")  # still first: the other holder is waiting
+    waiter.join(10)
+    assert order == ["a", "b"]
+
+
+def test_a_second_trunk_feature_builder_waits_and_reads_the_first_ones_cache(
+    dataset_root: Path, tmp_path: Path
+) -> None:
     ds = EpisodeDataset(dataset_root, progress=False)
     config = AugmentConfig(input_size=32)
     first = make_trunk()
     second = copy.deepcopy(first)  # the same weights: the same cache key
     folder, cpu = tmp_path / "features", torch.device("cpu")
-    other: list[TrunkFeatureCache] = []
-    forward = first.forward
+    building, calls = threading.Event(), {"first": 0, "second": 0}
+    forward_first, forward_second = first.forward, second.forward
 
-    def forward_then_race(x: torch.Tensor) -> torch.Tensor:
-        if not other:  # half-way through the first build, another builder of the same cache runs to the end
-            other.append(TrunkFeatureCache(ds, second, config, 1, 0, cpu, folder, 8, False))
-        return forward(x)
+    def slow_first(x: torch.Tensor) -> torch.Tensor:
+        calls["first"] += 1
+        building.set()
+        time.sleep(0.05)
+        return forward_first(x)
 
-    first.forward = forward_then_race  # type: ignore[method-assign]
-    cache = TrunkFeatureCache(ds, first, config, 1, 0, cpu, folder, 8, False)
-    assert other and cache.path == other[0].path
-    np.testing.assert_array_equal(cache.features, other[0].features)
-    assert not list(cache.path.parent.glob("*partial*"))  # neither builder left its scratch file behind
+    def counted_second(x: torch.Tensor) -> torch.Tensor:
+        calls["second"] += 1
+        return forward_second(x)
+
+    first.forward, second.forward = slow_first, counted_second  # type: ignore[method-assign]
+    made: list[TrunkFeatureCache] = []
+    builder = _in_thread(lambda: TrunkFeatureCache(ds, first, config, 1, 0, cpu, folder, 8, False), made)
+    assert building.wait(30)
+    cache = TrunkFeatureCache(ds, second, config, 1, 0, cpu, folder, 8, False)  # asks while the first builds
+    builder.join(60)
+    assert made and cache.path == made[0].path
+    assert calls["first"] > 0 and calls["second"] == 0  # computed once
+    np.testing.assert_array_equal(cache.features, made[0].features)
+    assert not list(cache.path.parent.glob("*partial*"))  # no scratch file left behind
 
 
-def test_a_second_frame_cache_builder_finishing_first_does_not_break_the_first(
-    dataset_root: Path, tmp_path: Path
-) -> None:
+def test_a_second_frame_cache_builder_waits_and_reads_the_first_ones_cache(dataset_root: Path, tmp_path: Path) -> None:
     first, second = LeRobotReader(dataset_root), LeRobotReader(dataset_root)
     key, folder = first.video_keys[0], tmp_path / "frames"
-    other: list[FrameCache] = []
-    decode = first.episode_frames
+    building, calls = threading.Event(), {"first": 0, "second": 0}
+    decode_first, decode_second = first.episode_frames, second.episode_frames
 
-    def decode_then_race(episode: int, camera: str) -> np.ndarray:
-        if not other:  # half-way through the first build (a pretrain beside a bench cell), another one finishes
-            other.append(FrameCache(second, key, folder))
-        return decode(episode, camera)
+    def slow_first(episode: int, camera: str) -> np.ndarray:
+        calls["first"] += 1
+        building.set()
+        time.sleep(0.1)
+        return decode_first(episode, camera)
 
-    first.episode_frames = decode_then_race  # type: ignore[method-assign]
-    cache = FrameCache(first, key, folder)
-    assert other and cache.path == other[0].path and len(cache.frames) == int(first.lengths.sum())
-    np.testing.assert_array_equal(cache.frames, other[0].frames)
+    def counted_second(episode: int, camera: str) -> np.ndarray:
+        calls["second"] += 1
+        return decode_second(episode, camera)
+
+    first.episode_frames, second.episode_frames = slow_first, counted_second  # type: ignore[method-assign]
+    made: list[FrameCache] = []
+    builder = _in_thread(lambda: FrameCache(first, key, folder), made)
+    assert building.wait(30)
+    cache = FrameCache(second, key, folder)  # asks while the first decodes
+    builder.join(60)
+    assert made and cache.path == made[0].path and len(cache.frames) == int(first.lengths.sum())
+    assert calls["first"] == first.num_episodes and calls["second"] == 0  # decoded once
+    np.testing.assert_array_equal(cache.frames, made[0].frames)
     assert not list(cache.path.parent.glob("*partial*"))

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from lmls.data.lerobot_reader import LeRobotReader
+from lmls.file_lock import locked
 
 __all__ = ["FrameCache", "default_cache_dir"]
 
@@ -44,11 +45,13 @@ class FrameCache:
         folder = Path(cache_dir or default_cache_dir()) / "frames" / _fingerprint(reader, key)
         self.path = folder / "frames.npy"
         done = folder / "done.json"
-        if not done.is_file():
-            self._build(reader, folder, progress)
-            done.write_text(
-                json.dumps({"dataset": str(reader.root), "camera": key, "frames": int(reader.lengths.sum())})
-            )
+        # One process decodes a dataset; another asking for it meanwhile waits and then reads the finished cache.
+        with locked(folder / ".lock", f"{folder}: another process is decoding {reader.root}; waiting"):
+            if not done.is_file():
+                self._build(reader, folder, progress)
+                done.write_text(
+                    json.dumps({"dataset": str(reader.root), "camera": key, "frames": int(reader.lengths.sum())})
+                )
         self.frames = np.load(self.path, mmap_mode="r")
 
     def _build(self, reader: LeRobotReader, folder: Path, progress: bool) -> None:
@@ -57,7 +60,7 @@ class FrameCache:
         folder.mkdir(parents=True, exist_ok=True)
         height, width = reader.features[self.key]["shape"][:2]
         total = int(reader.lengths.sum())
-        partial = folder / f"frames.partial-{os.getpid()}-{id(self)}.npy"  # builders of one key never share it
+        partial = folder / f"frames.partial-{os.getpid()}-{id(self)}.npy"  # renamed into place when complete
         out = np.lib.format.open_memmap(partial, mode="w+", dtype=np.uint8, shape=(total, height, width, 3))
         for episode in tqdm(
             range(reader.num_episodes), desc=f"decoding {self.key}", unit="episode", disable=not progress, leave=False

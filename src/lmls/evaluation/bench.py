@@ -29,15 +29,13 @@ uses --weights/--weights-path (e.g. the user's R3M) for every cell.
 
 from __future__ import annotations
 
-import fcntl
 import hashlib
 import json
 import os
 import platform
 import resource
 import time
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Annotated, Any
@@ -48,6 +46,7 @@ import tyro
 from lmls.config_io import config_to_dict
 from lmls.errors import ConfigError
 from lmls.evaluation.statistics import wilson_interval
+from lmls.file_lock import locked
 from lmls.models.weights import TrunkWeights
 from lmls.registry import Registry
 
@@ -482,7 +481,7 @@ def _check_folder(out: Path, config: BenchConfig) -> None:
     identity = {k: v for k, v in config_to_dict(config).items() if k in _IDENTITY}
     identity["task_revisions"] = task_revisions(config)
     out.mkdir(parents=True, exist_ok=True)
-    with _locked(out):  # another invocation filling the folder may be writing the file (it read empty once)
+    with locked(out / ".lock"):  # another invocation filling the folder may be writing the file (it read empty once)
         if saved_file.is_file():
             saved = _BEFORE | json.loads(saved_file.read_text())
             different = sorted(k for k in identity if saved.get(k) != identity.get(k))
@@ -575,7 +574,8 @@ def run_bench(config: BenchConfig) -> Path:
                 **({"sides": _sides(info["records"])} if cell.task == "obstacle-push" else {}),
             }
         )
-        with _locked(out):  # two invocations may fill one folder at once: each adds its runs to the latest record
+        # Two invocations may fill one folder at once: each adds its runs to the latest record.
+        with locked(out / ".lock"):
             latest = _earlier(out)
             mine = {run_key(r) for r in done}  # they replace the folder's runs of the same cells (--redo)
             runs = [r for r in latest.get("runs", []) if run_key(r) not in mine] + done
@@ -607,17 +607,6 @@ def _earlier(out: Path) -> dict:
     """The folder's record from an earlier (perhaps filtered) invocation: its runs are kept unless redone."""
     saved = out / "results.json"
     return json.loads(saved.read_text()) if saved.is_file() else {}
-
-
-@contextmanager
-def _locked(out: Path) -> Iterator[None]:
-    """Holds an exclusive lock on the results folder (released when the block ends or the process dies)."""
-    with open(out / ".lock", "w") as handle:
-        fcntl.flock(handle, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(handle, fcntl.LOCK_UN)
 
 
 def _peak_rss_mb() -> float:

@@ -19,6 +19,7 @@ import torch
 
 from lmls.data.dataset import EpisodeDataset
 from lmls.data.frame_cache import default_cache_dir
+from lmls.file_lock import locked
 from lmls.models.encoder import Trunk
 from lmls.training.augment import AugmentConfig, augment, center_view
 
@@ -76,9 +77,11 @@ class TrunkFeatureCache:
         )
         folder = Path(cache_dir or default_cache_dir()) / "features" / hashlib.sha1(key.encode()).hexdigest()[:16]
         self.path = folder / "features.npy"
-        if not (folder / "done.json").is_file():
-            self._build(ds, trunk, augment_config, seed, device, batch_size, folder, progress)
-            (folder / "done.json").write_text(key)
+        # One process builds a key; another asking for it meanwhile waits and then reads the finished cache.
+        with locked(folder / ".lock", f"{folder}: another process is computing these trunk features; waiting"):
+            if not (folder / "done.json").is_file():
+                self._build(ds, trunk, augment_config, seed, device, batch_size, folder, progress)
+                (folder / "done.json").write_text(key)
         self.features = np.load(self.path, mmap_mode="r")
 
     def _build(
@@ -95,7 +98,7 @@ class TrunkFeatureCache:
         from tqdm import tqdm
 
         folder.mkdir(parents=True, exist_ok=True)
-        partial = folder / f"features.partial-{os.getpid()}-{id(self)}.npy"  # builders of one key never share it
+        partial = folder / f"features.partial-{os.getpid()}-{id(self)}.npy"  # renamed into place when complete
         out = np.lib.format.open_memmap(
             partial, mode="w+", dtype=np.float32, shape=(len(self.frames), self.views + 1, trunk.feature_dim)
         )
