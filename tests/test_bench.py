@@ -15,7 +15,6 @@ from lmls.evaluation.bench import (
     SUITES,
     BenchConfig,
     _check_folder,
-    _locked,
     _sides,
     resolve,
     run_bench,
@@ -25,6 +24,7 @@ from lmls.evaluation.bench import (
     task_revisions,
 )
 from lmls.evaluation.bench_report import write_report
+from lmls.file_lock import locked
 
 
 def test_smoke_suite_runs_every_method_on_the_same_starts_then_resumes(tmp_path: Path) -> None:
@@ -127,7 +127,7 @@ def test_the_folder_check_waits_for_another_invocation_holding_the_folder(tmp_pa
     out.mkdir()
     config = resolve(BenchConfig("smoke", out=out, work=tmp_path / "work"))
     checker = threading.Thread(target=_check_folder, args=(out, config))
-    with _locked(out):  # as another invocation writing bench_config.json would
+    with locked(out / ".lock"):  # as another invocation writing bench_config.json would
         checker.start()
         checker.join(timeout=0.5)
         assert checker.is_alive() and not (out / "bench_config.json").exists()
