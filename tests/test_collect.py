@@ -163,3 +163,19 @@ def test_keep_failures_keeps_them(tmp_path: Path) -> None:
     result = collect(config)
     assert result.kept == 1 and result.discarded == 0
     assert EpisodeDataset(tmp_path / "ds").success(0) is False
+
+
+def test_a_run_ends_settle_steps_after_it_is_solved_with_the_expert_finished() -> None:
+    from types import SimpleNamespace
+
+    from lmls.sources.expert_run import SettleAfterSolved
+
+    expert = SimpleNamespace(done=False)
+    expert.finished = lambda: expert.done
+    end = SettleAfterSolved(SimpleNamespace(expert=expert), settle_steps=2)
+    solved = SimpleNamespace(success=True)
+    assert not end.over(SimpleNamespace(success=False)) and not end.over(solved)  # solved, the expert still busy
+    expert.done = True
+    assert [end.over(solved) for _ in range(3)] == [False, False, True] and end.solved_at == 3
+    plain = SettleAfterSolved(SimpleNamespace(expert=object()), settle_steps=0)  # no finished(): done once solved
+    assert plain.over(solved) and plain.solved_at == 1

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from lmls.sources.collect import CollectConfig, collect, episode_seed
-from lmls.sources.metaworld_tasks import SimTask, expert_finished
+from lmls.sources.expert_run import expert_finished
+from lmls.sources.metaworld_tasks import SimTask
 from lmls.sources.obstacle_push import RETREAT_Z, WALL_CLEARANCE_X
 from lmls.sources.sim_camera import SimCameraConfig
 

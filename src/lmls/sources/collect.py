@@ -22,7 +22,8 @@ from lmls.data.episode import Episode
 from lmls.data.video import VideoSettings
 from lmls.data.writer import DatasetWriter
 from lmls.errors import ConfigError, SourceError
-from lmls.sources.metaworld_tasks import TASKS, SimTask, expert_finished, make_sim_task
+from lmls.sources.expert_run import SettleAfterSolved
+from lmls.sources.metaworld_tasks import TASKS, SimTask, make_sim_task
 from lmls.sources.sim_camera import SimCameraConfig
 
 __all__ = ["CollectConfig", "CollectResult", "collect", "episode_seed", "record_episode"]
@@ -110,8 +111,8 @@ def record_episode(
     step = task.reset(seed)
     images, poses, states = [step.image], [step.camera_pose], [step.state]
     rewards, successes, expert, executed = [], [], [], []
-    solved_at = None
-    for t in range(max_steps):
+    end = SettleAfterSolved(task, settle_steps)
+    for _ in range(max_steps):
         command = task.expert_action()
         action = command.copy()
         if action_noise > 0:
@@ -125,9 +126,7 @@ def record_episode(
         states.append(step.state)
         rewards.append(step.reward)
         successes.append(step.success)
-        if step.success and solved_at is None and expert_finished(task):
-            solved_at = t + 1
-        if solved_at is not None and t + 1 - solved_at >= settle_steps:
+        if end.over(step):
             break
     final_command = task.expert_action()
     expert.append(final_command)
@@ -157,7 +156,7 @@ def record_episode(
             "seed": seed,
             "task": task.name,
             "env": task.spec.env_name,
-            "solved_at_step": solved_at,
+            "solved_at_step": end.solved_at,
             "action_noise": action_noise,
         },
     )

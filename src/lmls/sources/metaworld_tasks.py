@@ -23,10 +23,11 @@ from lmls import geometry
 from lmls.errors import SourceError
 from lmls.registry import Registry
 from lmls.sources.carry_expert import CarryExpert, CorrectingExpert
+from lmls.sources.expert_run import SettleAfterSolved
 from lmls.sources.obstacle_push import ObstacleExpert, centre_the_wall
 from lmls.sources.sim_camera import SimCameraConfig, apply_camera_config, load_triton_before_mesa, make_renderer
 
-__all__ = ["CAMERA_NAME", "TASKS", "SimStep", "SimTask", "SimTaskSpec", "expert_finished", "make_sim_task"]
+__all__ = ["CAMERA_NAME", "TASKS", "SimStep", "SimTask", "SimTaskSpec", "make_sim_task"]
 
 CAMERA_NAME = "gripperPOV"
 """Meta-World's wrist camera: upright, tracking the hand with a fixed orientation."""
@@ -254,13 +255,10 @@ class SimTask:
         rendering until the task is solved (and the expert finished), then `settle_steps` more,
         and renders the final view."""
         self.reset(seed)
-        solved_at = None
-        step = None
-        for t in range(max_steps):
+        end, step = SettleAfterSolved(self, settle_steps), None
+        for _ in range(max_steps):
             step = self.step(self.expert_action(), render=False)
-            if step.success and solved_at is None and expert_finished(self):
-                solved_at = t
-            if solved_at is not None and t - solved_at >= settle_steps:
+            if end.over(step):
                 break
         return self.render(), bool(step is not None and step.success)
 
@@ -299,12 +297,6 @@ class SimTask:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-def expert_finished(task: Any) -> bool:
-    """Whether the task's expert has nothing left to do (experts without a `finished()` are done once solved)."""
-    finished = getattr(task.expert, "finished", None)
-    return finished is None or bool(finished())
 
 
 def make_sim_task(name: str, camera: SimCameraConfig | None = None) -> SimTask:

@@ -29,6 +29,7 @@ from lmls.robot.motion import plan_step, setpoints
 from lmls.robot.panda_scene import ARM_JOINTS, FLANGE_SITE, HOME_JOINTS, PandaSceneConfig
 from lmls.robot.protocol import UnreachablePoseError
 from lmls.robot.safety import SafetyFilter, SafetyLimits
+from lmls.sources.expert_run import SettleAfterSolved
 from lmls.sources.sim_camera import SimCameraConfig
 
 __all__ = ["GRASP_HEIGHT", "SUCCESS_DEG", "YAW_UNIT_DEG", "KnobExpert", "KnobTask"]
@@ -166,13 +167,10 @@ class KnobTask:
 
     def expert_goal(self, seed: int, max_steps: int, settle_steps: int = 2) -> tuple[np.ndarray, bool]:
         self.reset(seed)
-        done_at = None
-        step = None
-        for t in range(max_steps):
+        end, step = SettleAfterSolved(self, settle_steps), None
+        for _ in range(max_steps):
             step = self.step(self.expert_action(), render=False)
-            if step.success and done_at is None:
-                done_at = t
-            if done_at is not None and t - done_at >= settle_steps:
+            if end.over(step):
                 break
         return self.arm.read(), bool(step is not None and step.success)
 

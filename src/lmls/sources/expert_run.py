@@ -1,0 +1,31 @@
+"""When a scripted expert's run ends: shared by `collect` (which records it) and the goal images of `eval`."""
+
+from __future__ import annotations
+
+from typing import Any
+
+__all__ = ["SettleAfterSolved", "expert_finished"]
+
+
+def expert_finished(task: Any) -> bool:
+    """Whether the task's expert has nothing left to do (experts without a `finished()` are done once solved)."""
+    finished = getattr(task.expert, "finished", None)
+    return finished is None or bool(finished())
+
+
+class SettleAfterSolved:
+    """Ends a run `settle_steps` steps after the first step that solved the task with its expert finished."""
+
+    def __init__(self, task: Any, settle_steps: int) -> None:
+        self.task, self.settle_steps = task, settle_steps
+        self.steps = 0
+        """Steps counted so far."""
+        self.solved_at: int | None = None
+        """The step (1-based) that solved the task with the expert finished, None before."""
+
+    def over(self, step: Any) -> bool:
+        """Counts `step` (the run's latest, with a `success` flag); whether the run ends after it."""
+        self.steps += 1
+        if step.success and self.solved_at is None and expert_finished(self.task):
+            self.solved_at = self.steps
+        return self.solved_at is not None and self.steps - self.solved_at >= self.settle_steps
