@@ -43,7 +43,16 @@ from lmls.sources.collect import episode_seed
 from lmls.sources.metaworld_tasks import TASKS, SimTask, make_sim_task
 from lmls.sources.sim_camera import SimCameraConfig
 
-__all__ = ["CONTROLLERS", "EXECUTORS", "EvalConfig", "EvalResult", "Execution", "evaluate", "run_episode"]
+__all__ = [
+    "CONTROLLERS",
+    "EXECUTORS",
+    "EvalConfig",
+    "EvalResult",
+    "Execution",
+    "evaluate",
+    "revision_mismatch",
+    "run_episode",
+]
 
 log = logging.getLogger(__name__)
 
