@@ -16,6 +16,7 @@ from lmls.evaluation.bench import (
     BenchConfig,
     _check_folder,
     _sides,
+    plan_bench,
     resolve,
     run_bench,
     run_key,
@@ -261,3 +262,40 @@ def test_two_invocations_filling_one_folder_keep_each_others_runs(tmp_path: Path
     record = json.loads((tmp_path / "results" / "results.json").read_text())
     assert sorted((r["method"], r["successes"]) for r in record["runs"]) == [("bc", 1), ("lmls", 3)]
     assert record["finished_cells"] == 2 and record["suite_cells"] == 5 * 4 * 3  # the suite's default 3 seeds
+
+
+def test_plan_lists_the_cells_left_with_estimates_from_the_folders_runs_and_runs_nothing(tmp_path: Path) -> None:
+    out = tmp_path / "results"
+    config = BenchConfig("scaling", out=out, tasks=("push",), methods=("lmls", "bc"), demos=(100, 200), seeds=2)
+    assert plan_bench(config).splitlines()[0] == f"scaling: 8 cells to run into {out} (it records 0)"
+    assert not out.exists()  # planning a folder that does not exist yet creates nothing
+
+    def run(method: str, demos: int, seed: int, seconds: float) -> dict:
+        return {"method": method, "task": "push", "demos": demos, "representation": "pretrain", "seed": seed} | {
+            "cell_seconds": seconds
+        }
+
+    _check_folder(out, resolve(config))
+    saved = (out / "bench_config.json").read_text()
+    runs = [run("lmls", 100, 0, 600.0), run("lmls", 100, 1, 1200.0), run("bc", 100, 0, 0.2)]  # bc reused: no time
+    (out / "results.json").write_text(json.dumps({"runs": runs}))
+    lines = plan_bench(config).splitlines()
+    assert lines[0] == f"scaling: 5 cells to run into {out} (it records 3)"
+    rows = [line.split() for line in lines[2:-1]]
+    assert [(r[1], r[2], r[4], r[5]) for r in rows] == [
+        ("100", "bc", "1", "?"),
+        ("200", "lmls", "0", "30"),  # the median 900 s of the 100-demo runs, doubled for twice the data
+        ("200", "lmls", "1", "30"),
+        ("200", "bc", "0", "?"),
+        ("200", "bc", "1", "?"),
+    ]
+    assert (
+        lines[-1] == "about 1.0 h of the recorded runs' machine; 3 cells have no recorded run of their method to go by"
+    )
+    assert (out / "bench_config.json").read_text() == saved and sorted(p.name for p in out.iterdir()) == [
+        ".lock",
+        "bench_config.json",
+        "results.json",
+    ]
+    with pytest.raises(ConfigError, match="these results were made with episodes=50 \\(now 5\\)"):
+        plan_bench(replace(config, episodes=5))

@@ -153,8 +153,11 @@ def _run_baseline(config: Any) -> None:
 
 
 def _run_bench(config: Any) -> None:
-    from lmls.evaluation.bench import run_bench
+    from lmls.evaluation.bench import plan_bench, run_bench
 
+    if config.plan:
+        print(plan_bench(config))
+        return
     out = run_bench(config)
     print((out / "tables.md").read_text())
     print(f"wrote {out / 'results.json'}, {out / 'tables.md'}")

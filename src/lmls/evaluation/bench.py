@@ -128,6 +128,9 @@ class BenchConfig:
     """Evaluation processes."""
     progress: bool = True
     """Show progress bars."""
+    plan: bool = False
+    """List the chosen cells the results folder does not record yet, each with the median time of the folder's
+    recorded runs of its method, and exit without running anything."""
 
     def __post_init__(self) -> None:
         SUITES.get(self.suite)
@@ -445,7 +448,7 @@ _FILTERS = {
     "representations": "representation",
 }  # option -> the Cell field it filters
 # How the suite runs, not what it measures (seeds: how many of each cell's seeds to run; runs are keyed by seed).
-_HOW = ("out", "work", "seeds", "redo", "workers", "progress")
+_HOW = ("out", "work", "seeds", "redo", "workers", "progress", "plan")
 _IDENTITY = [f for f in BenchConfig.__dataclass_fields__ if f not in (*_HOW, *_FILTERS)]
 # What a folder saved before a field existed was made with (it is compared as if it had saved these).
 _BEFORE = {"push_task": "push", "tilt": 0.0, "task_revisions": {}}
@@ -476,10 +479,13 @@ def task_revisions(config: BenchConfig) -> dict[str, int]:
     return {task: TASKS.get(task).revision for task in tasks if TASKS.get(task).revision}
 
 
-def _check_folder(out: Path, config: BenchConfig) -> None:
+def _check_folder(out: Path, config: BenchConfig, write: bool = True) -> None:
+    """Refuses a folder made with another configuration; saves this one's unless only checking (write=False)."""
     saved_file = out / "bench_config.json"
     identity = {k: v for k, v in config_to_dict(config).items() if k in _IDENTITY}
     identity["task_revisions"] = task_revisions(config)
+    if not write and not out.is_dir():
+        return
     out.mkdir(parents=True, exist_ok=True)
     with locked(out / ".lock"):  # another invocation filling the folder may be writing the file (it read empty once)
         if saved_file.is_file():
@@ -491,7 +497,8 @@ def _check_folder(out: Path, config: BenchConfig) -> None:
                     f"{saved_file}: these results were made with {was}; pass those values to add to them, "
                     "or --out to write a new results folder (results are never mixed)"
                 )
-        saved_file.write_text(json.dumps(identity, indent=2) + "\n")
+        if write:
+            saved_file.write_text(json.dumps(identity, indent=2) + "\n")
 
 
 def _sides(records: list[dict], past: float = 0.1) -> dict[str, int]:
@@ -596,6 +603,51 @@ def run_bench(config: BenchConfig) -> Path:
     if not cells and earlier:
         write_report(out, earlier)  # every chosen cell was recorded: only the report is refreshed
     return out
+
+
+def plan_bench(config: BenchConfig) -> str:
+    """What --plan prints: the chosen cells the folder does not record yet and what they may cost on this machine.
+
+    A cell's estimate is the median `cell_seconds` of the folder's recorded runs of the same method, task and
+    demonstration count (else of the same method and task, else of the same method), scaled by the ratio of
+    demonstration counts. Recorded runs include collecting data and building trunks that later cells reuse,
+    and evaluation does not grow with the data, so the estimate errs high; runs that reused another suite's
+    evaluation (under a second) are left out.
+    """
+    config = resolve(config)
+    out = config.out or Path("results") / config.suite
+    _check_folder(out, config, write=False)
+    runs = _earlier(out).get("runs", [])
+    recorded = {run_key(r) for r in runs}
+    cells = [c for c in select_cells(config) if config.redo or run_key(asdict(c)) not in recorded]
+    timed = [r for r in runs if r.get("cell_seconds", 0.0) >= 1.0]
+
+    def estimate(cell: Cell) -> float | None:
+        for same in (("method", "task", "demos"), ("method", "task"), ("method",)):
+            alike = [r for r in timed if all(r[k] == getattr(cell, k) for k in same)]
+            seconds = [r["cell_seconds"] * cell.demos / r["demos"] for r in alike]
+            if seconds:
+                return float(np.median(seconds))
+        return None
+
+    lines = [f"{config.suite}: {len(cells)} cells to run into {out} (it records {len(runs)})"]
+    if cells:
+        lines.append(f"  {'task':14} {'demos':>5}  {'method':14} {'trunk':9} {'seed':>4}  estimate")
+    unknown, total = 0, 0.0
+    for cell in cells:
+        seconds = estimate(cell)
+        unknown += seconds is None
+        total += seconds or 0.0
+        shown = "?" if seconds is None else f"{seconds / 60:.0f} min"
+        lines.append(
+            f"  {cell.task:14} {cell.demos:>5}  {cell.method:14} {cell.representation:9} {cell.seed:>4}  {shown}"
+        )
+    if cells:
+        lines.append(
+            f"about {total / 3600:.1f} h of the recorded runs' machine"
+            + (f"; {unknown} cells have no recorded run of their method to go by" if unknown else "")
+        )
+    return "\n".join(lines)
 
 
 def run_key(run: dict) -> tuple:
