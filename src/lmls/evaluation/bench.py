@@ -129,7 +129,7 @@ class BenchConfig:
     progress: bool = True
     """Show progress bars."""
     plan: bool = False
-    """List the chosen cells the results folder does not record yet, each with the median time of the folder's
+    """List the chosen cells the results folder does not record yet, each with a time estimated from the folder's
     recorded runs of its method, and exit without running anything."""
 
     def __post_init__(self) -> None:
@@ -606,7 +606,7 @@ def run_bench(config: BenchConfig) -> Path:
 
 
 def plan_bench(config: BenchConfig) -> str:
-    """What --plan prints: the chosen cells the folder does not record yet and what they may cost on this machine.
+    """What --plan prints: the chosen cells the folder does not record yet and what each may cost.
 
     A cell's estimate is the median `cell_seconds` of the folder's recorded runs of the same method, task and
     demonstration count (else of the same method and task, else of the same method), scaled by the ratio of
