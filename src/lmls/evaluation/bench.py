@@ -481,11 +481,11 @@ def task_revisions(config: BenchConfig) -> dict[str, int]:
 
 def _check_folder(out: Path, config: BenchConfig, write: bool = True) -> None:
     """Refuses a folder made with another configuration; saves this one's unless only checking (write=False)."""
+    if not write and not out.is_dir():
+        return  # a folder not made yet holds nothing to refuse
     saved_file = out / "bench_config.json"
     identity = {k: v for k, v in config_to_dict(config).items() if k in _IDENTITY}
     identity["task_revisions"] = task_revisions(config)
-    if not write and not out.is_dir():
-        return
     out.mkdir(parents=True, exist_ok=True)
     with locked(out / ".lock"):  # another invocation filling the folder may be writing the file (it read empty once)
         if saved_file.is_file():
@@ -551,13 +551,12 @@ def run_bench(config: BenchConfig) -> Path:
 
     config = resolve(config)
     cells = select_cells(config)
-    out = config.out or Path("results") / config.suite
+    out = results_folder(config)
     _check_folder(out, config)
     os.environ.setdefault("MUJOCO_GL", "egl")
     started = time.perf_counter()
     earlier = _earlier(out)
-    recorded = {run_key(r) for r in earlier.get("runs", [])}
-    cells = [c for c in cells if config.redo or run_key(asdict(c)) not in recorded]
+    cells = _to_run(config, cells, earlier.get("runs", []))
     done: list[dict] = []  # the runs this invocation made
     suite_seeds = max(int(config.seeds), SUITES.get(config.suite).defaults["seeds"])
     suite_cells = len(SUITES.get(config.suite).cells(replace(config, seeds=suite_seeds)))
@@ -615,11 +614,11 @@ def plan_bench(config: BenchConfig) -> str:
     evaluation (under a second) are left out.
     """
     config = resolve(config)
-    out = config.out or Path("results") / config.suite
+    cells = select_cells(config)
+    out = results_folder(config)
     _check_folder(out, config, write=False)
     runs = _earlier(out).get("runs", [])
-    recorded = {run_key(r) for r in runs}
-    cells = [c for c in select_cells(config) if config.redo or run_key(asdict(c)) not in recorded]
+    cells = _to_run(config, cells, runs)
     timed = [r for r in runs if r.get("cell_seconds", 0.0) >= 1.0]
 
     def estimate(cell: Cell) -> float | None:
@@ -648,6 +647,17 @@ def plan_bench(config: BenchConfig) -> str:
             + (f"; {unknown} cells have no recorded run of their method to go by" if unknown else "")
         )
     return "\n".join(lines)
+
+
+def results_folder(config: BenchConfig) -> Path:
+    """Where the suite's results go: --out, else results/<suite>."""
+    return config.out or Path("results") / config.suite
+
+
+def _to_run(config: BenchConfig, cells: list[Cell], recorded_runs: list[dict]) -> list[Cell]:
+    """The chosen cells the folder does not record yet (all of them with --redo)."""
+    recorded = {run_key(r) for r in recorded_runs}
+    return [c for c in cells if config.redo or run_key(asdict(c)) not in recorded]
 
 
 def run_key(run: dict) -> tuple:
