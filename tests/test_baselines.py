@@ -99,6 +99,8 @@ def test_bc_resume_gives_the_same_weights_as_an_uninterrupted_run(dataset: Path,
     assert a.keys() == b.keys()
     for key in a:
         torch.testing.assert_close(a[key], b[key], rtol=0, atol=0, msg=key)
+    state = torch.load(tmp_path / "resumed" / "checkpoints" / "last" / "training_state.pt", weights_only=False)
+    assert state["optimizer"]["param_groups"][0]["fused"]  # lmls.training.optim.adam, through the resume
     with pytest.raises(ConfigError, match="different lr"):
         train_policy(bc_config(dataset, tmp_path / "resumed", epochs=5, lr=0.5))
     with pytest.raises(ConfigError, match="holds a bc run, not ibc"):

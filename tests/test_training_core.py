@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -13,6 +14,7 @@ from lmls.data.dataset import EpisodeDataset
 from lmls.errors import DatasetError
 from lmls.models.dynamics import Dynamics
 from lmls.training.losses import LossConfig, lmls_loss
+from lmls.training.optim import adam
 from lmls.training.sampler import (
     GoalMode,
     NegativeMode,
@@ -161,3 +163,24 @@ def test_top1_is_one_when_the_positive_wins_and_pool_mode_works() -> None:
         dynamics, z_t, actions, z_goal, z_goal, LossConfig(temperature=0.01), pool=pool, pool_labels=torch.arange(5)
     )
     assert parts["top1"] == 1.0
+
+
+def test_the_fused_adam_makes_the_per_tensor_adams_updates() -> None:
+    def trained(make: Callable[[list[torch.nn.Parameter]], torch.optim.Optimizer]) -> list[torch.Tensor]:
+        torch.manual_seed(0)
+        net = torch.nn.Sequential(torch.nn.Linear(64, 32), torch.nn.ReLU(), torch.nn.Linear(32, 3))
+        optimizer = make(list(net.parameters()))
+        generator = torch.Generator().manual_seed(1)
+        for _ in range(20):
+            x, y = torch.randn(16, 64, generator=generator), torch.randn(16, 3, generator=generator)
+            optimizer.zero_grad()
+            torch.nn.functional.mse_loss(net(x), y).backward()
+            optimizer.step()
+        return [p.detach() for p in net.parameters()]
+
+    fused = trained(lambda params: adam(params, lr=1e-2))
+    reference = trained(lambda params: torch.optim.Adam(params, lr=1e-2, foreach=False))
+    start = trained(lambda params: torch.optim.Adam(params, lr=0.0))
+    for a, b, c in zip(fused, reference, start, strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-5)
+        assert (a - c).abs().max() > 1e-2  # it did train

@@ -45,6 +45,7 @@ from lmls.models.policies import GoalInputs
 from lmls.training.augment import AugmentConfig
 from lmls.training.checkpoint import load_weights, resolve_checkpoint, save_checkpoint
 from lmls.training.frame_features import FrameFeatures
+from lmls.training.optim import adam
 from lmls.training.sampler import GoalMode, TransitionIndex, labelled_frames, split_episodes
 from lmls.training.trainer import TrainResult, describe_model
 
@@ -186,7 +187,7 @@ def _fit_gripper(
         return {}
     generator = torch.Generator().manual_seed(seed)
     target = torch.from_numpy(labels.astype(np.float32))
-    optimizer = torch.optim.Adam(policy.gripper.parameters(), lr=1e-3)
+    optimizer = adam(policy.gripper.parameters(), lr=1e-3)
     for _ in range(steps):
         pick = torch.randint(0, len(target), (64,), generator=generator)
         loss = F.binary_cross_entropy_with_logits(policy.gripper_logits(features[pick]), target[pick])

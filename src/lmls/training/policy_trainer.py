@@ -43,6 +43,7 @@ from lmls.training.checkpoint import (
     save_checkpoint,
 )
 from lmls.training.frame_features import FrameFeatures
+from lmls.training.optim import adam
 from lmls.training.sampler import GoalMode, TransitionIndex, labelled_frames, split_episodes
 from lmls.training.trainer import TrainMode, TrainResult, describe_model, resolve_device
 
@@ -293,7 +294,7 @@ def train_policy(config: PolicyTrainConfig) -> TrainResult:
     val_gripper = labelled_frames(ds, val_episodes, 512, config.seed) if len(val_episodes) else (np.zeros(0), None)
     if frozen:
         model.trunk.requires_grad_(False)
-    optimizer = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=config.lr)
+    optimizer = adam([p for p in model.parameters() if p.requires_grad], lr=config.lr)
     start_epoch, metrics, best = 0, {}, {"epoch": 0, "val/loss": float("inf")}
     if state is not None:
         from safetensors.torch import load_file

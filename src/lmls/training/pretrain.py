@@ -34,6 +34,7 @@ from lmls.errors import ConfigError, DatasetError
 from lmls.models.encoder import make_trunk
 from lmls.models.weights import TrunkWeights
 from lmls.training.augment import AugmentConfig, augment
+from lmls.training.optim import adam
 
 __all__ = ["PretrainConfig", "PretrainResult", "pretrain", "time_contrastive_loss"]
 
@@ -163,7 +164,7 @@ def pretrain(config: PretrainConfig) -> PretrainResult:
     if len(shapes) > 1:
         raise DatasetError(f"datasets have different image shapes {sorted(shapes)}; collect them at one size")
     trunk = make_trunk(config.init, config.init_path).to(device).train()
-    optimizer = torch.optim.Adam(trunk.parameters(), lr=config.lr)
+    optimizer = adam(trunk.parameters(), lr=config.lr)
     rng = np.random.default_rng([config.seed, 59])
     generator = torch.Generator().manual_seed(config.seed)
     out = Path(config.out)

@@ -44,6 +44,7 @@ from lmls.training.augment import AugmentConfig
 from lmls.training.checkpoint import CANDIDATES_KEY, resume_state, save_checkpoint
 from lmls.training.frame_features import FrameFeatures
 from lmls.training.losses import LossConfig, lmls_loss
+from lmls.training.optim import adam
 from lmls.training.sampler import (
     Batch,
     SamplerConfig,
@@ -389,7 +390,7 @@ def _train(config: TrainConfig, world: distributed.World) -> TrainResult:
         model.trunk.requires_grad_(False)
         model.trunk.eval()
     parameters = [p for p in model.parameters() if p.requires_grad]
-    optimizer = torch.optim.Adam(parameters, lr=config.lr)
+    optimizer = adam(parameters, lr=config.lr)
     objective = distributed.wrap(model, world, unused_parameters=not len(gripper_frames))
     loader = None
     if config.mode is TrainMode.FINETUNE and config.loader_workers > 0:
