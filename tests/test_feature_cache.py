@@ -1,5 +1,6 @@
 """The frame and trunk feature caches: two builders of one cache at once (two bench jobs, one per core) compute
-it once; the second waits for the first and reads what it wrote."""
+it once; the second waits for the first and reads what it wrote. The optimised trunk's features are the eager
+trunk's."""
 
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ from lmls.data.frame_cache import FrameCache
 from lmls.data.lerobot_reader import LeRobotReader
 from lmls.file_lock import locked
 from lmls.models.encoder import make_trunk
-from lmls.training.augment import AugmentConfig
+from lmls.training.augment import AugmentConfig, augment, center_view
 from lmls.training.feature_cache import TrunkFeatureCache
 
 
@@ -96,3 +97,24 @@ def test_a_second_frame_cache_builder_waits_and_reads_the_first_ones_cache(datas
     assert calls["first"] == first.num_episodes and calls["second"] == 0  # decoded once
     np.testing.assert_array_equal(cache.frames, made[0].frames)
     assert not list(cache.path.parent.glob("*partial*"))
+
+
+def test_the_cache_holds_the_eager_trunks_features_of_every_view(dataset_root: Path, tmp_path: Path) -> None:
+    ds = EpisodeDataset(dataset_root, progress=False)
+    config = AugmentConfig(input_size=64)
+    torch.manual_seed(0)
+    trunk = make_trunk(pool_grid=2)  # random weights with running statistics: batch-norm folding matters
+    for module in trunk.modules():
+        if isinstance(module, torch.nn.BatchNorm2d):
+            module.running_mean.uniform_(-0.5, 0.5)
+            module.running_var.uniform_(0.5, 2.0)
+    cache = TrunkFeatureCache(ds, trunk, config, 2, 3, torch.device("cpu"), tmp_path / "features", 8, False)
+    frames = cache.frames[:8]
+    images = torch.from_numpy(np.stack([ds.image_at(int(f)) for f in frames]))
+    generator = torch.Generator().manual_seed(int(np.random.SeedSequence([3, 1, 0]).generate_state(1)[0]))
+    with torch.no_grad():
+        centre = trunk.eval()(center_view(images, config)).numpy()
+        view_1 = trunk(augment(images, config, generator)).numpy()
+    np.testing.assert_allclose(cache.features[:8, 0], centre, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(cache.features[:8, 1], view_1, rtol=1e-4, atol=1e-4)
+    assert np.abs(centre - view_1).max() > 1e-2  # the views differ, so the comparison can tell them apart

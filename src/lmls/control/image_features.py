@@ -3,39 +3,19 @@
 Every trained controller (LMLS and the baselines) encodes the current image
 each step and the goal image once per goal: the training centre view at the
 checkpoint's input size, then the trunk, traced and frozen for inference on a
-CPU (batch norm folded), falling back to the eager trunk where tracing cannot
-run (e.g. a pool grid that does not divide the feature map).
+CPU (`inference_trunk`: batch norm folded; the eager trunk where tracing cannot
+run), as the training feature cache computes them.
 """
 
 from __future__ import annotations
 
-import logging
-import warnings
-
 import numpy as np
 import torch
 
-from lmls.models.encoder import Trunk
+from lmls.models.encoder import Trunk, inference_trunk
 from lmls.training.augment import AugmentConfig, center_view
 
 __all__ = ["ImageFeatures"]
-
-log = logging.getLogger(__name__)
-
-
-def _inference_trunk(trunk: Trunk, input_size: int, device: torch.device) -> torch.nn.Module:
-    """The trunk traced at `input_size`, frozen and optimised; the eager trunk if that fails."""
-    example = torch.zeros(1, 3, input_size, input_size, device=device)
-    with warnings.catch_warnings(), torch.no_grad():
-        warnings.simplefilter("ignore")
-        traced = torch.jit.trace(trunk.eval(), example)
-        optimized = torch.jit.optimize_for_inference(torch.jit.freeze(traced))
-        try:
-            optimized(example)
-        except RuntimeError as err:
-            log.info("using the eager trunk for inference (tracing failed: %s)", str(err).splitlines()[-1])
-            return trunk
-        return optimized
 
 
 class ImageFeatures:
@@ -45,9 +25,7 @@ class ImageFeatures:
         self.view = AugmentConfig(input_size=int(model_info["input_size"]), jitter=0.0, grayscale_p=0.0)
         self.device = device
         trunk = trunk.eval()
-        self.trunk = (
-            _inference_trunk(trunk, self.view.input_size, device) if optimize and device.type == "cpu" else trunk
-        )
+        self.trunk = inference_trunk(trunk, self.view.input_size, device) if optimize else trunk
         self._goal_key: bytes | None = None
         self._goal: torch.Tensor | None = None
 

@@ -5,6 +5,9 @@ training augmentations drawn from (seed, view, frame), so a rebuilt cache is
 identical. The cache is keyed by the dataset, the trunk's weights, the
 augmentation settings, the stride and V, and is reused across runs: the
 paper's 500-epoch schedule then trains only the head, F and G on these.
+The trunk runs traced and frozen on a CPU (`inference_trunk`, as the
+controllers run it). Its features equal the eager trunk's to ~1e-5, so caches
+built either way are interchangeable and the key does not say which.
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ import torch
 from lmls.data.dataset import EpisodeDataset
 from lmls.data.frame_cache import default_cache_dir
 from lmls.file_lock import locked
-from lmls.models.encoder import Trunk
+from lmls.models.encoder import Trunk, inference_trunk
 from lmls.training.augment import AugmentConfig, augment, center_view
 
 __all__ = ["TrunkFeatureCache", "trunk_fingerprint", "used_frames"]
@@ -102,7 +105,7 @@ class TrunkFeatureCache:
         out = np.lib.format.open_memmap(
             partial, mode="w+", dtype=np.float32, shape=(len(self.frames), self.views + 1, trunk.feature_dim)
         )
-        trunk = trunk.to(device).eval()
+        trunk = inference_trunk(trunk.to(device), config.input_size, device)
         chunks = range(0, len(self.frames), batch_size)
         with torch.inference_mode():
             for start in tqdm(chunks, desc="trunk features", unit="batch", disable=not progress, leave=False):
