@@ -10,12 +10,17 @@ from pathlib import Path
 import pytest
 
 from lmls.errors import ConfigError, UnknownNameError
+from lmls.evaluation import bench, rollout
 from lmls.evaluation.bench import (
     _IDENTITY,
     SUITES,
     BenchConfig,
+    Cell,
     _check_folder,
+    _digest,
+    _evaluate,
     _sides,
+    evaluation_protocol,
     plan_bench,
     resolve,
     run_bench,
@@ -109,6 +114,37 @@ def test_a_folder_made_before_a_revision_of_the_experts_is_refused(tmp_path: Pat
     (out / "bench_config.json").write_text(json.dumps(old))  # saved before task_revisions existed: revision 0
     with pytest.raises(ConfigError, match=r"task_revisions=\{\} \(now \{'obstacle-push': 1\}\)"):
         _check_folder(out, config)
+
+
+def test_other_evaluation_defaults_are_refused_by_the_folder_and_get_their_own_evaluations(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    out = tmp_path / "results"
+    config = resolve(BenchConfig("smoke", out=out, work=tmp_path / "work"))
+    _check_folder(out, config)
+    saved = json.loads((out / "bench_config.json").read_text())
+    assert saved["evaluation.seed"] == 1000 and saved["evaluation.planner.gripper_threshold"] == 0.5
+
+    evaluated: list[Path] = []
+
+    def fake_evaluate(eval_config: rollout.EvalConfig) -> None:
+        evaluated.append(eval_config.out)
+        eval_config.out.mkdir(parents=True)
+        (eval_config.out / "eval_info.json").write_text("{}")
+
+    monkeypatch.setattr(rollout, "evaluate", fake_evaluate)
+    cell, checkpoint = Cell("lmls", "push", 1, "pretrain", 0), tmp_path / "checkpoint"
+    _evaluate(config, cell, checkpoint)
+    _evaluate(config, cell, checkpoint)  # cached
+    old_key = _digest({"episodes": config.episodes, "max_steps": config.max_steps, "checkpoint": str(checkpoint)})
+    assert len(evaluated) == 1 and evaluated[0].name.endswith(old_key)  # the recorded protocol keeps its cache
+
+    changed = evaluation_protocol() | {"planner.gripper_threshold": 0.7}  # as if lmls eval's default changed
+    monkeypatch.setattr(bench, "evaluation_protocol", lambda: changed)
+    with pytest.raises(ConfigError, match=r"evaluation.planner.gripper_threshold=0.5 \(now 0.7\); evaluation.\* are"):
+        _check_folder(out, config)
+    _evaluate(config, cell, checkpoint)
+    assert len(evaluated) == 2 and evaluated[1] != evaluated[0]  # not the other protocol's evaluation
 
 
 def test_sides_count_the_way_round_and_whether_it_was_the_goal_experts() -> None:
@@ -278,13 +314,14 @@ def test_plan_lists_the_cells_left_with_estimates_from_the_folders_runs_and_runs
     _check_folder(out, resolve(config))
     saved = (out / "bench_config.json").read_text()
     runs = [run("lmls", 100, 0, 600.0), run("lmls", 100, 1, 1200.0), run("bc", 100, 0, 0.2)]  # bc reused: no time
+    runs.append(run("lmls", 50, 0, 60.0))  # not the recorded count nearest 200 demos: it does not count there
     (out / "results.json").write_text(json.dumps({"runs": runs}))
     lines = plan_bench(config).splitlines()
-    assert lines[0] == f"scaling: 5 cells to run into {out} (it records 3)"
+    assert lines[0] == f"scaling: 5 cells to run into {out} (it records 4)"
     rows = [line.split() for line in lines[2:-1]]
     assert [(r[1], r[2], r[4], r[5]) for r in rows] == [
         ("100", "bc", "1", "?"),
-        ("200", "lmls", "0", "30"),  # the median 900 s of the 100-demo runs, doubled for twice the data
+        ("200", "lmls", "0", "30"),  # the median 900 s of the 100-demo runs (the nearest), doubled for twice the data
         ("200", "lmls", "1", "30"),
         ("200", "bc", "0", "?"),
         ("200", "bc", "1", "?"),

@@ -8,7 +8,8 @@ cached under `--work` (shared by all suites) and skipped when finished, so an
 interrupted bench resumes; `results/<suite>/` gets results.json (every run
 and the pooled aggregates, wall time and memory), tables.md in the layout of
 the paper's tables, and PNG plots. A results folder made with another
-configuration is refused rather than mixed.
+configuration (or evaluated under other `lmls eval` defaults) is refused
+rather than mixed.
 
 Suites: table1 (all methods x push, pick-place, door-open, dial-turn),
 scaling (50-600 demos on push and pick-place for LMLS, BC, IBC), ablation
@@ -31,6 +32,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import platform
 import resource
@@ -124,8 +126,8 @@ class BenchConfig:
     redo: bool = False
     """Recompute the chosen cells that the results folder already records (default: keep and skip them, so a
     committed results folder in a fresh clone resumes where it stopped, without the --work cache)."""
-    workers: int = 2
-    """Evaluation processes."""
+    workers: int | None = None
+    """Evaluation processes (default: 2; smoke 1, whose two 4-step episodes take less than starting a process)."""
     progress: bool = True
     """Show progress bars."""
     plan: bool = False
@@ -213,6 +215,7 @@ _FULL = {
     "bc_epochs": 200,
     "ibc_epochs": 100,
     "iql_steps": 20_000,
+    "workers": 2,
 }
 SUITES: Registry[Suite] = Registry("suite")
 SUITES.add("table1", Suite(_table1, _FULL))
@@ -234,6 +237,7 @@ SUITES.add(
             "bc_epochs": 2,
             "ibc_epochs": 2,
             "iql_steps": 20,
+            "workers": 1,
         },
     ),
 )
@@ -416,6 +420,9 @@ def _evaluate(config: BenchConfig, cell: Cell, checkpoint: Path) -> dict:
 
     controller = CONTROLLER_OF.get(cell.method)  # None: the checkpoint's own
     settings = {"episodes": config.episodes, "max_steps": config.max_steps, "checkpoint": str(checkpoint)}
+    protocol = evaluation_protocol()
+    if protocol != _EVALUATED_BEFORE:  # the protocol every cached evaluation so far ran with keeps its old key
+        settings |= {"protocol": protocol}
     task = sim_task(config, cell.task)
     out = (
         config.work / "evals" / f"{task}-{cell.demos}-{cell.method}-{cell.representation}-s{cell.seed}-"
@@ -450,8 +457,60 @@ _FILTERS = {
 # How the suite runs, not what it measures (seeds: how many of each cell's seeds to run; runs are keyed by seed).
 _HOW = ("out", "work", "seeds", "redo", "workers", "progress", "plan")
 _IDENTITY = [f for f in BenchConfig.__dataclass_fields__ if f not in (*_HOW, *_FILTERS)]
+# EvalConfig fields a cell sets itself or that only change what is reported; the rest are the evaluation protocol.
+_PER_CELL = (
+    *("checkpoint", "task", "episodes", "max_steps", "controller"),  # the cell's
+    *("out", "videos", "video_fps", "progress", "workers", "trace"),  # where and how it reports
+)
+# The protocol the folders saved before it was recorded were evaluated with: read from the eval_info.json of all
+# 129 runs of results/{table1,ablation,multimodal,scaling} (the planner's `neighbours` came with the only
+# controller that reads it). The archived v1/v2 folders' evaluations are gone; in git these defaults are unchanged
+# since the servo executor became the default (2026-12-14), but for an off-by-default stall escape, since removed.
+_EVALUATED_BEFORE = {
+    "seed": 1000,
+    "planner.candidates": None,
+    "planner.stop_distance": None,
+    "planner.gripper_threshold": 0.5,
+    "planner.step_size": None,
+    "planner.candidate_seed": 0,
+    "planner.horizon": 1,
+    "planner.sequences": 1024,
+    "planner.optimize_encoder": True,
+    "planner.grid": None,
+    "planner.grid_extent": None,
+    "planner.neighbours": 16,
+    "policy.ibc_inference": "dfo",
+    "policy.dfo_samples": 16384,
+    "policy.dfo_iterations": 3,
+    "policy.dfo_noise": 0.33,
+    "policy.dfo_shrink": 0.5,
+    "policy.dfo_seed": 0,
+    "oracle_gripper": False,
+    "executor": "servo",
+    "substeps": 8,
+    "tolerance": 0.002,
+    "gripper_steps": 0,
+}
 # What a folder saved before a field existed was made with (it is compared as if it had saved these).
-_BEFORE = {"push_task": "push", "tilt": 0.0, "task_revisions": {}}
+_BEFORE = {"push_task": "push", "tilt": 0.0, "task_revisions": {}} | {
+    f"evaluation.{k}": v for k, v in _EVALUATED_BEFORE.items()
+}
+
+
+def evaluation_protocol() -> dict[str, Any]:
+    """How `lmls eval` runs every cell beyond its episodes and steps: its defaults for the starts' base seed, the
+    planner, IBC's inference and the executor, flattened (planner.grid, ...). They enter each evaluation's cache
+    key and the folder's identity, so evaluations under other defaults are neither reused nor mixed."""
+    from lmls.evaluation.rollout import EvalConfig
+
+    def flat(value: dict, prefix: str = "") -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for k, v in value.items():
+            out |= flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v}
+        return out
+
+    defaults = config_to_dict(EvalConfig(checkpoint=Path(".")))
+    return flat({k: v for k, v in defaults.items() if k not in _PER_CELL})
 
 
 def select_cells(config: BenchConfig) -> list[Cell]:
@@ -486,6 +545,7 @@ def _check_folder(out: Path, config: BenchConfig, write: bool = True) -> None:
     saved_file = out / "bench_config.json"
     identity = {k: v for k, v in config_to_dict(config).items() if k in _IDENTITY}
     identity["task_revisions"] = task_revisions(config)
+    identity |= {f"evaluation.{k}": v for k, v in evaluation_protocol().items()}
     out.mkdir(parents=True, exist_ok=True)
     with locked(out / ".lock"):  # another invocation filling the folder may be writing the file (it read empty once)
         if saved_file.is_file():
@@ -493,10 +553,12 @@ def _check_folder(out: Path, config: BenchConfig, write: bool = True) -> None:
             different = sorted(k for k in identity if saved.get(k) != identity.get(k))
             if different:
                 was = ", ".join(f"{k}={saved.get(k)!r} (now {identity.get(k)!r})" for k in different)
-                raise ConfigError(
-                    f"{saved_file}: these results were made with {was}; pass those values to add to them, "
-                    "or --out to write a new results folder (results are never mixed)"
-                )
+                fix = "pass those values to add to them, or --out to write a new results folder"
+                if any(k.startswith("evaluation.") for k in different):
+                    fix = (
+                        "evaluation.* are lmls eval's defaults, which differ in this version: --out starts a new folder"
+                    )
+                raise ConfigError(f"{saved_file}: these results were made with {was}; {fix} (results are never mixed)")
         if write:
             saved_file.write_text(json.dumps(identity, indent=2) + "\n")
 
@@ -607,11 +669,12 @@ def run_bench(config: BenchConfig) -> Path:
 def plan_bench(config: BenchConfig) -> str:
     """What --plan prints: the chosen cells the folder does not record yet and what each may cost.
 
-    A cell's estimate is the median `cell_seconds` of the folder's recorded runs of the same method, task and
-    demonstration count (else of the same method and task, else of the same method), scaled by the ratio of
-    demonstration counts. Recorded runs include collecting data and building trunks that later cells reuse,
-    and evaluation does not grow with the data, so the estimate errs high; runs that reused another suite's
-    evaluation (under a second) are left out.
+    A cell's estimate is the median `cell_seconds` of the folder's recorded runs of the same method and task at
+    the recorded demonstration count nearest the cell's (else of the same method on any task), scaled by the
+    ratio of demonstration counts, so a 600-demo cell goes by the 400-demo runs rather than by every run.
+    Recorded runs include collecting data and building trunks that later cells reuse, and evaluation does not
+    grow with the data, so the estimate errs high; runs that reused another suite's evaluation (under a second)
+    are left out.
     """
     config = resolve(config)
     cells = select_cells(config)
@@ -622,11 +685,13 @@ def plan_bench(config: BenchConfig) -> str:
     timed = [r for r in runs if r.get("cell_seconds", 0.0) >= 1.0]
 
     def estimate(cell: Cell) -> float | None:
-        for same in (("method", "task", "demos"), ("method", "task"), ("method",)):
+        for same in (("method", "task"), ("method",)):
             alike = [r for r in timed if all(r[k] == getattr(cell, k) for k in same)]
-            seconds = [r["cell_seconds"] * cell.demos / r["demos"] for r in alike]
-            if seconds:
-                return float(np.median(seconds))
+            if alike:
+                nearest = min(alike, key=lambda r: abs(math.log(cell.demos / r["demos"])))["demos"]
+                return float(
+                    np.median([r["cell_seconds"] * cell.demos / nearest for r in alike if r["demos"] == nearest])
+                )
         return None
 
     lines = [f"{config.suite}: {len(cells)} cells to run into {out} (it records {len(runs)})"]

@@ -339,14 +339,16 @@ def evaluate(config: EvalConfig) -> EvalResult:
         disable=not config.progress,
     )
     jobs = range(config.episodes)
-    if config.workers == 1:
+    workers = min(config.workers, config.episodes)  # a process with no episode to run would only cost its start
+    if workers == 1:
         _start_worker(config, camera, out, None)
         results = map(_run_job, jobs)
         pool = None
     else:  # each worker owns a simulator and a controller; episodes are independent of their order
-        threads = max(1, (os.cpu_count() or 1) // config.workers)
+        usable = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+        threads = max(1, usable // workers)  # the cores this process may run on (taskset, a container's cpuset)
         pool = multiprocessing.get_context("spawn").Pool(
-            config.workers, initializer=_start_worker, initargs=(config, camera, out, threads)
+            workers, initializer=_start_worker, initargs=(config, camera, out, threads)
         )
         results = pool.imap_unordered(_run_job, jobs)
     try:
