@@ -59,6 +59,9 @@ def test_smoke_suite_runs_every_method_on_the_same_starts_then_resumes(tmp_path:
     pushes = {r["method"]: r for r in runs if r["task"] == "push" and r["representation"] == "pretrain"}
     assert pushes["distance-only"]["checkpoint"] == pushes["lmls-nodyn"]["checkpoint"]  # one run, planned without F
     assert all("sides" in r for r in runs if r["task"] == "obstacle-push")
+    # every run names its dataset's contents: one per task here, as each task has one dataset
+    digests = {(r["task"], r["dataset_digest"]["data"], r["dataset_digest"]["videos"]) for r in runs}
+    assert len(digests) == len({r["task"] for r in runs}) == 2
     assert record["wall_seconds"] > 0 and record["peak_rss_mb"] > 100
     # the pre-trained trunks never saw the cell's task: push's and obstacle-push's share one without push
     trunks = sorted(p.name for p in (tmp_path / "work" / "trunks").iterdir())

@@ -12,19 +12,23 @@ import pytest
 from lmls import geometry
 from lmls.config_io import config_to_dict
 from lmls.data.dataset import EpisodeDataset
+from lmls.data.inspect import digest
 from lmls.errors import SourceError, UnknownNameError
 from lmls.sources.collect import CollectConfig, collect, episode_seed, record_episode
 from lmls.sources.metaworld_tasks import TASKS, SimTask, make_sim_task
 from lmls.sources.sim_camera import SimCameraConfig, TableTexture
 
 
+def push_config(out: Path) -> CollectConfig:
+    return CollectConfig(
+        task="push", episodes=2, out=out, seed=3, camera=SimCameraConfig(image_size=64), progress=False
+    )
+
+
 @pytest.fixture(scope="module")
 def push_dataset(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, object]:
     out = tmp_path_factory.mktemp("collect") / "push"
-    config = CollectConfig(
-        task="push", episodes=2, out=out, seed=3, camera=SimCameraConfig(image_size=64), progress=False
-    )
-    return out, collect(config)
+    return out, collect(push_config(out))
 
 
 def test_collect_writes_successful_episodes_with_poses(push_dataset: tuple[Path, object]) -> None:
@@ -47,6 +51,12 @@ def test_collect_writes_successful_episodes_with_poses(push_dataset: tuple[Path,
         assert set(np.unique(labels)) <= {0, 1} and labels[-1] == 1  # push grasps the puck
         assert ds.goal_image(episode).shape == (64, 64, 3)
     assert (out / "meta" / "lmls_config.json").is_file()
+
+
+def test_collecting_again_gives_the_same_dataset(push_dataset: tuple[Path, object], tmp_path: Path) -> None:
+    out, _ = push_dataset
+    again = collect(push_config(tmp_path / "again"))
+    assert digest(again.root) == digest(out)  # frames, poses and states, byte for byte
 
 
 def test_the_same_seed_gives_the_same_episode() -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 from collections.abc import Callable
@@ -17,6 +18,7 @@ from lmls.data import lerobot_format as fmt
 from lmls.data import schema
 from lmls.data.dataset import EpisodeDataset
 from lmls.data.episode import Episode
+from lmls.data.inspect import digest
 from lmls.data.writer import DatasetWriter
 from lmls.errors import DatasetError
 
@@ -118,6 +120,22 @@ def test_stats_aggregate_to_the_whole(dataset_root: Path, episodes: list[Episode
     np.testing.assert_allclose(stats["observation.environment_state"]["mean"], everything.mean(0), atol=1e-6)
     np.testing.assert_allclose(stats["observation.environment_state"]["std"], everything.std(0), atol=1e-6)
     np.testing.assert_allclose(stats["observation.environment_state"]["min"], everything.min(0), atol=1e-6)
+
+
+def test_the_digest_tells_the_same_contents_from_changed_ones(tmp_path: Path, episodes: list[Episode]) -> None:
+    first = digest(write_dataset(tmp_path / "a", episodes))
+    assert digest(write_dataset(tmp_path / "b", episodes)) == first  # written again, elsewhere: the same
+    state = episodes[1].extras["observation.environment_state"].copy()
+    state[4, 0] += 1e-3
+    extras = episodes[1].extras | {"observation.environment_state": state}
+    nudged = [episodes[0], dataclasses.replace(episodes[1], extras=extras), episodes[2]]
+    changed = digest(write_dataset(tmp_path / "c", nudged))
+    assert changed["data"] != first["data"] and changed["videos"] == first["videos"]
+    frames = episodes[2].images["wrist"].copy()
+    frames[3] = 255 - frames[3]
+    repainted = [*episodes[:2], dataclasses.replace(episodes[2], images={"wrist": frames})]
+    changed = digest(write_dataset(tmp_path / "d", repainted))
+    assert changed["data"] == first["data"] and changed["videos"] != first["videos"]
 
 
 def test_files_roll_over_when_full(tmp_path: Path) -> None:

@@ -3,21 +3,25 @@
 The summary counts episodes and frames and describes the actions (step lengths,
 per-axis translation, rotation per step) so a user can see whether poses and
 actions are plausible; the PNG shows a few frames (first, middle, goal) of some
-episodes and the 3-D camera trajectories.
+episodes and the 3-D camera trajectories. The digest fingerprints the contents,
+so two collections (on two machines, say) can be checked to be the same.
 """
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
 
 from lmls import geometry
 from lmls.data import schema
 from lmls.data.dataset import EpisodeDataset
 
-__all__ = ["DatasetSummary", "plot_dataset", "summarize"]
+__all__ = ["DatasetSummary", "digest", "plot_dataset", "summarize"]
 
 
 @dataclass
@@ -47,6 +51,7 @@ class DatasetSummary:
     rotation_deg_mean: float
     rotation_deg_max: float
     path_length_m_mean: float
+    digest: dict[str, str]
 
     def as_dict(self) -> dict[str, object]:
         return dict(self.__dict__)
@@ -89,7 +94,32 @@ def summarize(ds: EpisodeDataset) -> DatasetSummary:
         rotation_deg_mean=float(angles.mean()),
         rotation_deg_max=float(angles.max()),
         path_length_m_mean=float(np.mean(paths)),
+        digest=digest(ds.root),
     )
+
+
+def digest(root: Path) -> dict[str, str]:
+    """Fingerprints of a dataset: `data` hashes the values of every frame's columns (poses, actions, states, in
+    column-name order; not the parquet bytes, which name the writer), `videos` the encoded videos byte for byte."""
+    root = Path(root)
+    data = hashlib.sha1()
+    for path in sorted((root / "data").glob("*/*.parquet")):
+        table = pq.read_table(path)
+        for name in sorted(table.column_names):
+            data.update(name.encode())
+            data.update(_column_bytes(table.column(name)))
+    videos = hashlib.sha1()
+    for path in sorted((root / "videos").rglob("*.mp4")):
+        videos.update(str(path.relative_to(root)).encode())
+        videos.update(path.read_bytes())
+    return {"data": data.hexdigest()[:16], "videos": videos.hexdigest()[:16]}
+
+
+def _column_bytes(column: pa.ChunkedArray) -> bytes:
+    array = column.combine_chunks()
+    while pa.types.is_fixed_size_list(array.type) or pa.types.is_list(array.type):
+        array = array.flatten()
+    return np.ascontiguousarray(array.to_numpy(zero_copy_only=False)).tobytes()
 
 
 def plot_dataset(ds: EpisodeDataset, path: Path, episodes: int = 3, trajectories: int = 50) -> Path:

@@ -609,6 +609,7 @@ def _aggregate(runs: list[dict]) -> list[dict]:
 
 def run_bench(config: BenchConfig) -> Path:
     """Runs (or resumes) every cell of the suite; writes results.json, tables.md and plots; returns the folder."""
+    from lmls.data.inspect import digest
     from lmls.evaluation.bench_report import write_report
 
     config = resolve(config)
@@ -635,6 +636,7 @@ def run_bench(config: BenchConfig) -> Path:
                 "rate": info["success_rate"],
                 "ci95": info["ci95"],
                 "eval_base_seed": info["seeds"]["base_seed"],
+                "dataset_digest": digest(dataset),  # a re-collected dataset is the same if these are
                 "checkpoint": str(checkpoint),
                 "eval_dir": info["eval_dir"],
                 "eval_seconds": info["seconds"],
