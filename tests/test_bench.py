@@ -283,6 +283,7 @@ def test_two_invocations_filling_one_folder_keep_each_others_runs(tmp_path: Path
 
     monkeypatch.setattr(bench, "_dataset", lambda config, task, demos: tmp_path / task)
     monkeypatch.setattr(bench, "_train", lambda config, cell, dataset: tmp_path / cell.method)
+    monkeypatch.setattr("lmls.data.inspect.digest", lambda root: {"data": "stub", "videos": "stub"})  # no dataset
 
     def evaluate(config: BenchConfig, cell: bench.Cell, checkpoint: Path) -> dict:
         if cell.method == "lmls":  # meanwhile a second invocation (the bc slice) records its run in the folder

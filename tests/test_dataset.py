@@ -136,6 +136,8 @@ def test_the_digest_tells_the_same_contents_from_changed_ones(tmp_path: Path, ep
     repainted = [*episodes[:2], dataclasses.replace(episodes[2], images={"wrist": frames})]
     changed = digest(write_dataset(tmp_path / "d", repainted))
     assert changed["data"] == first["data"] and changed["videos"] != first["videos"]
+    with pytest.raises(DatasetError, match="does not exist"):
+        digest(tmp_path / "never-written")  # a missing folder is an error, not the digest of nothing
 
 
 def test_files_roll_over_when_full(tmp_path: Path) -> None:

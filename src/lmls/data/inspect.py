@@ -14,12 +14,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import pyarrow as pa
 import pyarrow.parquet as pq
 
 from lmls import geometry
+from lmls.data import lerobot_format as fmt
 from lmls.data import schema
 from lmls.data.dataset import EpisodeDataset
+from lmls.errors import DatasetError
 
 __all__ = ["DatasetSummary", "digest", "plot_dataset", "summarize"]
 
@@ -100,26 +101,23 @@ def summarize(ds: EpisodeDataset) -> DatasetSummary:
 
 def digest(root: Path) -> dict[str, str]:
     """Fingerprints of a dataset: `data` hashes the values of every frame's columns (poses, actions, states, in
-    column-name order; not the parquet bytes, which name the writer), `videos` the encoded videos byte for byte."""
+    column-name order; not the parquet bytes, which name the writer), `videos` the encoded videos byte for byte.
+    A folder that is not a dataset raises DatasetError rather than hashing nothing."""
     root = Path(root)
+    features = fmt.read_info(root)["features"]
     data = hashlib.sha1()
     for path in sorted((root / "data").glob("*/*.parquet")):
         table = pq.read_table(path)
         for name in sorted(table.column_names):
             data.update(name.encode())
-            data.update(_column_bytes(table.column(name)))
+            if name not in features:
+                raise DatasetError(f"{path}: column {name!r} is not among {root / fmt.INFO_PATH}'s features")
+            data.update(fmt.column_to_numpy(table.column(name), features[name]["shape"]).tobytes())
     videos = hashlib.sha1()
     for path in sorted((root / "videos").rglob("*.mp4")):
         videos.update(str(path.relative_to(root)).encode())
         videos.update(path.read_bytes())
     return {"data": data.hexdigest()[:16], "videos": videos.hexdigest()[:16]}
-
-
-def _column_bytes(column: pa.ChunkedArray) -> bytes:
-    array = column.combine_chunks()
-    while pa.types.is_fixed_size_list(array.type) or pa.types.is_list(array.type):
-        array = array.flatten()
-    return np.ascontiguousarray(array.to_numpy(zero_copy_only=False)).tobytes()
 
 
 def plot_dataset(ds: EpisodeDataset, path: Path, episodes: int = 3, trajectories: int = 50) -> Path:
