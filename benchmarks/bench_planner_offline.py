@@ -129,11 +129,11 @@ def main() -> None:
     if args.evals and len(args.evals) != len(args.checkpoints):
         parser.error(f"--evals names {len(args.evals)} folders for {len(args.checkpoints)} checkpoints; give one each")
     rows = []
-    for k, checkpoint in enumerate(args.checkpoints):
+    for checkpoint, eval_dir in zip(args.checkpoints, args.evals or [None] * len(args.checkpoints), strict=True):
         row = measure(checkpoint)
-        if args.evals:
-            row["eval_dir"] = str(args.evals[k])
-            row["end_states"] = end_states(args.evals[k])
+        if eval_dir is not None:
+            row["eval_dir"] = str(eval_dir)
+            row["end_states"] = end_states(eval_dir)
         rows.append(row)
         print(
             f"{row['dataset']}: demo action ranked {row['demo_rank_mean']:.3f} (mean fraction better), "
