@@ -183,6 +183,7 @@ def test_offline_planner_benchmark_scores_the_held_out_episode(checkpoint: Path)
         _, (episode,) = split_episodes(ds.num_episodes, 0.1, 0)  # the run's one held-out episode
         frames = [ds.image(int(episode), t) for t in range(ds.episode_length(int(episode)))]
         actions = torch.from_numpy(ds.actions(int(episode))).float()
+        labels = ds.gripper_labels(int(episode))[:-1]  # at each transition's first frame
     with torch.no_grad():
         embedded = torch.cat([controller.model.head(controller.images(frame)) for frame in frames])
         predicted = controller.model.dynamics(embedded[:-1], actions)
@@ -191,6 +192,12 @@ def test_offline_planner_benchmark_scores_the_held_out_episode(checkpoint: Path)
     assert row["next_cos"] == pytest.approx(float(cos(embedded[:-1], embedded[1:], dim=1).mean()), abs=1e-4)
     assert row["predicted_next_cos"] == pytest.approx(float(cos(predicted, embedded[1:], dim=1).mean()), abs=1e-4)
     assert 0 <= row["demo_rank_mean"] < 1 and row["cos_to_goal"][-1] == 1.0
+    counts = {"open": int((labels == 0).sum()), "closed": int((labels == 1).sum())}
+    phases = row["translation_agreement_by_phase"]
+    assert {name: group["transitions"] for name, group in phases.items()} == {k: n for k, n in counts.items() if n}
+    unit = torch.nn.functional.normalize
+    chance = float((unit(actions[:, :3], dim=1) @ unit(controller.candidates[:, :3], dim=1).T).mean())
+    assert row["translation_agreement_chance"] == pytest.approx(chance, abs=1e-5)
 
 
 def test_distance_only_planner_names_a_missing_dataset(checkpoint: Path, tmp_path: Path) -> None:
