@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import shutil
 from dataclasses import asdict, replace
@@ -31,6 +32,7 @@ from lmls.evaluation.bench import (
 )
 from lmls.evaluation.bench_report import write_report
 from lmls.file_lock import locked
+from lmls.models.weights import TrunkWeights
 
 
 def test_smoke_suite_runs_every_method_on_the_same_starts_then_resumes(tmp_path: Path) -> None:
@@ -66,6 +68,11 @@ def test_smoke_suite_runs_every_method_on_the_same_starts_then_resumes(tmp_path:
     # the pre-trained trunks never saw the cell's task: push's and obstacle-push's share one without push
     trunks = sorted(p.name for p in (tmp_path / "work" / "trunks").iterdir())
     assert trunks == ["pick-place+door-open+dial-turn-1demos-2steps-32px-tilt15"]
+    # every run on it names the trunk file's contents; the random-init trunk has no file to name
+    trunk = tmp_path / "work" / "trunks" / trunks[0] / "trunk.safetensors"
+    expected = hashlib.sha1(trunk.read_bytes()).hexdigest()[:16]
+    assert {r.get("trunk_digest") for r in runs if r["representation"] == "pretrain"} == {expected}
+    assert [r.get("trunk_digest") for r in runs if r["representation"] == "random"] == [None]
     # the paper's push runs on push-correct, every dataset with the camera pitched 15 degrees (and evaluation too)
     data = sorted(p.name for p in (tmp_path / "work" / "data").iterdir())
     assert "push-correct-4-32px-tilt15" in data and not any(n.startswith("push-4") for n in data)
@@ -283,6 +290,7 @@ def test_two_invocations_filling_one_folder_keep_each_others_runs(tmp_path: Path
 
     monkeypatch.setattr(bench, "_dataset", lambda config, task, demos: tmp_path / task)
     monkeypatch.setattr(bench, "_train", lambda config, cell, dataset: tmp_path / cell.method)
+    monkeypatch.setattr(bench, "_trunk", lambda config, cell: (TrunkWeights.RANDOM, None))  # nothing to pre-train
     monkeypatch.setattr("lmls.data.inspect.digest", lambda root: {"data": "stub", "videos": "stub"})  # no dataset
 
     def evaluate(config: BenchConfig, cell: bench.Cell, checkpoint: Path) -> dict:

@@ -256,6 +256,11 @@ def _digest(value: object) -> str:
     return hashlib.sha1(json.dumps(value, sort_keys=True, default=str).encode()).hexdigest()[:8]
 
 
+def _file_digest(path: Path) -> str:
+    """The first 16 hex digits of the file's SHA-1: a rebuilt trunk is the same file if these are."""
+    return hashlib.sha1(path.read_bytes()).hexdigest()[:16]
+
+
 def _tilt_tag(config: BenchConfig) -> str:
     return f"-tilt{config.tilt:g}" if config.tilt else ""
 
@@ -627,6 +632,7 @@ def run_bench(config: BenchConfig) -> Path:
         t0 = time.perf_counter()
         dataset = _dataset(config, cell.task, cell.demos)
         checkpoint = _train(config, cell, dataset)
+        _, trunk = _trunk(config, cell)  # built by _train; None for the random-init trunk
         info = _evaluate(config, cell, checkpoint)
         done.append(
             {
@@ -637,6 +643,7 @@ def run_bench(config: BenchConfig) -> Path:
                 "ci95": info["ci95"],
                 "eval_base_seed": info["seeds"]["base_seed"],
                 "dataset_digest": digest(dataset),  # a re-collected dataset is the same if these are
+                **({"trunk_digest": _file_digest(trunk)} if trunk is not None and trunk.is_file() else {}),
                 "checkpoint": str(checkpoint),
                 "eval_dir": info["eval_dir"],
                 "eval_seconds": info["seconds"],
