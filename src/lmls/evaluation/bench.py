@@ -123,6 +123,8 @@ class BenchConfig:
     """Run only the suite's cells with these demonstration counts (default: all)."""
     representations: tuple[str, ...] = ()
     """Run only the suite's cells with these trunks (pretrain, random, file; default: all)."""
+    train_seeds: tuple[int, ...] = ()
+    """Run only these training seeds, each below --seeds (default: all; one seed per core or machine)."""
     redo: bool = False
     """Recompute the chosen cells that the results folder already records (default: keep and skip them, so a
     committed results folder in a fresh clone resumes where it stopped, without the --work cache)."""
@@ -458,6 +460,7 @@ _FILTERS = {
     "methods": "method",
     "demos": "demos",
     "representations": "representation",
+    "train_seeds": "seed",
 }  # option -> the Cell field it filters
 # How the suite runs, not what it measures (seeds: how many of each cell's seeds to run; runs are keyed by seed).
 _HOW = ("out", "work", "seeds", "redo", "workers", "progress", "plan")
@@ -526,9 +529,10 @@ def select_cells(config: BenchConfig) -> list[Cell]:
         offered = list(dict.fromkeys(getattr(c, field_name) for c in cells))
         unknown = [w for w in wanted if w not in offered]
         if unknown:
+            within = f" with --seeds {config.seeds}" if field_name == "seed" else ""
             raise ConfigError(
-                f"--{name} {' '.join(map(str, unknown))}: not in suite {config.suite}; "
-                f"its {name} are {', '.join(map(str, offered))}"
+                f"--{name.replace('_', '-')} {' '.join(map(str, unknown))}: not in suite {config.suite}{within}; "
+                f"its {name.replace('_', ' ')} are {', '.join(map(str, offered))}"
             )
         if wanted:
             cells = [c for c in cells if getattr(c, field_name) in wanted]
