@@ -210,7 +210,8 @@ def test_cell_filters_choose_cells_and_refuse_names_the_suite_lacks() -> None:
         select_cells(resolve(BenchConfig("scaling", demos=(300,))))
     seed_two = select_cells(resolve(BenchConfig("scaling", tasks=("push",), demos=(400,), train_seeds=(2,))))
     assert [(c.method, c.seed) for c in seed_two] == [("lmls", 2), ("bc", 2), ("ibc", 2)]
-    with pytest.raises(ConfigError, match="--train-seeds 3: not in suite scaling with --seeds 3; its train seeds are 0"):
+    refused = "--train-seeds 3: not in suite scaling with --seeds 3; its train seeds are 0, 1, 2"
+    with pytest.raises(ConfigError, match=refused):
         select_cells(resolve(BenchConfig("scaling", train_seeds=(3,))))
 
 
