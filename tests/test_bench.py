@@ -332,20 +332,22 @@ def test_plan_lists_the_cells_left_with_estimates_from_the_folders_runs_and_runs
     saved = (out / "bench_config.json").read_text()
     runs = [run("lmls", 100, 0, 600.0), run("lmls", 100, 1, 1200.0), run("bc", 100, 0, 0.2)]  # bc reused: no time
     runs.append(run("lmls", 50, 0, 60.0))  # not the recorded count nearest 200 demos: it does not count there
+    runs.append(run("bc", 50, 0, 600.0) | {"eval_seconds": 300.0})  # the evaluation does not grow with the data
     (out / "results.json").write_text(json.dumps({"runs": runs}))
     lines = plan_bench(config).splitlines()
-    assert lines[0] == f"scaling: 5 cells to run into {out} (it records 4)"
+    assert lines[0] == f"scaling: 5 cells to run into {out} (it records 5)"
     rows = [line.split() for line in lines[2:-1]]
     assert [(r[1], r[2], r[4], r[5]) for r in rows] == [
-        ("100", "bc", "1", "?"),
+        ("100", "bc", "1", "15"),  # the 50-demo run's 300 s of training, doubled, and its 300 s of evaluation
         ("200", "lmls", "0", "30"),  # the median 900 s of the 100-demo runs (the nearest), doubled for twice the data
         ("200", "lmls", "1", "30"),
-        ("200", "bc", "0", "?"),
-        ("200", "bc", "1", "?"),
+        ("200", "bc", "0", "25"),  # 300 s of training times 4, and the same evaluation
+        ("200", "bc", "1", "25"),
     ]
-    assert (
-        lines[-1] == "about 1.0 h of the recorded runs' machine; 3 cells have no recorded run of their method to go by"
-    )
+    assert lines[-1] == "about 2.1 h of the recorded runs' machine"
+    runs[-1].pop("eval_seconds")  # a run from before evaluations were timed: all of it grows with the data
+    (out / "results.json").write_text(json.dumps({"runs": runs}))
+    assert [line.split()[5] for line in plan_bench(config).splitlines()[2:-1]] == ["20", "30", "30", "40", "40"]
     assert (out / "bench_config.json").read_text() == saved and sorted(p.name for p in out.iterdir()) == [
         ".lock",
         "bench_config.json",

@@ -683,11 +683,11 @@ def plan_bench(config: BenchConfig) -> str:
     """What --plan prints: the chosen cells the folder does not record yet and what each may cost.
 
     A cell's estimate is the median `cell_seconds` of the folder's recorded runs of the same method and task at
-    the recorded demonstration count nearest the cell's (else of the same method on any task), scaled by the
-    ratio of demonstration counts, so a 600-demo cell goes by the 400-demo runs rather than by every run.
-    Recorded runs include collecting data and building trunks that later cells reuse, and evaluation does not
-    grow with the data, so the estimate errs high; runs that reused another suite's evaluation (under a second)
-    are left out.
+    the recorded demonstration count nearest the cell's (else of the same method on any task), their training
+    part scaled by the ratio of demonstration counts and their evaluation (`eval_seconds`, which does not grow
+    with the data) not, so a 600-demo cell goes by the 400-demo runs rather than by every run. Recorded runs
+    include collecting data and building trunks that later cells reuse, so the estimate errs high; runs that
+    reused another suite's evaluation (under a second) are left out.
     """
     config = resolve(config)
     cells = select_cells(config)
@@ -702,10 +702,12 @@ def plan_bench(config: BenchConfig) -> str:
             alike = [r for r in timed if all(r[k] == getattr(cell, k) for k in same)]
             if alike:
                 nearest = min(alike, key=lambda r: abs(math.log(cell.demos / r["demos"])))["demos"]
-                return float(
-                    np.median([r["cell_seconds"] * cell.demos / nearest for r in alike if r["demos"] == nearest])
-                )
+                return float(np.median([scaled(r, cell.demos / nearest) for r in alike if r["demos"] == nearest]))
         return None
+
+    def scaled(run: dict, ratio: float) -> float:
+        evaluation = min(run.get("eval_seconds", 0.0), run["cell_seconds"])  # runs before it was recorded: none
+        return (run["cell_seconds"] - evaluation) * ratio + evaluation
 
     lines = [f"{config.suite}: {len(cells)} cells to run into {out} (it records {len(runs)})"]
     if cells:
