@@ -348,6 +348,11 @@ def test_plan_lists_the_cells_left_with_estimates_from_the_folders_runs_and_runs
     runs[-1].pop("eval_seconds")  # a run from before evaluations were timed: all of it grows with the data
     (out / "results.json").write_text(json.dumps({"runs": runs}))
     assert [line.split()[5] for line in plan_bench(config).splitlines()[2:-1]] == ["20", "30", "30", "40", "40"]
+    (out / "results.json").write_text(json.dumps({"runs": runs[:-1]}))  # bc's only timed run gone: bc has no estimate
+    assert (
+        plan_bench(config).splitlines()[-1]
+        == "about 1.0 h of the recorded runs' machine; 3 cells have no recorded run of their method to go by"
+    )
     assert (out / "bench_config.json").read_text() == saved and sorted(p.name for p in out.iterdir()) == [
         ".lock",
         "bench_config.json",
