@@ -697,6 +697,10 @@ def plan_bench(config: BenchConfig) -> str:
     cells = _to_run(config, cells, runs)
     timed = [r for r in runs if r.get("cell_seconds", 0.0) >= 1.0]
 
+    def scaled(run: dict, ratio: float) -> float:
+        evaluation = min(run.get("eval_seconds", 0.0), run["cell_seconds"])  # runs before it was recorded: none
+        return (run["cell_seconds"] - evaluation) * ratio + evaluation
+
     def estimate(cell: Cell) -> float | None:
         for same in (("method", "task"), ("method",)):
             alike = [r for r in timed if all(r[k] == getattr(cell, k) for k in same)]
@@ -704,10 +708,6 @@ def plan_bench(config: BenchConfig) -> str:
                 nearest = min(alike, key=lambda r: abs(math.log(cell.demos / r["demos"])))["demos"]
                 return float(np.median([scaled(r, cell.demos / nearest) for r in alike if r["demos"] == nearest]))
         return None
-
-    def scaled(run: dict, ratio: float) -> float:
-        evaluation = min(run.get("eval_seconds", 0.0), run["cell_seconds"])  # runs before it was recorded: none
-        return (run["cell_seconds"] - evaluation) * ratio + evaluation
 
     lines = [f"{config.suite}: {len(cells)} cells to run into {out} (it records {len(runs)})"]
     if cells:
