@@ -60,6 +60,8 @@ def test_smoke_suite_runs_every_method_on_the_same_starts_then_resumes(tmp_path:
         )
     pushes = {r["method"]: r for r in runs if r["task"] == "push" and r["representation"] == "pretrain"}
     assert pushes["distance-only"]["checkpoint"] == pushes["lmls-nodyn"]["checkpoint"]  # one run, planned without F
+    # every run trained from scratch but that one, which found lmls-nodyn's run finished (nothing left to train)
+    assert [r["method"] for r in runs if r["resumed_from_epoch"]] == ["distance-only"]
     assert all("sides" in r for r in runs if r["task"] == "obstacle-push")
     # every run names its dataset's contents: one per task here, as each task has one dataset
     digests = {(r["task"], r["dataset_digest"]["data"], r["dataset_digest"]["videos"]) for r in runs}
@@ -294,7 +296,7 @@ def test_two_invocations_filling_one_folder_keep_each_others_runs(tmp_path: Path
     from lmls.evaluation import bench
 
     monkeypatch.setattr(bench, "_dataset", lambda config, task, demos: tmp_path / task)
-    monkeypatch.setattr(bench, "_train", lambda config, cell, dataset: tmp_path / cell.method)
+    monkeypatch.setattr(bench, "_train", lambda config, cell, dataset: (tmp_path / cell.method, 0))
     monkeypatch.setattr(bench, "_trunk", lambda config, cell: (TrunkWeights.RANDOM, None))  # nothing to pre-train
     monkeypatch.setattr("lmls.data.inspect.digest", lambda root: {"data": "stub", "videos": "stub"})  # no dataset
 
@@ -317,6 +319,32 @@ def test_two_invocations_filling_one_folder_keep_each_others_runs(tmp_path: Path
     assert record["finished_cells"] == 2 and record["suite_cells"] == 5 * 4 * 3  # the suite's default 3 seeds
 
 
+def test_a_resumed_run_reports_the_epoch_it_went_on_from(tmp_path: Path, monkeypatch) -> None:
+    def killed(config, settings, out, encoder, augment, common) -> None:
+        (out / "checkpoints" / "last").mkdir(parents=True)
+        (out / "checkpoints" / "last" / "config.json").write_text(json.dumps({"epoch": 2}))
+        raise RuntimeError("killed after its second epoch")
+
+    def rest(config, settings, out, encoder, augment, common) -> None:
+        (out / "checkpoints" / "last" / "config.json").write_text(json.dumps({"epoch": settings["epochs"]}))
+
+    def never(*args) -> None:
+        raise AssertionError("a finished run is trained again")
+
+    monkeypatch.setattr(bench, "_trunk", lambda config, cell: (TrunkWeights.RANDOM, None))
+    config = resolve(BenchConfig("scaling", work=tmp_path / "work", bc_epochs=5, progress=False))
+    budget = bench.TRAINERS.get("bc").budget
+    cell, dataset = Cell("bc", "push", 50, "random", 0), tmp_path / "push-correct-50"
+    monkeypatch.setattr(bench.TRAINERS, "get", lambda name: bench.BenchMethod(budget, killed))
+    with pytest.raises(RuntimeError, match="killed"):
+        bench._train(config, cell, dataset)
+    monkeypatch.setattr(bench.TRAINERS, "get", lambda name: bench.BenchMethod(budget, rest))
+    checkpoint, reached = bench._train(config, cell, dataset)
+    assert reached == 2 and json.loads((checkpoint / "config.json").read_text())["epoch"] == 5
+    monkeypatch.setattr(bench.TRAINERS, "get", lambda name: bench.BenchMethod(budget, never))
+    assert bench._train(config, cell, dataset) == (checkpoint, 5)  # reused whole: nothing left to train
+
+
 def test_plan_lists_the_cells_left_with_estimates_from_the_folders_runs_and_runs_nothing(tmp_path: Path) -> None:
     out = tmp_path / "results"
     config = BenchConfig("scaling", out=out, tasks=("push",), methods=("lmls", "bc"), demos=(100, 200), seeds=2)
@@ -332,10 +360,11 @@ def test_plan_lists_the_cells_left_with_estimates_from_the_folders_runs_and_runs
     saved = (out / "bench_config.json").read_text()
     runs = [run("lmls", 100, 0, 600.0), run("lmls", 100, 1, 1200.0), run("bc", 100, 0, 0.2)]  # bc reused: no time
     runs.append(run("lmls", 50, 0, 60.0))  # not the recorded count nearest 200 demos: it does not count there
+    runs.append(run("bc", 50, 1, 60.0) | {"resumed_from_epoch": 190})  # timed only after a resume: not counted
     runs.append(run("bc", 50, 0, 600.0) | {"eval_seconds": 300.0})  # the evaluation does not grow with the data
     (out / "results.json").write_text(json.dumps({"runs": runs}))
     lines = plan_bench(config).splitlines()
-    assert lines[0] == f"scaling: 5 cells to run into {out} (it records 5)"
+    assert lines[0] == f"scaling: 5 cells to run into {out} (it records 6)"
     rows = [line.split() for line in lines[2:-1]]
     assert [(r[1], r[2], r[4], r[5]) for r in rows] == [
         ("100", "bc", "1", "15"),  # the 50-demo run's 300 s of training, doubled, and its 300 s of evaluation
@@ -348,7 +377,7 @@ def test_plan_lists_the_cells_left_with_estimates_from_the_folders_runs_and_runs
     runs[-1].pop("eval_seconds")  # a run from before evaluations were timed: all of it grows with the data
     (out / "results.json").write_text(json.dumps({"runs": runs}))
     assert [line.split()[5] for line in plan_bench(config).splitlines()[2:-1]] == ["20", "30", "30", "40", "40"]
-    (out / "results.json").write_text(json.dumps({"runs": runs[:-1]}))  # bc's only timed run gone: bc has no estimate
+    (out / "results.json").write_text(json.dumps({"runs": runs[:-1]}))  # bc's timed run gone, its resumed one kept
     assert (
         plan_bench(config).splitlines()[-1]
         == "about 1.0 h of the recorded runs' machine; 3 cells have no recorded run of their method to go by"

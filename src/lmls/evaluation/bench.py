@@ -325,8 +325,12 @@ def _trunk(config: BenchConfig, cell: Cell) -> tuple[TrunkWeights, Path | None]:
     return TrunkWeights.LMLS, trunk
 
 
-def _train(config: BenchConfig, cell: Cell, dataset: Path) -> Path:
-    """Trains the cell's method (or reuses a finished run); returns the checkpoint to evaluate."""
+def _train(config: BenchConfig, cell: Cell, dataset: Path) -> tuple[Path, int]:
+    """Trains the cell's method (or reuses a finished run).
+
+    Returns the checkpoint to evaluate and the epoch the run had reached before this call: 0 for a fresh run,
+    an earlier invocation's last epoch for a resumed one (whose `cell_seconds` then covers only the rest).
+    """
     from lmls.models.encoder import EncoderConfig
     from lmls.training.augment import AugmentConfig
 
@@ -342,11 +346,11 @@ def _train(config: BenchConfig, cell: Cell, dataset: Path) -> Path:
     out = config.work / "runs" / f"{dataset.name}-{method}-s{cell.seed}-{_digest(settings)}"
     last = out / "checkpoints" / "last" / "config.json"
     # epoch-based runs resume to their budget; a step-based (IQL) run is finished once it has a checkpoint
-    finished = last.is_file() and json.loads(last.read_text())["epoch"] >= budget.get("epochs", 0)
-    if not finished:
+    reached = int(json.loads(last.read_text())["epoch"]) if last.is_file() else 0
+    if not (last.is_file() and reached >= budget.get("epochs", 0)):
         trainer.train(config, settings, out, encoder, augment, common)
     best = out / "checkpoints" / "best"
-    return best if (best / "config.json").is_file() else out / "checkpoints" / "last"
+    return (best if (best / "config.json").is_file() else out / "checkpoints" / "last"), reached
 
 
 def _train_lmls(config: BenchConfig, s: dict, out: Path, encoder: Any, augment: Any, common: dict) -> None:
@@ -635,7 +639,7 @@ def run_bench(config: BenchConfig) -> Path:
     for cell in cells:
         t0 = time.perf_counter()
         dataset = _dataset(config, cell.task, cell.demos)
-        checkpoint = _train(config, cell, dataset)
+        checkpoint, reached = _train(config, cell, dataset)
         _, trunk = _trunk(config, cell)  # built by _train; None for the random-init trunk
         info = _evaluate(config, cell, checkpoint)
         done.append(
@@ -652,6 +656,7 @@ def run_bench(config: BenchConfig) -> Path:
                 "eval_dir": info["eval_dir"],
                 "eval_seconds": info["seconds"],
                 "cell_seconds": time.perf_counter() - t0,
+                "resumed_from_epoch": reached,  # > 0: cell_seconds covers only what this invocation trained
                 **({"sides": _sides(info["records"])} if cell.task == "obstacle-push" else {}),
             }
         )
@@ -687,7 +692,8 @@ def plan_bench(config: BenchConfig) -> str:
     part scaled by the ratio of demonstration counts and their evaluation (`eval_seconds`, which does not grow
     with the data) not, so a 600-demo cell goes by the 400-demo runs rather than by every run. Recorded runs
     include collecting data and building trunks that later cells reuse, so the estimate errs high; runs that
-    reused another suite's evaluation (under a second) are left out.
+    reused another suite's evaluation (under a second) are left out, and so are runs that went on from an
+    earlier invocation's training (`resumed_from_epoch` > 0: resumed or reused, their time is only the rest).
     """
     config = resolve(config)
     cells = select_cells(config)
@@ -695,7 +701,7 @@ def plan_bench(config: BenchConfig) -> str:
     _check_folder(out, config, write=False)
     runs = _earlier(out).get("runs", [])
     cells = _to_run(config, cells, runs)
-    timed = [r for r in runs if r.get("cell_seconds", 0.0) >= 1.0]
+    timed = [r for r in runs if r.get("cell_seconds", 0.0) >= 1.0 and not r.get("resumed_from_epoch")]
 
     def scaled(run: dict, ratio: float) -> float:
         evaluation = min(run.get("eval_seconds", 0.0), run["cell_seconds"])  # runs before it was recorded: none
