@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import shutil
 from dataclasses import asdict, replace
 from pathlib import Path
@@ -30,7 +31,7 @@ from lmls.evaluation.bench import (
     sim_task,
     task_revisions,
 )
-from lmls.evaluation.bench_report import write_report
+from lmls.evaluation.bench_report import differing_inputs, write_report
 from lmls.file_lock import locked
 from lmls.models.weights import TrunkWeights
 
@@ -292,6 +293,47 @@ def test_tables_follow_the_papers_layout(tmp_path: Path) -> None:
     assert (tmp_path / "success_vs_demos.png").stat().st_size > 0
 
 
+def test_runs_of_one_group_on_different_files_are_listed(tmp_path: Path) -> None:
+    def run(method: str, seed: int, trunk: str | None, data: str = "d1", demos: int = 600) -> dict:
+        return {
+            "method": method,
+            "task": "push",
+            "demos": demos,
+            "representation": "pretrain",
+            "seed": seed,
+            "dataset_digest": {"data": data, "videos": "v1"},
+            **({"trunk_digest": trunk} if trunk else {}),  # None: a run from before trunk_digest
+        }
+
+    same = [run("lmls", 0, None), run("lmls", 1, "t1"), run("bc", 0, "t1"), run("ibc", 0, "t1")]
+    assert differing_inputs(same) == []  # a missing digest is not a difference
+    rebuilt = [*same, run("bc", 1, "t2")]
+    assert differing_inputs(rebuilt) == [
+        "- trunk of push, pretrain: t1 (3 runs: bc 600 s0, ibc 600 s0, lmls 600 s1); t2 (1 run: bc 600 s1)"
+    ]
+    assert differing_inputs([*same, run("bc", 2, "t1", data="d2")]) == [
+        "- dataset of push, 600 demos: d1/v1 (4 runs: bc 600 s0, ibc 600 s0, lmls 600 s0, lmls 600 s1); "
+        "d2/v1 (1 run: bc 600 s2)"
+    ]
+    assert differing_inputs([*same, run("bc", 2, "t1", data="d2", demos=400)]) == []  # another count: another dataset
+    record = {
+        "suite": "scaling",
+        "finished_cells": 5,
+        "machine": {"platform": "test", "cpus": 2},
+        "wall_seconds": 60.0,
+        "peak_rss_mb": 500.0,
+        "config": {"representation": "pretrain", "image_size": 128, "pool_grid": 4, "stride": 2, "seeds": 1}
+        | {"episodes": 20, "max_steps": 150},
+        "runs": rebuilt,
+        "aggregates": [],
+    }
+    write_report(tmp_path, record)
+    tables = (tmp_path / "tables.md").read_text()
+    assert "## Inputs that differ between runs" in tables and "t2 (1 run: bc 600 s1)" in tables
+    write_report(tmp_path, record | {"runs": same})
+    assert "Inputs that differ" not in (tmp_path / "tables.md").read_text()
+
+
 def test_two_invocations_filling_one_folder_keep_each_others_runs(tmp_path: Path, monkeypatch) -> None:
     from lmls.evaluation import bench
 
@@ -317,6 +359,31 @@ def test_two_invocations_filling_one_folder_keep_each_others_runs(tmp_path: Path
     record = json.loads((tmp_path / "results" / "results.json").read_text())
     assert sorted((r["method"], r["successes"]) for r in record["runs"]) == [("bc", 1), ("lmls", 3)]
     assert record["finished_cells"] == 2 and record["suite_cells"] == 5 * 4 * 3  # the suite's default 3 seeds
+
+
+def test_a_run_on_a_trunk_rebuilt_differently_is_warned_about(tmp_path: Path, monkeypatch, caplog) -> None:
+    from lmls.evaluation import bench
+
+    def trunk(config: BenchConfig, cell: bench.Cell) -> tuple[TrunkWeights, Path]:
+        path = tmp_path / f"trunk-s{cell.seed}.safetensors"  # seed 1's cell finds a trunk rebuilt elsewhere
+        path.write_bytes(b"rebuilt" if cell.seed == 1 else b"first")
+        return TrunkWeights.LMLS, path
+
+    monkeypatch.setattr(bench, "_dataset", lambda config, task, demos: tmp_path / task)
+    monkeypatch.setattr(bench, "_train", lambda config, cell, dataset: (tmp_path / f"{cell.method}{cell.seed}", 0))
+    monkeypatch.setattr(bench, "_trunk", trunk)
+    monkeypatch.setattr("lmls.data.inspect.digest", lambda root: {"data": "stub", "videos": "stub"})
+    evaluation = {"episodes": 4, "successes": 1, "success_rate": 0.25, "ci95": [0.1, 0.9], "seconds": 1.0}
+    evaluation |= {"seeds": {"base_seed": 1000}, "eval_dir": str(tmp_path / "eval"), "records": []}
+    monkeypatch.setattr(bench, "_evaluate", lambda config, cell, checkpoint: evaluation)
+    caplog.set_level(logging.WARNING, logger="lmls.evaluation.bench")
+    config = BenchConfig("table1", out=tmp_path / "results", tasks=("push",), methods=("bc",), seeds=2)
+    run_bench(replace(config, progress=False))
+    warned = [r.getMessage() for r in caplog.records if "different digests" in r.getMessage()]
+    assert len(warned) == 1 and "trunk of push, pretrain" in warned[0] and "(1 run: bc 100 s1)" in warned[0]
+    assert (
+        "bc 100 s1" in (tmp_path / "results" / "tables.md").read_text().split("## Inputs that differ between runs")[1]
+    )
 
 
 def test_a_resumed_run_reports_the_epoch_it_went_on_from(tmp_path: Path, monkeypatch) -> None:

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import math
 import os
 import platform
@@ -51,6 +52,8 @@ from lmls.evaluation.statistics import wilson_interval
 from lmls.file_lock import locked
 from lmls.models.weights import TrunkWeights
 from lmls.registry import Registry
+
+log = logging.getLogger(__name__)
 
 __all__ = ["SUITES", "BenchConfig", "Cell", "run_bench", "run_key", "select_cells", "sim_task"]
 
@@ -623,7 +626,7 @@ def _aggregate(runs: list[dict]) -> list[dict]:
 def run_bench(config: BenchConfig) -> Path:
     """Runs (or resumes) every cell of the suite; writes results.json, tables.md and plots; returns the folder."""
     from lmls.data.inspect import digest
-    from lmls.evaluation.bench_report import write_report
+    from lmls.evaluation.bench_report import differing_inputs, write_report
 
     config = resolve(config)
     cells = select_cells(config)
@@ -678,6 +681,13 @@ def run_bench(config: BenchConfig) -> Path:
             }
             (out / "results.json").write_text(json.dumps(record, indent=2) + "\n")
             write_report(out, record)  # after every cell, so a long suite can be read while it runs
+            for line in sorted(set(differing_inputs(runs)) - set(differing_inputs(latest.get("runs", [])))):
+                log.warning(
+                    "%s: the runs of one group now record different digests, %s (tables.md lists them under "
+                    "'Inputs that differ between runs')",
+                    out / "results.json",
+                    line[2:],
+                )
         started = time.perf_counter()  # the next write adds only the time since this one
     if not cells and earlier:
         write_report(out, earlier)  # every chosen cell was recorded: only the report is refreshed

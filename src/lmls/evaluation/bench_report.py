@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-__all__ = ["PAPER", "write_report"]
+__all__ = ["PAPER", "differing_inputs", "write_report"]
 
 TASK_NAMES = {
     "push": "Pushing",
@@ -161,6 +161,34 @@ def _all_groups(rows: list[dict]) -> list[str]:
     return lines
 
 
+def differing_inputs(runs: list[dict]) -> list[str]:
+    """Where the folder's runs record more than one digest for what should be one input: a dataset
+    (task, demos) or a trunk (task, representation). A dataset re-collected or a trunk rebuilt from the same
+    config on another machine is bit-for-bit the same on some CPUs and not on others (floating-point kernels
+    differ), so the runs of such a group compared methods on equal recipes, not on one file. Runs that
+    predate a digest are not counted; a digest's runs are named where they are few."""
+    groups: dict[tuple[str, str], dict[str, list[str]]] = {}
+    for run in runs:
+        label = f"{run['method']} {run['demos']} s{run['seed']}"
+        data = run.get("dataset_digest")
+        if data:
+            key = ("dataset", f"{run['task']}, {run['demos']} demos")
+            groups.setdefault(key, {}).setdefault("/".join(data[k] for k in sorted(data)), []).append(label)
+        if run.get("trunk_digest"):
+            key = ("trunk", f"{run['task']}, {run['representation']}")
+            groups.setdefault(key, {}).setdefault(run["trunk_digest"], []).append(label)
+
+    def named(labels: list[str]) -> str:
+        count = f"{len(labels)} run{'s' * (len(labels) > 1)}"
+        return f"{count}: {', '.join(sorted(labels))}" if len(labels) <= 5 else count
+
+    lines = []
+    for (kind, name), digests in sorted(groups.items()):
+        if len(digests) > 1:
+            lines.append(f"- {kind} of {name}: " + "; ".join(f"{d} ({named(v)})" for d, v in sorted(digests.items())))
+    return lines
+
+
 def _plots(out: Path, rows: list[dict]) -> list[str]:
     import matplotlib
 
@@ -249,6 +277,18 @@ def write_report(out: Path, record: dict) -> Path:
     if layout is not None:
         lines += [*layout(rows, record), ""]
     lines += ["## Every group", "", *_all_groups(rows), ""]
+    differing = differing_inputs(record.get("runs", []))
+    if differing:
+        lines += [
+            "## Inputs that differ between runs",
+            "",
+            "These groups' runs record more than one digest (`dataset_digest`, `trunk_digest`): the same config "
+            "rebuilt on another machine gave a different file, so their methods were compared on equal recipes, "
+            "not on one file.",
+            "",
+            *differing,
+            "",
+        ]
     for name in _plots(out, rows):
         lines += [f"![{name}]({name})", ""]
     path = out / "tables.md"
