@@ -249,6 +249,16 @@ def test_suites_cover_the_paper_and_default_to_its_statistics() -> None:
     }
 
 
+# What write_report reads of a results record besides its runs and aggregates.
+REPORT_BASE = {
+    "machine": {"platform": "test", "cpus": 2},
+    "wall_seconds": 60.0,
+    "peak_rss_mb": 500.0,
+    "config": {"representation": "pretrain", "image_size": 128, "pool_grid": 4, "stride": 2, "seeds": 1}
+    | {"episodes": 20, "max_steps": 150},
+}
+
+
 def test_tables_follow_the_papers_layout(tmp_path: Path) -> None:
     def row(method: str, task: str, successes: int, representation: str = "pretrain", **extra: object) -> dict:
         return {
@@ -266,14 +276,7 @@ def test_tables_follow_the_papers_layout(tmp_path: Path) -> None:
             **extra,
         }
 
-    base = {
-        "finished_cells": 3,
-        "machine": {"platform": "test", "cpus": 2},
-        "wall_seconds": 60.0,
-        "peak_rss_mb": 500.0,
-        "config": {"representation": "pretrain", "image_size": 128, "pool_grid": 4, "stride": 2, "seeds": 1}
-        | {"episodes": 20, "max_steps": 150},
-    }
+    base = REPORT_BASE | {"finished_cells": 3}
     write_report(tmp_path, {**base, "suite": "table1", "aggregates": [row("lmls", "push", 9), row("bc", "push", 4)]})
     tables = (tmp_path / "tables.md").read_text()
     assert "| Pushing | 9/20 (45%, 10–50) (85%) | 4/20 (20%, 10–50) (70%) | — (70%) | — (65%) | — (—) |" in tables
@@ -316,17 +319,7 @@ def test_runs_of_one_group_on_different_files_are_listed(tmp_path: Path) -> None
         "d2/v1 (1 run: bc 600 s2)"
     ]
     assert differing_inputs([*same, run("bc", 2, "t1", data="d2", demos=400)]) == []  # another count: another dataset
-    record = {
-        "suite": "scaling",
-        "finished_cells": 5,
-        "machine": {"platform": "test", "cpus": 2},
-        "wall_seconds": 60.0,
-        "peak_rss_mb": 500.0,
-        "config": {"representation": "pretrain", "image_size": 128, "pool_grid": 4, "stride": 2, "seeds": 1}
-        | {"episodes": 20, "max_steps": 150},
-        "runs": rebuilt,
-        "aggregates": [],
-    }
+    record = REPORT_BASE | {"suite": "scaling", "finished_cells": 5, "runs": rebuilt, "aggregates": []}
     write_report(tmp_path, record)
     tables = (tmp_path / "tables.md").read_text()
     assert "## Inputs that differ between runs" in tables and "t2 (1 run: bc 600 s1)" in tables
