@@ -312,17 +312,17 @@ def test_runs_of_one_group_on_different_files_are_listed(tmp_path: Path) -> None
     assert differing_inputs(same) == []  # a missing digest is not a difference
     rebuilt = [*same, run("bc", 1, "t2")]
     assert differing_inputs(rebuilt) == [
-        "- trunk of push, pretrain: t1 (3 runs: bc 600 s0, ibc 600 s0, lmls 600 s1); t2 (1 run: bc 600 s1)"
+        "trunk of push, pretrain: t1 (3 runs: bc 600 s0, ibc 600 s0, lmls 600 s1); t2 (1 run: bc 600 s1)"
     ]
     assert differing_inputs([*same, run("bc", 2, "t1", data="d2")]) == [
-        "- dataset of push, 600 demos: d1/v1 (4 runs: bc 600 s0, ibc 600 s0, lmls 600 s0, lmls 600 s1); "
-        "d2/v1 (1 run: bc 600 s2)"
+        "dataset of push, 600 demos: d1/v1 (4 runs: bc pretrain s0, ibc pretrain s0, lmls pretrain s0, "
+        "lmls pretrain s1); d2/v1 (1 run: bc pretrain s2)"
     ]
     assert differing_inputs([*same, run("bc", 2, "t1", data="d2", demos=400)]) == []  # another count: another dataset
     record = REPORT_BASE | {"suite": "scaling", "finished_cells": 5, "runs": rebuilt, "aggregates": []}
     write_report(tmp_path, record)
     tables = (tmp_path / "tables.md").read_text()
-    assert "## Inputs that differ between runs" in tables and "t2 (1 run: bc 600 s1)" in tables
+    assert "## Inputs that differ between runs" in tables and "\n- trunk of push, pretrain: t1 (3 runs" in tables
     write_report(tmp_path, record | {"runs": same})
     assert "Inputs that differ" not in (tmp_path / "tables.md").read_text()
 

@@ -686,7 +686,7 @@ def run_bench(config: BenchConfig) -> Path:
                     "%s: the runs of one group now record different digests, %s (tables.md lists them under "
                     "'Inputs that differ between runs')",
                     out / "results.json",
-                    line[2:],
+                    line,
                 )
         started = time.perf_counter()  # the next write adds only the time since this one
     if not cells and earlier:

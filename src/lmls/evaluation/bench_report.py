@@ -162,20 +162,23 @@ def _all_groups(rows: list[dict]) -> list[str]:
 
 
 def differing_inputs(runs: list[dict]) -> list[str]:
-    """Where the folder's runs record more than one digest for what should be one input: a dataset
-    (task, demos) or a trunk (task, representation). A dataset re-collected or a trunk rebuilt from the same
-    config on another machine is bit-for-bit the same on some CPUs and not on others (floating-point kernels
-    differ), so the runs of such a group compared methods on equal recipes, not on one file. Runs that
-    predate a digest are not counted; a digest's runs are named where they are few."""
+    """One line for each group whose runs record more than one digest for what should be one input: a dataset
+    (task, demos) or a trunk (task, representation). The folder holds one config, but a dataset re-collected
+    or a trunk rebuilt from it on another machine (or by another version of lmls) need not be the same file:
+    pre-training is bit-for-bit the same on some CPUs and not on others (floating-point kernels differ). Such
+    a group's runs compared methods on equal recipes, not on one file. Runs that predate a digest are not
+    counted; a digest's runs are named (method, what the group's key leaves out, seed) where they are few."""
     groups: dict[tuple[str, str], dict[str, list[str]]] = {}
     for run in runs:
-        label = f"{run['method']} {run['demos']} s{run['seed']}"
+        method, seed = run["method"], run["seed"]
         data = run.get("dataset_digest")
         if data:
             key = ("dataset", f"{run['task']}, {run['demos']} demos")
+            label = f"{method} {run['representation']} s{seed}"
             groups.setdefault(key, {}).setdefault("/".join(data[k] for k in sorted(data)), []).append(label)
         if run.get("trunk_digest"):
             key = ("trunk", f"{run['task']}, {run['representation']}")
+            label = f"{method} {run['demos']} s{seed}"
             groups.setdefault(key, {}).setdefault(run["trunk_digest"], []).append(label)
 
     def named(labels: list[str]) -> str:
@@ -185,7 +188,7 @@ def differing_inputs(runs: list[dict]) -> list[str]:
     lines = []
     for (kind, name), digests in sorted(groups.items()):
         if len(digests) > 1:
-            lines.append(f"- {kind} of {name}: " + "; ".join(f"{d} ({named(v)})" for d, v in sorted(digests.items())))
+            lines.append(f"{kind} of {name}: " + "; ".join(f"{d} ({named(v)})" for d, v in sorted(digests.items())))
     return lines
 
 
@@ -282,11 +285,11 @@ def write_report(out: Path, record: dict) -> Path:
         lines += [
             "## Inputs that differ between runs",
             "",
-            "These groups' runs record more than one digest (`dataset_digest`, `trunk_digest`): the same config "
-            "rebuilt on another machine gave a different file, so their methods were compared on equal recipes, "
-            "not on one file.",
+            "These groups' runs record more than one digest (`dataset_digest`, `trunk_digest`): the folder's "
+            "config, collected or pre-trained again (on another machine, or by another version), gave a different "
+            "file, so their methods were compared on equal recipes, not on one file.",
             "",
-            *differing,
+            *(f"- {line}" for line in differing),
             "",
         ]
     for name in _plots(out, rows):
