@@ -19,6 +19,7 @@ import tyro
 from lmls import __version__
 from lmls.config_io import save_config
 from lmls.errors import LmlsError
+from lmls.malloc import keep_large_buffers
 
 __all__ = ["main"]
 
@@ -326,6 +327,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     logging.getLogger("lmls").setLevel(logging.INFO)
     debug = os.environ.get("LMLS_DEBUG", "") not in ("", "0")
+    keep_large_buffers()  # a training step's big tensors stay in the heap (LMLS_MALLOC=system keeps glibc's own)
     try:
         commands = _commands()
         if not args or args[0] in ("-h", "--help", "help"):
