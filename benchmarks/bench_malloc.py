@@ -21,6 +21,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from bench_optimizer import build, step_arguments, write_record  # a sibling script: python puts its folder on the path
+
 SETTINGS = ("system", "keep")
 
 
@@ -34,9 +36,6 @@ def child(method: str, setting: str, steps: int, batch: int, feature_dim: int) -
 
     from lmls.malloc import keep_large_buffers
     from lmls.training.policy_trainer import POLICY_METHODS
-
-    sys.path.insert(0, str(Path(__file__).parent))
-    from bench_optimizer import build
 
     if setting == "keep" and not keep_large_buffers():
         raise SystemExit("keep_large_buffers did nothing: not glibc, or MALLOC_* / LMLS_MALLOC set")
@@ -81,12 +80,7 @@ def measure(method: str, setting: str, args: argparse.Namespace) -> dict[str, fl
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=100)
-    parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--batch", type=int, default=64)
-    parser.add_argument("--feature-dim", type=int, default=8192)
-    parser.add_argument("--out", type=Path, default=Path("results/bench_malloc.json"))
+    parser = step_arguments(__doc__.splitlines()[0], 100, Path("results/bench_malloc.json"))
     parser.add_argument("--child", nargs=2, metavar=("METHOD", "SETTING"), help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.child:
@@ -113,20 +107,7 @@ def main() -> None:
                 f"peak RSS {row['peak_rss_mb']:6.0f} MB" + (f"  x{row['speedup']:.2f}" if "speedup" in row else "")
             )
         print(f"{method:4} same weights in both settings: {results[method]['same_weights']}")
-    record = {
-        "benchmark": "malloc",
-        "machine": platform.processor() or platform.machine(),
-        "libc": " ".join(platform.libc_ver()),
-        "threads": 1,
-        "steps": args.steps,
-        "repeats": args.repeats,
-        "batch": args.batch,
-        "feature_dim": args.feature_dim,
-        "results": results,
-    }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(record, indent=2) + "\n")
-    print(f"wrote {args.out}")
+    write_record(args, "malloc", results, libc=" ".join(platform.libc_ver()))
 
 
 if __name__ == "__main__":

@@ -71,16 +71,39 @@ def measure(method: str, kind: str, steps: int, batch: int, feature_dim: int) ->
     return median, [p.detach().clone() for p in model.parameters() if p.requires_grad]
 
 
-def main() -> None:
-    import torch
-
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=30)
+def step_arguments(description: str, steps: int, out: Path) -> argparse.ArgumentParser:
+    """The options of a benchmark of one training step on the bench's features (this one, bench_malloc)."""
+    parser = argparse.ArgumentParser(description=description)
+    parser.add_argument("--steps", type=int, default=steps)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--batch", type=int, default=64)
     parser.add_argument("--feature-dim", type=int, default=8192)
-    parser.add_argument("--out", type=Path, default=Path("results/bench_optimizer.json"))
-    args = parser.parse_args()
+    parser.add_argument("--out", type=Path, default=out)
+    return parser
+
+
+def write_record(args: argparse.Namespace, benchmark: str, results: dict, **facts: object) -> None:
+    """Writes a one-thread step benchmark's JSON to `args.out`: its settings, `facts` and `results`."""
+    record = {
+        "benchmark": benchmark,
+        **facts,
+        "machine": platform.processor() or platform.machine(),
+        "threads": 1,
+        "steps": args.steps,
+        "repeats": args.repeats,
+        "batch": args.batch,
+        "feature_dim": args.feature_dim,
+        "results": results,
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(record, indent=2) + "\n")
+    print(f"wrote {args.out}")
+
+
+def main() -> None:
+    import torch
+
+    args = step_arguments(__doc__.splitlines()[0], 30, Path("results/bench_optimizer.json")).parse_args()
     torch.set_num_threads(1)
     results: dict[str, dict] = {}
     for method in ("bc", "ibc"):
@@ -108,20 +131,7 @@ def main() -> None:
                 f"step {row['step']:6.1f} ms  total x{row['speedup_total']:.2f}  step x{row['speedup_step']:.2f}  "
                 f"max |dw| {row['max_weight_difference']:.1e}"
             )
-    record = {
-        "benchmark": "optimizer",
-        "torch": torch.__version__,
-        "machine": platform.processor() or platform.machine(),
-        "threads": 1,
-        "steps": args.steps,
-        "repeats": args.repeats,
-        "batch": args.batch,
-        "feature_dim": args.feature_dim,
-        "results": results,
-    }
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(record, indent=2) + "\n")
-    print(f"wrote {args.out}")
+    write_record(args, "optimizer", results, torch=torch.__version__)
 
 
 if __name__ == "__main__":
