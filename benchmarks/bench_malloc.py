@@ -72,7 +72,9 @@ def child(method: str, setting: str, steps: int, batch: int, feature_dim: int) -
 
 
 def measure(method: str, setting: str, args: argparse.Namespace) -> dict[str, float | str]:
-    env = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_") and k != "LMLS_MALLOC"}
+    from lmls.malloc import OPT_OUT
+
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MALLOC_") and k != OPT_OUT}
     command = [sys.executable, __file__, "--child", method, setting, "--steps", str(args.steps)]
     command += ["--batch", str(args.batch), "--feature-dim", str(args.feature_dim)]
     done = subprocess.run(command, env=env, capture_output=True, text=True, check=True)
