@@ -24,11 +24,13 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from lmls.control.lmls_planner import LMLSController, PlannerConfig
+from lmls.control.config import PlannerConfig
+from lmls.control.lmls_planner import LMLSController
 from lmls.models.encoder import Trunk
 from lmls.models.lmls_model import LMLSModel
-from lmls.training.augment import AugmentConfig, augment
-from lmls.training.losses import LossConfig, lmls_loss
+from lmls.training.augment import augment
+from lmls.training.config import AugmentConfig, LossConfig
+from lmls.training.losses import lmls_loss
 
 
 def model_info(size: int) -> dict[str, object]:

@@ -57,7 +57,8 @@ def _walk(steps: list[np.ndarray]) -> list[np.ndarray]:
 def run(dataset: Path, work: Path, processes: int, mode: list[str], epochs: int) -> dict[str, float]:
     out = work / f"run-{processes}-{mode[1]}"
     command = [sys.executable, "-m", "lmls", "train", str(dataset), "--out", str(out), "--epochs", str(epochs)]
-    command += ["--batch-size", "64", "--negatives", "256", "--temperature", "0.1", "--no-progress", *mode]
+    command += ["--preset", "paper", "--batch-size", "64", "--negatives", "256", "--temperature", "0.1"]
+    command += ["--no-progress", *mode]
     command += ["--processes", str(processes)] if processes > 1 else []
     threads = max(1, (os.cpu_count() or 1) // processes)
     env = dict(os.environ, OMP_NUM_THREADS=str(threads), LMLS_CACHE_DIR=str(work / "cache"))

@@ -27,8 +27,9 @@ import torch
 def training_rate(device: torch.device, batch: int, negatives: int, steps: int, variant: str) -> float:
     from lmls.models.encoder import Trunk
     from lmls.models.lmls_model import LMLSModel
-    from lmls.training.augment import AugmentConfig, augment
-    from lmls.training.losses import LossConfig, lmls_loss
+    from lmls.training.augment import augment
+    from lmls.training.config import AugmentConfig, LossConfig
+    from lmls.training.losses import lmls_loss
 
     torch.manual_seed(0)
     model = LMLSModel(Trunk(), 128, 3).to(device).train()
@@ -69,7 +70,8 @@ def training_rate(device: torch.device, batch: int, negatives: int, steps: int, 
 
 
 def act_latency(device: torch.device, candidates: int, repeats: int) -> dict[str, float]:
-    from lmls.control.lmls_planner import LMLSController, PlannerConfig
+    from lmls.control.config import PlannerConfig
+    from lmls.control.lmls_planner import LMLSController
     from lmls.models.encoder import Trunk
     from lmls.models.lmls_model import LMLSModel
 

@@ -280,7 +280,9 @@ def run_cell(name: str, cell: Cell, work: Path, episodes: int, max_steps: int, w
     if not (dataset / "meta" / "info.json").is_file():
         lmls(["collect", *collect], log)
     run = work / "runs" / run_key(cell)
-    train = [str(dataset), "--out", str(run), *cell.train, "--no-progress"]
+    # The cells name what they change from the paper's hyper-parameters with a frozen trunk.
+    base = ["--preset", "paper"] + ([] if "--mode" in cell.train else ["--mode", "frozen"])
+    train = [str(dataset), "--out", str(run), *base, *cell.train, "--no-progress"]
     commands.append("lmls train " + shlex.join(train))
     epochs = int(cell.train[cell.train.index("--epochs") + 1])
     last = run / "checkpoints" / "last" / "config.json"

@@ -34,7 +34,8 @@ def measure(mode: str, batch: int, negatives: int, chunk: int, device: str, step
     import torch.nn.functional as F
 
     from lmls.models.dynamics import Dynamics
-    from lmls.training.losses import LossConfig, lmls_loss
+    from lmls.training.config import LossConfig
+    from lmls.training.losses import lmls_loss
 
     torch.manual_seed(0)
     dynamics = Dynamics(128, 3, 128).to(device)

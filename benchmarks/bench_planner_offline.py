@@ -42,11 +42,12 @@ def measure(checkpoint: Path) -> dict[str, object]:
 
     from lmls.control.neighbour_planner import embedded_transitions
     from lmls.data.dataset import EpisodeDataset
-    from lmls.training.checkpoint import load_checkpoint
+    from lmls.training.checkpoint import load_checkpoint, migrate_config
 
     model, candidates, saved = load_checkpoint(checkpoint)
     index, now, after = embedded_transitions(model, saved, torch.device("cpu"), held_out=True)
-    with EpisodeDataset(saved["config"]["dataset"], stride=int(saved["config"]["stride"]), progress=False) as ds:
+    run = migrate_config(saved["config"], "lmls")["run"]
+    with EpisodeDataset(run["dataset"], stride=int(run["stride"]), progress=False) as ds:
         gripper = {int(e): ds.gripper_labels(int(e)) for e in np.unique(index.episode)}
     with torch.no_grad():
         actions = torch.from_numpy(index.actions)
@@ -73,7 +74,7 @@ def measure(checkpoint: Path) -> dict[str, object]:
             curves.append(np.interp(np.linspace(0, 1, 6), np.linspace(0, 1, len(curve)), curve))
     return {
         "checkpoint": str(checkpoint),
-        "dataset": str(saved["config"]["dataset"]),
+        "dataset": str(run["dataset"]),
         "held_out_episodes": len(np.unique(index.episode)),
         "transitions": len(index),
         "demo_rank_mean": float(np.mean(ranks)),

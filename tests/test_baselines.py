@@ -10,16 +10,18 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
+from lmls.config_io import flat_config
+from lmls.control.config import PolicyConfig
 from lmls.control.loading import checkpoint_method, load_controller
-from lmls.control.policies import BCController, IBCController, IQLController, PolicyConfig
+from lmls.control.policies import BCController, IBCController, IQLController
 from lmls.data.dataset import EpisodeDataset
 from lmls.data.episode import Episode
 from lmls.errors import ConfigError, DatasetError, LmlsError
-from lmls.models.encoder import EncoderConfig
-from lmls.training.augment import AugmentConfig
+from lmls.models.config import EncoderConfig
 from lmls.training.checkpoint import load_checkpoint
-from lmls.training.iql import IQLTrainConfig, event_rewards, load_iql, train_iql
-from lmls.training.policy_trainer import BCConfig, IBCConfig, train_policy
+from lmls.training.config import AugmentConfig, BCConfig, IBCConfig, IQLConfig
+from lmls.training.iql import event_rewards, load_iql, train_iql
+from lmls.training.policy_trainer import train_policy
 
 from conftest import frame_pattern, make_episode, random_trajectory, write_dataset
 
@@ -49,7 +51,7 @@ def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return write_dataset(root, [sim_like_episode(14, k, reach_at=6, solved_at=11) for k in range(6)])
 
 
-def bc_config(dataset: Path, out: Path, **overrides: object) -> BCConfig:
+def _settings(dataset: Path, out: Path, **overrides: object) -> dict:
     base = {
         "dataset": dataset,
         "out": out,
@@ -62,12 +64,15 @@ def bc_config(dataset: Path, out: Path, **overrides: object) -> BCConfig:
         "augment": AugmentConfig(input_size=32),
         "val_fraction": 0.2,
     }
-    base.update(overrides)
-    return BCConfig(**base)
+    return base | overrides
+
+
+def bc_config(dataset: Path, out: Path, **overrides: object) -> BCConfig:
+    return flat_config(BCConfig, **_settings(dataset, out, **overrides))
 
 
 def ibc_config(dataset: Path, out: Path, **overrides: object) -> IBCConfig:
-    return IBCConfig(**{**bc_config(dataset, out).__dict__, "negatives": 64, "temperature": 0.1, **overrides})
+    return flat_config(IBCConfig, **_settings(dataset, out, negatives=64, temperature=0.1, **overrides))
 
 
 def test_bc_learns_reloads_and_acts(dataset: Path, tmp_path: Path) -> None:
@@ -109,14 +114,14 @@ def test_bc_resume_gives_the_same_weights_as_an_uninterrupted_run(dataset: Path,
 
 def test_a_bc_run_from_before_an_option_existed_still_resumes(dataset: Path, tmp_path: Path) -> None:
     """BC and IBC share `lmls train`'s resume rule: an option added later must be at its default."""
-    from lmls.models.encoder import EncoderConfig
+    from lmls.models.config import EncoderConfig
 
     train_policy(bc_config(dataset, tmp_path / "bc", epochs=1))
     path = tmp_path / "bc" / "checkpoints" / "last" / "config.json"
     saved = json.loads(path.read_text())
-    del saved["config"]["encoder"]["std_floor"]
+    del saved["config"]["run"]["encoder"]["std_floor"]
     path.write_text(json.dumps(saved))
-    with pytest.raises(ConfigError, match="different encoder"):
+    with pytest.raises(ConfigError, match="different std_floor"):
         train_policy(bc_config(dataset, tmp_path / "bc", epochs=2, encoder=EncoderConfig(std_floor=0.5)))
     train_policy(bc_config(dataset, tmp_path / "bc", epochs=2))
     assert json.loads(path.read_text())["epoch"] == 2
@@ -157,7 +162,8 @@ def test_event_rewards_follow_the_stored_simulator_state(dataset: Path) -> None:
 
 
 def test_iql_trains_with_d3rlpy_and_reloads_to_the_same_actions(dataset: Path, tmp_path: Path) -> None:
-    config = IQLTrainConfig(
+    config = flat_config(
+        IQLConfig,
         dataset=dataset,
         out=tmp_path / "iql",
         steps=30,
@@ -190,11 +196,12 @@ def test_iql_trains_with_d3rlpy_and_reloads_to_the_same_actions(dataset: Path, t
 def test_iql_refuses_a_dataset_without_simulator_state(tmp_path: Path) -> None:
     plain = write_dataset(tmp_path / "plain", [make_episode(8, seed=k, size=(32, 32)) for k in range(3)])
     with pytest.raises(DatasetError, match="info.json.*observation.environment_state has shape"):
-        train_iql(IQLTrainConfig(dataset=plain, out=tmp_path / "iql", steps=5, progress=False))
+        train_iql(flat_config(IQLConfig, dataset=plain, out=tmp_path / "iql", steps=5, progress=False))
 
 
 def test_baselines_run_closed_loop_on_collected_push_data(tmp_path: Path) -> None:
-    from lmls.evaluation.rollout import EvalConfig, evaluate
+    from lmls.evaluation.config import EvalConfig
+    from lmls.evaluation.rollout import evaluate
     from lmls.sources.collect import CollectConfig, collect
     from lmls.sources.sim_camera import SimCameraConfig
 
@@ -204,10 +211,20 @@ def test_baselines_run_closed_loop_on_collected_push_data(tmp_path: Path) -> Non
     rewards = np.concatenate([event_rewards(ds, e, 0.05, 1.0, 2.0) for e in range(ds.num_episodes)])
     assert rewards.max() == 2.0 and (rewards == 1.0).any()  # the expert reaches the puck, then solves
     common = {"stride": 2, "views": 1, "candidates": 32, "progress": False, "cache_dir": tmp_path / "cache"}
-    train_policy(BCConfig(dataset=data, out=tmp_path / "bc", epochs=2, augment=AugmentConfig(input_size=32), **common))
+    train_policy(
+        flat_config(
+            BCConfig, dataset=data, out=tmp_path / "bc", epochs=2, augment=AugmentConfig(input_size=32), **common
+        )
+    )
     train_iql(
-        IQLTrainConfig(
-            dataset=data, out=tmp_path / "iql", steps=20, batch_size=16, augment=AugmentConfig(input_size=32), **common
+        flat_config(
+            IQLConfig,
+            dataset=data,
+            out=tmp_path / "iql",
+            steps=20,
+            batch_size=16,
+            augment=AugmentConfig(input_size=32),
+            **common,
         )
     )
     for method in ("bc", "iql"):

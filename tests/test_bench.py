@@ -33,7 +33,7 @@ from lmls.evaluation.bench import (
 )
 from lmls.evaluation.bench_report import differing_inputs, write_report
 from lmls.file_lock import locked
-from lmls.models.weights import TrunkWeights
+from lmls.models.config import TrunkWeights
 
 
 def test_smoke_suite_runs_every_method_on_the_same_starts_then_resumes(tmp_path: Path) -> None:
@@ -380,13 +380,14 @@ def test_a_run_on_a_trunk_rebuilt_differently_is_warned_about(tmp_path: Path, mo
 
 
 def test_a_resumed_run_reports_the_epoch_it_went_on_from(tmp_path: Path, monkeypatch) -> None:
-    def killed(config, settings, out, encoder, augment, common) -> None:
+    def killed(config, settings, run) -> None:
+        out = run.out
         (out / "checkpoints" / "last").mkdir(parents=True)
         (out / "checkpoints" / "last" / "config.json").write_text(json.dumps({"epoch": 2}))
         raise RuntimeError("killed after its second epoch")
 
-    def rest(config, settings, out, encoder, augment, common) -> None:
-        (out / "checkpoints" / "last" / "config.json").write_text(json.dumps({"epoch": settings["epochs"]}))
+    def rest(config, settings, run) -> None:
+        (run.out / "checkpoints" / "last" / "config.json").write_text(json.dumps({"epoch": settings["epochs"]}))
 
     def never(*args) -> None:
         raise AssertionError("a finished run is trained again")

@@ -28,8 +28,8 @@ def test_overview_lists_every_command(capsys: pytest.CaptureFixture[str]) -> Non
         "import official",
         "import frames",
         "import lerobot",
-        "baseline bc",
-        "baseline iql",
+        "train",
+        "eval",
     ):
         assert name in out
 
@@ -50,13 +50,69 @@ def test_unknown_command_and_format_list_the_valid_ones(capsys: pytest.CaptureFi
     assert (
         code == 2
         and "unknown command 'colect'; available: "
-        "baseline, bench, calibrate, collect, demo, eval, import, inspect, label, pretrain, run, sfm, train"
+        "bench, calibrate, collect, demo, eval, import, inspect, label, pretrain, run, sfm, train"
         in err
     )
     code, _, err = run(capsys, "import", "rosbag")
     assert code == 2 and "unknown import format 'rosbag'; available: official, frames, lerobot" in err
-    code, _, err = run(capsys, "baseline", "gail")
-    assert code == 2 and "unknown baseline method 'gail'; available: bc, ibc, iql" in err
+    code, _, err = run(capsys, "train", "data", "--method", "gail")
+    assert code == 1 and "unknown method 'gail'; available: lmls, bc, ibc, iql" in err
+    code, _, err = run(capsys, "train", "data", "--preset", "fast")
+    assert code == 1 and "unknown preset 'fast'; available: paper, cpu" in err
+
+
+@pytest.mark.parametrize("method", ["lmls", "bc", "ibc", "iql"])
+def test_train_help_shows_each_methods_options_and_the_preset(method: str, capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        main(["train", "--method", method, "--preset", "cpu", "--help"])
+    out = capsys.readouterr().out
+    assert exit_info.value.code == 0 and f"method {method} (" in out and "preset cpu (--preset)" in out
+    assert ("--negatives" in out) == (method in ("lmls", "ibc")) and ("--expectile" in out) == (method == "iql")
+    assert "(default: 2)" in out  # the cpu preset's stride, not the dataclass default of 1
+
+
+def test_train_takes_the_preset_and_lets_options_override_it(
+    capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    """The preset sets the defaults, flags win over it, and the run's output says which preset it used."""
+    from lmls.training import methods
+
+    seen = []
+    monkeypatch.setattr(methods.Method, "train", lambda self, config: seen.append(config) or _Done())
+    code, out, _ = run(capsys, "train", str(tmp_path), "--preset", "cpu", "--epochs", "7", "--device", "cpu")
+    assert code == 0 and "lmls train: method lmls (" in out and "preset cpu (--preset)" in out
+    (config,) = seen
+    assert config.optim.epochs == 7 and config.sampler.negatives == 256 and config.loss.temperature == 0.1
+    assert config.run.stride == 2 and config.run.encoder.pool_grid == 4 and config.run.goal.value == "later"
+    seen.clear()
+    code, out, _ = run(capsys, "train", str(tmp_path), "--method", "bc", "--device", "cpu")
+    assert code == 0 and "preset cpu (the default without a GPU)" in out
+    assert seen[0].method == "bc" and seen[0].optim.epochs == 200 and seen[0].run.mode.value == "frozen"
+    seen.clear()
+    run(capsys, "train", str(tmp_path), "--preset", "paper", "--device", "cpu")
+    assert seen[0].run.mode.value == "finetune" and seen[0].optim.epochs == 500 and seen[0].sampler.negatives == 4096
+
+
+class _Done:
+    epochs, metrics, seconds, samples_per_second, checkpoint = 1, {}, 1.0, 1.0, Path("x")
+
+
+@pytest.mark.parametrize("args", [["--help"], ["train", "--help"], ["eval", "--help"], ["bench", "--help"]])
+def test_help_answers_without_importing_torch(args: list[str]) -> None:
+    """Help never loads torch, MuJoCo, Meta-World or pycolmap: they come in only when a command runs."""
+    probe = (
+        "import sys\n"
+        "from lmls.cli import main\n"
+        "try:\n"
+        f"    main({args!r})\n"
+        "except SystemExit:\n"
+        "    pass\n"
+        "heavy = [m for m in ('torch', 'mujoco', 'metaworld', 'pycolmap', 'cv2') if m in sys.modules]\n"
+        "print('HEAVY', heavy)\n"
+    )
+    result = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert "HEAVY []" in result.stdout
 
 
 def test_bad_input_is_one_line_without_traceback(tmp_path: Path) -> None:

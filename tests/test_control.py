@@ -12,19 +12,22 @@ import pytest
 import torch
 
 from lmls import geometry
+from lmls.config_io import flat_config
+from lmls.control.config import PlannerConfig
 from lmls.control.controller import Controller
-from lmls.control.lmls_planner import LMLSController, PlannerConfig
+from lmls.control.lmls_planner import LMLSController
+from lmls.control.loading import CONTROLLERS
 from lmls.control.neighbour_planner import NeighbourController
 from lmls.control.random_actions import RandomController
 from lmls.errors import ConfigError, LmlsError
-from lmls.evaluation.rollout import CONTROLLERS, EvalConfig, evaluate
+from lmls.evaluation.config import EvalConfig
+from lmls.evaluation.rollout import evaluate
 from lmls.evaluation.statistics import wilson_interval
-from lmls.models.encoder import EncoderConfig
+from lmls.models.config import EncoderConfig
 from lmls.sources.collect import CollectConfig, collect
 from lmls.sources.sim_camera import SimCameraConfig
-from lmls.training.augment import AugmentConfig
-from lmls.training.sampler import SamplerConfig
-from lmls.training.trainer import TrainConfig, train
+from lmls.training.config import AugmentConfig, LMLSConfig, SamplerConfig
+from lmls.training.trainer import train
 
 
 @pytest.fixture(scope="module")
@@ -34,7 +37,8 @@ def checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
         CollectConfig(task="push", episodes=2, out=root / "push", camera=SimCameraConfig(image_size=32), progress=False)
     )
     train(
-        TrainConfig(
+        flat_config(
+            LMLSConfig,
             dataset=root / "push",
             out=root / "run",
             epochs=2,
@@ -206,9 +210,9 @@ def test_distance_only_planner_names_a_missing_dataset(checkpoint: Path, tmp_pat
     moved = tmp_path / "checkpoint"
     shutil.copytree(checkpoint / "checkpoints" / "last", moved)
     saved = json.loads((moved / "config.json").read_text())
-    saved["config"]["dataset"] = str(tmp_path / "gone")
+    saved["config"]["run"]["dataset"] = str(tmp_path / "gone")
     (moved / "config.json").write_text(json.dumps(saved))
-    with pytest.raises(ConfigError, match="gone .field config.dataset. is not an lmls dataset here"):
+    with pytest.raises(ConfigError, match="gone .field config.run.dataset. is not an lmls dataset here"):
         NeighbourController.from_pretrained(moved)
     with pytest.raises(ConfigError, match="neighbours must be >= 1"):
         PlannerConfig(neighbours=0)
@@ -288,7 +292,6 @@ def test_demo_runs_end_to_end_and_reports(tmp_path: Path) -> None:
         demos=2,
         image_size=32,
         epochs=1,
-        negatives=8,
         episodes=1,
         max_steps=3,
         workers=1,

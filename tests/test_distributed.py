@@ -13,16 +13,31 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
+from lmls.config_io import flat_config
 from lmls.errors import ConfigError
-from lmls.models.encoder import EncoderConfig
+from lmls.models.config import EncoderConfig
 from lmls.training import distributed
-from lmls.training.augment import AugmentConfig
-from lmls.training.sampler import SamplerConfig
-from lmls.training.trainer import TrainConfig, train
+from lmls.training.config import AugmentConfig, LMLSConfig, SamplerConfig
+from lmls.training.trainer import train
 
 from conftest import make_episode, write_dataset
 
-ARGS = ["--epochs", "2", "--batch-size", "8", "--views", "2", "--candidates", "16", "--input-size", "32"]
+ARGS = [
+    "--preset",
+    "paper",
+    "--mode",
+    "frozen",
+    "--epochs",
+    "2",
+    "--batch-size",
+    "8",
+    "--views",
+    "2",
+    "--candidates",
+    "16",
+    "--input-size",
+    "32",
+]
 ARGS += ["--negatives", "8", "--embedding-dim", "16", "--no-progress", "--save-every", "1"]
 
 
@@ -32,7 +47,7 @@ def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return write_dataset(root / "ds", [make_episode(14 + 2 * k, seed=k) for k in range(5)])
 
 
-def _config(dataset: Path, out: Path, **kwargs: object) -> TrainConfig:
+def _config(dataset: Path, out: Path, **kwargs: object) -> LMLSConfig:
     defaults = dict(
         epochs=2,
         batch_size=8,
@@ -44,7 +59,7 @@ def _config(dataset: Path, out: Path, **kwargs: object) -> TrainConfig:
         sampler=SamplerConfig(negatives=8),
         encoder=EncoderConfig(embedding_dim=16),
     )
-    return TrainConfig(dataset=dataset, out=out, **(defaults | kwargs))
+    return flat_config(LMLSConfig, dataset=dataset, out=out, **(defaults | kwargs))
 
 
 def _weights(run: Path, checkpoint: str = "last") -> dict[str, torch.Tensor]:
@@ -166,14 +181,18 @@ def test_weighted_shares_of_a_batch_add_up_to_its_loss(dataset: Path, tmp_path: 
     from lmls.models.encoder import make_trunk
     from lmls.models.lmls_model import LMLSModel
     from lmls.training import trainer as trainer_module
+    from lmls.training.frame_features import FrameFeatures
     from lmls.training.sampler import TransitionIndex, TransitionSampler
 
     config = _config(dataset, tmp_path / "run", cache_dir=tmp_path / "cache")
     ds = EpisodeDataset(dataset, frame_cache=True, cache_dir=tmp_path / "cache", progress=False)
     index = TransitionIndex(ds, np.arange(ds.num_episodes), "translation")
     model = LMLSModel(make_trunk("random", None, 1), 16, 3)
-    embedder = trainer_module._Embedder(config, ds, model, torch.device("cpu"))
-    sampler = TransitionSampler(index, config.sampler, 9, 0)
+    features = FrameFeatures(
+        ds, model.trunk, config.run.augment, True, config.run.views, 0, torch.device("cpu"), tmp_path / "cache", False
+    )
+    embedder = trainer_module._Embedder(model, features, torch.device("cpu"))
+    sampler = TransitionSampler(index, config.sampler, config.run.goal, 9, 0)
     batch = sampler.next_batch()
     full, _ = trainer_module._batch_loss(embedder, batch, sampler, config, torch.Generator().manual_seed(3), True)
     total = 0.0
@@ -193,7 +212,7 @@ def test_streaming_decode_in_loader_workers_matches_the_frame_cache(
     """Fine-tune mode without the decoded-frame cache: DataLoader workers decode each batch's frames."""
     from lmls.data.frame_loader import FrameLoader
     from lmls.training import trainer as trainer_module
-    from lmls.training.trainer import TrainMode
+    from lmls.training.config import TrainMode
 
     served: list[int] = []
 

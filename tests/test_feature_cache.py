@@ -17,7 +17,8 @@ from lmls.data.frame_cache import FrameCache
 from lmls.data.lerobot_reader import LeRobotReader
 from lmls.file_lock import locked
 from lmls.models.encoder import make_trunk
-from lmls.training.augment import AugmentConfig, augment, center_view
+from lmls.training.augment import augment, center_view
+from lmls.training.config import AugmentConfig
 from lmls.training.feature_cache import TrunkFeatureCache
 
 

@@ -11,10 +11,10 @@ from safetensors.torch import save_file
 from torchvision.models import resnet18
 
 from lmls.errors import ConfigError, LmlsError
+from lmls.models.config import EncoderConfig, TrunkWeights
 from lmls.models.dynamics import Dynamics
-from lmls.models.encoder import Encoder, EncoderConfig, ProjectionHead, Trunk, make_trunk
+from lmls.models.encoder import Encoder, ProjectionHead, Trunk, make_trunk
 from lmls.models.gripper import GripperClassifier
-from lmls.models.weights import TrunkWeights
 
 IMAGENET_MEAN = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
 IMAGENET_STD = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)

@@ -8,13 +8,13 @@ from pathlib import Path
 import pytest
 import torch
 
+from lmls.config_io import flat_config
 from lmls.errors import DatasetError
-from lmls.models.encoder import EncoderConfig, make_trunk
-from lmls.models.weights import TrunkWeights
-from lmls.training.augment import AugmentConfig
-from lmls.training.pretrain import PretrainConfig, pretrain, time_contrastive_loss
-from lmls.training.sampler import SamplerConfig
-from lmls.training.trainer import TrainConfig, train
+from lmls.models.config import EncoderConfig, TrunkWeights
+from lmls.models.encoder import make_trunk
+from lmls.training.config import AugmentConfig, LMLSConfig, PretrainConfig, SamplerConfig
+from lmls.training.pretrain import pretrain, time_contrastive_loss
+from lmls.training.trainer import train
 
 from conftest import make_episode, write_dataset
 
@@ -56,7 +56,8 @@ def test_pretrain_writes_a_trunk_that_train_accepts(tmp_path: Path) -> None:
     assert trunk.eval()(torch.rand(2, 3, 32, 32)).shape == (2, 512)
     target = write_dataset(tmp_path / "push", [make_episode(10, seed=9 + k, size=(32, 32)) for k in range(2)])
     train(
-        TrainConfig(
+        flat_config(
+            LMLSConfig,
             dataset=target,
             out=tmp_path / "run",
             epochs=1,

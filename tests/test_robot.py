@@ -14,6 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from lmls import geometry
+from lmls.config_io import flat_config
 from lmls.control.controller import Action
 from lmls.errors import ConfigError, SourceError
 from lmls.robot.calibration import CalibrateConfig, calibrate, detect_board, solve_hand_eye
@@ -529,13 +530,13 @@ def test_knob_expert_turns_the_knob_and_the_camera_executes_rotations(tmp_path: 
     assert info["robot_type"] == "panda"
     # A matrix-encoded checkpoint drives the simulated Panda through `lmls run` and `lmls eval`.
     from lmls.cli import main
-    from lmls.models.encoder import EncoderConfig
-    from lmls.training.augment import AugmentConfig
-    from lmls.training.sampler import SamplerConfig
-    from lmls.training.trainer import TrainConfig, train
+    from lmls.models.config import EncoderConfig
+    from lmls.training.config import AugmentConfig, LMLSConfig, SamplerConfig
+    from lmls.training.trainer import train
 
     train(
-        TrainConfig(
+        flat_config(
+            LMLSConfig,
             dataset=tmp_path / "knob",
             out=tmp_path / "run",
             epochs=1,

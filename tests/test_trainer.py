@@ -3,19 +3,20 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import pytest
 import torch
 from safetensors.torch import load_file
 
+from lmls.config_io import flat_config
 from lmls.errors import ConfigError, DatasetError
-from lmls.models.encoder import EncoderConfig
+from lmls.models.config import EncoderConfig
 from lmls.training import trainer as trainer_module
-from lmls.training.augment import AugmentConfig
 from lmls.training.checkpoint import load_checkpoint
-from lmls.training.sampler import GoalMode, SamplerConfig
-from lmls.training.trainer import TrainConfig, TrainMode, train
+from lmls.training.config import AugmentConfig, GoalMode, LMLSConfig, SamplerConfig, TrainMode
+from lmls.training.trainer import train
 
 from conftest import make_episode, write_dataset
 
@@ -26,7 +27,7 @@ def small_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return write_dataset(root, [make_episode(14, seed=k, size=(32, 32)) for k in range(5)])
 
 
-def config(dataset: Path, out: Path, **overrides: object) -> TrainConfig:
+def config(dataset: Path, out: Path, **overrides: object) -> LMLSConfig:
     base = {
         "dataset": dataset,
         "out": out,
@@ -37,11 +38,13 @@ def config(dataset: Path, out: Path, **overrides: object) -> TrainConfig:
         "progress": False,
         "cache_dir": out.parent / "cache",
         "augment": AugmentConfig(input_size=32),
-        "sampler": SamplerConfig(negatives=16, goal=GoalMode.LATER, val_fraction=0.2),
+        "sampler": SamplerConfig(negatives=16),
+        "goal": GoalMode.LATER,
+        "val_fraction": 0.2,
         "encoder": EncoderConfig(embedding_dim=16),
     }
     base.update(overrides)
-    return TrainConfig(**base)
+    return flat_config(LMLSConfig, **base)
 
 
 def test_frozen_training_writes_a_loadable_checkpoint(small_dataset: Path, tmp_path: Path) -> None:
@@ -140,17 +143,15 @@ def test_feature_statistics_leave_batch_norm_untouched(small_dataset: Path, tmp_
 
     from lmls.data.dataset import EpisodeDataset
     from lmls.models.encoder import Trunk
-    from lmls.models.lmls_model import LMLSModel
-    from lmls.training.sampler import TransitionIndex
+    from lmls.training.frame_features import FrameFeatures
 
-    cfg = config(small_dataset, tmp_path / "run", mode=TrainMode.FINETUNE)
     ds = EpisodeDataset(small_dataset, frame_cache=True, cache_dir=tmp_path / "cache", progress=False)
-    model = LMLSModel(Trunk(), 16, 3)
-    before = model.trunk.resnet.bn1.running_mean.clone()
-    embedder = trainer_module._Embedder(cfg, ds, model, torch.device("cpu"))
-    trainer_module._set_statistics(model, embedder, TransitionIndex(ds, np.arange(3), "translation"), seed=0)
-    assert torch.equal(model.trunk.resnet.bn1.running_mean, before) and model.trunk.training
-    assert not torch.equal(model.head.feature_std, torch.ones(512))
+    trunk = Trunk().train()
+    before = trunk.resnet.bn1.running_mean.clone()
+    features = FrameFeatures(ds, trunk, AugmentConfig(input_size=32), False, 1, 0, torch.device("cpu"), progress=False)
+    mean, std = features.statistics(np.arange(20), seed=0)
+    assert torch.equal(trunk.resnet.bn1.running_mean, before) and trunk.training
+    assert mean.shape == std.shape == (512,) and float(std.max()) > 0
 
 
 def test_pool_grid_trains_and_reloads(small_dataset: Path, tmp_path: Path) -> None:
@@ -171,7 +172,7 @@ def test_best_checkpoint_is_the_lowest_validation_loss(small_dataset: Path, tmp_
 
 def test_a_run_from_before_an_option_existed_still_resumes(small_dataset: Path, tmp_path: Path) -> None:
     """A run saved before sampler.shared_negatives and loss.chunk existed resumes at their defaults only."""
-    from lmls.training.sampler import SamplerConfig
+    from lmls.training.config import SamplerConfig
 
     train(config(small_dataset, tmp_path / "run", epochs=1))
     path = tmp_path / "run" / "checkpoints" / "last" / "config.json"
@@ -180,7 +181,69 @@ def test_a_run_from_before_an_option_existed_still_resumes(small_dataset: Path, 
     path.write_text(json.dumps(saved))
     shared = config(small_dataset, tmp_path / "run", epochs=2)
     shared.sampler = SamplerConfig(negatives=shared.sampler.negatives, shared_negatives=True)
-    with pytest.raises(ConfigError, match="different sampler"):
+    with pytest.raises(ConfigError, match="different shared_negatives"):
         train(shared)
     train(config(small_dataset, tmp_path / "run", epochs=2))
     assert json.loads(path.read_text())["epoch"] == 2
+
+
+def test_a_run_saved_in_the_flat_layout_of_earlier_versions_resumes(small_dataset: Path, tmp_path: Path) -> None:
+    """Runs saved before the shared RunConfig kept every setting at the top level (LMLS's goal and validation
+    share under sampler): `migrate_config` maps them, so such a run resumes, and other settings are still refused."""
+    train(config(small_dataset, tmp_path / "straight", epochs=2))
+    train(config(small_dataset, tmp_path / "old", epochs=1))
+    path = tmp_path / "old" / "checkpoints" / "last" / "config.json"
+    saved = json.loads(path.read_text())
+    nested = saved["config"]
+    flat = {**nested.pop("run"), **nested.pop("optim"), **nested}
+    flat["sampler"] |= {"goal": flat.pop("goal"), "val_fraction": flat.pop("val_fraction")}
+    saved["config"] = flat
+    del saved["method"]  # LMLS checkpoints did not name their method
+    path.write_text(json.dumps(saved))
+    with pytest.raises(ConfigError, match=r"different val_fraction \(saved 0.2, now 0.3\)"):
+        train(config(small_dataset, tmp_path / "old", epochs=2, val_fraction=0.3))
+    train(config(small_dataset, tmp_path / "old", epochs=2))
+    assert_same_weights(tmp_path / "straight", tmp_path / "old")
+
+
+def test_last_links_to_the_newest_epoch_and_every_file_has_one_mode(small_dataset: Path, tmp_path: Path) -> None:
+    """As LeRobot keeps them: every epoch is saved as epoch-NNNN, checkpoints/last is a relative symlink to the
+    newest, and older epochs are pruned to the newest keep_checkpoints multiples of save_every."""
+    run = tmp_path / "run"
+    train(config(small_dataset, run, epochs=7, save_every=2, keep_checkpoints=2))
+    folder = run / "checkpoints"
+    assert (folder / "last").is_symlink() and os.readlink(folder / "last") == "epoch-0007"
+    assert sorted(p.name for p in folder.glob("epoch-*")) == ["epoch-0004", "epoch-0006", "epoch-0007"]
+    modes = {f.stat().st_mode & 0o777 for f in (folder / "epoch-0007").iterdir()}
+    modes |= {f.stat().st_mode & 0o777 for f in (folder / "best").iterdir()}
+    assert len(modes) == 1, modes  # model.safetensors too (safetensors writes it owner-only)
+    assert load_checkpoint(run)[2]["epoch"] == 7
+
+
+def test_a_copied_last_folder_of_earlier_versions_becomes_its_epoch(small_dataset: Path, tmp_path: Path) -> None:
+    """Earlier versions rewrote checkpoints/last as a full folder: resuming keeps it as epoch-NNNN and links to
+    the new newest epoch; the result equals an uninterrupted run's."""
+    train(config(small_dataset, tmp_path / "straight", epochs=3))
+    old = tmp_path / "old" / "checkpoints"
+    train(config(small_dataset, tmp_path / "old", epochs=2, save_every=2))
+    target = old / os.readlink(old / "last")
+    (old / "last").unlink()
+    os.replace(target, old / "last")  # the layout of earlier versions: last is the folder itself
+    train(config(small_dataset, tmp_path / "old", epochs=3, save_every=2))
+    assert os.readlink(old / "last") == "epoch-0003" and (old / "epoch-0002" / "config.json").is_file()
+    assert_same_weights(tmp_path / "straight", tmp_path / "old")
+
+
+def test_without_symlinks_last_is_a_file_naming_the_epoch(
+    small_dataset: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    def no_symlinks(*args: object, **kwargs: object) -> None:
+        raise OSError("symbolic links are not supported here")
+
+    monkeypatch.setattr(os, "symlink", no_symlinks)
+    train(config(small_dataset, tmp_path / "run", epochs=2))
+    last = tmp_path / "run" / "checkpoints" / "last"
+    assert last.is_file() and last.read_text().strip() == "epoch-0002"
+    assert load_checkpoint(tmp_path / "run")[2]["epoch"] == 2 and load_checkpoint(last)[2]["epoch"] == 2
+    train(config(small_dataset, tmp_path / "run", epochs=3))  # resumes through the pointer file
+    assert last.read_text().strip() == "epoch-0003"

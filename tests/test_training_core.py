@@ -13,16 +13,10 @@ import torch.nn.functional as F
 from lmls.data.dataset import EpisodeDataset
 from lmls.errors import DatasetError
 from lmls.models.dynamics import Dynamics
-from lmls.training.losses import LossConfig, lmls_loss
+from lmls.training.config import GoalMode, LossConfig, NegativeMode, SamplerConfig
+from lmls.training.losses import lmls_loss
 from lmls.training.optim import adam
-from lmls.training.sampler import (
-    GoalMode,
-    NegativeMode,
-    SamplerConfig,
-    TransitionIndex,
-    TransitionSampler,
-    split_episodes,
-)
+from lmls.training.sampler import TransitionIndex, TransitionSampler, split_episodes
 
 
 def test_split_is_by_episode_and_reproducible() -> None:
@@ -56,13 +50,13 @@ def test_index_addresses_frames_and_actions(dataset_root: Path, stride: int) -> 
 def test_sampler_resumes_with_the_same_batches(dataset_root: Path) -> None:
     ds = EpisodeDataset(dataset_root)
     index = TransitionIndex(ds, np.arange(3), "translation")
-    config = SamplerConfig(goal=GoalMode.LATER, negatives=5)
-    sampler = TransitionSampler(index, config, batch_size=4, seed=7)
+    config = SamplerConfig(negatives=5)
+    sampler = TransitionSampler(index, config, GoalMode.LATER, batch_size=4, seed=7)
     for _ in range(5):
         sampler.next_batch()
     state = sampler.state_dict()
     expected = [sampler.next_batch() for _ in range(12)]  # crosses an epoch boundary
-    resumed = TransitionSampler(index, config, batch_size=4, seed=7)
+    resumed = TransitionSampler(index, config, GoalMode.LATER, batch_size=4, seed=7)
     resumed.load_state_dict(state)
     for a, b in zip(expected, [resumed.next_batch() for _ in range(12)], strict=True):
         np.testing.assert_array_equal(a.frames, b.frames)
@@ -73,7 +67,7 @@ def test_sampler_resumes_with_the_same_batches(dataset_root: Path) -> None:
 
 def test_an_epoch_visits_every_transition_once(dataset_root: Path) -> None:
     index = TransitionIndex(EpisodeDataset(dataset_root), np.arange(3), "matrix")
-    sampler = TransitionSampler(index, SamplerConfig(negatives=2), batch_size=8, seed=0)
+    sampler = TransitionSampler(index, SamplerConfig(negatives=2), GoalMode.LAST, batch_size=8, seed=0)
     frames = np.concatenate([b.frames for b in sampler.epoch_batches()])
     np.testing.assert_array_equal(np.sort(frames), np.sort(index.frame))
     assert sampler.batches_per_epoch == int(np.ceil(len(index) / 8))
@@ -83,7 +77,9 @@ def test_an_epoch_visits_every_transition_once(dataset_root: Path) -> None:
 
 def test_pool_mode_labels_the_nearest_pool_action(dataset_root: Path) -> None:
     index = TransitionIndex(EpisodeDataset(dataset_root), np.arange(3), "translation")
-    sampler = TransitionSampler(index, SamplerConfig(negatives=10, negative_mode=NegativeMode.POOL), 6, seed=1)
+    sampler = TransitionSampler(
+        index, SamplerConfig(negatives=10, negative_mode=NegativeMode.POOL), GoalMode.LAST, 6, seed=1
+    )
     batch = sampler.next_batch()
     assert batch.negatives is None and sampler.pool.shape == (10, 3)
     for action, label in zip(batch.actions, batch.pool_labels, strict=True):

@@ -1,11 +1,15 @@
 """The `lmls` command: thin sub-commands, each a config dataclass and one library call.
 
 Errors on user input print one line and exit non-zero; set LMLS_DEBUG=1 for the
-traceback. Every command saves its resolved config next to its output.
+traceback. Every command saves its resolved config next to its output. The
+command table names each config by its module, and config modules import no
+torch, so `lmls --help` and `lmls <command> --help` answer at once; torch,
+MuJoCo and pycolmap load only when a command runs.
 """
 
 from __future__ import annotations
 
+import importlib
 import logging
 import os
 import sys
@@ -18,7 +22,7 @@ import tyro
 
 from lmls import __version__
 from lmls.config_io import save_config
-from lmls.errors import LmlsError
+from lmls.errors import LmlsError, UnknownNameError
 from lmls.malloc import keep_large_buffers
 
 __all__ = ["main"]
@@ -28,11 +32,18 @@ log = logging.getLogger("lmls")
 
 @dataclass(frozen=True)
 class Command:
-    """A sub-command: its config type, what runs it, and a one-line description."""
+    """A sub-command: its config type (by "module:Class", or the type), what runs it, and a one-line summary."""
 
-    config: type
+    config: str | type
     run: Callable[[Any], None]
     summary: str
+
+    def config_type(self) -> type:
+        """The config dataclass, imported now."""
+        if isinstance(self.config, type):
+            return self.config
+        module, name = self.config.split(":")
+        return getattr(importlib.import_module(module), name)
 
 
 # --- collect ---------------------------------------------------------------------------------
@@ -100,14 +111,70 @@ def _run_inspect(config: InspectConfig) -> None:
 
 
 def _run_train(config: Any) -> None:
-    from lmls.training.trainer import train
+    from lmls.training.methods import METHODS
 
-    result = train(config)
+    result = METHODS.get(config.method).train(config)
     shown = {k: round(v, 4) for k, v in result.metrics.items() if k.startswith(("val/", "train/loss"))}
     print(
-        f"trained {result.epochs} epochs in {result.seconds:.1f} s ({result.samples_per_second:.0f} samples/s): "
-        f"{shown} -> {result.checkpoint}"
+        f"trained {config.method} for {result.epochs} {'steps' if config.method == 'iql' else 'epochs'} in "
+        f"{result.seconds:.1f} s ({result.samples_per_second:.0f} samples/s): {shown} -> {result.checkpoint}"
     )
+
+
+_TRAIN_HELP = (
+    "--method lmls|bc|ibc|iql picks the method (each has its own options); --preset paper|cpu picks the defaults: "
+    "paper is the paper's hyper-parameters (every weight trains: a GPU job), cpu the frozen-trunk recipe that "
+    "the bench suites and lmls demo run. Options given on the command line override the preset."
+)
+
+
+def _option(args: list[str], name: str) -> tuple[str | None, list[str]]:
+    """The value of `--name X` (or `--name=X`) in `args`, and `args` without it."""
+    for i, arg in enumerate(args):
+        if arg == f"--{name}" and i + 1 < len(args):
+            return args[i + 1], args[:i] + args[i + 2 :]
+        if arg.startswith(f"--{name}="):
+            return arg.split("=", 1)[1], args[:i] + args[i + 1 :]
+    return None, args
+
+
+def _cuda_present(quick: bool) -> bool:
+    """Whether training would run on CUDA; `quick` (for --help) asks the driver, not torch."""
+    if quick:
+        return os.path.exists("/proc/driver/nvidia/version") and os.environ.get("CUDA_VISIBLE_DEVICES") not in (
+            "",
+            "-1",
+        )
+    import torch
+
+    return torch.cuda.is_available()
+
+
+def _train_config(args: list[str]) -> tuple[type, Any, list[str], str]:
+    """`lmls train`'s config type, its defaults (the preset applied) and the remaining arguments, with a line
+    saying which method and preset they are. --method and --preset choose them (before tyro parses the rest)."""
+    from lmls.training.config import PRESETS, RunConfig, apply_preset
+    from lmls.training.methods import METHODS
+
+    method, args = _option(args, "method")
+    preset, args = _option(args, "preset")
+    method = method or "lmls"
+    entry = METHODS.get(method)
+    device, _ = _option(args, "device")
+    if preset is None:
+        cuda = (
+            device.startswith("cuda")
+            if device and device != "auto"
+            else _cuda_present("-h" in args or "--help" in args)
+        )
+        preset, why = ("paper", "the default with a CUDA device") if cuda else ("cpu", "the default without a GPU")
+    else:
+        why = "--preset"
+    if preset not in PRESETS:
+        raise UnknownNameError("preset", preset, list(PRESETS))
+    defaults = apply_preset(entry.config(run=RunConfig(dataset=tyro.MISSING)), preset)
+    chosen = f"method {method} ({entry.summary}); preset {preset} ({why})"
+    return entry.config, defaults, args, chosen
 
 
 # --- eval ----------------------------------------------------------------------------------
@@ -137,17 +204,6 @@ def _run_pretrain(config: Any) -> None:
         f"accuracy {result.final_accuracy:.2f}) -> {result.path}; use it with "
         f"`lmls train ... --weights lmls --weights-path {result.path}`"
     )
-
-
-# --- baseline ------------------------------------------------------------------------------
-
-
-def _run_baseline(config: Any) -> None:
-    from lmls.training.baselines import BASELINES
-
-    result = BASELINES.get(config.method).train(config)
-    shown = {k: round(v, 4) for k, v in result.metrics.items() if k.startswith(("val/", "train/loss"))}
-    print(f"trained {config.method} in {result.seconds:.1f} s: {shown} -> {result.checkpoint}")
 
 
 # --- bench ---------------------------------------------------------------------------------
@@ -255,59 +311,69 @@ def _run_sfm(config: Any) -> None:
 
 
 def _commands() -> dict[str, Command]:
-    from lmls.data.labels import LabelConfig
-    from lmls.evaluation.bench import BenchConfig
-    from lmls.evaluation.demo import DemoConfig
-    from lmls.evaluation.rollout import EvalConfig
-    from lmls.robot.calibration import CalibrateConfig
-    from lmls.robot.loop import RunConfig
-    from lmls.sources.collect import CollectConfig
     from lmls.sources.importers import IMPORTERS
-    from lmls.sources.sfm import SfmConfig
-    from lmls.training.baselines import BASELINES
-    from lmls.training.pretrain import PretrainConfig
-    from lmls.training.trainer import TrainConfig
 
     commands = {
         "collect": Command(
-            CollectConfig, _run_collect, "record scripted-expert demos of a simulated task from the wrist camera"
+            "lmls.sources.collect:CollectConfig",
+            _run_collect,
+            "record scripted-expert demos of a simulated task from the wrist camera",
         ),
         "inspect": Command(InspectConfig, _run_inspect, "summarise a dataset and plot frames and trajectories"),
-        "train": Command(TrainConfig, _run_train, "train the encoder, dynamics F and gripper G with the LMLS loss"),
-        "pretrain": Command(
-            PretrainConfig, _run_pretrain, "pre-train a ResNet-18 trunk with an R3M-style time-contrastive objective"
+        "train": Command(
+            "lmls.training.config:LMLSConfig",
+            _run_train,
+            "train a method (--method lmls, bc, ibc or iql) on a dataset; defaults from --preset paper or cpu",
         ),
-        "eval": Command(EvalConfig, _run_eval, "run a controller closed-loop in the simulator; success rate + 95% CI"),
+        "pretrain": Command(
+            "lmls.training.config:PretrainConfig",
+            _run_pretrain,
+            "pre-train a ResNet-18 trunk with an R3M-style time-contrastive objective",
+        ),
+        "eval": Command(
+            "lmls.evaluation.config:EvalConfig",
+            _run_eval,
+            "run a controller closed-loop in the simulator; success rate + 95% CI",
+        ),
+        "bench": Command(
+            "lmls.evaluation.bench:BenchConfig",
+            _run_bench,
+            "regenerate the paper's comparisons: a suite of collect, train, evaluate cells",
+        ),
+        "demo": Command(
+            "lmls.evaluation.demo:DemoConfig", _run_demo, "collect, train, evaluate and report on push (make demo)"
+        ),
+        "label": Command(
+            "lmls.data.labels:LabelConfig",
+            _run_label,
+            "mark gripper close/open frames of a dataset (web page or frame indices)",
+        ),
+        "calibrate": Command(
+            "lmls.robot.calibration:CalibrateConfig",
+            _run_calibrate,
+            "hand-eye calibration (AX = XB, OpenCV) from flange poses and board views",
+        ),
+        "run": Command(
+            "lmls.robot.loop:RunConfig",
+            _run_run,
+            "drive an arm (simulated Panda or a Franka) with a checkpoint, within safety limits",
+        ),
+        "sfm": Command(
+            "lmls.sources.sfm:SfmConfig",
+            _run_sfm,
+            "camera poses for every frame of a video by structure from motion (pycolmap)",
+        ),
     }
-    commands["bench"] = Command(
-        BenchConfig, _run_bench, "regenerate the paper's comparisons: a suite of collect, train, evaluate cells"
-    )
-    commands["demo"] = Command(
-        DemoConfig, _run_demo, "collect, train, evaluate and report on push (what make demo runs)"
-    )
-    commands["label"] = Command(
-        LabelConfig, _run_label, "mark gripper close/open frames of a dataset (web page or frame indices)"
-    )
-    commands["calibrate"] = Command(
-        CalibrateConfig, _run_calibrate, "hand-eye calibration (AX = XB, OpenCV) from flange poses and board views"
-    )
-    commands["run"] = Command(
-        RunConfig, _run_run, "drive an arm (simulated Panda or a Franka) with a checkpoint, within safety limits"
-    )
-    commands["sfm"] = Command(
-        SfmConfig, _run_sfm, "camera poses for every frame of a video by structure from motion (pycolmap)"
-    )
     for name in IMPORTERS:
         importer = IMPORTERS.get(name)
-        commands[f"import {name}"] = Command(importer.config, importer.run, importer.summary)
-    for name in BASELINES:
-        baseline = BASELINES.get(name)
-        commands[f"baseline {name}"] = Command(baseline.config, _run_baseline, baseline.summary)
+        commands[f"import {name}"] = Command(
+            f"{importer.module}:CONFIG", lambda config, name=name: IMPORTERS.get(name).run(config), importer.summary
+        )
     return commands
 
 
 # Commands with sub-commands: the group's name -> what one member is called.
-_GROUPS = {"import": "format", "baseline": "method"}
+_GROUPS = {"import": "format"}
 
 _TYRO_CONFIG = (tyro.conf.OmitArgPrefixes, tyro.conf.EnumChoicesFromValues)
 
@@ -355,9 +421,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"lmls: error: unknown command {name!r}; available: {', '.join(available)}", file=sys.stderr)
             return 2
         command = commands[name]
+        kind, defaults, description = command.config_type(), None, command.summary
+        if name == "train":
+            kind, defaults, rest, chosen = _train_config(rest)
+            description = f"{command.summary}.\n\nThe options below are for {chosen}. {_TRAIN_HELP}"
+            if "-h" not in rest and "--help" not in rest:
+                print(f"lmls train: {chosen}")
         try:
             config = tyro.cli(
-                command.config, args=rest, prog=f"lmls {name}", description=command.summary, config=_TYRO_CONFIG
+                kind, args=rest, default=defaults, prog=f"lmls {name}", description=description, config=_TYRO_CONFIG
             )
         except LmlsError as err:  # a config's __post_init__ rejected a value
             if debug:

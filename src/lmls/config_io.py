@@ -12,12 +12,13 @@ import datetime as _dt
 import enum
 import json
 import sys
+import typing
 from pathlib import Path
 from typing import Any, TypeVar
 
 from lmls import __version__
 
-__all__ = ["config_record", "config_to_dict", "save_config"]
+__all__ = ["config_record", "config_to_dict", "flat_config", "save_config"]
 
 T = TypeVar("T")
 
@@ -61,3 +62,41 @@ def save_config(path: Path, command: str, config: object) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(config_record(command, config), indent=2) + "\n")
     return path
+
+
+def _names(cls: type) -> set[str]:
+    """Every field name of a config dataclass and of the configs nested in it."""
+    hints = typing.get_type_hints(cls)
+    names = set()
+    for f in dataclasses.fields(cls):
+        names.add(f.name)
+        if dataclasses.is_dataclass(hints[f.name]):
+            names |= _names(hints[f.name])
+    return names
+
+
+def _build(cls: type, values: dict[str, Any], default: Any = None) -> Any:
+    hints = typing.get_type_hints(cls)
+    chosen: dict[str, Any] = {}
+    for f in dataclasses.fields(cls):
+        kind = hints[f.name]
+        required = f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+        if f.name in values:
+            chosen[f.name] = values.pop(f.name)
+        elif dataclasses.is_dataclass(kind) and (required or _names(kind) & set(values)):
+            inner = getattr(default, f.name) if default is not None else None
+            if inner is None and not required:
+                inner = f.default_factory()
+            chosen[f.name] = _build(kind, values, inner)
+    return cls(**chosen) if default is None else dataclasses.replace(default, **chosen)
+
+
+def flat_config(cls: type[T], **values: Any) -> T:
+    """A config of type `cls` from flat field names, as the CLI's flags name them: `flat_config(LMLSConfig,
+    dataset=path, epochs=40, negatives=256)` sets run.dataset, optim.epochs and sampler.negatives. A nested
+    config's fields keep their defaults (its owner's, e.g. BC's 200 epochs) unless named."""
+    known = _names(cls)
+    unknown = sorted(set(values) - known)
+    if unknown:
+        raise TypeError(f"{cls.__name__} has no field {', '.join(unknown)}; fields: {', '.join(sorted(known))}")
+    return _build(cls, dict(values))

@@ -26,7 +26,6 @@ import enum
 from typing import Literal
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from lmls.errors import GeometryError, UnknownNameError
 
@@ -64,6 +63,14 @@ __all__ = [
     "translations",
     "with_translation",
 ]
+
+
+def _rotation() -> type:
+    """scipy's Rotation, imported on first use (scipy.spatial costs about 0.4 s, which the CLI's help should not)."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation
+
 
 QuatOrder = Literal["xyzw", "wxyz"]
 
@@ -215,14 +222,14 @@ def rotation_angle(transform: np.ndarray) -> np.ndarray:
 def rotation_vector(transform: np.ndarray) -> np.ndarray:
     """Axis-angle vector (..., 3) of each (..., 4, 4) transform's rotation: unit axis times angle (radians)."""
     rotation = np.asarray(transform, dtype=np.float64)[..., :3, :3]
-    flat = Rotation.from_matrix(rotation.reshape(-1, 3, 3)).as_rotvec()
+    flat = _rotation().from_matrix(rotation.reshape(-1, 3, 3)).as_rotvec()
     return flat.reshape(*rotation.shape[:-2], 3)
 
 
 def from_rotation_vector(rotvec: np.ndarray, translation: np.ndarray | None = None) -> np.ndarray:
     """The (..., 4, 4) transform rotating by axis-angle `rotvec` (radians) and translating by `translation`."""
     rotvec = np.asarray(rotvec, dtype=np.float64)
-    rotation = Rotation.from_rotvec(rotvec.reshape(-1, 3)).as_matrix().reshape(*rotvec.shape[:-1], 3, 3)
+    rotation = _rotation().from_rotvec(rotvec.reshape(-1, 3)).as_matrix().reshape(*rotvec.shape[:-1], 3, 3)
     shift = np.zeros(rotvec.shape) if translation is None else np.asarray(translation, dtype=np.float64)
     return make_transform(rotation, shift)
 
@@ -315,7 +322,7 @@ def interpolate_poses(times: np.ndarray, poses: np.ndarray, query_times: np.ndar
         raise GeometryError("interpolation needs >= 2 poses at strictly increasing times")
     query = np.clip(np.asarray(query_times, dtype=np.float64), times[0], times[-1])
     position = np.stack([np.interp(query, times, poses[:, k, 3]) for k in range(3)], axis=-1)
-    rotation = Slerp(times, Rotation.from_matrix(poses[:, :3, :3]))(query).as_matrix()
+    rotation = Slerp(times, _rotation().from_matrix(poses[:, :3, :3]))(query).as_matrix()
     return make_transform(rotation, position)
 
 
@@ -341,14 +348,14 @@ def quat_to_matrix(quat: np.ndarray, order: QuatOrder) -> np.ndarray:
         raise GeometryError("quaternion is zero or has NaN/infinite components")
     xyzw = quat if order == "xyzw" else np.roll(quat, -1, axis=-1)
     flat = (xyzw / norm).reshape(-1, 4)
-    return Rotation.from_quat(flat).as_matrix().reshape(*quat.shape[:-1], 3, 3)
+    return _rotation().from_quat(flat).as_matrix().reshape(*quat.shape[:-1], 3, 3)
 
 
 def matrix_to_quat(rotation: np.ndarray, order: QuatOrder) -> np.ndarray:
     """(..., 3, 3) rotations -> (..., 4) unit quaternions with non-negative scalar part."""
     _check_order(order)
     rotation = np.asarray(rotation, dtype=np.float64)
-    flat = Rotation.from_matrix(rotation.reshape(-1, 3, 3)).as_quat()  # xyzw
+    flat = _rotation().from_matrix(rotation.reshape(-1, 3, 3)).as_quat()  # xyzw
     flat = np.where(flat[:, 3:4] < 0, -flat, flat)
     if order == "wxyz":
         flat = np.roll(flat, 1, axis=-1)

@@ -13,7 +13,8 @@ import numpy as np
 import torch
 
 from lmls.models.encoder import Trunk, inference_trunk
-from lmls.training.augment import AugmentConfig, center_view
+from lmls.training.augment import center_view
+from lmls.training.config import AugmentConfig
 
 __all__ = ["ImageFeatures"]
 

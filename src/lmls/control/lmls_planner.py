@@ -11,62 +11,20 @@ costs one encoder pass plus one batched pass of F's last two layers over N.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from lmls import geometry
+from lmls.control.config import PlannerConfig
 from lmls.control.controller import Action, check_images
 from lmls.control.image_features import ImageFeatures
 from lmls.errors import ConfigError
 from lmls.models.lmls_model import LMLSModel
 from lmls.training.checkpoint import load_checkpoint
 
-__all__ = ["LMLSController", "PlannerConfig", "gripper_command"]
-
-
-@dataclass
-class PlannerConfig:
-    """How the LMLS planner picks actions."""
-
-    candidates: int | None = None
-    """Use this many of the checkpoint's candidate actions (None: all, paper: 4096)."""
-    stop_distance: float | None = None
-    """lambda: report done when d(i_t, i_g) = -cos < this (None: never; the authors' code has no stop)."""
-    gripper_threshold: float = 0.5
-    """Close the gripper when G's probability exceeds this."""
-    step_size: float | None = None
-    """Metres per step for direction-encoded actions (None: the median training step; authors: 0.04)."""
-    candidate_seed: int = 0
-    """Seed of the candidate subsample."""
-    horizon: int = 1
-    """Steps planned ahead: 1 is the paper's greedy planner; > 1 rolls random candidate sequences out
-    through F and executes the first action of the sequence whose final prediction is nearest the goal."""
-    sequences: int = 1024
-    """Random candidate sequences scored per step when horizon > 1."""
-    optimize_encoder: bool = True
-    """Trace and freeze the trunk for inference on CPU (folds batch norm; ~15% faster per step)."""
-    grid: int | None = None
-    """Replace the candidates by a grid of grid^3 translations (odd counts include zero motion)."""
-    grid_extent: float | None = None
-    """Half-width of the grid, metres per axis (None: 1.5 x the median training step)."""
-    neighbours: int = 16
-    """Distance-only controller (`--controller neighbours`): recorded training states nearest the current one
-    whose recorded next states it scores against the goal."""
-
-    def __post_init__(self) -> None:
-        if self.candidates is not None and self.candidates < 1:
-            raise ConfigError(f"candidates must be >= 1, got {self.candidates}")
-        if self.horizon < 1 or self.sequences < 1:
-            raise ConfigError(f"horizon and sequences must be >= 1, got {self.horizon} and {self.sequences}")
-        if self.grid is not None and self.grid < 2:
-            raise ConfigError(f"grid must be >= 2 points per axis, got {self.grid}")
-        if self.neighbours < 1:
-            raise ConfigError(f"neighbours must be >= 1, got {self.neighbours}")
-        if not 0.0 < self.gripper_threshold < 1.0:
-            raise ConfigError(f"gripper_threshold must be in (0, 1), got {self.gripper_threshold}")
+__all__ = ["LMLSController", "gripper_command"]
 
 
 @torch.no_grad()

@@ -4,31 +4,44 @@ The checkpoint's config names the method that trained it (lmls, bc, ibc,
 iql), so evaluation, benchmarks and the robot loop never special-case one.
 `random` (random stored training actions) works with any checkpoint;
 `neighbours` (the distance-only planner, no F) with any LMLS checkpoint.
+The registry names each controller's class by its module, so listing the
+names (the CLI, config validation) imports no torch.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import importlib
+from dataclasses import dataclass
 from pathlib import Path
 
+from lmls.control.config import PlannerConfig, PolicyConfig
 from lmls.control.controller import Controller
-from lmls.control.lmls_planner import LMLSController, PlannerConfig
-from lmls.control.neighbour_planner import NeighbourController
-from lmls.control.policies import BCController, IBCController, IQLController, PolicyConfig
-from lmls.control.random_actions import RandomController
 from lmls.registry import Registry
 
-__all__ = ["CONTROLLERS", "checkpoint_method", "load_controller"]
+__all__ = ["CONTROLLERS", "ControllerEntry", "checkpoint_method", "load_controller"]
 
-ControllerFactory = Callable[[Path, PlannerConfig, PolicyConfig, int], Controller]
 
-CONTROLLERS: Registry[ControllerFactory] = Registry("controller")
-CONTROLLERS.add("lmls", lambda path, planner, policy, seed: LMLSController.from_pretrained(path, planner))
-CONTROLLERS.add("bc", lambda path, planner, policy, seed: BCController.from_pretrained(path, planner))
-CONTROLLERS.add("ibc", lambda path, planner, policy, seed: IBCController.from_pretrained(path, policy, planner))
-CONTROLLERS.add("iql", lambda path, planner, policy, seed: IQLController.from_pretrained(path, planner))
-CONTROLLERS.add("neighbours", lambda path, planner, policy, seed: NeighbourController.from_pretrained(path, planner))
-CONTROLLERS.add("random", lambda path, planner, policy, seed: RandomController.from_pretrained(path, seed))
+@dataclass(frozen=True)
+class ControllerEntry:
+    """A controller class (by "module:Class") and which of its loader's arguments it takes."""
+
+    cls: str
+    arguments: tuple[str, ...] = ("planner",)
+    """Of planner, policy, seed: passed to `Class.from_pretrained(path, ...)` in this order."""
+
+    def load(self, path: Path, planner: PlannerConfig, policy: PolicyConfig, seed: int) -> Controller:
+        module, name = self.cls.split(":")
+        given = {"planner": planner, "policy": policy, "seed": seed}
+        return getattr(importlib.import_module(module), name).from_pretrained(path, *(given[a] for a in self.arguments))
+
+
+CONTROLLERS: Registry[ControllerEntry] = Registry("controller")
+CONTROLLERS.add("lmls", ControllerEntry("lmls.control.lmls_planner:LMLSController"))
+CONTROLLERS.add("bc", ControllerEntry("lmls.control.policies:BCController"))
+CONTROLLERS.add("ibc", ControllerEntry("lmls.control.policies:IBCController", ("policy", "planner")))
+CONTROLLERS.add("iql", ControllerEntry("lmls.control.policies:IQLController"))
+CONTROLLERS.add("neighbours", ControllerEntry("lmls.control.neighbour_planner:NeighbourController"))
+CONTROLLERS.add("random", ControllerEntry("lmls.control.random_actions:RandomController", ("seed",)))
 
 
 def checkpoint_method(path: Path | str) -> str:
@@ -47,5 +60,4 @@ def load_controller(
 ) -> Controller:
     """The controller of a checkpoint: its own method unless `controller` names another (e.g. random)."""
     name = controller or checkpoint_method(path)
-    factory = CONTROLLERS.get(name)
-    return factory(Path(path), planner or PlannerConfig(), policy or PolicyConfig(), seed)
+    return CONTROLLERS.get(name).load(Path(path), planner or PlannerConfig(), policy or PolicyConfig(), seed)

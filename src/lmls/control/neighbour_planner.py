@@ -20,9 +20,10 @@ import numpy as np
 import torch
 
 from lmls import geometry
+from lmls.control.config import PlannerConfig
 from lmls.control.controller import Action, check_images
 from lmls.control.image_features import ImageFeatures
-from lmls.control.lmls_planner import PlannerConfig, gripper_command
+from lmls.control.lmls_planner import gripper_command
 from lmls.errors import ConfigError
 from lmls.models.lmls_model import LMLSModel
 from lmls.training.checkpoint import load_checkpoint
@@ -57,15 +58,16 @@ def embedded_transitions(
     The episodes are the run's own split (its config names the dataset, seed and validation share).
     """
     from lmls.data.dataset import EpisodeDataset
-    from lmls.training.augment import AugmentConfig
+    from lmls.training.checkpoint import migrate_config
+    from lmls.training.config import AugmentConfig
     from lmls.training.frame_features import FrameFeatures
     from lmls.training.sampler import TransitionIndex, split_episodes
 
-    train = saved["config"]
+    train = migrate_config(saved["config"], str(saved.get("method", "lmls")))["run"]
     dataset = Path(train["dataset"])
     if not (dataset / "meta" / "info.json").is_file():
         raise ConfigError(
-            f"config.json of the checkpoint: dataset {dataset} (field config.dataset) is not an lmls dataset here; "
+            f"config.json of the checkpoint: dataset {dataset} (field config.run.dataset) is not an lmls dataset here; "
             "the run's transitions are read from it: run from the folder the run was "
             "trained in, or restore the dataset at that path"
         )
@@ -75,7 +77,7 @@ def embedded_transitions(
         dataset, stride=int(train["stride"]), frame_cache=bool(train["frame_cache"]) and not frozen,
         cache_dir=cache_dir, progress=False,
     ) as ds:  # fmt: skip
-        split = split_episodes(ds.num_episodes, float(train["sampler"]["val_fraction"]), int(train["seed"]))
+        split = split_episodes(ds.num_episodes, float(train["val_fraction"]), int(train["seed"]))
         index = TransitionIndex(ds, split[1] if held_out else split[0], saved["model"]["encoding"])
         features = FrameFeatures(
             ds, model.trunk, AugmentConfig(**train["augment"]), frozen, int(train["views"]), int(train["seed"]),

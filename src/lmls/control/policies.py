@@ -14,43 +14,17 @@ encoding, and closes the gripper when its classifier G says so.
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from lmls import geometry
+from lmls.control.config import PlannerConfig, PolicyConfig
 from lmls.control.controller import Action, check_images
 from lmls.control.image_features import ImageFeatures
-from lmls.control.lmls_planner import PlannerConfig
-from lmls.errors import ConfigError
 
-__all__ = ["BCController", "IBCController", "IQLController", "PolicyConfig"]
-
-
-@dataclass
-class PolicyConfig:
-    """How IBC picks its action (the gripper threshold, step size and trunk tracing are the planner's)."""
-
-    ibc_inference: str = "dfo"
-    """IBC: dfo (derivative-free optimisation, the IBC paper) or dataset (argmin over stored training actions)."""
-    dfo_samples: int = 16384
-    """IBC DFO: action samples per round (IBC paper: 16384)."""
-    dfo_iterations: int = 3
-    """IBC DFO: resampling rounds (IBC paper: 3)."""
-    dfo_noise: float = 0.33
-    """IBC DFO: initial noise, as a fraction of each action dimension's training range (IBC paper: 0.33)."""
-    dfo_shrink: float = 0.5
-    """IBC DFO: noise factor per round (IBC paper: 0.5)."""
-    dfo_seed: int = 0
-    """IBC DFO: seed of the samples (reseeded per episode)."""
-
-    def __post_init__(self) -> None:
-        if self.ibc_inference not in ("dfo", "dataset"):
-            raise ConfigError(f"ibc_inference must be dfo or dataset, got {self.ibc_inference!r}")
-        if self.dfo_samples < 1 or self.dfo_iterations < 0 or not 0 < self.dfo_shrink <= 1:
-            raise ConfigError("dfo_samples must be >= 1, dfo_iterations >= 0 and dfo_shrink in (0, 1]")
+__all__ = ["BCController", "IBCController", "IQLController"]
 
 
 class _FeaturePolicy(ABC):

@@ -50,8 +50,21 @@ from lmls.config_io import config_to_dict
 from lmls.errors import ConfigError
 from lmls.evaluation.statistics import wilson_interval
 from lmls.file_lock import locked
-from lmls.models.weights import TrunkWeights
+from lmls.models.config import EncoderConfig, TrunkWeights
 from lmls.registry import Registry
+from lmls.training.config import (
+    AugmentConfig,
+    BCConfig,
+    GoalMode,
+    IBCConfig,
+    IQLConfig,
+    LMLSConfig,
+    LossConfig,
+    OptimConfig,
+    PretrainConfig,
+    RunConfig,
+    SamplerConfig,
+)
 
 log = logging.getLogger(__name__)
 
@@ -304,8 +317,7 @@ def _trunk(config: BenchConfig, cell: Cell) -> tuple[TrunkWeights, Path | None]:
         return TrunkWeights.RANDOM, None
     if cell.representation == "file":
         return config.weights, config.weights_path
-    from lmls.training.augment import AugmentConfig
-    from lmls.training.pretrain import PretrainConfig, pretrain
+    from lmls.training.pretrain import pretrain
 
     held_out = {cell.task, RELATED.get(cell.task, cell.task)}
     others = [t for t in PAPER_TASKS if t not in held_out]  # never the cell's own task (or its relative)
@@ -334,9 +346,6 @@ def _train(config: BenchConfig, cell: Cell, dataset: Path) -> tuple[Path, int]:
     Returns the checkpoint to evaluate and the epoch the run had reached before this call: 0 for a fresh run,
     an earlier invocation's last epoch for a resumed one (whose `cell_seconds` then covers only the rest).
     """
-    from lmls.models.encoder import EncoderConfig
-    from lmls.training.augment import AugmentConfig
-
     weights, path = _trunk(config, cell)
     encoder = EncoderConfig(weights=weights, weights_path=path, pool_grid=config.pool_grid)
     augment = AugmentConfig(input_size=min(128, int(config.image_size)))
@@ -347,59 +356,53 @@ def _train(config: BenchConfig, cell: Cell, dataset: Path) -> tuple[Path, int]:
     identity = {k: v for k, v in common.items() if k != "progress"}  # what the run is, not how it reports
     settings = {"method": method, "encoder": asdict(encoder), "augment": asdict(augment), **identity, **budget}
     out = config.work / "runs" / f"{dataset.name}-{method}-s{cell.seed}-{_digest(settings)}"
-    last = out / "checkpoints" / "last" / "config.json"
+    from lmls.training.checkpoint import last_checkpoint
+
+    last = last_checkpoint(out) / "config.json"
     # epoch-based runs resume to their budget; a step-based (IQL) run is finished once it has a checkpoint
     reached = int(json.loads(last.read_text())["epoch"]) if last.is_file() else 0
     if not (last.is_file() and reached >= budget.get("epochs", 0)):
-        trainer.train(config, settings, out, encoder, augment, common)
+        run = RunConfig(out=out, encoder=encoder, augment=augment, **common)
+        trainer.train(config, settings, run)
     best = out / "checkpoints" / "best"
     return (best if (best / "config.json").is_file() else out / "checkpoints" / "last"), reached
 
 
-def _train_lmls(config: BenchConfig, s: dict, out: Path, encoder: Any, augment: Any, common: dict) -> None:
-    from lmls.training.losses import LossConfig
-    from lmls.training.sampler import GoalMode, SamplerConfig
-    from lmls.training.trainer import TrainConfig, train
+def _train_lmls(config: BenchConfig, s: dict, run: RunConfig) -> None:
+    from lmls.training.trainer import train
 
     loss = LossConfig(temperature=config.temperature, dynamics_weight=0.0 if s["method"] == "lmls-nodyn" else 1.0)
-    sampler = SamplerConfig(negatives=config.negatives, goal=GoalMode.LATER)
-    train(
-        TrainConfig(out=out, epochs=s["epochs"], encoder=encoder, augment=augment, loss=loss, sampler=sampler, **common)
-    )
+    sampler = SamplerConfig(negatives=config.negatives)
+    run = replace(run, goal=GoalMode.LATER)
+    train(LMLSConfig(run=run, optim=OptimConfig(epochs=s["epochs"]), loss=loss, sampler=sampler))
 
 
-def _train_bc(config: BenchConfig, s: dict, out: Path, encoder: Any, augment: Any, common: dict) -> None:
-    from lmls.training.policy_trainer import BCConfig, train_policy
-    from lmls.training.sampler import GoalMode
+def _train_bc(config: BenchConfig, s: dict, run: RunConfig) -> None:
+    from lmls.training.policy_trainer import train_policy
 
-    train_policy(BCConfig(out=out, epochs=s["epochs"], goal=GoalMode.LATER, encoder=encoder, augment=augment, **common))
+    train_policy(BCConfig(run=replace(run, goal=GoalMode.LATER), optim=OptimConfig(epochs=s["epochs"])))
 
 
-def _train_ibc(config: BenchConfig, s: dict, out: Path, encoder: Any, augment: Any, common: dict) -> None:
-    from lmls.training.policy_trainer import IBCConfig, train_policy
-    from lmls.training.sampler import GoalMode
+def _train_ibc(config: BenchConfig, s: dict, run: RunConfig) -> None:
+    from lmls.training.policy_trainer import train_policy
 
     train_policy(
         IBCConfig(
-            out=out,
-            epochs=s["epochs"],
+            run=replace(run, goal=GoalMode.LATER),
+            optim=OptimConfig(epochs=s["epochs"]),
             negatives=s["negatives"],
             temperature=s["temperature"],
-            goal=GoalMode.LATER,
-            encoder=encoder,
-            augment=augment,
-            **common,
         )
     )
 
 
-def _train_iql(config: BenchConfig, s: dict, out: Path, encoder: Any, augment: Any, common: dict) -> None:
+def _train_iql(config: BenchConfig, s: dict, run: RunConfig) -> None:
     import shutil
 
-    from lmls.training.iql import IQLTrainConfig, train_iql
+    from lmls.training.iql import train_iql
 
-    shutil.rmtree(out, ignore_errors=True)  # an unfinished IQL run has no resumable state
-    train_iql(IQLTrainConfig(out=out, steps=s["steps"], encoder=encoder, augment=augment, **common))
+    shutil.rmtree(run.out, ignore_errors=True)  # an unfinished IQL run has no resumable state
+    train_iql(IQLConfig(run=run, steps=s["steps"]))
 
 
 @dataclass(frozen=True)
@@ -409,7 +412,7 @@ class BenchMethod:
     budget: Callable[[BenchConfig], dict[str, Any]]
     """The settings that size the run (they enter the run's folder name, so a new budget is a new run)."""
     train: Callable[..., None]
-    """(config, settings, out, encoder, augment, common) -> None; trains into `out`."""
+    """(bench config, settings, run config) -> None; trains into the run config's folder."""
 
 
 def _lmls_budget(c: BenchConfig) -> dict[str, Any]:
@@ -430,7 +433,8 @@ TRAINERS.add("iql", BenchMethod(lambda c: {"steps": c.iql_steps}, _train_iql))
 
 
 def _evaluate(config: BenchConfig, cell: Cell, checkpoint: Path) -> dict:
-    from lmls.evaluation.rollout import EvalConfig, evaluate
+    from lmls.evaluation.config import EvalConfig
+    from lmls.evaluation.rollout import evaluate
 
     controller = CONTROLLER_OF.get(cell.method)  # None: the checkpoint's own
     settings = {"episodes": config.episodes, "max_steps": config.max_steps, "checkpoint": str(checkpoint)}
@@ -516,7 +520,7 @@ def evaluation_protocol() -> dict[str, Any]:
     """How `lmls eval` runs every cell beyond its episodes and steps: its defaults for the starts' base seed, the
     planner, IBC's inference and the executor, flattened (planner.grid, ...). They enter each evaluation's cache
     key and the folder's identity, so evaluations under other defaults are neither reused nor mixed."""
-    from lmls.evaluation.rollout import EvalConfig
+    from lmls.evaluation.config import EvalConfig
 
     def flat(value: dict, prefix: str = "") -> dict[str, Any]:
         out: dict[str, Any] = {}

@@ -11,24 +11,24 @@ and the run trained on it is discarded.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from lmls.config_io import config_to_dict
-from lmls.control.lmls_planner import PlannerConfig
-from lmls.evaluation.rollout import EvalConfig, evaluate
-from lmls.models.encoder import EncoderConfig
-from lmls.sources.collect import CollectConfig, collect
+from lmls.control.config import PlannerConfig
+from lmls.evaluation.config import EvalConfig
 from lmls.sources.metaworld_tasks import TASKS
 from lmls.sources.sim_camera import SimCameraConfig
-from lmls.training.augment import AugmentConfig
-from lmls.training.losses import LossConfig
-from lmls.training.sampler import GoalMode, SamplerConfig
-from lmls.training.trainer import TrainConfig, train
+from lmls.training.config import CPU_EPOCHS, AugmentConfig, LMLSConfig, RunConfig, apply_preset
+
+if TYPE_CHECKING:
+    from lmls.sources.collect import CollectConfig
 
 __all__ = ["DemoConfig", "run_demo"]
 
@@ -54,16 +54,8 @@ class DemoConfig:
     tilt: float = 15.0
     """Wrist camera pitched this many degrees forward of the stock, almost straight-down view: 43/50 at
     15 against 32/50 at 0 (the carried puck's goal stays in view) and 14/50 at 30 (docs/LEARNING.md)."""
-    epochs: int = 40
-    """Training epochs (frozen trunk, cached features)."""
-    negatives: int = 256
-    """InfoNCE negatives per sample."""
-    temperature: float = 0.1
-    """InfoNCE temperature (the prototype needed 0.1)."""
-    stride: int = 2
-    """Frame sub-sampling."""
-    pool_grid: int = 4
-    """Trunk feature grid (1: the paper's global average; 4: a 4 x 4 grid, as measured in docs/LEARNING.md)."""
+    epochs: int = CPU_EPOCHS
+    """Training epochs; the rest of training is the `cpu` preset (frozen trunk, cached features)."""
     episodes: int = 20
     """Evaluation episodes per controller."""
     max_steps: int = 150
@@ -113,6 +105,10 @@ def _collected_as(dataset: Path, wanted: CollectConfig) -> bool:
 
 def run_demo(config: DemoConfig) -> Path:
     """Runs (or completes) the demo; returns the report's path."""
+    from lmls.evaluation.rollout import evaluate
+    from lmls.sources.collect import CollectConfig, collect
+    from lmls.training.trainer import train
+
     started = time.perf_counter()
     out = Path(config.out)
     dataset, run = out / f"{config.task}-demos", out / "run"
@@ -131,18 +127,18 @@ def run_demo(config: DemoConfig) -> Path:
             log.warning("%s: collected with other settings; collecting again and retraining %s", dataset, run)
         shutil.rmtree(run, ignore_errors=True)  # a run (and its evaluations) trained on other demonstrations
         collect(wanted)
-    train_config = TrainConfig(
-        dataset=dataset,
-        out=run,
-        epochs=config.epochs,
-        stride=config.stride,
-        seed=config.seed,
-        progress=config.progress,
-        save_every=config.epochs,
-        augment=AugmentConfig(input_size=config.image_size),
-        loss=LossConfig(temperature=config.temperature),
-        sampler=SamplerConfig(goal=GoalMode.LATER, negatives=config.negatives),
-        encoder=EncoderConfig(pool_grid=config.pool_grid),
+    preset = apply_preset(LMLSConfig(run=RunConfig(dataset=dataset)), "cpu")
+    train_config = dataclasses.replace(
+        preset,
+        run=dataclasses.replace(
+            preset.run,
+            out=run,
+            seed=config.seed,
+            progress=config.progress,
+            save_every=config.epochs,
+            augment=AugmentConfig(input_size=config.image_size),
+        ),
+        optim=dataclasses.replace(preset.optim, epochs=config.epochs),
     )
     trained = train(train_config)
     best = run / "checkpoints" / "best"
@@ -164,7 +160,8 @@ def run_demo(config: DemoConfig) -> Path:
             )
         )
     curves = _plot_losses(run / "metrics.jsonl", out / "losses.png")
-    pooling = "global average pool" if config.pool_grid == 1 else f"{config.pool_grid} x {config.pool_grid} pooled"
+    grid = train_config.run.encoder.pool_grid
+    pooling = "global average pool" if grid == 1 else f"{grid} x {grid} pooled"
     epoch = json.loads((checkpoint / "config.json").read_text())["epoch"]
     seconds = time.perf_counter() - started
     lines = [

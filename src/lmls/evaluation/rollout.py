@@ -21,32 +21,25 @@ import dataclasses
 import json
 import logging
 import time
-from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated
 
 import numpy as np
-import tyro
 
 from lmls import geometry
 from lmls.config_io import config_record
 from lmls.control.controller import Action, Controller
-from lmls.control.lmls_planner import PlannerConfig
-from lmls.control.loading import CONTROLLERS, checkpoint_method, load_controller
-from lmls.control.policies import PolicyConfig
+from lmls.control.loading import checkpoint_method, load_controller
 from lmls.data.video import VideoEncoder, VideoSettings
-from lmls.errors import ConfigError, LmlsError
+from lmls.errors import LmlsError
+from lmls.evaluation.config import EvalConfig
+from lmls.evaluation.executors import EXECUTORS
 from lmls.evaluation.statistics import wilson_interval
-from lmls.registry import Registry
 from lmls.sources.collect import episode_seed
 from lmls.sources.metaworld_tasks import TASKS, SimTask, make_sim_task
 from lmls.sources.sim_camera import SimCameraConfig
 
 __all__ = [
-    "CONTROLLERS",
-    "EXECUTORS",
-    "EvalConfig",
     "EvalResult",
     "Execution",
     "evaluate",
@@ -55,77 +48,6 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
-
-
-def _servo(task: SimTask, motion: np.ndarray, close: bool | None, substeps: int, tolerance: float) -> tuple:
-    return task.move_camera(motion, close, substeps, tolerance)
-
-
-def _command(task: SimTask, motion: np.ndarray, close: bool | None, substeps: int, tolerance: float) -> tuple:
-    return task.step(task.command_for_motion(motion, close)), 1
-
-
-EXECUTORS: Registry[Callable[..., tuple]] = Registry("executor")
-EXECUTORS.add("servo", _servo)
-EXECUTORS.add("command", _command)
-
-
-@dataclass
-class EvalConfig:
-    """Evaluate a checkpoint closed-loop in the simulator from the wrist camera."""
-
-    checkpoint: Annotated[Path, tyro.conf.Positional]
-    """Checkpoint folder, or a run folder (its checkpoints/last)."""
-    task: str = "push"
-    """Simulated task to evaluate on."""
-    episodes: int = 50
-    """Evaluation episodes (starts)."""
-    seed: int = 1000
-    """Base seed of the evaluation starts (collect's default is 0, so they differ from training)."""
-    max_steps: int = 300
-    """Controller steps before an episode counts as failed."""
-    controller: str | None = None
-    """Controller: None for the checkpoint's own method (lmls, bc, ibc, iql), random (random training actions) or
-    neighbours (an LMLS checkpoint planned without F: recorded next states of its nearest training states)."""
-    out: Path | None = None
-    """Output folder (default: <run>/eval-<task>-<controller>)."""
-    videos: int = 3
-    """Episodes to save as MP4 (observation | goal)."""
-    video_fps: int = 20
-    """Playback rate of the MP4s."""
-    progress: bool = True
-    """Show a progress bar."""
-    planner: PlannerConfig = field(default_factory=PlannerConfig)
-    """LMLS planner settings (the gripper threshold, step size and trunk tracing apply to every method)."""
-    policy: PolicyConfig = field(default_factory=PolicyConfig)
-    """IBC's inference settings."""
-    oracle_gripper: bool = False
-    """Diagnostic: the scripted expert opens and closes the gripper, the controller only moves (isolates G)."""
-    workers: int = 1
-    """Processes running episodes in parallel, each with its own simulator (results equal the serial run's)."""
-    executor: str = "servo"
-    """How an action is executed: servo (drive the camera to its target pose, as a robot's position
-    controller does) or command (one Meta-World step of displacement / 1 cm, which the hand's lag cuts short)."""
-    substeps: int = 8
-    """servo: at most this many simulator steps per action."""
-    tolerance: float = 0.002
-    """servo: stop early once the camera is this close to its target, metres."""
-    gripper_steps: int = 0
-    """Simulator steps the hand holds still while the gripper opens or closes, as a real gripper's blocking
-    grasp (0: the gripper moves with the arm, Meta-World's default)."""
-    trace: bool = False
-    """Record every step in each episode's record (the controller's numbers, the commanded motion, the hand
-    and object positions), to diagnose where episodes fail."""
-
-    def __post_init__(self) -> None:
-        TASKS.get(self.task)
-        if self.controller is not None:
-            CONTROLLERS.get(self.controller)
-        EXECUTORS.get(self.executor)
-        if self.substeps < 1 or self.tolerance <= 0 or self.gripper_steps < 0:
-            raise ConfigError("substeps must be >= 1, tolerance > 0 and gripper_steps >= 0")
-        if self.episodes < 1 or self.max_steps < 1 or self.workers < 1:
-            raise ConfigError("episodes, max_steps and workers must be >= 1")
 
 
 @dataclass

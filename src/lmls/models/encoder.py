@@ -18,59 +18,22 @@ without it).
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
 from pathlib import Path
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
-from lmls.errors import ConfigError
-from lmls.models.weights import TrunkWeights, apply_trunk_weights, load_trunk_state_dict
+from lmls.models.config import EncoderConfig, TrunkWeights
+from lmls.models.weights import apply_trunk_weights, load_trunk_state_dict
 
-__all__ = ["TRUNK_DIM", "Encoder", "EncoderConfig", "ProjectionHead", "Trunk", "inference_trunk", "make_trunk"]
+__all__ = ["TRUNK_DIM", "Encoder", "ProjectionHead", "Trunk", "inference_trunk", "make_trunk"]
 
 log = logging.getLogger(__name__)
 
 TRUNK_DIM = 512
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
-
-
-@dataclass
-class EncoderConfig:
-    """The image encoder."""
-
-    # Architecture
-    embedding_dim: int = 128
-    """Size of the L2-normalised embedding i (paper: 128)."""
-    standardize_features: bool = True
-    """Z-score trunk features with dataset statistics before the head (needed for frozen trunks)."""
-    std_floor: float = 0.01
-    """Floor of each feature's std when z-scoring, as a fraction of the mean std (0: only 1e-6)."""
-    pool_grid: int = 1
-    """Trunk output pooling: 1 is the global average (paper, 512-d); k keeps a k x k grid (512 k^2-d)."""
-    # Weights
-    weights: TrunkWeights = TrunkWeights.RANDOM
-    """Trunk initialisation: random, r3m (model.pt), torchvision (ImageNet state dict) or lmls (pretrain)."""
-    weights_path: Path | None = None
-    """Local file with the trunk weights (required unless weights is random)."""
-
-    def __post_init__(self) -> None:
-        self.weights = TrunkWeights.parse(self.weights)
-        if self.embedding_dim < 1:
-            raise ConfigError(f"embedding_dim must be >= 1, got {self.embedding_dim}")
-        if self.std_floor < 0:
-            raise ConfigError(f"std_floor must be >= 0, got {self.std_floor}")
-        if not 1 <= self.pool_grid <= 8:
-            raise ConfigError(f"pool_grid must be in [1, 8], got {self.pool_grid}")
-        if self.weights is TrunkWeights.RANDOM and self.weights_path is not None:
-            raise ConfigError(
-                f"weights_path {self.weights_path} given with weights 'random'; pass the kind "
-                "of file with --weights r3m|torchvision|lmls"
-            )
-        if self.weights is not TrunkWeights.RANDOM and self.weights_path is None:
-            raise ConfigError(f"weights '{self.weights.value}' needs --weights-path to the local file")
 
 
 class Trunk(nn.Module):

@@ -16,40 +16,20 @@ Files are opened with `torch.load(weights_only=True)`: no code in them runs.
 
 from __future__ import annotations
 
-import enum
 import logging
 from pathlib import Path
 
 import torch
 from torch import nn
 
-from lmls.errors import ConfigError, LmlsError, UnknownNameError
+from lmls.errors import ConfigError, LmlsError
+from lmls.models.config import TrunkWeights
 
-__all__ = ["TrunkWeights", "load_trunk_state_dict"]
+__all__ = ["apply_trunk_weights", "load_trunk_state_dict"]
 
 log = logging.getLogger(__name__)
 
 R3M_PREFIX = "module.convnet."
-
-
-class TrunkWeights(str, enum.Enum):
-    """Where the ResNet-18 trunk's weights come from."""
-
-    RANDOM = "random"
-    """Random initialisation (a weak representation: the paper's ablations need a pre-trained one)."""
-    R3M = "r3m"
-    """R3M's model.pt (the paper's choice)."""
-    TORCHVISION = "torchvision"
-    """An ImageNet ResNet-18 state dict from torchvision (the paper's weaker ablation)."""
-    LMLS = "lmls"
-    """A trunk pre-trained by `lmls pretrain` (model.safetensors)."""
-
-    @classmethod
-    def parse(cls, value: str | TrunkWeights) -> TrunkWeights:
-        try:
-            return cls(value)
-        except ValueError:
-            raise UnknownNameError("trunk weights", str(value), [w.value for w in cls]) from None
 
 
 def _torch_load(path: Path) -> object:

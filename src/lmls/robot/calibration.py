@@ -44,23 +44,10 @@ __all__ = [
     "target_spread",
 ]
 
-HAND_EYE_METHODS: Registry[int] = Registry("hand-eye method")
-
-
-def _register_methods() -> None:
-    import cv2
-
-    for name, flag in (
-        ("tsai", cv2.CALIB_HAND_EYE_TSAI),
-        ("park", cv2.CALIB_HAND_EYE_PARK),
-        ("horaud", cv2.CALIB_HAND_EYE_HORAUD),
-        ("andreff", cv2.CALIB_HAND_EYE_ANDREFF),
-        ("daniilidis", cv2.CALIB_HAND_EYE_DANIILIDIS),
-    ):
-        HAND_EYE_METHODS.add(name, flag)
-
-
-_register_methods()
+HAND_EYE_METHODS: Registry[str] = Registry("hand-eye method")
+"""Name -> the OpenCV flag's name (cv2 is imported only when a calibration runs)."""
+for _name in ("tsai", "park", "horaud", "andreff", "daniilidis"):
+    HAND_EYE_METHODS.add(_name, f"CALIB_HAND_EYE_{_name.upper()}")
 
 MIN_PAIRS = 3
 MIN_ROTATION_DEG = 5.0
@@ -144,7 +131,7 @@ def solve_hand_eye(flange_poses: np.ndarray, target_poses: np.ndarray, method: s
         list(flange_poses[:, :3, 3:4]),
         list(target_poses[:, :3, :3]),
         list(target_poses[:, :3, 3:4]),
-        method=HAND_EYE_METHODS.get(method),
+        method=getattr(cv2, HAND_EYE_METHODS.get(method)),
     )
     if not (np.all(np.isfinite(rotation)) and np.all(np.isfinite(translation))):
         raise SourceError(f"OpenCV's {method} solver returned no solution; try --method tsai or add pairs")

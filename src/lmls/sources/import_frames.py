@@ -28,12 +28,10 @@ from lmls.data.episode import GRIPPER_UNLABELLED, Episode
 from lmls.errors import GeometryError, SourceError
 from lmls.sources.import_common import OutputConfig, fit_frames, natural_key, write_episodes
 
-__all__ = ["CONFIG", "NAME", "SUMMARY", "ImportFramesConfig", "read_pose_csv", "run"]
+__all__ = ["CONFIG", "ImportFramesConfig", "read_pose_csv", "run"]
 
 log = logging.getLogger(__name__)
 
-NAME = "frames"
-SUMMARY = "folders of image frames + a CSV of timestamped poses (T265, phone VIO)"
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp")
 _ALIASES = {
     "t": ("timestamp", "time", "t", "stamp", "#timestamp", "timestamp_ns", "timestamp_s", "time_s", "ts"),
@@ -255,7 +253,7 @@ def run(config: ImportFramesConfig) -> None:
         episodes(),
         fps,
         config.output,
-        f"import {NAME}",
+        "import frames",
         config,
         {"kind": "frames+poses-csv", "inputs": [str(p) for p in config.inputs]},
     )

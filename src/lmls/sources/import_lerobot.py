@@ -24,10 +24,7 @@ from lmls.data.lerobot_reader import LeRobotReader
 from lmls.errors import GeometryError, SourceError
 from lmls.sources.import_common import OutputConfig, write_episodes
 
-__all__ = ["CONFIG", "NAME", "SUMMARY", "ImportLeRobotConfig", "PoseLayout", "decode_pose_rows", "run"]
-
-NAME = "lerobot"
-SUMMARY = "an existing LeRobot v3 dataset, naming its camera and pose columns"
+__all__ = ["CONFIG", "ImportLeRobotConfig", "PoseLayout", "decode_pose_rows", "run"]
 
 
 class PoseLayout(str, enum.Enum):
@@ -142,7 +139,7 @@ def run(config: ImportLeRobotConfig) -> None:
         episodes(),
         reader.fps,
         config.output,
-        f"import {NAME}",
+        "import lerobot",
         config,
         {"kind": "lerobot", "inputs": str(config.source), "camera": camera},
     )

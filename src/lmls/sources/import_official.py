@@ -31,12 +31,10 @@ from lmls.data.episode import GRIPPER_UNLABELLED, Episode
 from lmls.errors import GeometryError, SourceError
 from lmls.sources.import_common import OutputConfig, fit_frames, natural_key, write_episodes
 
-__all__ = ["CONFIG", "NAME", "SUMMARY", "ImportOfficialConfig", "read_demonstration", "run"]
+__all__ = ["CONFIG", "ImportOfficialConfig", "read_demonstration", "run"]
 
 log = logging.getLogger(__name__)
 
-NAME = "official"
-SUMMARY = "the authors' released recordings: per-frame pickles + a gripper CSV (needs --trust-pickle)"
 PICKLE_SUFFIXES = (".pkl", ".pickle", ".p")
 IMAGE_KEYS = ("bgr_enc", "bgr", "rgb")
 
@@ -165,7 +163,7 @@ def run(config: ImportOfficialConfig) -> None:
         _episodes(config),
         config.fps,
         config.output,
-        f"import {NAME}",
+        "import official",
         config,
         {"kind": "official-pickles", "inputs": str(config.source)},
     )

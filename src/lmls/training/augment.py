@@ -9,38 +9,12 @@ same resize and a centre crop. Images are uint8 (B, H, W, 3) in, float
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 import torch.nn.functional as F
 
-from lmls.errors import ConfigError
+from lmls.training.config import AugmentConfig
 
-__all__ = ["AugmentConfig", "apply_augment", "augment", "augment_params", "center_view", "to_float_images"]
-
-
-@dataclass
-class AugmentConfig:
-    """Image sizes and augmentations (paper defaults)."""
-
-    input_size: int = 224
-    """Side of the square network input, pixels (paper: 224; use 64-128 for CPU end-to-end training)."""
-    jitter: float = 0.2
-    """Colour jitter strength: brightness, contrast and saturation factors in [1 - j, 1 + j]."""
-    grayscale_p: float = 0.05
-    """Probability of converting an image to grayscale."""
-    crop: bool = True
-    """Random crop from the slightly larger resize (paper: 224 from 240); centre crop when False."""
-
-    def __post_init__(self) -> None:
-        if not 16 <= self.input_size <= 512:
-            raise ConfigError(f"input_size must be in [16, 512] pixels, got {self.input_size}")
-        if not 0 <= self.jitter < 1 or not 0 <= self.grayscale_p <= 1:
-            raise ConfigError("jitter must be in [0, 1) and grayscale_p in [0, 1]")
-
-    @property
-    def resize_size(self) -> int:
-        return round(self.input_size * 240 / 224)
+__all__ = ["apply_augment", "augment", "augment_params", "center_view", "to_float_images"]
 
 
 def to_float_images(images: torch.Tensor, size: int) -> torch.Tensor:

@@ -41,6 +41,7 @@ __all__ = [
     "launch_local",
     "main_first",
     "mean_over_world",
+    "resolve_device",
     "setup_world",
     "share",
     "wrap",
@@ -73,11 +74,16 @@ class World:
         return self.rank == 0
 
 
+def resolve_device(name: str) -> torch.device:
+    """The torch device of cuda, cpu or auto (cuda when present)."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    return torch.device(name)
+
+
 def setup_world(device: str, timeout_s: float) -> World:
     """Joins the process group torchrun (or `launch_local`) described in the environment; a single
     process without one. NCCL on CUDA, gloo on CPU; collectives fail after `timeout_s` instead of hanging."""
-    from lmls.training.trainer import resolve_device
-
     size = int(os.environ.get("WORLD_SIZE", "1"))
     if size <= 1:
         return World(device=resolve_device(device))
@@ -198,24 +204,25 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def _worker(rank: int, size: int, port: int, config: object) -> None:
+def _worker(rank: int, size: int, port: int, train: Callable[[object], object], config: object) -> None:
     os.environ.update(
         {"RANK": str(rank), "LOCAL_RANK": str(rank), "WORLD_SIZE": str(size), "LOCAL_WORLD_SIZE": str(size)}
     )
     os.environ.update({"MASTER_ADDR": "127.0.0.1", "MASTER_PORT": str(port)})
-    from lmls.training.trainer import train
-
-    train(config)  # type: ignore[arg-type]
+    train(config)
 
 
-def launch_local(config: object, processes: int) -> None:
-    """Runs `train(config)` in `processes` local processes (torch.multiprocessing), as torchrun would."""
+def launch_local(train: Callable[[object], object], config: object, processes: int) -> None:
+    """Runs `train(config)` in `processes` local processes (torch.multiprocessing), as torchrun would; `train`
+    is a module-level function (the processes are spawned, so it travels by name)."""
     import torch.multiprocessing as mp
 
     if processes < 2:
         raise ConfigError(f"processes must be >= 2 to launch, got {processes}")
     try:
-        mp.start_processes(_worker, args=(processes, _free_port(), config), nprocs=processes, start_method="spawn")
+        mp.start_processes(
+            _worker, args=(processes, _free_port(), train, config), nprocs=processes, start_method="spawn"
+        )
     except mp.ProcessRaisedException as err:
         message = str(err).strip().splitlines()[-1]
         raise DistributedError(f"a training process failed: {message}") from None

@@ -24,7 +24,8 @@ from lmls.data.dataset import EpisodeDataset
 from lmls.data.frame_cache import default_cache_dir
 from lmls.file_lock import locked
 from lmls.models.encoder import Trunk, inference_trunk
-from lmls.training.augment import AugmentConfig, augment, center_view
+from lmls.training.augment import augment, center_view
+from lmls.training.config import AugmentConfig
 
 __all__ = ["TrunkFeatureCache", "trunk_fingerprint", "used_frames"]
 

@@ -16,7 +16,8 @@ import torch
 
 from lmls.data.dataset import EpisodeDataset
 from lmls.models.encoder import Trunk
-from lmls.training.augment import AugmentConfig, apply_augment, augment_params, center_view
+from lmls.training.augment import apply_augment, augment_params, center_view
+from lmls.training.config import AugmentConfig
 from lmls.training.feature_cache import TrunkFeatureCache
 
 __all__ = ["FrameFeatures"]

@@ -1,4 +1,4 @@
-"""`lmls baseline iql`: implicit Q-learning with d3rlpy on trunk-feature embeddings (paper, supplement).
+"""`lmls train --method iql`: implicit Q-learning with d3rlpy on trunk-feature embeddings (paper, supplement).
 
 The observation of a transition is s_t = [P f(I_t); P f(I_g)]: the trunk
 features of the current frame and of the episode's goal frame (its last
@@ -25,102 +25,30 @@ import json
 import logging
 import time
 import types
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any, ClassVar
+from typing import Any
 
 import numpy as np
 import torch
 import torch.nn.functional as F
-import tyro
 from torch import nn
 
-from lmls import geometry
-from lmls.config_io import config_record
 from lmls.data.dataset import EpisodeDataset
 from lmls.errors import ConfigError, DatasetError, LmlsError
-from lmls.models.encoder import EncoderConfig, Trunk, make_trunk
+from lmls.models.encoder import Trunk
 from lmls.models.gripper import GripperClassifier
 from lmls.models.policies import GoalInputs
-from lmls.training.augment import AugmentConfig
-from lmls.training.checkpoint import load_weights, resolve_checkpoint, save_checkpoint
-from lmls.training.frame_features import FrameFeatures
+from lmls.training.checkpoint import last_checkpoint, load_weights, resolve_checkpoint, save_epoch
+from lmls.training.config import GoalMode, IQLConfig
 from lmls.training.optim import adam
-from lmls.training.sampler import GoalMode, TransitionIndex, labelled_frames, split_episodes
-from lmls.training.trainer import TrainResult, describe_model
+from lmls.training.run import TrainingRun, TrainResult
 
-__all__ = ["IQLPolicy", "IQLTrainConfig", "event_rewards", "load_iql", "train_iql"]
+__all__ = ["IQLPolicy", "event_rewards", "load_iql", "train_iql"]
 
 log = logging.getLogger(__name__)
 
 STATE_KEY = "observation.environment_state"
 SUCCESS_KEY = "next.success"
-
-
-@dataclass
-class IQLTrainConfig:
-    """Offline RL baseline: IQL (d3rlpy) on trunk embeddings with sparse event rewards."""
-
-    dataset: Annotated[Path, tyro.conf.Positional]
-    """Dataset folder written by lmls collect (it must hold the simulator state for the rewards)."""
-    out: Path = Path("runs/iql")
-    """Run folder: checkpoints/, metrics.jsonl, config.json."""
-    encoding: geometry.ActionEncoding = geometry.ActionEncoding.TRANSLATION
-    """Action encoding: translation (3-d), matrix (12-d) or direction (unit)."""
-    stride: int = 1
-    """Use every stride-th frame."""
-    val_fraction: float = 0.1
-    """Share of episodes held out (the same split as lmls train with the same seed; IQL does not use them)."""
-    steps: int = 500_000
-    """Gradient steps (paper: 500k; ~15-20 ms each on two CPU cores at batch 256)."""
-    steps_per_epoch: int = 10_000
-    """Steps between lines of metrics.jsonl."""
-    batch_size: int = 256
-    """Transitions per step (d3rlpy's default)."""
-    gamma: float = 0.99
-    """Discount."""
-    expectile: float = 0.7
-    """IQL's value expectile."""
-    weight_temp: float = 3.0
-    """IQL's advantage temperature for the actor."""
-    learning_rate: float = 3e-4
-    """Actor and critic Adam learning rate."""
-    pca_dim: int = 128
-    """Principal components kept per image (>= the feature count: the standardised features themselves)."""
-    reach_radius: float = 0.05
-    """Metres between end effector and object that count as reaching it (+1)."""
-    reach_reward: float = 1.0
-    """Reward for reaching the object (paper: +1)."""
-    goal_reward: float = 2.0
-    """Reward for solving the task (paper: +2)."""
-    seed: int = 0
-    """Seed of the split, projection and d3rlpy."""
-    views: int = 4
-    """Augmented views of the shared feature cache (only the centre view is used; keep lmls train's value)."""
-    gripper_frames: int | None = None
-    """Labelled frames the gripper classifier trains on (None: all)."""
-    candidates: int = 4096
-    """Training actions stored with the model (the random baseline)."""
-    device: str = "auto"
-    """cuda, cpu, or auto (cuda when present)."""
-    progress: bool = True
-    """Show progress bars."""
-    cache_dir: Path | None = None
-    """Where frame and feature caches live (default $LMLS_CACHE_DIR or ~/.cache/lmls)."""
-    encoder: EncoderConfig = field(default_factory=EncoderConfig)
-    """Image trunk and its initial weights."""
-    augment: AugmentConfig = field(default_factory=AugmentConfig)
-    """Input size (centre crops only)."""
-
-    method: ClassVar[str] = "iql"
-
-    def __post_init__(self) -> None:
-        self.encoding = geometry.ActionEncoding.parse(self.encoding)
-        for name in ("stride", "steps", "steps_per_epoch", "batch_size", "candidates", "views"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.pca_dim < 1 or self.reach_radius <= 0 or not 0 < self.gamma <= 1:
-            raise ConfigError("pca_dim must be >= 1, reach_radius > 0 and gamma in (0, 1]")
 
 
 class IQLPolicy(nn.Module):
@@ -218,32 +146,26 @@ def _d3rlpy() -> types.ModuleType:
     return d3rlpy
 
 
-def train_iql(config: IQLTrainConfig) -> TrainResult:
+def train_iql(config: IQLConfig) -> TrainResult:
     """Builds the offline dataset, trains IQL with d3rlpy and writes checkpoints/last."""
     d3rlpy = _d3rlpy()
 
     started = time.perf_counter()
-    run_dir = Path(config.out)
-    last = run_dir / "checkpoints" / "last"
-    if (last / "config.json").is_file():
-        raise ConfigError(f"{run_dir}: already holds a trained IQL run; choose another --out or delete it")
-    ds = EpisodeDataset(
-        config.dataset, stride=config.stride, frame_cache=True, cache_dir=config.cache_dir, progress=config.progress
-    )
-    train_episodes, _ = split_episodes(ds.num_episodes, config.val_fraction, config.seed)
-    index = TransitionIndex(ds, train_episodes, config.encoding)
+    folder = config.run.folder(config.method)
+    if (last_checkpoint(folder) / "config.json").is_file():
+        raise ConfigError(f"{folder}: already holds a trained IQL run; choose another --out or delete it")
+    run = TrainingRun(config, epochs=config.steps)
+    settings, ds, index = config.run, run.ds, run.train_index
     rewards = np.concatenate(
         [
             event_rewards(ds, int(e), config.reach_radius, config.reach_reward, config.goal_reward)
-            for e in train_episodes
+            for e in run.train_episodes
             if ds.episode_length(int(e)) >= 2
         ]
     )
-    trunk = make_trunk(config.encoder.weights, config.encoder.weights_path, config.encoder.pool_grid)
-    device, algo_device = _devices(config.device)
-    features = FrameFeatures(
-        ds, trunk, config.augment, True, config.views, config.seed, device, config.cache_dir, config.progress
-    )
+    trunk = run.make_trunk()
+    algo_device = "cuda:0" if run.device.type == "cuda" else "cpu:0"
+    features = run.features(trunk)
     generator = torch.Generator()
     centre = torch.cat(
         [features(index.frame[i : i + 512], generator, train=False) for i in range(0, len(index), 512)]
@@ -254,7 +176,7 @@ def train_iql(config: IQLTrainConfig) -> TrainResult:
     ).cpu()
     policy = IQLPolicy(trunk.cpu(), config.pca_dim, nn.Identity())  # d3rlpy's actor replaces it after fit
     policy.inputs.set_feature_stats(centre.mean(0), centre.std(0))
-    policy.pca_basis = _projection(policy.inputs.standardize(centre), config.pca_dim, config.seed)
+    policy.pca_basis = _projection(policy.inputs.standardize(centre), config.pca_dim, settings.seed)
     with torch.no_grad():
         observations = policy.observe(centre, goals).numpy().astype(np.float32)
     terminals = np.zeros(len(index), np.float32)
@@ -266,61 +188,65 @@ def train_iql(config: IQLTrainConfig) -> TrainResult:
         gamma=config.gamma,
         expectile=config.expectile,
         weight_temp=config.weight_temp,
-        actor_learning_rate=config.learning_rate,
-        critic_learning_rate=config.learning_rate,
+        actor_learning_rate=config.lr,
+        critic_learning_rate=config.lr,
         observation_scaler=d3rlpy.preprocessing.StandardObservationScaler(mean=observations.mean(0), std=scaler_std),
         action_scaler=d3rlpy.preprocessing.MinMaxActionScaler(
             minimum=actions.min(0) - 1e-6, maximum=actions.max(0) + 1e-6
         ),
     )
-    d3rlpy.seed(config.seed)
+    d3rlpy.seed(settings.seed)
     algo = algo_config.create(device=algo_device)
     dataset = d3rlpy.dataset.MDPDataset(observations, actions, rewards, terminals)
     history = algo.fit(
         dataset,
         n_steps=config.steps,
         n_steps_per_epoch=min(config.steps_per_epoch, config.steps),
-        show_progress=config.progress,
+        show_progress=settings.progress,
         logger_adapter=d3rlpy.logging.NoopAdapterFactory(),
     )
     policy.actor = algo.impl.modules.policy
-    labelled, labels = labelled_frames(ds, train_episodes, config.gripper_frames, config.seed)
+    labelled, labels = run.gripper_frames, run.gripper_labels
     gripper_features = (
         torch.cat([features(labelled[i : i + 512], generator, False) for i in range(0, len(labelled), 512)]).cpu()
         if len(labelled)
         else torch.zeros(0, trunk.feature_dim)
     )
     metrics: dict[str, float] = {}
-    run_dir.mkdir(parents=True, exist_ok=True)
-    with (run_dir / "metrics.jsonl").open("w") as handle:
+    run.write_record()
+    with (run.dir / "metrics.jsonl").open("w") as handle:
         for epoch, values in history:
             line = {f"train/{k}": float(v) for k, v in values.items()} | {"epoch": int(epoch)}
             handle.write(json.dumps(line) + "\n")
             metrics = line
-    metrics = {**metrics, **_fit_gripper(policy, gripper_features, labels, config.seed)}
+    metrics = {**metrics, **_fit_gripper(policy, gripper_features, labels, settings.seed)}
     metrics["train/reward_mean"] = float(rewards.mean())
     metrics["train/reward_goal_share"] = float((rewards == config.goal_reward).mean())
-    rng = np.random.default_rng([config.seed, 47])
-    rows = rng.choice(len(index), config.candidates, replace=len(index) < config.candidates)
-    record = {**config_record("baseline iql", config), "method": "iql"}
-    (run_dir / "config.json").write_text(json.dumps(record, indent=2) + "\n")
     info = {
-        **describe_model(config, ds, index),
+        **run.model_info,
         "method": "iql",
         "pca_dim": int(policy.pca_basis.shape[1]),  # fewer than asked when there are fewer frames
         "observation_dim": int(observations.shape[1]),
         "d3rlpy_config": algo_config.serialize_to_dict(),
     }
+    epochs = int(history[-1][0]) if history else 0
     checkpoint_config = {
-        **record,
+        **run.record,
         "model": info,
-        "epoch": int(history[-1][0]) if history else 0,
+        "epoch": epochs,
         "gripper_trained": bool(len(labels)),
         "metrics": metrics,
     }
-    save_checkpoint(last, policy, torch.from_numpy(actions[rows]), checkpoint_config)
+    save_epoch(run.dir / "checkpoints", epochs, policy, run.candidates, checkpoint_config, None, 1, 1)
     seconds = time.perf_counter() - started
-    return TrainResult(run_dir, last, config.steps, metrics, seconds, config.steps * config.batch_size / seconds)
+    return TrainResult(
+        run.dir,
+        run.dir / "checkpoints" / "last",
+        config.steps,
+        metrics,
+        seconds,
+        config.steps * config.batch_size / seconds,
+    )
 
 
 def load_iql(path: Path | str, device: str = "cpu") -> tuple[IQLPolicy, Any, torch.Tensor, dict]:

@@ -12,15 +12,13 @@ pool and the label is the pool member nearest the true action.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import torch
 import torch.nn.functional as F
 
-from lmls.errors import ConfigError
 from lmls.models.dynamics import Dynamics
+from lmls.training.config import LossConfig
 
-__all__ = ["LossConfig", "lmls_loss"]
+__all__ = ["lmls_loss"]
 
 
 def _chunk_scores(dynamics: Dynamics, z_t: torch.Tensor, actions: torch.Tensor, z_goal: torch.Tensor) -> torch.Tensor:
@@ -43,29 +41,6 @@ def _scores(
         for start in range(0, count, chunk)
     ]
     return torch.cat(parts, dim=1)
-
-
-@dataclass
-class LossConfig:
-    """Weights and temperature of the LMLS loss."""
-
-    distance_weight: float = 1.0
-    """lambda_d, weight of the InfoNCE distance loss (paper: 1)."""
-    dynamics_weight: float = 1.0
-    """lambda_F, weight of the dynamics MSE (paper: 1; 0 is the no-dynamics ablation's training)."""
-    temperature: float = 1.0
-    """tau dividing the cosine logits (1: raw cosines, as the paper and the authors' code)."""
-    chunk: int | None = None
-    """Score negatives this many at a time, recomputing each chunk in the backward pass, so memory is bounded
-    by batch x chunk x hidden instead of batch x M x hidden (None: all at once)."""
-
-    def __post_init__(self) -> None:
-        if self.temperature <= 0:
-            raise ConfigError(f"temperature must be > 0, got {self.temperature}")
-        if self.chunk is not None and self.chunk < 1:
-            raise ConfigError(f"chunk must be >= 1 or None, got {self.chunk}")
-        if self.distance_weight < 0 or self.dynamics_weight < 0:
-            raise ConfigError("distance_weight and dynamics_weight must be >= 0")
 
 
 def lmls_loss(

@@ -18,70 +18,23 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated
 
 import numpy as np
 import torch
 import torch.nn.functional as F
-import tyro
 from safetensors.torch import save_file
 
 from lmls.config_io import config_record
 from lmls.data.dataset import EpisodeDataset
-from lmls.errors import ConfigError, DatasetError
+from lmls.errors import DatasetError
 from lmls.models.encoder import make_trunk
-from lmls.models.weights import TrunkWeights
-from lmls.training.augment import AugmentConfig, augment
+from lmls.training.augment import augment
+from lmls.training.config import PretrainConfig
 from lmls.training.optim import adam
 
-__all__ = ["PretrainConfig", "PretrainResult", "pretrain", "time_contrastive_loss"]
-
-
-@dataclass
-class PretrainConfig:
-    """Pre-train a ResNet-18 trunk with a time-contrastive (R3M-style) objective."""
-
-    datasets: Annotated[list[Path], tyro.conf.Positional]
-    """Datasets of tasks other than the one you will evaluate on."""
-    out: Path = Path("runs/pretrain")
-    """Output folder: trunk.safetensors, config.json, metrics.jsonl."""
-    steps: int = 1000
-    """Optimisation steps."""
-    batch_size: int = 32
-    """Anchors per step (each brings a positive and a hard negative: 3 images)."""
-    lr: float = 1e-4
-    """Adam learning rate (R3M: 1e-4)."""
-    window: int = 3
-    """Positives lie 1..window (sub-sampled) frames after the anchor; hard negatives >= 3 x window."""
-    stride: int = 1
-    """Sub-sample the episodes' frames by this."""
-    l1_weight: float = 1e-5
-    """Weight of the L1 penalty on embeddings (R3M: 1e-5)."""
-    l2_weight: float = 1e-5
-    """Weight of the L2 penalty on embeddings (R3M: 1e-5)."""
-    init: TrunkWeights = TrunkWeights.RANDOM
-    """Starting weights: random, or torchvision/r3m/lmls with --init-path."""
-    init_path: Path | None = None
-    """Local file of the starting weights."""
-    seed: int = 0
-    """Seed of sampling, augmentation and initialisation."""
-    device: str = "auto"
-    """cuda, cpu, or auto."""
-    progress: bool = True
-    """Show a progress bar."""
-    cache_dir: Path | None = None
-    """Where decoded-frame caches live."""
-    augment: AugmentConfig = field(default_factory=lambda: AugmentConfig(input_size=128))
-    """Input size and augmentations (128 px keeps a CPU run to minutes)."""
-
-    def __post_init__(self) -> None:
-        if not self.datasets:
-            raise ConfigError("pretrain needs at least one dataset")
-        for name in ("steps", "batch_size", "window", "stride"):
-            if getattr(self, name) < 1:
-                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+__all__ = ["PretrainResult", "pretrain", "time_contrastive_loss"]
 
 
 @dataclass

@@ -17,7 +17,6 @@ resumes mid-epoch with the very batches it would have drawn.
 
 from __future__ import annotations
 
-import enum
 from collections.abc import Iterator
 from dataclasses import dataclass
 
@@ -26,55 +25,15 @@ import numpy as np
 from lmls import geometry
 from lmls.data.dataset import EpisodeDataset
 from lmls.errors import ConfigError, DatasetError
+from lmls.training.config import GoalMode, NegativeMode, SamplerConfig
 
 __all__ = [
     "Batch",
-    "GoalMode",
-    "NegativeMode",
-    "SamplerConfig",
     "TransitionIndex",
     "TransitionSampler",
     "labelled_frames",
     "split_episodes",
 ]
-
-
-class GoalMode(str, enum.Enum):
-    LAST = "last"
-    """The episode's last frame (the paper)."""
-    LATER = "later"
-    """A random later frame of the same episode (the authors' code)."""
-
-
-class NegativeMode(str, enum.Enum):
-    DATASET = "dataset"
-    """M actions drawn from the training actions per sample (the paper)."""
-    POOL = "pool"
-    """A fixed pool; the positive is the pool member nearest the true action (the authors' code)."""
-
-
-@dataclass
-class SamplerConfig:
-    """How training tuples and negatives are drawn."""
-
-    goal: GoalMode = GoalMode.LAST
-    """Goal image: last (paper) or a random later frame (authors' code)."""
-    negatives: int = 4096
-    """M, negative actions per sample (paper: 4096); the pool size in pool mode."""
-    negative_mode: NegativeMode = NegativeMode.DATASET
-    """Where negatives come from: dataset (paper) or pool (authors' code)."""
-    shared_negatives: bool = False
-    """Dataset mode: one draw of M negatives for the whole batch (F's action share is computed M times, not B x M)."""
-    val_fraction: float = 0.1
-    """Share of episodes held out for validation (split by episode)."""
-
-    def __post_init__(self) -> None:
-        self.goal = GoalMode(self.goal)
-        self.negative_mode = NegativeMode(self.negative_mode)
-        if self.negatives < 1:
-            raise ConfigError(f"negatives must be >= 1, got {self.negatives}")
-        if not 0.0 <= self.val_fraction < 1.0:
-            raise ConfigError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
 
 
 def split_episodes(num_episodes: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -148,11 +107,14 @@ class Batch:
 class TransitionSampler:
     """Shuffled minibatches over a TransitionIndex, epoch after epoch, resumable."""
 
-    def __init__(self, index: TransitionIndex, config: SamplerConfig, batch_size: int, seed: int) -> None:
+    def __init__(
+        self, index: TransitionIndex, config: SamplerConfig, goal: GoalMode, batch_size: int, seed: int
+    ) -> None:
         if batch_size < 1:
             raise ConfigError(f"batch_size must be >= 1, got {batch_size}")
         self.index = index
         self.config = config
+        self.goal = GoalMode(goal)
         self.batch_size = batch_size
         self.rng = np.random.default_rng([seed, 29])
         self.epoch = 0
@@ -195,7 +157,7 @@ class TransitionSampler:
         return Batch(
             self.index.frame[rows],
             self.index.next_frame[rows],
-            self.index.goal_frames(rows, self.config.goal, self.rng),
+            self.index.goal_frames(rows, self.goal, self.rng),
             actions,
             negatives,
             labels,

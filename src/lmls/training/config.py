@@ -1,0 +1,441 @@
+"""What a training run is made of, torch-free, so `lmls train --help` answers at once.
+
+`RunConfig` is what every method's run shares: the data and its split, the
+seed, the device and caches, the trunk and its augmentation, the stored
+candidate actions, the gripper classifier G and the checkpoints. Each method's
+config nests one `RunConfig` and adds its own model and optimisation settings;
+`lmls.training.run.TrainingRun` carries any of them out. The defaults are the
+paper's hyper-parameters with a frozen trunk; `PRESETS` (`apply_preset`) are
+named sets of overrides, e.g. `cpu`, the recipe the bench and `lmls demo` run.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated, Any, ClassVar
+
+import tyro
+
+from lmls import geometry
+from lmls.errors import ConfigError, UnknownNameError
+from lmls.models.config import EncoderConfig, TrunkWeights
+
+__all__ = [
+    "CPU_EPOCHS",
+    "PRESETS",
+    "AugmentConfig",
+    "BCConfig",
+    "GoalMode",
+    "IBCConfig",
+    "IQLConfig",
+    "LMLSConfig",
+    "LossConfig",
+    "NegativeMode",
+    "OptimConfig",
+    "Precision",
+    "PretrainConfig",
+    "RunConfig",
+    "SamplerConfig",
+    "TrainMode",
+    "apply_preset",
+]
+
+
+class TrainMode(str, enum.Enum):
+    FROZEN = "frozen"
+    """Fixed trunk, cached features; only the heads train (minutes on a CPU)."""
+    FINETUNE = "finetune"
+    """Every weight trains, images encoded every step (the paper; a GPU job)."""
+
+
+class Precision(str, enum.Enum):
+    FP32 = "fp32"
+    """Float32 everywhere."""
+    BF16 = "bf16"
+    """Autocast to bfloat16 in forward passes (weights and optimiser state stay float32)."""
+
+
+class GoalMode(str, enum.Enum):
+    LAST = "last"
+    """The episode's last frame (the paper)."""
+    LATER = "later"
+    """A random later frame of the same episode (the authors' code)."""
+
+
+class NegativeMode(str, enum.Enum):
+    DATASET = "dataset"
+    """M actions drawn from the training actions per sample (the paper)."""
+    POOL = "pool"
+    """A fixed pool; the positive is the pool member nearest the true action (the authors' code)."""
+
+
+def _at_least_one(config: object, *names: str) -> None:
+    for name in names:
+        if getattr(config, name) < 1:
+            raise ConfigError(f"{name} must be >= 1, got {getattr(config, name)}")
+
+
+@dataclass
+class AugmentConfig:
+    """Image sizes and augmentations (paper defaults)."""
+
+    input_size: int = 224
+    """Side of the square network input, pixels (paper: 224)."""
+    jitter: float = 0.2
+    """Colour jitter strength: brightness, contrast and saturation factors in [1 - j, 1 + j] (paper: 0.2)."""
+    grayscale_p: float = 0.05
+    """Probability of converting an image to grayscale (paper: 0.05)."""
+    crop: bool = True
+    """Random crop from the slightly larger resize (paper: 224 from 240); centre crop when False."""
+
+    def __post_init__(self) -> None:
+        if not 16 <= self.input_size <= 512:
+            raise ConfigError(f"input_size must be in [16, 512] pixels, got {self.input_size}")
+        if not 0 <= self.jitter < 1 or not 0 <= self.grayscale_p <= 1:
+            raise ConfigError("jitter must be in [0, 1) and grayscale_p in [0, 1]")
+
+    @property
+    def resize_size(self) -> int:
+        """Side of the resize the crop is taken from, pixels (240 for the paper's 224)."""
+        return round(self.input_size * 240 / 224)
+
+
+@dataclass
+class RunConfig:
+    """What every method's training run shares."""
+
+    # Data
+    dataset: Annotated[Path, tyro.conf.Positional]
+    """Dataset folder written by lmls collect or lmls import."""
+    encoding: geometry.ActionEncoding = geometry.ActionEncoding.TRANSLATION
+    """Action encoding: translation (3-d, push, pick-place, door), matrix (12-d, knob) or direction (unit vector,
+    the authors' code)."""
+    stride: int = 1
+    """Use every stride-th frame (the authors' code: 5)."""
+    goal: GoalMode = GoalMode.LAST
+    """Goal image of a training tuple: the episode's last frame (paper) or a random later frame (authors' code)."""
+    val_fraction: float = 0.1
+    """Share of episodes held out for validation, split by episode; the same split for every method and seed."""
+    seed: int = 0
+    """Seed of the split, sampling, augmentation and initialisation."""
+    # Trunk
+    mode: TrainMode = TrainMode.FROZEN
+    """frozen (trunk fixed, features cached once) or finetune (every weight trains; the paper, a GPU job)."""
+    views: int = 4
+    """Frozen mode: augmented views cached per frame (view 0, the centre crop, is extra)."""
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    """Image encoder and its initial weights."""
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+    """Input size and augmentations."""
+    # Gripper and planner
+    gripper_frames: int | None = None
+    """Labelled frames G trains on: None for all, or a random subset of this many (paper: fewer than 100)."""
+    gripper_weight: float = 1.0
+    """Weight of G's binary cross-entropy beside the method's loss."""
+    candidates: int = 4096
+    """Training actions stored with the model: the planner's candidates (paper: 4096)."""
+    # Where and how
+    out: Path | None = None
+    """Run folder: checkpoints/, metrics.jsonl, tensorboard/ (default: runs/<method>)."""
+    device: str = "auto"
+    """cuda, cpu, or auto (cuda when present)."""
+    cache_dir: Path | None = None
+    """Where frame and feature caches live (default: $LMLS_CACHE_DIR, else ~/.cache/lmls)."""
+    frame_cache: bool = True
+    """Decode every frame once into a memory-mapped cache on disk (fast random access); off: decode on demand."""
+    progress: bool = True
+    """Show progress bars."""
+    # Checkpoints
+    save_every: int = 50
+    """Keep checkpoints/epoch-NNNN of every this many epochs; every epoch is saved and checkpoints/last links to the
+    newest, while older epochs that are not a multiple of this are removed."""
+    keep_checkpoints: int = 3
+    """How many of the epoch-NNNN folders kept by save_every to keep (the most recent; the newest epoch stays)."""
+    keep_best: bool = True
+    """Also keep checkpoints/best: the epoch with the lowest validation loss (needs validation episodes)."""
+
+    def __post_init__(self) -> None:
+        self.encoding = geometry.ActionEncoding.parse(self.encoding)
+        self.goal = GoalMode(self.goal)
+        self.mode = TrainMode(self.mode)
+        _at_least_one(self, "stride", "views", "candidates", "save_every", "keep_checkpoints")
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise ConfigError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
+        if self.gripper_frames is not None and self.gripper_frames < 1:
+            raise ConfigError(f"gripper_frames must be >= 1 or None, got {self.gripper_frames}")
+        if self.gripper_weight < 0:
+            raise ConfigError(f"gripper_weight must be >= 0, got {self.gripper_weight}")
+
+    def folder(self, method: str) -> Path:
+        """The run folder: --out, else runs/<method>."""
+        return Path(self.out) if self.out is not None else Path("runs") / method
+
+
+@dataclass
+class OptimConfig:
+    """Adam on minibatches of training transitions."""
+
+    epochs: int = 500
+    """Passes over the training transitions (paper: 500 for LMLS and IBC, 200 for BC)."""
+    batch_size: int = 64
+    """Transitions per step (paper: 64)."""
+    lr: float = 1e-3
+    """Adam learning rate (paper: 1e-3)."""
+
+    def __post_init__(self) -> None:
+        _at_least_one(self, "epochs", "batch_size")
+        if self.lr <= 0:
+            raise ConfigError(f"lr must be > 0, got {self.lr}")
+
+
+# --- LMLS ----------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class SamplerConfig:
+    """Where the InfoNCE negatives come from."""
+
+    negatives: int = 4096
+    """M, negative actions per sample (paper: 4096); the pool size in pool mode."""
+    negative_mode: NegativeMode = NegativeMode.DATASET
+    """Where negatives come from: dataset (paper) or pool (authors' code)."""
+    shared_negatives: bool = False
+    """Dataset mode: one draw of M negatives for the whole batch (F's action share is computed M times, not B x M)."""
+
+    def __post_init__(self) -> None:
+        self.negative_mode = NegativeMode(self.negative_mode)
+        _at_least_one(self, "negatives")
+
+
+@dataclass
+class LossConfig:
+    """Weights and temperature of the LMLS loss."""
+
+    distance_weight: float = 1.0
+    """lambda_d, weight of the InfoNCE distance loss (paper: 1)."""
+    dynamics_weight: float = 1.0
+    """lambda_F, weight of the dynamics MSE (paper: 1; 0 is the no-dynamics ablation's training)."""
+    temperature: float = 1.0
+    """tau dividing the cosine logits (paper and the authors' code: 1, raw cosines)."""
+    chunk: int | None = None
+    """Score negatives this many at a time, recomputing each chunk in the backward pass, so memory is bounded
+    by batch x chunk x hidden instead of batch x M x hidden (None: all at once)."""
+
+    def __post_init__(self) -> None:
+        if self.temperature <= 0:
+            raise ConfigError(f"temperature must be > 0, got {self.temperature}")
+        if self.chunk is not None and self.chunk < 1:
+            raise ConfigError(f"chunk must be >= 1 or None, got {self.chunk}")
+        if self.distance_weight < 0 or self.dynamics_weight < 0:
+            raise ConfigError("distance_weight and dynamics_weight must be >= 0")
+
+
+@dataclass
+class LMLSConfig:
+    """Train the LMLS encoder, dynamics F and gripper G with the LMLS loss."""
+
+    method: ClassVar[str] = "lmls"
+
+    run: RunConfig
+    """Data, trunk, gripper, checkpoints."""
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    """Epochs, batch and learning rate."""
+    sampler: SamplerConfig = field(default_factory=SamplerConfig)
+    """InfoNCE negatives."""
+    loss: LossConfig = field(default_factory=LossConfig)
+    """Loss weights and temperature."""
+    # Scale
+    processes: int = 1
+    """Local data-parallel processes lmls starts itself (DDP; gloo on CPU, NCCL on GPUs). Under torchrun: 1."""
+    dist_timeout: float = 300.0
+    """Seconds a collective waits for the other processes before the run fails with an error (never hangs)."""
+    precision: Precision = Precision.FP32
+    """fp32, or bf16 (autocast; GPUs with bfloat16)."""
+    channels_last: bool = False
+    """Fine-tune mode on CUDA: channels-last memory format for the trunk's convolutions."""
+    compile: bool = False
+    """torch.compile the trunk, head and dynamics (in place; checkpoints are unchanged)."""
+    loader_workers: int = 0
+    """Fine-tune mode: DataLoader processes decoding the next batches' frames while the model trains (streaming;
+    use with --no-frame-cache for datasets too large to decode once)."""
+
+    def __post_init__(self) -> None:
+        self.precision = Precision(self.precision)
+        if self.loader_workers < 0:
+            raise ConfigError(f"loader_workers must be >= 0, got {self.loader_workers}")
+        if self.processes < 1 or self.dist_timeout <= 0:
+            raise ConfigError(f"processes must be >= 1 and dist_timeout > 0, got {self.processes}, {self.dist_timeout}")
+
+
+# --- baselines -----------------------------------------------------------------------------------------------
+
+
+@dataclass
+class BCConfig:
+    """Behaviour cloning: regress a_t from (I_t, I_g) with MSE (paper's baseline: 200 epochs)."""
+
+    method: ClassVar[str] = "bc"
+
+    run: RunConfig
+    """Data, trunk, gripper, checkpoints."""
+    optim: OptimConfig = field(default_factory=lambda: OptimConfig(epochs=200))
+    """Epochs (paper: 200), batch and learning rate."""
+
+
+@dataclass
+class IBCConfig:
+    """Implicit BC: an energy over actions, InfoNCE against sampled counter-examples (paper's baseline)."""
+
+    method: ClassVar[str] = "ibc"
+
+    run: RunConfig
+    """Data, trunk, gripper, checkpoints."""
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    """Epochs (paper: 500), batch and learning rate."""
+    negatives: int = 4096
+    """Counter-example actions per sample, drawn from the training actions (paper: 4096)."""
+    shared_negatives: bool = True
+    """Draw one set of counter-examples per batch and share it rather than one set per sample."""
+    temperature: float = 1.0
+    """tau dividing the energies' cosines (paper: 1, raw cosines)."""
+
+    def __post_init__(self) -> None:
+        _at_least_one(self, "negatives")
+        if self.temperature <= 0:
+            raise ConfigError(f"temperature must be > 0, got {self.temperature}")
+
+
+@dataclass
+class IQLConfig:
+    """Offline RL baseline: IQL (d3rlpy) on trunk embeddings with the paper's sparse event rewards."""
+
+    method: ClassVar[str] = "iql"
+
+    run: RunConfig
+    """Data (it must hold the simulator state the rewards come from), trunk, gripper."""
+    steps: int = 500_000
+    """Gradient steps (paper: 500k)."""
+    steps_per_epoch: int = 10_000
+    """Steps between lines of metrics.jsonl."""
+    batch_size: int = 256
+    """Transitions per step (d3rlpy's default)."""
+    lr: float = 3e-4
+    """Actor and critic Adam learning rate (d3rlpy's default)."""
+    gamma: float = 0.99
+    """Discount per transition."""
+    expectile: float = 0.7
+    """IQL's value expectile (IQL paper: 0.7)."""
+    weight_temp: float = 3.0
+    """IQL's advantage temperature for the actor (IQL paper: 3)."""
+    pca_dim: int = 128
+    """Principal components kept per image (at least the feature count: the standardised features themselves)."""
+    reach_radius: float = 0.05
+    """Metres between end effector and object that count as reaching it."""
+    reach_reward: float = 1.0
+    """Reward for reaching the object (paper: +1)."""
+    goal_reward: float = 2.0
+    """Reward for solving the task (paper: +2)."""
+
+    def __post_init__(self) -> None:
+        _at_least_one(self, "steps", "steps_per_epoch", "batch_size", "pca_dim")
+        if self.reach_radius <= 0 or not 0 < self.gamma <= 1 or self.lr <= 0:
+            raise ConfigError("reach_radius must be > 0, gamma in (0, 1] and lr > 0")
+        if self.run.mode is not TrainMode.FROZEN:
+            raise ConfigError("IQL trains on frozen trunk features only; leave --mode at frozen")
+        if self.run.goal is not GoalMode.LAST:
+            raise ConfigError(
+                "IQL's goal is the episode's last frame, which its rewards refer to; leave --goal at last"
+            )
+
+
+# --- representation ------------------------------------------------------------------------------------------
+
+
+@dataclass
+class PretrainConfig:
+    """Pre-train a ResNet-18 trunk with a time-contrastive (R3M-style) objective."""
+
+    datasets: Annotated[list[Path], tyro.conf.Positional]
+    """Datasets of tasks other than the one you will evaluate on."""
+    out: Path = Path("runs/pretrain")
+    """Output folder: trunk.safetensors, config.json, metrics.jsonl."""
+    steps: int = 1000
+    """Optimisation steps."""
+    batch_size: int = 32
+    """Anchors per step (each brings a positive and a hard negative: 3 images)."""
+    lr: float = 1e-4
+    """Adam learning rate (R3M: 1e-4)."""
+    window: int = 3
+    """Positives lie 1..window (sub-sampled) frames after the anchor; hard negatives at least 3 x window."""
+    stride: int = 1
+    """Sub-sample the episodes' frames by this."""
+    l1_weight: float = 1e-5
+    """Weight of the L1 penalty on embeddings (R3M: 1e-5)."""
+    l2_weight: float = 1e-5
+    """Weight of the L2 penalty on embeddings (R3M: 1e-5)."""
+    init: TrunkWeights = TrunkWeights.RANDOM
+    """Starting weights: random, or torchvision/r3m/lmls with --init-path."""
+    init_path: Path | None = None
+    """Local file of the starting weights."""
+    seed: int = 0
+    """Seed of sampling, augmentation and initialisation."""
+    device: str = "auto"
+    """cuda, cpu, or auto."""
+    progress: bool = True
+    """Show a progress bar."""
+    cache_dir: Path | None = None
+    """Where decoded-frame caches live."""
+    augment: AugmentConfig = field(default_factory=lambda: AugmentConfig(input_size=128))
+    """Input size and augmentations (128 px keeps a CPU run to minutes)."""
+
+    def __post_init__(self) -> None:
+        if not self.datasets:
+            raise ConfigError("pretrain needs at least one dataset")
+        _at_least_one(self, "steps", "batch_size", "window", "stride")
+
+
+# --- presets -------------------------------------------------------------------------------------------------
+
+# Overrides by dotted field name, per method. `paper` is the paper's supplement (every weight trains, a GPU job);
+# `cpu` is the frozen-trunk recipe the bench suites and `lmls demo` run (docs/LEARNING.md measures each lever).
+CPU_EPOCHS = 40
+"""LMLS epochs of the `cpu` preset."""
+_CPU_RUN = {
+    "run.mode": TrainMode.FROZEN,
+    "run.stride": 2,
+    "run.goal": GoalMode.LATER,
+    "run.encoder.pool_grid": 4,
+    "run.augment.input_size": 128,
+}
+PRESETS: dict[str, dict[str, dict[str, Any]]] = {
+    "paper": {
+        "lmls": {"run.mode": TrainMode.FINETUNE},
+        "bc": {"run.mode": TrainMode.FINETUNE},
+        "ibc": {"run.mode": TrainMode.FINETUNE},
+        "iql": {},  # IQL trains on frozen features (the paper's supplement: 500k steps)
+    },
+    "cpu": {
+        "lmls": {**_CPU_RUN, "optim.epochs": CPU_EPOCHS, "sampler.negatives": 256, "loss.temperature": 0.1},
+        "bc": dict(_CPU_RUN),
+        "ibc": {**_CPU_RUN, "optim.epochs": 100, "negatives": 1024, "temperature": 0.1},
+        "iql": {**{k: v for k, v in _CPU_RUN.items() if k != "run.goal"}, "steps": 20_000},
+    },
+}
+
+
+def _replace(config: Any, path: list[str], value: Any) -> Any:
+    if len(path) == 1:
+        return dataclasses.replace(config, **{path[0]: value})
+    return dataclasses.replace(config, **{path[0]: _replace(getattr(config, path[0]), path[1:], value)})
+
+
+def apply_preset(config: Any, preset: str) -> Any:
+    """`config` (any method's) with `preset`'s overrides applied; fields the preset does not name are kept."""
+    if preset not in PRESETS:
+        raise UnknownNameError("preset", preset, list(PRESETS))
+    for name, value in PRESETS[preset][config.method].items():
+        config = _replace(config, name.split("."), value)
+    return config

@@ -1,0 +1,300 @@
+"""One training run, whatever the method: data, trunk, resume, metrics and checkpoints.
+
+Every method (LMLS, BC, IBC, IQL) trains the same way around its own step:
+
+    run = TrainingRun(config)              # opens the dataset, splits it, draws candidates and G's frames
+    model = ...(run.make_trunk(), ...)     # the method's model
+    features = run.features(model.trunk)   # trunk features: cached (frozen) or computed (fine-tune)
+    state = run.resume(model, optimizer)   # the method's own saved state, or None for a fresh run
+    for epoch in run.epochs():
+        ...                                # the method's step, over the epoch's batches
+        run.end_epoch(metrics, model, optimizer, state)
+    return run.result()
+
+`end_epoch` appends metrics.jsonl and TensorBoard, writes checkpoints/last
+(and epoch and best checkpoints), so a rerun of the same command resumes
+exactly; a run folder is resumed only with the settings it was made with
+(`lmls.training.checkpoint.check_resumable`).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from lmls import geometry
+from lmls.config_io import config_record, config_to_dict
+from lmls.data.dataset import EpisodeDataset
+from lmls.errors import ConfigError
+from lmls.models.encoder import Trunk, make_trunk
+from lmls.training import distributed
+from lmls.training.checkpoint import CANDIDATES_KEY, check_resumable, last_checkpoint, save_checkpoint, save_epoch
+from lmls.training.config import RunConfig, TrainMode
+from lmls.training.frame_features import FrameFeatures
+from lmls.training.sampler import TransitionIndex, labelled_frames, split_episodes
+
+__all__ = ["TrainResult", "TrainingRun", "check_batch", "describe_model"]
+
+log = logging.getLogger(__name__)
+
+# Settings that change how a run reports or how fast it goes, never what it computes: a resumed run may change them
+# (epochs may grow: a longer run continues a shorter one).
+OPERATIONAL = (
+    "run.out",
+    "run.device",
+    "run.cache_dir",
+    "run.frame_cache",
+    "run.progress",
+    "run.save_every",
+    "run.keep_checkpoints",
+    "run.keep_best",
+    "optim.epochs",
+    "processes",
+    "dist_timeout",
+    "precision",
+    "channels_last",
+    "compile",
+    "loader_workers",
+)
+
+
+@dataclass
+class TrainResult:
+    """What a training run produced."""
+
+    run_dir: Path
+    checkpoint: Path
+    epochs: int
+    metrics: dict[str, float]
+    seconds: float
+    samples_per_second: float
+
+
+def describe_model(run: RunConfig, ds: EpisodeDataset, train_index: TransitionIndex) -> dict[str, object]:
+    """What the checkpoint's model expects and what a controller needs to execute its actions."""
+    steps = np.concatenate([ds.step_sizes(int(e)) for e in np.unique(train_index.episode)])
+    return {
+        "embedding_dim": run.encoder.embedding_dim,
+        "action_dim": geometry.action_dim(run.encoding),
+        "standardize_features": run.encoder.standardize_features,
+        "pool_grid": run.encoder.pool_grid,
+        "encoding": run.encoding.value,
+        "input_size": run.augment.input_size,
+        "resize_size": run.augment.resize_size,
+        "stride": run.stride,
+        "image_shape": list(ds.image_shape),
+        "fps": ds.fps,
+        "median_step_m": float(np.median(steps)),
+        "source": ds.reader.lmls_section().get("source", {}),
+    }
+
+
+class TrainingRun:
+    """The run around a method's step: its data, folder, resume, metrics and checkpoints."""
+
+    def __init__(
+        self,
+        config: Any,
+        world: distributed.World | None = None,
+        best_metric: str = "val/loss",
+        epochs: int | None = None,
+    ) -> None:
+        """`config` is a method's config (it nests a RunConfig as `run`); `best_metric` is the validation metric
+        checkpoints/best minimises; `epochs` the run's length (default: config.optim.epochs)."""
+        self.config, self.method = config, config.method
+        self.settings: RunConfig = config.run
+        self.world = world or distributed.World(device=distributed.resolve_device(self.settings.device))
+        self.device = self.world.device
+        self.dir = self.settings.folder(self.method)
+        self.best_metric = best_metric
+        self.total_epochs = int(epochs if epochs is not None else config.optim.epochs)
+        self.frozen = self.settings.mode is TrainMode.FROZEN
+        torch.manual_seed(self.settings.seed)
+        run = self.settings
+        progress = run.progress and self.world.main
+        with distributed.main_first(self.world):  # rank 0 builds the frame cache, the others then read it
+            self.ds = EpisodeDataset(
+                run.dataset, stride=run.stride, frame_cache=run.frame_cache, cache_dir=run.cache_dir, progress=progress
+            )
+        self.train_episodes, self.val_episodes = split_episodes(self.ds.num_episodes, run.val_fraction, run.seed)
+        self.train_index = TransitionIndex(self.ds, self.train_episodes, run.encoding)
+        self.val_index = TransitionIndex(self.ds, self.val_episodes, run.encoding) if len(self.val_episodes) else None
+        self.saved_state = check_resumable(self.dir, self.method, config_to_dict(config), self._defaults(), OPERATIONAL)
+        rng = np.random.default_rng([run.seed, 47])
+        rows = rng.choice(len(self.train_index), run.candidates, replace=len(self.train_index) < run.candidates)
+        self.candidates = torch.from_numpy(self.train_index.actions[rows])
+        """(N, |a|) training actions stored with the model: the planner's candidates."""
+        self.gripper_frames, self.gripper_labels = labelled_frames(
+            self.ds, self.train_episodes, run.gripper_frames, run.seed
+        )
+        self.val_gripper = (
+            labelled_frames(self.ds, self.val_episodes, 512, run.seed)
+            if len(self.val_episodes)
+            else (np.zeros(0, np.int64), np.zeros(0, np.int64))
+        )
+        self.model_info = describe_model(run, self.ds, self.train_index)
+        self.start_epoch, self.metrics = 0, {}
+        self.best = {"epoch": 0, best_metric: float("inf")}
+        self.seconds, self.samples = 0.0, 0
+        self.record = {**config_record("train", config), "method": self.method, "world_size": self.world.size}
+        self._writer = None
+        self._bar = None
+
+    def _defaults(self) -> dict:
+        """The method config's defaults as a dict, for settings that older runs did not save."""
+        run = RunConfig(dataset=self.settings.dataset)
+        return config_to_dict(type(self.config)(run=run))
+
+    # --- setup -------------------------------------------------------------------------------------------------
+
+    def make_trunk(self) -> Trunk:
+        """The ResNet-18 trunk with the configured initial weights (random init draws from the run's seed)."""
+        encoder = self.settings.encoder
+        return make_trunk(encoder.weights, encoder.weights_path, encoder.pool_grid)
+
+    def features(self, trunk: Trunk) -> FrameFeatures:
+        """Trunk features of dataset frames: the shared feature cache (frozen) or the trunk itself (fine-tune)."""
+        run = self.settings
+        with distributed.main_first(self.world):  # rank 0 builds the feature cache
+            return FrameFeatures(
+                self.ds,
+                trunk,
+                run.augment,
+                self.frozen,
+                run.views,
+                run.seed,
+                self.device,
+                run.cache_dir,
+                run.progress and self.world.main,
+            )
+
+    def resume(self, model: torch.nn.Module, optimizer: torch.optim.Optimizer) -> dict | None:
+        """Loads checkpoints/last into `model` and `optimizer` when the folder holds this run; returns the saved
+        training state (the method's own entries included) or None for a fresh run."""
+        state = self.saved_state
+        if state is not None:
+            from safetensors.torch import load_file
+
+            last = last_checkpoint(self.dir)
+            weights = load_file(last / "model.safetensors")
+            self.candidates = weights.pop(CANDIDATES_KEY)
+            model.load_state_dict(weights)
+            optimizer.load_state_dict(state["optimizer"])
+            self.start_epoch = int(state["epoch"])
+            saved = json.loads((last / "config.json").read_text())
+            self.metrics, self.best = saved.get("metrics", {}), saved.get("best", self.best)
+            self.seconds = 0.0
+            log.info("resuming %s from epoch %d", self.dir, self.start_epoch)
+        distributed.check(self.world, self.start_epoch, "the epoch to resume from")
+        self.write_record()
+        return state
+
+    def write_record(self) -> None:
+        """Writes the run's config.json (command, version, argv, the resolved config) into the run folder."""
+        if self.world.main:
+            self.dir.mkdir(parents=True, exist_ok=True)
+            (self.dir / "config.json").write_text(json.dumps(self.record, indent=2) + "\n")
+
+    # --- the loop ------------------------------------------------------------------------------------------------
+
+    def epochs(self) -> Iterator[int]:
+        """The epochs still to train (0-based), with a progress bar and TensorBoard on the main process."""
+        from tqdm import tqdm
+
+        if self.world.main:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self._writer = SummaryWriter(str(self.dir / "tensorboard"))
+        self._bar = tqdm(
+            range(self.start_epoch, self.total_epochs),
+            desc=f"train {self.method}",
+            unit="epoch",
+            disable=not (self.settings.progress and self.world.main),
+            initial=self.start_epoch,
+            total=self.total_epochs,
+        )
+        try:
+            for epoch in self._bar:
+                self._epoch_started = time.perf_counter()
+                yield epoch
+        finally:
+            if self._writer is not None:
+                self._writer.close()
+
+    def end_epoch(
+        self,
+        epoch: int,
+        metrics: dict[str, float],
+        samples: int,
+        model: torch.nn.Module,
+        optimizer: torch.optim.Optimizer,
+        state: dict[str, Any] | None = None,
+    ) -> None:
+        """Records epoch `epoch` (0-based): its `metrics` (train/... and val/...), the `samples` it trained on; writes
+        checkpoints/last with `state` (the method's own resumable state) beside the optimizer's."""
+        epoch_seconds = time.perf_counter() - self._epoch_started
+        self.seconds += epoch_seconds
+        self.samples += samples
+        if not self.world.main:
+            return  # rank 0 logs and writes checkpoints
+        metrics = {**metrics, "train/epoch_seconds": epoch_seconds, "epoch": epoch + 1}
+        self.metrics = metrics
+        improved = metrics.get(self.best_metric, float("inf")) < self.best[self.best_metric]
+        if improved:
+            self.best = {"epoch": epoch + 1, self.best_metric: metrics[self.best_metric]}
+        for key, value in metrics.items():
+            if key != "epoch" and self._writer is not None:
+                self._writer.add_scalar(key, value, epoch + 1)
+        with (self.dir / "metrics.jsonl").open("a") as handle:
+            handle.write(json.dumps(metrics) + "\n")
+        if self._bar is not None:
+            shown = {k.split("/", 1)[1]: f"{v:.3f}" for k, v in metrics.items() if k in ("train/loss", "val/loss")}
+            self._bar.set_postfix(**shown)
+        checkpoint_config = {
+            **self.record,
+            "model": self.model_info,
+            "epoch": epoch + 1,
+            "gripper_trained": bool(len(self.gripper_frames)),
+            "metrics": metrics,
+            "best": self.best,
+            "dataset_frames": self.ds.num_frames,
+            "samples_seen": int(self.samples),
+        }
+        training_state = {"optimizer": optimizer.state_dict(), "epoch": epoch + 1, **(state or {})}
+        run = self.settings
+        folder = self.dir / "checkpoints"
+        save_epoch(
+            folder,
+            epoch + 1,
+            model,
+            self.candidates,
+            checkpoint_config,
+            training_state,
+            run.save_every,
+            run.keep_checkpoints,
+        )
+        if improved and run.keep_best:
+            save_checkpoint(folder / "best", model, self.candidates, checkpoint_config)
+
+    def result(self) -> TrainResult:
+        return TrainResult(
+            self.dir,
+            self.dir / "checkpoints" / "last",
+            self.total_epochs,
+            self.metrics,
+            self.seconds,
+            self.samples / max(self.seconds, 1e-9),
+        )
+
+
+def check_batch(world: distributed.World, batch_size: int) -> None:
+    if world.distributed and batch_size < world.size:
+        raise ConfigError(f"batch_size {batch_size} is smaller than the {world.size} processes; raise it")
