@@ -6,23 +6,20 @@ import hashlib
 import json
 import logging
 import shutil
-from dataclasses import asdict, replace
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
 
+from lmls.config_io import config_to_dict
 from lmls.errors import ConfigError, UnknownNameError
 from lmls.evaluation import bench, rollout
 from lmls.evaluation.bench import (
-    _IDENTITY,
-    SUITES,
     BenchConfig,
-    Cell,
-    _check_folder,
     _digest,
     _evaluate,
+    _identity,
     _sides,
-    evaluation_protocol,
     plan_bench,
     resolve,
     run_bench,
@@ -31,9 +28,15 @@ from lmls.evaluation.bench import (
     sim_task,
     task_revisions,
 )
+from lmls.evaluation.bench_folder import PROTOCOL_VERSION, check_folder, evaluation_protocol, migrate_folder
 from lmls.evaluation.bench_report import differing_inputs, write_report
+from lmls.evaluation.suites import SUITES, Cell
 from lmls.file_lock import locked
 from lmls.models.config import TrunkWeights
+
+
+def _check_folder(out: Path, bench_: bench.Bench, write: bool = True) -> None:
+    check_folder(out, _identity(bench_), write)
 
 
 def test_smoke_suite_runs_every_method_on_the_same_starts_then_resumes(tmp_path: Path) -> None:
@@ -102,18 +105,25 @@ def test_smoke_suite_runs_every_method_on_the_same_starts_then_resumes(tmp_path:
         run_bench(BenchConfig("smoke", out=tmp_path / "results", work=tmp_path / "work", episodes=3, progress=False))
 
 
-def test_a_folder_saved_before_push_task_and_tilt_existed_resumes_only_with_their_old_values(tmp_path: Path) -> None:
+def test_a_folder_of_protocol_version_1_is_refused_until_migrated_then_checked_as_it_was_made(tmp_path: Path) -> None:
+    """Version-1 folders lack protocol_version and the settings all their runs shared (push_task, tilt, the
+    evaluation protocol); --migrate fills those in once, and the folder is then checked as any other."""
     out = tmp_path / "results"
     out.mkdir()
     config = resolve(BenchConfig("smoke", out=out, work=tmp_path / "work", tasks=("push",), methods=("bc",)))
-    old = {k: v for k, v in json.loads(json.dumps(asdict(config), default=str)).items() if k in _IDENTITY}
+    old = {k: v for k, v in _identity(config).items() if not k.startswith("evaluation.")}
     del old["push_task"], old["tilt"]  # what bench_config.json held before the two fields existed
     (out / "bench_config.json").write_text(json.dumps(old))
-    with pytest.raises(ConfigError, match=r"push_task='push' \(now 'push-correct'\), .*, tilt=0.0 \(now 15.0\)"):
+    with pytest.raises(ConfigError, match=r"protocol version 1, and this lmls writes version 2; .* --migrate"):
         _check_folder(out, config)
-    # the smoke suite's obstacle push has changed since (test below); with its revision saved, the old values resume
-    (out / "bench_config.json").write_text(json.dumps(old | {"task_revisions": task_revisions(config)}))
-    _check_folder(out, replace(config, push_task="push", tilt=0.0))  # accepted, and saved with the fields now
+    assert migrate_folder(out).endswith("migrated from protocol version 1 to 2")
+    migrated = json.loads((out / "bench_config.json").read_text())
+    assert migrated["protocol_version"] == PROTOCOL_VERSION and migrated["evaluation.seed"] == 1000
+    assert migrate_folder(out).endswith("nothing to migrate")
+    with pytest.raises(ConfigError, match=r"push_task='push' \(now 'push-correct'\), tilt=0.0 \(now 15.0\)"):
+        _check_folder(out, config)
+    old_values = replace(config.config, push_task="push", tilt=0.0)
+    _check_folder(out, resolve(old_values))  # accepted: the values its runs were made with
     assert json.loads((out / "bench_config.json").read_text())["push_task"] == "push"
 
 
@@ -123,8 +133,9 @@ def test_a_folder_made_before_a_revision_of_the_experts_is_refused(tmp_path: Pat
     config = resolve(BenchConfig("multimodal", out=out, work=tmp_path / "work"))
     assert task_revisions(config) == {"obstacle-push": 1}
     assert task_revisions(resolve(BenchConfig("table1"))) == {}  # the paper's tasks: folders resume as before
-    old = {k: v for k, v in json.loads(json.dumps(asdict(config), default=str)).items() if k in _IDENTITY}
+    old = {k: v for k, v in _identity(config).items() if k != "task_revisions"}
     (out / "bench_config.json").write_text(json.dumps(old))  # saved before task_revisions existed: revision 0
+    migrate_folder(out)
     with pytest.raises(ConfigError, match=r"task_revisions=\{\} \(now \{'obstacle-push': 1\}\)"):
         _check_folder(out, config)
 
@@ -143,14 +154,15 @@ def test_other_evaluation_defaults_are_refused_by_the_folder_and_get_their_own_e
     def fake_evaluate(eval_config: rollout.EvalConfig) -> None:
         evaluated.append(eval_config.out)
         eval_config.out.mkdir(parents=True)
-        (eval_config.out / "eval_info.json").write_text("{}")
+        (eval_config.out / "eval_info.json").write_text(json.dumps({"config": config_to_dict(eval_config)}))
 
     monkeypatch.setattr(rollout, "evaluate", fake_evaluate)
     cell, checkpoint = Cell("lmls", "push", 1, "pretrain", 0), tmp_path / "checkpoint"
     _evaluate(config, cell, checkpoint)
     _evaluate(config, cell, checkpoint)  # cached
-    old_key = _digest({"episodes": config.episodes, "max_steps": config.max_steps, "checkpoint": str(checkpoint)})
-    assert len(evaluated) == 1 and evaluated[0].name.endswith(old_key)  # the recorded protocol keeps its cache
+    budget = config.budget
+    key = {"episodes": budget.episodes, "max_steps": budget.max_steps, "checkpoint": str(checkpoint)}
+    assert len(evaluated) == 1 and evaluated[0].name.endswith(_digest(key | {"protocol": evaluation_protocol()}))
 
     changed = evaluation_protocol() | {"planner.gripper_threshold": 0.7}  # as if lmls eval's default changed
     monkeypatch.setattr(bench, "evaluation_protocol", lambda: changed)
@@ -231,16 +243,16 @@ def test_unknown_suite_lists_the_valid_ones() -> None:
 
 def test_suites_cover_the_paper_and_default_to_its_statistics() -> None:
     config = resolve(BenchConfig("table1"))
-    assert config.seeds == 3 and config.episodes == 50
-    cells = SUITES.get("table1").cells(config)
+    assert config.budget.seeds == 3 and config.budget.episodes == 50
+    cells = SUITES.get("table1").cells("pretrain", 3)
     assert len(cells) == 5 * 4 * 3 and {c.task for c in cells} == {"push", "pick-place", "door-open", "dial-turn"}
-    scaling = SUITES.get("scaling").cells(resolve(BenchConfig("scaling", seeds=1)))
+    scaling = SUITES.get("scaling").cells("pretrain", 1)
     assert sorted({c.demos for c in scaling}) == [50, 100, 200, 400, 600] and {c.method for c in scaling} == {
         "lmls",
         "bc",
         "ibc",
     }
-    ablation = SUITES.get("ablation").cells(resolve(BenchConfig("ablation", seeds=1)))
+    ablation = SUITES.get("ablation").cells("pretrain", 1)
     assert {(c.method, c.representation) for c in ablation} == {
         ("lmls", "pretrain"),
         ("lmls-nodyn", "pretrain"),
@@ -335,9 +347,9 @@ def test_two_invocations_filling_one_folder_keep_each_others_runs(tmp_path: Path
     monkeypatch.setattr(bench, "_trunk", lambda config, cell: (TrunkWeights.RANDOM, None))  # nothing to pre-train
     monkeypatch.setattr("lmls.data.inspect.digest", lambda root: {"data": "stub", "videos": "stub"})  # no dataset
 
-    def evaluate(config: BenchConfig, cell: bench.Cell, checkpoint: Path) -> dict:
+    def evaluate(resolved: bench.Bench, cell: Cell, checkpoint: Path) -> dict:
         if cell.method == "lmls":  # meanwhile a second invocation (the bc slice) records its run in the folder
-            run_bench(replace(config, methods=("bc",)))
+            run_bench(replace(resolved.config, methods=("bc",)))
         successes = {"lmls": 3, "bc": 1}[cell.method]
         return {"episodes": 4, "successes": successes, "success_rate": successes / 4, "ci95": [0.1, 0.9]} | {
             "seeds": {"base_seed": 1000},
@@ -380,30 +392,50 @@ def test_a_run_on_a_trunk_rebuilt_differently_is_warned_about(tmp_path: Path, mo
 
 
 def test_a_resumed_run_reports_the_epoch_it_went_on_from(tmp_path: Path, monkeypatch) -> None:
-    def killed(config, settings, run) -> None:
-        out = run.out
+    def killed(self, train_config) -> None:
+        out = train_config.run.out
         (out / "checkpoints" / "last").mkdir(parents=True)
         (out / "checkpoints" / "last" / "config.json").write_text(json.dumps({"epoch": 2}))
         raise RuntimeError("killed after its second epoch")
 
-    def rest(config, settings, run) -> None:
-        (run.out / "checkpoints" / "last" / "config.json").write_text(json.dumps({"epoch": settings["epochs"]}))
+    def rest(self, train_config) -> None:
+        last = train_config.run.out / "checkpoints" / "last" / "config.json"
+        last.write_text(json.dumps({"epoch": train_config.optim.epochs}))
 
-    def never(*args) -> None:
+    def never(self, train_config) -> None:
         raise AssertionError("a finished run is trained again")
+
+    from lmls.methods import Method
 
     monkeypatch.setattr(bench, "_trunk", lambda config, cell: (TrunkWeights.RANDOM, None))
     config = resolve(BenchConfig("scaling", work=tmp_path / "work", bc_epochs=5, progress=False))
-    budget = bench.TRAINERS.get("bc").budget
     cell, dataset = Cell("bc", "push", 50, "random", 0), tmp_path / "push-correct-50"
-    monkeypatch.setattr(bench.TRAINERS, "get", lambda name: bench.BenchMethod(budget, killed))
+    monkeypatch.setattr(Method, "train", killed)
     with pytest.raises(RuntimeError, match="killed"):
         bench._train(config, cell, dataset)
-    monkeypatch.setattr(bench.TRAINERS, "get", lambda name: bench.BenchMethod(budget, rest))
+    monkeypatch.setattr(Method, "train", rest)
     checkpoint, reached = bench._train(config, cell, dataset)
     assert reached == 2 and json.loads((checkpoint / "config.json").read_text())["epoch"] == 5
-    monkeypatch.setattr(bench.TRAINERS, "get", lambda name: bench.BenchMethod(budget, never))
+    monkeypatch.setattr(Method, "train", never)
     assert bench._train(config, cell, dataset) == (checkpoint, 5)  # reused whole: nothing left to train
+
+
+def test_every_suite_method_is_one_registry_entry_that_trains_or_evaluates_a_trained_one() -> None:
+    """The bench, lmls train and lmls eval read one registry: every suite's method is in it, and a method
+    that trains nothing evaluates a method that does, with a controller lmls eval knows."""
+    from lmls.control.loading import CONTROLLERS
+    from lmls.methods import METHODS, trainable_methods
+
+    used = {cell.method for name in SUITES for cell in SUITES.get(name).cells("pretrain", 1)}
+    assert used <= set(METHODS)
+    for name in METHODS:
+        entry = METHODS.get(name)
+        assert (entry.config is None) == (entry.evaluates is not None), name
+        if entry.evaluates is not None:
+            assert entry.evaluates in trainable_methods() and entry.controller in CONTROLLERS
+        else:
+            assert entry.config.method in CONTROLLERS and all(isinstance(f, str) for f in entry.budget.values())
+            assert all(f in BenchConfig.__dataclass_fields__ for f in entry.budget.values())
 
 
 def test_plan_lists_the_cells_left_with_estimates_from_the_folders_runs_and_runs_nothing(tmp_path: Path) -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -43,6 +44,10 @@ def test_every_command_explains_its_options(name: str, capsys: pytest.CaptureFix
     assert f"lmls {name}" in out
     # Every option has a description: no bare "--flag TYPE" without text.
     assert "(default:" in out or "(required)" in out
+    # Help explains; it never reports results (success counts, rates against each other, timings).
+    flat = " ".join(out.split())
+    quoted = re.findall(r"\b\d+/(?:10|20|50|100|150)\b|\d+% (?:against|vs)|\bmeasured\b|\bprototype\b|\bmin on\b", flat)
+    assert not quoted, quoted
 
 
 def test_unknown_command_and_format_list_the_valid_ones(capsys: pytest.CaptureFixture[str]) -> None:
@@ -56,7 +61,7 @@ def test_unknown_command_and_format_list_the_valid_ones(capsys: pytest.CaptureFi
     code, _, err = run(capsys, "import", "rosbag")
     assert code == 2 and "unknown import format 'rosbag'; available: official, frames, lerobot" in err
     code, _, err = run(capsys, "train", "data", "--method", "gail")
-    assert code == 1 and "unknown method 'gail'; available: lmls, bc, ibc, iql" in err
+    assert code == 1 and "unknown method 'gail'; available: lmls, lmls-nodyn, bc, ibc, iql" in err
     code, _, err = run(capsys, "train", "data", "--preset", "fast")
     assert code == 1 and "unknown preset 'fast'; available: paper, cpu" in err
 
@@ -75,7 +80,7 @@ def test_train_takes_the_preset_and_lets_options_override_it(
     capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch, tmp_path: Path
 ) -> None:
     """The preset sets the defaults, flags win over it, and the run's output says which preset it used."""
-    from lmls.training import methods
+    from lmls import methods
 
     seen = []
     monkeypatch.setattr(methods.Method, "train", lambda self, config: seen.append(config) or _Done())
@@ -91,6 +96,9 @@ def test_train_takes_the_preset_and_lets_options_override_it(
     seen.clear()
     run(capsys, "train", str(tmp_path), "--preset", "paper", "--device", "cpu")
     assert seen[0].run.mode.value == "finetune" and seen[0].optim.epochs == 500 and seen[0].sampler.negatives == 4096
+    seen.clear()
+    run(capsys, "train", str(tmp_path), "--method", "lmls-nodyn", "--device", "cpu")
+    assert seen[0].method == "lmls" and seen[0].loss.dynamics_weight == 0.0 and seen[0].optim.epochs == 40
 
 
 class _Done:

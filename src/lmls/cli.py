@@ -111,7 +111,7 @@ def _run_inspect(config: InspectConfig) -> None:
 
 
 def _run_train(config: Any) -> None:
-    from lmls.training.methods import METHODS
+    from lmls.methods import METHODS
 
     result = METHODS.get(config.method).train(config)
     shown = {k: round(v, 4) for k, v in result.metrics.items() if k.startswith(("val/", "train/loss"))}
@@ -122,7 +122,8 @@ def _run_train(config: Any) -> None:
 
 
 _TRAIN_HELP = (
-    "--method lmls|bc|ibc|iql picks the method (each has its own options); --preset paper|cpu picks the defaults: "
+    "--method lmls|lmls-nodyn|bc|ibc|iql picks the method (each has its own options); --preset paper|cpu picks the "
+    "defaults: "
     "paper is the paper's hyper-parameters (every weight trains: a GPU job), cpu the frozen-trunk recipe that "
     "the bench suites and lmls demo run. Options given on the command line override the preset."
 )
@@ -153,12 +154,14 @@ def _cuda_present(quick: bool) -> bool:
 def _train_config(args: list[str]) -> tuple[type, Any, list[str], str]:
     """`lmls train`'s config type, its defaults (the preset applied) and the remaining arguments, with a line
     saying which method and preset they are. --method and --preset choose them (before tyro parses the rest)."""
-    from lmls.training.config import PRESETS, RunConfig, apply_preset
-    from lmls.training.methods import METHODS
+    from lmls.methods import METHODS, trainable_methods
+    from lmls.training.config import PRESETS, RunConfig, apply_preset, set_fields
 
     method, args = _option(args, "method")
     preset, args = _option(args, "preset")
     method = method or "lmls"
+    if method not in trainable_methods():
+        raise UnknownNameError("method", method, trainable_methods())
     entry = METHODS.get(method)
     device, _ = _option(args, "device")
     if preset is None:
@@ -172,7 +175,7 @@ def _train_config(args: list[str]) -> tuple[type, Any, list[str], str]:
         why = "--preset"
     if preset not in PRESETS:
         raise UnknownNameError("preset", preset, list(PRESETS))
-    defaults = apply_preset(entry.config(run=RunConfig(dataset=tyro.MISSING)), preset)
+    defaults = set_fields(apply_preset(entry.config(run=RunConfig(dataset=tyro.MISSING)), preset), entry.overrides)
     chosen = f"method {method} ({entry.summary}); preset {preset} ({why})"
     return entry.config, defaults, args, chosen
 
@@ -210,8 +213,12 @@ def _run_pretrain(config: Any) -> None:
 
 
 def _run_bench(config: Any) -> None:
-    from lmls.evaluation.bench import plan_bench, run_bench
+    from lmls.evaluation.bench import plan_bench, results_folder, run_bench
+    from lmls.evaluation.bench_folder import migrate_folder
 
+    if config.migrate:
+        print(migrate_folder(results_folder(config)))
+        return
     if config.plan:
         print(plan_bench(config))
         return

@@ -3,10 +3,9 @@
 glibc serves an allocation above its mmap threshold (dynamic, at most 32 MiB) with a fresh `mmap` and returns it to
 the kernel on `free`, and it trims the heap's free top above its trim threshold. A tensor of that size made in every
 step (BC's first-layer weight gradient on the bench's features is 16384 x 512 floats, 33.5 MiB) then costs a page
-fault per 4 KiB page each step: measured here, about 8,600 faults and 13 ms of kernel time in a 50 ms BC step on one
-core (`benchmarks/bench_malloc.py`). Raising both thresholds keeps such buffers in the heap for the next step. The
-arithmetic is unchanged (torch aligns every buffer to 64 bytes either way); the price is that up to the trim
-threshold of freed memory stays with the process.
+fault per 4 KiB page each step (`benchmarks/bench_malloc.py` measures it). Raising both thresholds keeps such
+buffers in the heap for the next step. The arithmetic is unchanged (torch aligns every buffer to 64 bytes either
+way); the price is that up to the trim threshold of freed memory stays with the process.
 """
 
 from __future__ import annotations

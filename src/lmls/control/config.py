@@ -29,7 +29,7 @@ class PlannerConfig:
     sequences: int = 1024
     """Random candidate sequences scored per step when horizon > 1."""
     optimize_encoder: bool = True
-    """Trace and freeze the trunk for inference on CPU (folds batch norm; ~15% faster per step)."""
+    """Trace and freeze the trunk for inference on CPU (folds batch norm into the convolutions)."""
     grid: int | None = None
     """Replace the candidates by a grid of grid^3 translations (odd counts include zero motion)."""
     grid_extent: float | None = None

@@ -1,26 +1,20 @@
 """`lmls bench SUITE`: the paper's comparisons, regenerated end to end with honest statistics.
 
-A suite is a list of cells (method x task x demos x representation x seed).
-Each cell collects its demonstrations, trains its method and evaluates it on
-the same held-out starts (base seed 1000) and goal images as every other
-method of the same task, so differences are the methods'. Every stage is
-cached under `--work` (shared by all suites) and skipped when finished, so an
-interrupted bench resumes; `results/<suite>/` gets results.json (every run
-and the pooled aggregates, wall time and memory), tables.md in the layout of
-the paper's tables, and PNG plots. A results folder made with another
-configuration (or evaluated under other `lmls eval` defaults) is refused
-rather than mixed.
+A suite (`lmls.evaluation.suites`) is a list of cells: method x task x demos x
+representation x seed. Each cell collects its demonstrations, trains its
+method and evaluates it on the same held-out starts (base seed 1000) and goal
+images as every other method of the same task, so differences are the
+methods'. Every stage (`lmls.evaluation.stages`) is cached under `--work`
+(shared by all suites) and skipped when finished, so an interrupted bench
+resumes; `results/<suite>/` gets results.json (every run and the pooled
+aggregates, wall time and memory), tables.md in the layout of the paper's
+tables, and PNG plots. A results folder made with other settings is refused
+rather than mixed (`lmls.evaluation.bench_folder`).
 
-Suites: table1 (all methods x push, pick-place, door-open, dial-turn),
-scaling (50-600 demos on push and pick-place for LMLS, BC, IBC), ablation
-(no dynamics loss; distance only, the no-dynamics run planned without F; a
-random-init trunk instead of the pre-trained one), multimodal (obstacle-push:
-LMLS, BC, IQL) and smoke (a tiny version of all of them).
-
-The paper's push runs on --push-task (default push-correct: an expert of ours
-that slides onto the puck, which Meta-World's push expert does not teach), and
-every cell's wrist camera is pitched --tilt degrees forward (default 15), both
-measured in docs/LEARNING.md.
+Every run is the `cpu` training preset with the bench's options on top. The
+paper's push runs on --push-task (default push-correct: an expert of ours that
+slides onto the puck, which Meta-World's push expert does not teach), and
+every cell's wrist camera is pitched --tilt degrees forward (default 15).
 
 Representation: `pretrain` gives each task a trunk made by `lmls pretrain` on
 demonstrations of the *other* paper tasks only (cached per task), so no cell
@@ -30,6 +24,7 @@ uses --weights/--weights-path (e.g. the user's R3M) for every cell.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import logging
@@ -38,8 +33,7 @@ import os
 import platform
 import resource
 import time
-from collections.abc import Callable
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -48,35 +42,17 @@ import tyro
 
 from lmls.config_io import config_to_dict
 from lmls.errors import ConfigError
+from lmls.evaluation.bench_folder import check_folder, evaluation_protocol
 from lmls.evaluation.statistics import wilson_interval
+from lmls.evaluation.suites import PAPER_TASKS, RELATED, SUITES, Budget, Cell
 from lmls.file_lock import locked
+from lmls.methods import METHODS
 from lmls.models.config import EncoderConfig, TrunkWeights
-from lmls.registry import Registry
-from lmls.training.config import (
-    AugmentConfig,
-    BCConfig,
-    GoalMode,
-    IBCConfig,
-    IQLConfig,
-    LMLSConfig,
-    LossConfig,
-    OptimConfig,
-    PretrainConfig,
-    RunConfig,
-    SamplerConfig,
-)
+from lmls.training.config import AugmentConfig, PretrainConfig, RunConfig, apply_preset, set_fields
 
 log = logging.getLogger(__name__)
 
-__all__ = ["SUITES", "BenchConfig", "Cell", "run_bench", "run_key", "select_cells", "sim_task"]
-
-PAPER_TASKS = ("push", "pick-place", "door-open", "dial-turn")
-# Tasks too close to another to pre-train on it: the obstacle push is a push.
-RELATED = {"obstacle-push": "push"}
-METHODS = ("lmls", "lmls-nodyn", "distance-only", "bc", "ibc", "iql", "random")
-# Methods that evaluate another method's run with their own controller (the rest use the run's own).
-RUN_OF = {"random": "lmls", "distance-only": "lmls-nodyn"}  # random actions draw from the LMLS run's candidates
-CONTROLLER_OF = {"random": "random", "distance-only": "neighbours"}
+__all__ = ["Bench", "BenchConfig", "plan_bench", "resolve", "run_bench", "run_key", "select_cells", "sim_task"]
 
 
 @dataclass
@@ -90,23 +66,24 @@ class BenchConfig:
     work: Path = Path("runs/bench")
     """Datasets, trunks, runs and evaluations, shared by all suites (finished stages are reused)."""
     seeds: int | None = None
-    """Training seeds per cell (default: 3; smoke 1)."""
+    """Training seeds per cell (None: the suite's, 3; smoke 1)."""
     episodes: int | None = None
-    """Evaluation episodes per run (default: 50; smoke 2)."""
+    """Evaluation episodes per run (None: the suite's, 50; smoke 2)."""
     max_steps: int | None = None
-    """Controller steps per evaluation episode (default: 150; smoke 4)."""
+    """Controller steps per evaluation episode (None: the suite's, 150; smoke 4)."""
     image_size: int | None = None
-    """Wrist-camera resolution of the demonstrations (default: 128; smoke 32)."""
+    """Wrist-camera resolution of the demonstrations, pixels (None: the suite's, 128; smoke 32)."""
     push_task: str = "push-correct"
-    """The lmls task behind the paper's push: push-correct (an expert of ours that slides onto the puck; LMLS
-    57% against 18% on Meta-World's, docs/LEARNING.md) or push (Meta-World's scripted expert)."""
+    """The lmls task behind the paper's push: push-correct (an expert of ours that arrives beside the puck and
+    slides onto it) or push (Meta-World's scripted expert); docs/LEARNING.md compares them."""
     tilt: float = 15.0
-    """Wrist camera pitched forward, degrees, in every cell's demonstrations and evaluation (0: Meta-World's;
-    15 lifted LMLS on push-correct from 57% to 81%)."""
+    """Wrist camera pitched forward, degrees, in every cell's demonstrations and evaluation (0: Meta-World's
+    almost straight-down view)."""
     stride: int = 2
     """Frame sub-sampling for every method."""
     pool_grid: int = 4
-    """Trunk feature grid for every method (4: measured best for a frozen trunk on a CPU)."""
+    """Trunk feature grid for every method: 1 is the paper's global average pool, k a k x k grid (512 k^2
+    features)."""
     representation: str = "pretrain"
     """pretrain (lmls pretrain on the other paper tasks, per task), random, or file (--weights-path)."""
     weights: TrunkWeights = TrunkWeights.R3M
@@ -114,23 +91,23 @@ class BenchConfig:
     weights_path: Path | None = None
     """representation file: the local weights every cell uses."""
     pretrain_demos: int | None = None
-    """Demonstrations of each other task for the pre-trained trunk (default: 100; smoke 1)."""
+    """Demonstrations of each other task for the pre-trained trunk (None: the suite's, 100; smoke 1)."""
     pretrain_steps: int | None = None
-    """lmls pretrain steps per trunk (default: 300, about 26 min on two CPU cores; smoke 2)."""
+    """lmls pretrain steps per trunk (None: the suite's, 300; smoke 2)."""
     lmls_epochs: int | None = None
-    """LMLS epochs (default: 30 with cached frozen features; the paper's 500 is a GPU schedule)."""
+    """LMLS epochs with cached frozen features (None: the suite's, 30; the paper's 500 is a GPU schedule)."""
     bc_epochs: int | None = None
-    """BC epochs (default: 200, the paper's)."""
+    """BC epochs (None: the suite's, 200, the paper's)."""
     ibc_epochs: int | None = None
-    """IBC epochs (default: 100; paper: 500)."""
+    """IBC epochs (None: the suite's, 100; paper: 500)."""
     ibc_negatives: int = 1024
     """IBC counter-examples per batch (paper: 4096 per sample)."""
     iql_steps: int | None = None
-    """IQL gradient steps (default: 20000; paper: 500k, ~2.5 h on two CPU cores)."""
+    """IQL gradient steps (None: the suite's, 20000; paper: 500k)."""
     negatives: int = 256
     """LMLS InfoNCE negatives."""
     temperature: float = 0.1
-    """InfoNCE temperature of LMLS and IBC (the prototype needed 0.1; 1 is raw cosines)."""
+    """InfoNCE temperature of LMLS and IBC (paper: 1, raw cosines)."""
     tasks: tuple[str, ...] = ()
     """Run only the suite's cells on these tasks (default: all); finished cells of the folder are kept."""
     methods: tuple[str, ...] = ()
@@ -145,12 +122,14 @@ class BenchConfig:
     """Recompute the chosen cells that the results folder already records (default: keep and skip them, so a
     committed results folder in a fresh clone resumes where it stopped, without the --work cache)."""
     workers: int | None = None
-    """Evaluation processes (default: 2; smoke 1, whose two 4-step episodes take less than starting a process)."""
+    """Evaluation processes (None: the suite's, 2; smoke 1)."""
     progress: bool = True
     """Show progress bars."""
     plan: bool = False
     """List the chosen cells the results folder does not record yet, each with a time estimated from the folder's
     recorded runs of its method, and exit without running anything."""
+    migrate: bool = False
+    """Convert the results folder's bench_config.json of an earlier protocol version to this one, and exit."""
 
     def __post_init__(self) -> None:
         SUITES.get(self.suite)
@@ -167,107 +146,33 @@ class BenchConfig:
 
 
 @dataclass(frozen=True)
-class Cell:
-    """One run of a suite: a method trained and evaluated on one task's demonstrations."""
+class Bench:
+    """A bench invocation resolved once: its options, and the suite's budget with the options given over it."""
 
-    method: str
-    task: str
-    demos: int
-    representation: str
-    seed: int
+    config: BenchConfig
+    budget: Budget
 
-    @property
-    def group(self) -> tuple[str, str, int, str]:
-        """Runs that differ only in seed are pooled."""
-        return self.method, self.task, self.demos, self.representation
+    def setting(self, name: str) -> Any:
+        """A budget field, or else an option, by name (what a method's `budget` names)."""
+        return getattr(self.budget, name) if name in Budget.__dataclass_fields__ else getattr(self.config, name)
 
-
-@dataclass(frozen=True)
-class Suite:
-    """What a suite runs and the settings it defaults to."""
-
-    cells: Callable[[BenchConfig], list[Cell]]
-    defaults: dict[str, Any] = field(default_factory=dict)
+    def as_dict(self) -> dict[str, Any]:
+        """The options as results.json records them: every unset budget option at the value it took."""
+        return config_to_dict(self.config) | asdict(self.budget)
 
 
-def _grid(methods: tuple[str, ...], tasks: tuple[str, ...], demos: tuple[int, ...], representation: str, seeds: int):
-    return [Cell(m, t, d, representation, s) for t in tasks for d in demos for m in methods for s in range(seeds)]
+def resolve(config: BenchConfig) -> Bench:
+    """The invocation with the suite's budget, and each budget option that was given in its place."""
+    defaults = SUITES.get(config.suite).budget
+    given = {k: getattr(config, k) for k in Budget.__dataclass_fields__ if getattr(config, k) is not None}
+    return Bench(config, dataclasses.replace(defaults, **given))
 
 
-def _table1(c: BenchConfig) -> list[Cell]:
-    return _grid(("lmls", "bc", "ibc", "iql", "random"), PAPER_TASKS, (100,), c.representation, c.seeds)
+def _cells(bench: Bench, seeds: int | None = None) -> list[Cell]:
+    return SUITES.get(bench.config.suite).cells(bench.config.representation, seeds or bench.budget.seeds)
 
 
-def _scaling(c: BenchConfig) -> list[Cell]:
-    return _grid(("lmls", "bc", "ibc"), ("push", "pick-place"), (50, 100, 200, 400, 600), c.representation, c.seeds)
-
-
-def _ablation(c: BenchConfig) -> list[Cell]:
-    cells = _grid(("lmls", "lmls-nodyn", "distance-only"), PAPER_TASKS, (100,), c.representation, c.seeds)
-    if c.representation != "random":
-        cells += _grid(("lmls",), PAPER_TASKS, (100,), "random", c.seeds)
-    return cells
-
-
-def _multimodal(c: BenchConfig) -> list[Cell]:
-    return _grid(("lmls", "bc", "iql", "random"), ("obstacle-push",), (100,), c.representation, c.seeds)
-
-
-def _smoke(c: BenchConfig) -> list[Cell]:
-    return (
-        _grid(("lmls", "bc", "ibc", "iql"), ("push",), (4,), c.representation, c.seeds)
-        + _grid(("lmls-nodyn", "distance-only"), ("push",), (4,), c.representation, c.seeds)
-        + _grid(("lmls",), ("push",), (4,), "random", c.seeds)
-        + _grid(("lmls", "bc"), ("obstacle-push",), (2,), c.representation, c.seeds)
-    )
-
-
-_FULL = {
-    "seeds": 3,
-    "episodes": 50,
-    "max_steps": 150,
-    "image_size": 128,
-    "pretrain_demos": 100,
-    "pretrain_steps": 300,
-    "lmls_epochs": 30,
-    "bc_epochs": 200,
-    "ibc_epochs": 100,
-    "iql_steps": 20_000,
-    "workers": 2,
-}
-SUITES: Registry[Suite] = Registry("suite")
-SUITES.add("table1", Suite(_table1, _FULL))
-SUITES.add("scaling", Suite(_scaling, _FULL))
-SUITES.add("ablation", Suite(_ablation, _FULL))
-SUITES.add("multimodal", Suite(_multimodal, _FULL))
-SUITES.add(
-    "smoke",
-    Suite(
-        _smoke,
-        {
-            "seeds": 1,
-            "episodes": 2,
-            "max_steps": 4,
-            "image_size": 32,
-            "pretrain_demos": 1,
-            "pretrain_steps": 2,
-            "lmls_epochs": 2,
-            "bc_epochs": 2,
-            "ibc_epochs": 2,
-            "iql_steps": 20,
-            "workers": 1,
-        },
-    ),
-)
-
-
-def resolve(config: BenchConfig) -> BenchConfig:
-    """The config with every unset field taken from the suite's defaults."""
-    defaults = SUITES.get(config.suite).defaults
-    return replace(config, **{k: v for k, v in defaults.items() if getattr(config, k) is None})
-
-
-# --- stages ---------------------------------------------------------------------------------------------------
+# --- the stages of a cell, in folders named by what they hold -----------------------------------------------
 
 
 def _digest(value: object) -> str:
@@ -288,259 +193,132 @@ def sim_task(config: BenchConfig, task: str) -> str:
     return config.push_task if task == "push" else task
 
 
-def _dataset(config: BenchConfig, task: str, demos: int) -> Path:
-    from lmls.sources.collect import CollectConfig, collect
+def _dataset(bench: Bench, task: str, demos: int) -> Path:
+    from lmls.evaluation.stages import collect_stage
+    from lmls.sources.collect import CollectConfig
     from lmls.sources.metaworld_tasks import TASKS
     from lmls.sources.sim_camera import SimCameraConfig
 
+    config, size = bench.config, bench.budget.image_size
     task = sim_task(config, task)
     revision = TASKS.get(task).revision
     tag = _tilt_tag(config) + (f"-r{revision}" if revision else "")  # a new revision of the experts: new data
-    out = config.work / "data" / f"{task}-{demos}-{config.image_size}px{tag}"
-    if not (out / "meta" / "info.json").is_file():
-        collect(
-            CollectConfig(
-                task=task,
-                episodes=demos,
-                out=out,
-                camera=SimCameraConfig(image_size=config.image_size, tilt=config.tilt),
-                overwrite=True,
-                progress=config.progress,
-            )
-        )
-    return out
+    out = config.work / "data" / f"{task}-{demos}-{size}px{tag}"
+    camera = SimCameraConfig(image_size=size, tilt=config.tilt)
+    return collect_stage(
+        CollectConfig(task=task, episodes=demos, out=out, camera=camera, overwrite=True, progress=config.progress)
+    )
 
 
-def _trunk(config: BenchConfig, cell: Cell) -> tuple[TrunkWeights, Path | None]:
+def _trunk(bench: Bench, cell: Cell) -> tuple[TrunkWeights, Path | None]:
     """The trunk weights of a cell: (kind, local file or None)."""
+    from lmls.evaluation.stages import pretrain_stage
+
+    config, budget = bench.config, bench.budget
     if cell.representation == "random":
         return TrunkWeights.RANDOM, None
     if cell.representation == "file":
         return config.weights, config.weights_path
-    from lmls.training.pretrain import pretrain
-
     held_out = {cell.task, RELATED.get(cell.task, cell.task)}
     others = [t for t in PAPER_TASKS if t not in held_out]  # never the cell's own task (or its relative)
-    name = "+".join(others) + f"-{config.pretrain_demos}demos-{config.pretrain_steps}steps-{config.image_size}px"
-    name += _tilt_tag(config)
-    out = config.work / "trunks" / name
-    trunk = out / "trunk.safetensors"
-    if not trunk.is_file():
-        datasets = [_dataset(config, task, int(config.pretrain_demos)) for task in others]
-        pretrain(
+    name = "+".join(others) + f"-{budget.pretrain_demos}demos-{budget.pretrain_steps}steps-{budget.image_size}px"
+    out = config.work / "trunks" / (name + _tilt_tag(config))
+    if not (out / "trunk.safetensors").is_file():
+        datasets = [_dataset(bench, task, budget.pretrain_demos) for task in others]
+        pretrain_stage(
             PretrainConfig(
                 datasets=datasets,
                 out=out,
-                steps=int(config.pretrain_steps),
+                steps=budget.pretrain_steps,
                 stride=config.stride,
                 progress=config.progress,
-                augment=AugmentConfig(input_size=min(128, int(config.image_size))),
+                augment=AugmentConfig(input_size=min(128, budget.image_size)),
             )
         )
-    return TrunkWeights.LMLS, trunk
+    return TrunkWeights.LMLS, out / "trunk.safetensors"
 
 
-def _train(config: BenchConfig, cell: Cell, dataset: Path) -> tuple[Path, int]:
-    """Trains the cell's method (or reuses a finished run).
+def _train(bench: Bench, cell: Cell, dataset: Path) -> tuple[Path, int]:
+    """Trains the run the cell's method evaluates (or resumes or reuses it): `stages.train_stage`'s result.
 
-    Returns the checkpoint to evaluate and the epoch the run had reached before this call: 0 for a fresh run,
-    an earlier invocation's last epoch for a resumed one (whose `cell_seconds` then covers only the rest).
-    """
-    weights, path = _trunk(config, cell)
+    The run's folder is named by its method, seed and a digest of what it is (trunk, augmentation, data and the
+    settings its method's budget names), so a new budget is a new run."""
+    from lmls.evaluation.stages import train_stage
+
+    config = bench.config
+    method = METHODS.get(cell.method).evaluates or cell.method
+    entry = METHODS.get(method)
+    weights, path = _trunk(bench, cell)
     encoder = EncoderConfig(weights=weights, weights_path=path, pool_grid=config.pool_grid)
-    augment = AugmentConfig(input_size=min(128, int(config.image_size)))
-    common = {"dataset": dataset, "stride": config.stride, "seed": cell.seed, "progress": config.progress}
-    method = RUN_OF.get(cell.method, cell.method)
-    trainer = TRAINERS.get(method)
-    budget = trainer.budget(config)
-    identity = {k: v for k, v in common.items() if k != "progress"}  # what the run is, not how it reports
+    augment = AugmentConfig(input_size=min(128, bench.budget.image_size))
+    identity = {"dataset": dataset, "stride": config.stride, "seed": cell.seed}
+    sizes = {name: bench.setting(field) for name, field in entry.budget.items()}
+    budget = {name.rsplit(".", 1)[-1]: value for name, value in sizes.items()}
     settings = {"method": method, "encoder": asdict(encoder), "augment": asdict(augment), **identity, **budget}
     out = config.work / "runs" / f"{dataset.name}-{method}-s{cell.seed}-{_digest(settings)}"
-    from lmls.training.checkpoint import last_checkpoint
-
-    last = last_checkpoint(out) / "config.json"
-    # epoch-based runs resume to their budget; a step-based (IQL) run is finished once it has a checkpoint
-    reached = int(json.loads(last.read_text())["epoch"]) if last.is_file() else 0
-    if not (last.is_file() and reached >= budget.get("epochs", 0)):
-        run = RunConfig(out=out, encoder=encoder, augment=augment, **common)
-        trainer.train(config, settings, run)
-    best = out / "checkpoints" / "best"
-    return (best if (best / "config.json").is_file() else out / "checkpoints" / "last"), reached
+    # The cpu preset, the method's own settings (lmls-nodyn's loss), its budget, then the bench's run settings.
+    preset = apply_preset(entry.config(run=RunConfig(dataset=dataset)), "cpu")
+    run = {f"run.{k}": v for k, v in identity.items()} | {"run.out": out, "run.progress": config.progress}
+    run |= {"run.encoder": encoder, "run.augment": augment}
+    return train_stage(set_fields(preset, {**entry.overrides, **sizes, **run}))
 
 
-def _train_lmls(config: BenchConfig, s: dict, run: RunConfig) -> None:
-    from lmls.training.trainer import train
-
-    loss = LossConfig(temperature=config.temperature, dynamics_weight=0.0 if s["method"] == "lmls-nodyn" else 1.0)
-    sampler = SamplerConfig(negatives=config.negatives)
-    run = replace(run, goal=GoalMode.LATER)
-    train(LMLSConfig(run=run, optim=OptimConfig(epochs=s["epochs"]), loss=loss, sampler=sampler))
-
-
-def _train_bc(config: BenchConfig, s: dict, run: RunConfig) -> None:
-    from lmls.training.policy_trainer import train_policy
-
-    train_policy(BCConfig(run=replace(run, goal=GoalMode.LATER), optim=OptimConfig(epochs=s["epochs"])))
-
-
-def _train_ibc(config: BenchConfig, s: dict, run: RunConfig) -> None:
-    from lmls.training.policy_trainer import train_policy
-
-    train_policy(
-        IBCConfig(
-            run=replace(run, goal=GoalMode.LATER),
-            optim=OptimConfig(epochs=s["epochs"]),
-            negatives=s["negatives"],
-            temperature=s["temperature"],
-        )
-    )
-
-
-def _train_iql(config: BenchConfig, s: dict, run: RunConfig) -> None:
-    import shutil
-
-    from lmls.training.iql import train_iql
-
-    shutil.rmtree(run.out, ignore_errors=True)  # an unfinished IQL run has no resumable state
-    train_iql(IQLConfig(run=run, steps=s["steps"]))
-
-
-@dataclass(frozen=True)
-class BenchMethod:
-    """How the bench trains one method: its budget from the bench config, and the training call."""
-
-    budget: Callable[[BenchConfig], dict[str, Any]]
-    """The settings that size the run (they enter the run's folder name, so a new budget is a new run)."""
-    train: Callable[..., None]
-    """(bench config, settings, run config) -> None; trains into the run config's folder."""
-
-
-def _lmls_budget(c: BenchConfig) -> dict[str, Any]:
-    return {"epochs": c.lmls_epochs, "negatives": c.negatives, "temperature": c.temperature}
-
-
-TRAINERS: Registry[BenchMethod] = Registry("bench method")
-TRAINERS.add("lmls", BenchMethod(_lmls_budget, _train_lmls))
-TRAINERS.add("lmls-nodyn", BenchMethod(_lmls_budget, _train_lmls))
-TRAINERS.add("bc", BenchMethod(lambda c: {"epochs": c.bc_epochs}, _train_bc))
-TRAINERS.add(
-    "ibc",
-    BenchMethod(
-        lambda c: {"epochs": c.ibc_epochs, "negatives": c.ibc_negatives, "temperature": c.temperature}, _train_ibc
-    ),
-)
-TRAINERS.add("iql", BenchMethod(lambda c: {"steps": c.iql_steps}, _train_iql))
-
-
-def _evaluate(config: BenchConfig, cell: Cell, checkpoint: Path) -> dict:
+def _evaluate(bench: Bench, cell: Cell, checkpoint: Path) -> dict:
     from lmls.evaluation.config import EvalConfig
-    from lmls.evaluation.rollout import evaluate
+    from lmls.evaluation.stages import evaluate_stage
 
-    controller = CONTROLLER_OF.get(cell.method)  # None: the checkpoint's own
-    settings = {"episodes": config.episodes, "max_steps": config.max_steps, "checkpoint": str(checkpoint)}
-    protocol = evaluation_protocol()
-    if protocol != _EVALUATED_BEFORE:  # the protocol every cached evaluation so far ran with keeps its old key
-        settings |= {"protocol": protocol}
+    config, budget = bench.config, bench.budget
+    settings = {"episodes": budget.episodes, "max_steps": budget.max_steps, "checkpoint": str(checkpoint)}
+    settings |= {"protocol": evaluation_protocol()}  # evaluations under other lmls eval defaults are not reused
     task = sim_task(config, cell.task)
-    out = (
-        config.work / "evals" / f"{task}-{cell.demos}-{cell.method}-{cell.representation}-s{cell.seed}-"
-        f"{_digest(settings)}"
-    )
-    if not (out / "eval_info.json").is_file():
-        evaluate(
-            EvalConfig(
-                checkpoint=checkpoint,  # the camera (with its tilt) is the one the checkpoint's data was collected with
-                task=task,
-                episodes=int(config.episodes),
-                max_steps=int(config.max_steps),
-                controller=controller,
-                out=out,
-                videos=1,
-                workers=config.workers,
-                progress=config.progress,
-            )
+    name = f"{task}-{cell.demos}-{cell.method}-{cell.representation}-s{cell.seed}-{_digest(settings)}"
+    return evaluate_stage(
+        EvalConfig(
+            checkpoint=checkpoint,  # the camera (with its tilt) is the one the checkpoint's data was collected with
+            task=task,
+            episodes=budget.episodes,
+            max_steps=budget.max_steps,
+            controller=METHODS.get(cell.method).controller,  # None: the checkpoint's own
+            out=config.work / "evals" / name,
+            videos=1,
+            workers=budget.workers,
+            progress=config.progress,
         )
-    return json.loads((out / "eval_info.json").read_text()) | {"eval_dir": str(out)}
+    )
 
 
 # --- the whole suite --------------------------------------------------------------------------------------------
 
-# Fields that make a different experiment (a results folder holds one); the cell filters only choose what to run.
 _FILTERS = {
     "tasks": "task",
     "methods": "method",
     "demos": "demos",
     "representations": "representation",
     "train_seeds": "seed",
-}  # option -> the Cell field it filters
-# How the suite runs, not what it measures (seeds: how many of each cell's seeds to run; runs are keyed by seed).
-_HOW = ("out", "work", "seeds", "redo", "workers", "progress", "plan")
-_IDENTITY = [f for f in BenchConfig.__dataclass_fields__ if f not in (*_HOW, *_FILTERS)]
-# EvalConfig fields a cell sets itself or that only change what is reported; the rest are the evaluation protocol.
-_PER_CELL = (
-    *("checkpoint", "task", "episodes", "max_steps", "controller"),  # the cell's
-    *("out", "videos", "video_fps", "progress", "workers", "trace"),  # where and how it reports
-)
-# The protocol the folders saved before it was recorded were evaluated with: read from the eval_info.json of all
-# 129 runs of results/{table1,ablation,multimodal,scaling} (the planner's `neighbours` came with the only
-# controller that reads it). The archived v1/v2 folders' evaluations are gone; in git these defaults are unchanged
-# since the servo executor became the default (2026-12-14), but for an off-by-default stall escape, since removed.
-_EVALUATED_BEFORE = {
-    "seed": 1000,
-    "planner.candidates": None,
-    "planner.stop_distance": None,
-    "planner.gripper_threshold": 0.5,
-    "planner.step_size": None,
-    "planner.candidate_seed": 0,
-    "planner.horizon": 1,
-    "planner.sequences": 1024,
-    "planner.optimize_encoder": True,
-    "planner.grid": None,
-    "planner.grid_extent": None,
-    "planner.neighbours": 16,
-    "policy.ibc_inference": "dfo",
-    "policy.dfo_samples": 16384,
-    "policy.dfo_iterations": 3,
-    "policy.dfo_noise": 0.33,
-    "policy.dfo_shrink": 0.5,
-    "policy.dfo_seed": 0,
-    "oracle_gripper": False,
-    "executor": "servo",
-    "substeps": 8,
-    "tolerance": 0.002,
-    "gripper_steps": 0,
 }
-# What a folder saved before a field existed was made with (it is compared as if it had saved these).
-_BEFORE = {"push_task": "push", "tilt": 0.0, "task_revisions": {}} | {
-    f"evaluation.{k}": v for k, v in _EVALUATED_BEFORE.items()
-}
+"""Option -> the Cell field it filters: these choose which cells run, not what a cell measures."""
+_HOW = ("out", "work", "seeds", "redo", "workers", "progress", "plan", "migrate")
+"""Options that say how the suite runs, not what it measures (runs are keyed by seed)."""
 
 
-def evaluation_protocol() -> dict[str, Any]:
-    """How `lmls eval` runs every cell beyond its episodes and steps: its defaults for the starts' base seed, the
-    planner, IBC's inference and the executor, flattened (planner.grid, ...). They enter each evaluation's cache
-    key and the folder's identity, so evaluations under other defaults are neither reused nor mixed."""
-    from lmls.evaluation.config import EvalConfig
-
-    def flat(value: dict, prefix: str = "") -> dict[str, Any]:
-        out: dict[str, Any] = {}
-        for k, v in value.items():
-            out |= flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v}
-        return out
-
-    defaults = config_to_dict(EvalConfig(checkpoint=Path(".")))
-    return flat({k: v for k, v in defaults.items() if k not in _PER_CELL})
+def _identity(bench: Bench) -> dict[str, Any]:
+    """What the folder's runs were made with (bench_config.json): the options that change a cell's result, the
+    suite's expert revisions and lmls eval's protocol."""
+    identity = {k: v for k, v in bench.as_dict().items() if k not in (*_HOW, *_FILTERS)}
+    identity["task_revisions"] = task_revisions(bench)
+    return identity | {f"evaluation.{k}": v for k, v in evaluation_protocol().items()}
 
 
-def select_cells(config: BenchConfig) -> list[Cell]:
+def select_cells(bench: Bench) -> list[Cell]:
     """The suite's cells that pass --tasks, --methods and --demos; a filter naming nothing in the suite is refused."""
-    cells = SUITES.get(config.suite).cells(config)
+    config = bench.config
+    cells = _cells(bench)
     for name, field_name in _FILTERS.items():
         wanted = getattr(config, name)
         offered = list(dict.fromkeys(getattr(c, field_name) for c in cells))
         unknown = [w for w in wanted if w not in offered]
         if unknown:
-            within = f" with --seeds {config.seeds}" if field_name == "seed" else ""
+            within = f" with --seeds {bench.budget.seeds}" if field_name == "seed" else ""
             raise ConfigError(
                 f"--{name.replace('_', '-')} {' '.join(map(str, unknown))}: not in suite {config.suite}{within}; "
                 f"its {name.replace('_', ' ')} are {', '.join(map(str, offered))}"
@@ -550,37 +328,12 @@ def select_cells(config: BenchConfig) -> list[Cell]:
     return cells
 
 
-def task_revisions(config: BenchConfig) -> dict[str, int]:
+def task_revisions(bench: Bench) -> dict[str, int]:
     """The expert revision of each of the suite's simulated tasks that has one (a folder holds one revision)."""
     from lmls.sources.metaworld_tasks import TASKS
 
-    tasks = dict.fromkeys(sim_task(config, cell.task) for cell in SUITES.get(config.suite).cells(config))
+    tasks = dict.fromkeys(sim_task(bench.config, cell.task) for cell in _cells(bench))
     return {task: TASKS.get(task).revision for task in tasks if TASKS.get(task).revision}
-
-
-def _check_folder(out: Path, config: BenchConfig, write: bool = True) -> None:
-    """Refuses a folder made with another configuration; saves this one's unless only checking (write=False)."""
-    if not write and not out.is_dir():
-        return  # a folder not made yet holds nothing to refuse
-    saved_file = out / "bench_config.json"
-    identity = {k: v for k, v in config_to_dict(config).items() if k in _IDENTITY}
-    identity["task_revisions"] = task_revisions(config)
-    identity |= {f"evaluation.{k}": v for k, v in evaluation_protocol().items()}
-    out.mkdir(parents=True, exist_ok=True)
-    with locked(out / ".lock"):  # another invocation filling the folder may be writing the file (it read empty once)
-        if saved_file.is_file():
-            saved = _BEFORE | json.loads(saved_file.read_text())
-            different = sorted(k for k in identity if saved.get(k) != identity.get(k))
-            if different:
-                was = ", ".join(f"{k}={saved.get(k)!r} (now {identity.get(k)!r})" for k in different)
-                fix = "pass those values to add to them, or --out to write a new results folder"
-                if any(k.startswith("evaluation.") for k in different):
-                    fix = (
-                        "evaluation.* are lmls eval's defaults, which differ in this version: --out starts a new folder"
-                    )
-                raise ConfigError(f"{saved_file}: these results were made with {was}; {fix} (results are never mixed)")
-        if write:
-            saved_file.write_text(json.dumps(identity, indent=2) + "\n")
 
 
 def _sides(records: list[dict], past: float = 0.1) -> dict[str, int]:
@@ -632,23 +385,23 @@ def run_bench(config: BenchConfig) -> Path:
     from lmls.data.inspect import digest
     from lmls.evaluation.bench_report import differing_inputs, write_report
 
-    config = resolve(config)
-    cells = select_cells(config)
+    bench = resolve(config)
+    cells = select_cells(bench)
     out = results_folder(config)
-    _check_folder(out, config)
+    check_folder(out, _identity(bench))
     os.environ.setdefault("MUJOCO_GL", "egl")
     started = time.perf_counter()
     earlier = _earlier(out)
     cells = _to_run(config, cells, earlier.get("runs", []))
     done: list[dict] = []  # the runs this invocation made
-    suite_seeds = max(int(config.seeds), SUITES.get(config.suite).defaults["seeds"])
-    suite_cells = len(SUITES.get(config.suite).cells(replace(config, seeds=suite_seeds)))
+    suite_seeds = max(bench.budget.seeds, SUITES.get(config.suite).budget.seeds)
+    suite_cells = len(_cells(bench, suite_seeds))
     for cell in cells:
         t0 = time.perf_counter()
-        dataset = _dataset(config, cell.task, cell.demos)
-        checkpoint, reached = _train(config, cell, dataset)
-        _, trunk = _trunk(config, cell)  # built by _train; None for the random-init trunk
-        info = _evaluate(config, cell, checkpoint)
+        dataset = _dataset(bench, cell.task, cell.demos)
+        checkpoint, reached = _train(bench, cell, dataset)
+        _, trunk = _trunk(bench, cell)  # built by _train; None for the random-init trunk
+        info = _evaluate(bench, cell, checkpoint)
         done.append(
             {
                 **asdict(cell),
@@ -674,7 +427,7 @@ def run_bench(config: BenchConfig) -> Path:
             runs = [r for r in latest.get("runs", []) if run_key(r) not in mine] + done
             record = {
                 "suite": config.suite,
-                "config": config_to_dict(config),
+                "config": bench.as_dict(),
                 "machine": {"platform": platform.platform(), "cpus": os.cpu_count()},
                 "wall_seconds": latest.get("wall_seconds", 0.0) + time.perf_counter() - started,
                 "peak_rss_mb": max(latest.get("peak_rss_mb", 0.0), _peak_rss_mb()),
@@ -709,10 +462,10 @@ def plan_bench(config: BenchConfig) -> str:
     reused another suite's evaluation (under a second) are left out, and so are runs that went on from an
     earlier invocation's training (`resumed_from_epoch` > 0: resumed or reused, their time is only the rest).
     """
-    config = resolve(config)
-    cells = select_cells(config)
+    bench = resolve(config)
+    cells = select_cells(bench)
     out = results_folder(config)
-    _check_folder(out, config, write=False)
+    check_folder(out, _identity(bench), write=False)
     runs = _earlier(out).get("runs", [])
     cells = _to_run(config, cells, runs)
     timed = [r for r in runs if r.get("cell_seconds", 0.0) >= 1.0 and not r.get("resumed_from_epoch")]

@@ -20,15 +20,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from lmls.config_io import config_to_dict
 from lmls.control.config import PlannerConfig
 from lmls.evaluation.config import EvalConfig
+from lmls.methods import METHODS
 from lmls.sources.metaworld_tasks import TASKS
 from lmls.sources.sim_camera import SimCameraConfig
 from lmls.training.config import CPU_EPOCHS, AugmentConfig, LMLSConfig, RunConfig, apply_preset
 
 if TYPE_CHECKING:
-    from lmls.sources.collect import CollectConfig
+    pass
 
 __all__ = ["DemoConfig", "run_demo"]
 
@@ -43,17 +43,16 @@ class DemoConfig:
     """Folder for the dataset, the run, the evaluations and report.md."""
     task: str = "push-correct"
     """Simulated task. push-correct is Meta-World's push with an expert that arrives beside the puck and
-    slides onto it: 86/150 (three seeds) against 9/50 for Meta-World's own push expert, 100 demos each
-    (docs/LEARNING.md). `--task push` uses Meta-World's expert."""
+    slides onto it; `--task push` uses Meta-World's own expert (docs/LEARNING.md compares them)."""
     demos: int = 100
-    """Demonstrations to collect (the paper's push used 100; 60 gave 13/20 here, docs/LEARNING.md)."""
+    """Demonstrations to collect (the paper's push: 100)."""
     action_noise: float = 0.0
-    """Noise on the expert's commands during collection (0.3 measured 15% vs 50% for clean; docs/LEARNING.md)."""
+    """Std of Gaussian noise on the expert's commands during collection, Meta-World units (1 = 1 cm per step)."""
     image_size: int = 128
     """Wrist-camera resolution, pixels."""
     tilt: float = 15.0
-    """Wrist camera pitched this many degrees forward of the stock, almost straight-down view: 43/50 at
-    15 against 32/50 at 0 (the carried puck's goal stays in view) and 14/50 at 30 (docs/LEARNING.md)."""
+    """Wrist camera pitched this many degrees forward of Meta-World's almost straight-down view, degrees (a
+    carried puck's goal then stays in view; docs/LEARNING.md measures 0, 15 and 30)."""
     epochs: int = CPU_EPOCHS
     """Training epochs; the rest of training is the `cpu` preset (frozen trunk, cached features)."""
     episodes: int = 20
@@ -93,21 +92,10 @@ def _plot_losses(metrics: Path, out: Path) -> Path:
     return out
 
 
-def _collected_as(dataset: Path, wanted: CollectConfig) -> bool:
-    """Whether `dataset` holds demonstrations collected with `wanted`'s settings (how it reported aside)."""
-    saved = dataset / "meta" / "lmls_config.json"
-    if not (dataset / "meta" / "info.json").is_file() or not saved.is_file():
-        return False
-    how = ("out", "progress", "overwrite")
-    have = {k: v for k, v in json.loads(saved.read_text())["config"].items() if k not in how}
-    return have == {k: v for k, v in config_to_dict(wanted).items() if k not in how}
-
-
 def run_demo(config: DemoConfig) -> Path:
     """Runs (or completes) the demo; returns the report's path."""
-    from lmls.evaluation.rollout import evaluate
-    from lmls.sources.collect import CollectConfig, collect
-    from lmls.training.trainer import train
+    from lmls.evaluation.stages import collect_stage, collected_as, evaluate_stage, train_stage
+    from lmls.sources.collect import CollectConfig
 
     started = time.perf_counter()
     out = Path(config.out)
@@ -122,11 +110,11 @@ def run_demo(config: DemoConfig) -> Path:
         progress=config.progress,
         overwrite=True,
     )
-    if not _collected_as(dataset, wanted):
+    if not collected_as(dataset, wanted):
         if (dataset / "meta" / "info.json").is_file():
             log.warning("%s: collected with other settings; collecting again and retraining %s", dataset, run)
         shutil.rmtree(run, ignore_errors=True)  # a run (and its evaluations) trained on other demonstrations
-        collect(wanted)
+        collect_stage(wanted)
     preset = apply_preset(LMLSConfig(run=RunConfig(dataset=dataset)), "cpu")
     train_config = dataclasses.replace(
         preset,
@@ -140,21 +128,19 @@ def run_demo(config: DemoConfig) -> Path:
         ),
         optim=dataclasses.replace(preset.optim, epochs=config.epochs),
     )
-    trained = train(train_config)
-    best = run / "checkpoints" / "best"
-    checkpoint = best if best.is_dir() else run / "checkpoints" / "last"
+    checkpoint, _ = train_stage(train_config)
     results = {}
-    for controller in ("lmls", "random"):
-        results[controller] = evaluate(
+    for method in ("lmls", "random"):  # the trained model, and random actions on the same starts
+        results[method] = evaluate_stage(
             EvalConfig(
                 checkpoint=checkpoint,
-                out=run / f"eval-{config.task}-{controller}",
+                out=run / f"eval-{config.task}-{method}",
                 workers=config.workers,
                 task=config.task,
                 episodes=config.episodes,
                 max_steps=config.max_steps,
-                controller=controller,
-                videos=2 if controller == "lmls" else 0,
+                controller=METHODS.get(method).controller,
+                videos=2 if method == "lmls" else 0,
                 progress=config.progress,
                 planner=config.planner,
             )
@@ -162,7 +148,7 @@ def run_demo(config: DemoConfig) -> Path:
     curves = _plot_losses(run / "metrics.jsonl", out / "losses.png")
     grid = train_config.run.encoder.pool_grid
     pooling = "global average pool" if grid == 1 else f"{grid} x {grid} pooled"
-    epoch = json.loads((checkpoint / "config.json").read_text())["epoch"]
+    epoch = json.loads((checkpoint / "config.json").read_text())["epoch"]  # the evaluated checkpoint's
     seconds = time.perf_counter() - started
     lines = [
         f"# lmls demo: {config.task}",
@@ -180,19 +166,20 @@ def run_demo(config: DemoConfig) -> Path:
         "|---|---|---|---|",
     ]
     for name, result in results.items():
-        low, high = result.ci95
+        low, high = result["ci95"]
         lines.append(
-            f"| {name} | {result.successes}/{result.episodes} | {100 * result.rate:.0f}% | "
+            f"| {name} | {result['successes']}/{result['episodes']} | {100 * result['success_rate']:.0f}% | "
             f"{100 * low:.0f}-{100 * high:.0f}% |"
         )
-    val = {k: round(v, 3) for k, v in trained.metrics.items() if k.startswith("val/")}
+    last = json.loads((run / "checkpoints" / "last" / "config.json").read_text())
+    val = {k: round(v, 3) for k, v in last["metrics"].items() if k.startswith("val/")}
     lines += [
         "",
         f"Final validation metrics: {val}",
         "",
         f"![losses]({curves.name})",
         "",
-        f"Rollout videos (observation | goal): `{results['lmls'].out.relative_to(out)}/rollout-000.mp4`",
+        f"Rollout videos (observation | goal): `{Path(results['lmls']['eval_dir']).relative_to(out)}/rollout-000.mp4`",
         "",
         f"Wall time: {seconds:.0f} s on this machine.",
     ]

@@ -11,8 +11,8 @@ things are in the image, which a global average mostly discards.
 The trunk applies the ImageNet normalisation itself, which is R3M's preprocessing
 (R3M divides 0-255 input by 255, then normalises) and torchvision's. With a
 frozen trunk, `ProjectionHead` can standardise the features with dataset
-statistics first (the prototype in DESIGN.md found frozen features collapse
-without it).
+statistics first, so that a few features of large scale do not decide the
+embedding.
 """
 
 from __future__ import annotations
@@ -98,9 +98,8 @@ def std_floor(std: torch.Tensor, fraction: float = 0.01) -> torch.Tensor:
     """Per-feature std for standardising, floored at `fraction` of the mean std (0: at 1e-6 only).
 
     A trunk feature that is (nearly) constant in the frames the statistics come from, e.g. a
-    ReLU cell that is zero there, would otherwise be divided by ~0: measured on push with a 4 x 4
-    pooled random-init trunk, 879 of 8,192 features had std 0 and augmented views then reached
-    z-scores of 10^6, so a single feature decided the embedding.
+    ReLU cell that is zero there, would otherwise be divided by about 0, and on an augmented view
+    its z-score would be huge, so that a single feature decided the embedding.
     """
     return std.clamp_min(max(1e-6, fraction * float(std.mean())))
 

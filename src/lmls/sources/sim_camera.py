@@ -1,8 +1,8 @@
 """The simulated wrist camera: what it sees is an option, so its effect can be measured.
 
-The prototype findings in DESIGN.md are mixed on whether the default Meta-World
-gripper view lets a goal image identify the goal, so the camera's mount offset,
-field of view and the table's texture are configurable here.
+Whether Meta-World's default gripper view lets a goal image identify the goal
+depends on the task, so the camera's mount offset, pitch, field of view and the
+table's texture are configurable here.
 """
 
 from __future__ import annotations

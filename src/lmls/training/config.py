@@ -41,6 +41,7 @@ __all__ = [
     "SamplerConfig",
     "TrainMode",
     "apply_preset",
+    "set_fields",
 ]
 
 
@@ -432,10 +433,15 @@ def _replace(config: Any, path: list[str], value: Any) -> Any:
     return dataclasses.replace(config, **{path[0]: _replace(getattr(config, path[0]), path[1:], value)})
 
 
+def set_fields(config: Any, values: dict[str, Any]) -> Any:
+    """A copy of `config` with fields named by dotted paths (`"loss.temperature"`, `"run.stride"`) set."""
+    for name, value in values.items():
+        config = _replace(config, name.split("."), value)
+    return config
+
+
 def apply_preset(config: Any, preset: str) -> Any:
     """`config` (any method's) with `preset`'s overrides applied; fields the preset does not name are kept."""
     if preset not in PRESETS:
         raise UnknownNameError("preset", preset, list(PRESETS))
-    for name, value in PRESETS[preset][config.method].items():
-        config = _replace(config, name.split("."), value)
-    return config
+    return set_fields(config, PRESETS[preset][config.method])

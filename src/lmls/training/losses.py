@@ -5,8 +5,8 @@
     L_d = CrossEntropy([cos(F(i_t, a_t), i_g), cos(F(i_t, a_1), i_g), ..., cos(F(i_t, a_M), i_g)] / tau, 0)
 
 All embeddings are unit vectors, so cos is a dot product. tau = 1 gives the raw
-cosines of the paper and the authors' code; the prototype in DESIGN.md needed
-tau = 0.1 for InfoNCE to learn. In pool mode the logits run over a fixed action
+cosines of the paper and the authors' code; the `cpu` preset uses tau = 0.1
+(docs/LEARNING.md). In pool mode the logits run over a fixed action
 pool and the label is the pool member nearest the true action.
 """
 

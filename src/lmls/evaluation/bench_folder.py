@@ -1,0 +1,140 @@
+"""A bench results folder's identity: what its runs were made with, so results are never mixed.
+
+`bench_config.json` records the folder's `protocol_version` and every setting
+that changes what a cell measures: the bench's options (not the filters that
+only choose which cells run, nor where and how it reports), the expert
+revision of each simulated task, and `lmls eval`'s defaults for the starts,
+planner, IBC inference and executor (`evaluation.*`). A later invocation with
+other settings is refused with a message naming them. A folder of an earlier
+protocol version is refused too, until `lmls bench SUITE --migrate` converts
+it once (`MIGRATIONS`).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from lmls.errors import ConfigError
+from lmls.file_lock import locked
+
+__all__ = ["MIGRATIONS", "PROTOCOL_VERSION", "check_folder", "evaluation_protocol", "migrate_folder"]
+
+PROTOCOL_VERSION = 2
+"""The version of bench_config.json this lmls writes."""
+
+_PER_CELL = (
+    *("checkpoint", "task", "episodes", "max_steps", "controller"),  # the cell's
+    *("out", "videos", "video_fps", "progress", "workers", "trace"),  # where and how it reports
+)
+"""EvalConfig fields a cell sets itself or that only change what is reported; the rest are the protocol."""
+
+
+def evaluation_protocol() -> dict[str, Any]:
+    """How `lmls eval` runs every cell beyond its episodes and steps: its defaults for the starts' base seed, the
+    planner, IBC's inference and the executor, flattened (planner.grid, ...). They enter each evaluation's cache
+    key and the folder's identity, so evaluations under other defaults are neither reused nor mixed."""
+    from lmls.config_io import config_to_dict
+    from lmls.evaluation.config import EvalConfig
+
+    def flat(value: dict, prefix: str = "") -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for k, v in value.items():
+            out |= flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v}
+        return out
+
+    defaults = config_to_dict(EvalConfig(checkpoint=Path(".")))
+    return flat({k: v for k, v in defaults.items() if k not in _PER_CELL})
+
+
+# Version 1 (no protocol_version field) left out settings whose values its runs all shared: the paper's push on
+# Meta-World's expert and the stock camera where push_task and tilt are missing, no expert revisions, and the
+# evaluation protocol below where the evaluation.* keys are missing.
+_VERSION_1 = {"push_task": "push", "tilt": 0.0, "task_revisions": {}} | {
+    f"evaluation.{key}": value
+    for key, value in {
+        "seed": 1000,
+        "planner.candidates": None,
+        "planner.stop_distance": None,
+        "planner.gripper_threshold": 0.5,
+        "planner.step_size": None,
+        "planner.candidate_seed": 0,
+        "planner.horizon": 1,
+        "planner.sequences": 1024,
+        "planner.optimize_encoder": True,
+        "planner.grid": None,
+        "planner.grid_extent": None,
+        "planner.neighbours": 16,
+        "policy.ibc_inference": "dfo",
+        "policy.dfo_samples": 16384,
+        "policy.dfo_iterations": 3,
+        "policy.dfo_noise": 0.33,
+        "policy.dfo_shrink": 0.5,
+        "policy.dfo_seed": 0,
+        "oracle_gripper": False,
+        "executor": "servo",
+        "substeps": 8,
+        "tolerance": 0.002,
+        "gripper_steps": 0,
+    }.items()
+}
+
+
+def _from_version_1(saved: dict) -> dict:
+    return saved | {k: v for k, v in _VERSION_1.items() if k not in saved} | {"protocol_version": 2}
+
+
+MIGRATIONS: dict[int, Callable[[dict], dict]] = {1: _from_version_1}
+"""version -> the function that turns a bench_config.json of that version into the next version's."""
+
+
+def _version(saved: dict) -> int:
+    return int(saved.get("protocol_version", 1))
+
+
+def check_folder(out: Path, identity: dict[str, Any], write: bool = True) -> None:
+    """Refuses a folder made with another identity or protocol version; saves this one's unless only checking."""
+    if not write and not out.is_dir():
+        return  # a folder not made yet holds nothing to refuse
+    saved_file = out / "bench_config.json"
+    identity = {"protocol_version": PROTOCOL_VERSION, **identity}
+    out.mkdir(parents=True, exist_ok=True)
+    with locked(out / ".lock"):  # another invocation filling the folder may be writing the file
+        if saved_file.is_file():
+            saved = json.loads(saved_file.read_text())
+            if _version(saved) != PROTOCOL_VERSION:
+                raise ConfigError(
+                    f"{saved_file}: results of protocol version {_version(saved)}, and this lmls writes version "
+                    f"{PROTOCOL_VERSION}; run the same command with --migrate once to convert the folder"
+                )
+            different = sorted(k for k in identity if saved.get(k) != identity.get(k))
+            if different:
+                was = ", ".join(f"{k}={saved.get(k)!r} (now {identity.get(k)!r})" for k in different)
+                fix = "pass those values to add to them, or --out to write a new results folder"
+                if any(k.startswith("evaluation.") for k in different):
+                    fix = (
+                        "evaluation.* are lmls eval's defaults, which differ in this version: --out starts a new folder"
+                    )
+                raise ConfigError(f"{saved_file}: these results were made with {was}; {fix} (results are never mixed)")
+        if write:
+            saved_file.write_text(json.dumps(identity, indent=2) + "\n")
+
+
+def migrate_folder(out: Path) -> str:
+    """Converts `out`/bench_config.json to this protocol version, one version at a time; says what it did."""
+    saved_file = out / "bench_config.json"
+    if not saved_file.is_file():
+        raise ConfigError(f"{saved_file}: no such file, so there is no results folder to migrate")
+    with locked(out / ".lock"):
+        saved = json.loads(saved_file.read_text())
+        start = _version(saved)
+        if start > PROTOCOL_VERSION:
+            raise ConfigError(f"{saved_file}: protocol version {start} is newer than this lmls ({PROTOCOL_VERSION})")
+        while _version(saved) < PROTOCOL_VERSION:
+            saved = MIGRATIONS[_version(saved)](saved)
+        saved_file.write_text(json.dumps(saved, indent=2) + "\n")
+    if start == PROTOCOL_VERSION:
+        return f"{saved_file}: already protocol version {PROTOCOL_VERSION}; nothing to migrate"
+    return f"{saved_file}: migrated from protocol version {start} to {PROTOCOL_VERSION}"

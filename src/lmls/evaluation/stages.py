@@ -1,0 +1,109 @@
+"""The cached, resumable stages of an experiment: collect -> pretrain -> train -> evaluate.
+
+`lmls bench` and `lmls demo` run these. Each stage writes into a folder it is
+given and skips its work when the folder already holds it:
+
+- collect: a dataset collected with the same settings (its meta/lmls_config.json says so) is kept;
+- pretrain: a folder with its trunk.safetensors is kept;
+- train: a run whose newest checkpoint reached the config's epochs is kept, an unfinished one resumes
+  (an unfinished IQL run, which has no resumable state, starts over);
+- evaluate: a folder whose eval_info.json was made with the same settings is kept.
+
+So an interrupted experiment repeats only what is missing.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from lmls.config_io import config_to_dict
+from lmls.methods import METHODS
+
+if TYPE_CHECKING:
+    from lmls.evaluation.config import EvalConfig
+    from lmls.sources.collect import CollectConfig
+    from lmls.training.config import PretrainConfig
+
+__all__ = ["collect_stage", "collected_as", "evaluate_stage", "pretrain_stage", "train_stage"]
+
+log = logging.getLogger(__name__)
+
+_HOW = ("out", "progress", "overwrite")
+"""CollectConfig fields that say where and how a collection reports, not what it collects."""
+
+
+def collected_as(dataset: Path, wanted: CollectConfig) -> bool:
+    """Whether `dataset` holds demonstrations collected with `wanted`'s settings. A setting the saved record
+    lacks (an option added to lmls since) must be at its default, which is what the dataset was made with."""
+    from lmls.sources.collect import CollectConfig
+
+    saved = dataset / "meta" / "lmls_config.json"
+    if not (dataset / "meta" / "info.json").is_file() or not saved.is_file():
+        return False
+    have = json.loads(saved.read_text())["config"]
+    defaults = config_to_dict(CollectConfig())
+    return all(have.get(k, defaults.get(k)) == v for k, v in config_to_dict(wanted).items() if k not in _HOW)
+
+
+def collect_stage(config: CollectConfig) -> Path:
+    """The dataset `config` describes, collected into config.out unless it is there already."""
+    from lmls.sources.collect import collect
+
+    if not collected_as(config.out, config):
+        if (config.out / "meta" / "info.json").is_file():
+            log.warning("%s: collected with other settings; collecting again", config.out)
+        collect(config)
+    return config.out
+
+
+def pretrain_stage(config: PretrainConfig) -> Path:
+    """The trunk `config` pre-trains (its out/trunk.safetensors), made unless it is there already."""
+    from lmls.training.pretrain import pretrain
+
+    trunk = config.out / "trunk.safetensors"
+    if not trunk.is_file():
+        pretrain(config)
+    return trunk
+
+
+def train_stage(config: Any) -> tuple[Path, int]:
+    """Trains (or resumes, or reuses) the run `config` describes.
+
+    Returns the checkpoint to evaluate (checkpoints/best where the run keeps one, else checkpoints/last) and the
+    epoch the run had reached before this call: 0 for a fresh run, an earlier invocation's last epoch for a
+    resumed or finished one."""
+    from lmls.training.checkpoint import last_checkpoint
+
+    out = config.run.folder(config.method)
+    last = last_checkpoint(out) / "config.json"
+    reached = int(json.loads(last.read_text())["epoch"]) if last.is_file() else 0
+    optim = getattr(config, "optim", None)  # IQL counts steps: its run is finished once it has a checkpoint
+    if not last.is_file() or (optim is not None and reached < optim.epochs):
+        if optim is None:
+            shutil.rmtree(out, ignore_errors=True)  # an unfinished step-based run has no resumable state
+        METHODS.get(config.method).train(config)
+    best = out / "checkpoints" / "best"
+    return (best if (best / "config.json").is_file() else out / "checkpoints" / "last"), reached
+
+
+def evaluate_stage(config: EvalConfig) -> dict:
+    """The evaluation `config` describes (its eval_info.json, with eval_dir added), run unless config.out holds
+    one made with the same settings (how it reported aside)."""
+    from lmls.evaluation.rollout import evaluate
+
+    if config.out is None:
+        raise ValueError("evaluate_stage needs an EvalConfig with out set")
+    saved = config.out / "eval_info.json"
+    how = ("progress", "workers", "out")  # where and how it ran: the episodes are the same either way
+    wanted = {k: v for k, v in config_to_dict(config).items() if k not in how}
+    if saved.is_file():
+        have = json.loads(saved.read_text()).get("config", {})
+        if {k: v for k, v in have.items() if k not in how} != wanted:
+            shutil.rmtree(config.out)
+    if not saved.is_file():
+        evaluate(config)
+    return json.loads(saved.read_text()) | {"eval_dir": str(config.out)}
