@@ -26,10 +26,11 @@ import torch.nn.functional as F
 
 from lmls.control.config import PlannerConfig
 from lmls.control.lmls_planner import LMLSController
+from lmls.data.augment import augment
+from lmls.data.config import AugmentConfig
 from lmls.models.encoder import Trunk
 from lmls.models.lmls_model import LMLSModel
-from lmls.training.augment import augment
-from lmls.training.config import AugmentConfig, LossConfig
+from lmls.training.config import LossConfig
 from lmls.training.losses import lmls_loss
 
 

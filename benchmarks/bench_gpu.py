@@ -25,10 +25,11 @@ import torch
 
 
 def training_rate(device: torch.device, batch: int, negatives: int, steps: int, variant: str) -> float:
+    from lmls.data.augment import augment
+    from lmls.data.config import AugmentConfig
     from lmls.models.encoder import Trunk
     from lmls.models.lmls_model import LMLSModel
-    from lmls.training.augment import augment
-    from lmls.training.config import AugmentConfig, LossConfig
+    from lmls.training.config import LossConfig
     from lmls.training.losses import lmls_loss
 
     torch.manual_seed(0)

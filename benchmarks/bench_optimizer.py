@@ -27,8 +27,8 @@ KINDS = {"per-tensor": {"foreach": False}, "foreach": {"foreach": True}, "fused"
 def build(method: str, feature_dim: int):
     import torch
 
+    from lmls.models.baselines import BCPolicy, IBCEnergy
     from lmls.models.encoder import Trunk
-    from lmls.models.policies import BCPolicy, IBCEnergy
 
     torch.manual_seed(0)
     trunk = Trunk()

@@ -42,7 +42,7 @@ def measure(checkpoint: Path) -> dict[str, object]:
 
     from lmls.control.neighbour_planner import embedded_transitions
     from lmls.data.dataset import EpisodeDataset
-    from lmls.training.checkpoint import load_checkpoint, migrate_config
+    from lmls.models.checkpoint import load_checkpoint, migrate_config
 
     model, candidates, saved = load_checkpoint(checkpoint)
     index, now, after = embedded_transitions(model, saved, torch.device("cpu"), held_out=True)

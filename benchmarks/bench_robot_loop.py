@@ -24,10 +24,10 @@ from pathlib import Path
 import numpy as np
 
 from lmls import geometry
+from lmls.arm.panda_scene import PandaSceneConfig
 from lmls.control.controller import Action
+from lmls.envs.sim_arm import SimArm
 from lmls.robot.loop import RobotSetup, RunConfig, drive
-from lmls.robot.panda_scene import PandaSceneConfig
-from lmls.robot.sim_arm import SimArm
 
 
 class Circle:
@@ -60,7 +60,7 @@ def main() -> None:
     controller = Circle()
     if args.checkpoint is not None:
         from lmls.control.loading import load_controller
-        from lmls.training.checkpoint import load_checkpoint_config
+        from lmls.models.checkpoint import load_checkpoint_config
 
         image_size = int(load_checkpoint_config(args.checkpoint)["model"]["image_shape"][0])
         controller = load_controller(args.checkpoint)

@@ -11,16 +11,17 @@ import torch
 from safetensors.torch import load_file
 
 from lmls.config_io import flat_config
+from lmls.control.baseline_controllers import BCController, IBCController, IQLController
 from lmls.control.config import PolicyConfig
 from lmls.control.loading import checkpoint_method, load_controller
-from lmls.control.policies import BCController, IBCController, IQLController
+from lmls.data.config import AugmentConfig
 from lmls.data.dataset import EpisodeDataset
 from lmls.data.episode import Episode
 from lmls.errors import ConfigError, DatasetError, LmlsError
+from lmls.models.checkpoint import load_checkpoint, load_iql
 from lmls.models.config import EncoderConfig
-from lmls.training.checkpoint import load_checkpoint
-from lmls.training.config import AugmentConfig, BCConfig, IBCConfig, IQLConfig
-from lmls.training.iql import event_rewards, load_iql, train_iql
+from lmls.training.config import BCConfig, IBCConfig, IQLConfig
+from lmls.training.iql import event_rewards, train_iql
 from lmls.training.policy_trainer import train_policy
 
 from conftest import frame_pattern, make_episode, random_trajectory, write_dataset
@@ -200,10 +201,10 @@ def test_iql_refuses_a_dataset_without_simulator_state(tmp_path: Path) -> None:
 
 
 def test_baselines_run_closed_loop_on_collected_push_data(tmp_path: Path) -> None:
+    from lmls.envs.sim_camera import SimCameraConfig
     from lmls.evaluation.config import EvalConfig
     from lmls.evaluation.rollout import evaluate
     from lmls.sources.collect import CollectConfig, collect
-    from lmls.sources.sim_camera import SimCameraConfig
 
     data = tmp_path / "push"
     collect(CollectConfig(task="push", episodes=2, out=data, camera=SimCameraConfig(image_size=32), progress=False))

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from lmls.sources.carry_expert import GRIPPED_OPENING, TIGHT_XY
+from lmls.envs.carry_expert import GRIPPED_OPENING, TIGHT_XY
+from lmls.envs.metaworld_tasks import SimTask
+from lmls.envs.sim_camera import SimCameraConfig
 from lmls.sources.collect import episode_seed
-from lmls.sources.metaworld_tasks import SimTask
-from lmls.sources.sim_camera import SimCameraConfig
 
 
 def hand_motion_while_gripping(task: SimTask, seed: int, steps: int = 300) -> tuple[bool, float]:

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from lmls.cli import _commands, main
-from lmls.sources.metaworld_tasks import TASKS
+from lmls.envs.metaworld_tasks import TASKS
 
 
 def run(capsys: pytest.CaptureFixture[str], *args: str) -> tuple[int, str, str]:

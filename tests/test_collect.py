@@ -13,10 +13,10 @@ from lmls import geometry
 from lmls.config_io import config_to_dict
 from lmls.data.dataset import EpisodeDataset
 from lmls.data.inspect import digest
+from lmls.envs.metaworld_tasks import TASKS, SimTask, make_sim_task
+from lmls.envs.sim_camera import SimCameraConfig, TableTexture
 from lmls.errors import SourceError, UnknownNameError
 from lmls.sources.collect import CollectConfig, collect, episode_seed, record_episode
-from lmls.sources.metaworld_tasks import TASKS, SimTask, make_sim_task
-from lmls.sources.sim_camera import SimCameraConfig, TableTexture
 
 
 def push_config(out: Path) -> CollectConfig:
@@ -178,7 +178,7 @@ def test_keep_failures_keeps_them(tmp_path: Path) -> None:
 def test_a_run_ends_settle_steps_after_it_is_solved_with_the_expert_finished() -> None:
     from types import SimpleNamespace
 
-    from lmls.sources.expert_run import SettleAfterSolved
+    from lmls.envs.expert_run import SettleAfterSolved
 
     expert = SimpleNamespace(done=False)
     expert.finished = lambda: expert.done

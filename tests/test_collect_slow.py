@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from lmls.data.dataset import EpisodeDataset
+from lmls.envs.metaworld_tasks import TASKS
+from lmls.envs.sim_camera import SimCameraConfig
 from lmls.sources.collect import CollectConfig, collect
-from lmls.sources.metaworld_tasks import TASKS
-from lmls.sources.sim_camera import SimCameraConfig
 
 pytestmark = pytest.mark.slow
 

@@ -19,14 +19,15 @@ from lmls.control.lmls_planner import LMLSController
 from lmls.control.loading import CONTROLLERS
 from lmls.control.neighbour_planner import NeighbourController
 from lmls.control.random_actions import RandomController
+from lmls.data.config import AugmentConfig
+from lmls.envs.sim_camera import SimCameraConfig
 from lmls.errors import ConfigError, LmlsError
 from lmls.evaluation.config import EvalConfig
 from lmls.evaluation.rollout import evaluate
 from lmls.evaluation.statistics import wilson_interval
 from lmls.models.config import EncoderConfig
 from lmls.sources.collect import CollectConfig, collect
-from lmls.sources.sim_camera import SimCameraConfig
-from lmls.training.config import AugmentConfig, LMLSConfig, SamplerConfig
+from lmls.training.config import LMLSConfig, SamplerConfig
 from lmls.training.trainer import train
 
 
@@ -139,7 +140,7 @@ def test_random_controller_uses_the_checkpoint_candidates(checkpoint: Path) -> N
 
 def test_distance_only_planner_scores_recorded_next_states_without_dynamics(checkpoint: Path, monkeypatch) -> None:
     from lmls.data.dataset import EpisodeDataset
-    from lmls.training.sampler import split_episodes
+    from lmls.data.transitions import split_episodes
 
     controller = NeighbourController.from_pretrained(checkpoint, PlannerConfig(neighbours=4))
     memory = controller.memory
@@ -175,7 +176,7 @@ def test_offline_planner_benchmark_scores_the_held_out_episode(checkpoint: Path)
     import importlib.util
 
     from lmls.data.dataset import EpisodeDataset
-    from lmls.training.sampler import split_episodes
+    from lmls.data.transitions import split_episodes
 
     path = Path(__file__).parents[1] / "benchmarks" / "bench_planner_offline.py"
     spec = importlib.util.spec_from_file_location("bench_planner_offline", path)
@@ -272,7 +273,7 @@ def test_eval_trace_records_every_step(checkpoint: Path, tmp_path: Path) -> None
 
 
 def test_camera_motion_becomes_the_hand_command() -> None:
-    from lmls.sources.metaworld_tasks import SimTask
+    from lmls.envs.metaworld_tasks import SimTask
 
     with SimTask("push", SimCameraConfig(image_size=32)) as task:
         task.reset(0)
@@ -321,7 +322,7 @@ def test_demo_runs_end_to_end_and_reports(tmp_path: Path) -> None:
 def test_a_checkpoint_whose_config_does_not_match_its_weights_is_refused(checkpoint: Path, tmp_path: Path) -> None:
     import shutil
 
-    from lmls.training.checkpoint import load_checkpoint
+    from lmls.models.checkpoint import load_checkpoint
 
     copy = tmp_path / "ckpt"
     shutil.copytree(checkpoint / "checkpoints" / "last", copy)
@@ -336,8 +337,8 @@ def test_a_checkpoint_whose_config_does_not_match_its_weights_is_refused(checkpo
 
 def test_oracle_gripper_takes_the_experts_gripper_command() -> None:
     from lmls.control.controller import Action
+    from lmls.envs.metaworld_tasks import SimTask
     from lmls.evaluation.rollout import Execution, run_episode
-    from lmls.sources.metaworld_tasks import SimTask
 
     class FollowsTheExpertButNeverCloses:
         def reset(self, seed: int | None = None) -> None:
@@ -368,8 +369,8 @@ def test_oracle_gripper_takes_the_experts_gripper_command() -> None:
 
 def test_a_blocking_grasp_closes_the_fingers_with_the_hand_held_still() -> None:
     from lmls.control.controller import Action
+    from lmls.envs.metaworld_tasks import SimTask
     from lmls.evaluation.rollout import Execution, run_episode
-    from lmls.sources.metaworld_tasks import SimTask
 
     class ClosesWithoutMoving:
         def reset(self, seed: int | None = None) -> None:
@@ -414,7 +415,7 @@ def test_parallel_evaluation_equals_the_serial_run(checkpoint: Path, tmp_path: P
 
 
 def test_servo_executes_an_action_that_one_command_cuts_short() -> None:
-    from lmls.sources.metaworld_tasks import SimTask
+    from lmls.envs.metaworld_tasks import SimTask
 
     errors = {}
     with SimTask("push", SimCameraConfig(image_size=32)) as task:

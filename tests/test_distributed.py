@@ -14,10 +14,11 @@ import torch
 from safetensors.torch import load_file
 
 from lmls.config_io import flat_config
+from lmls.data.config import AugmentConfig
 from lmls.errors import ConfigError
 from lmls.models.config import EncoderConfig
 from lmls.training import distributed
-from lmls.training.config import AugmentConfig, LMLSConfig, SamplerConfig
+from lmls.training.config import LMLSConfig, SamplerConfig
 from lmls.training.trainer import train
 
 from conftest import make_episode, write_dataset
@@ -178,17 +179,18 @@ def test_share_splits_a_batch_into_near_equal_contiguous_parts() -> None:
 def test_weighted_shares_of_a_batch_add_up_to_its_loss(dataset: Path, tmp_path: Path) -> None:
     """What each process computes: its rows' loss, weighted by its share, sums to the global batch's loss."""
     from lmls.data.dataset import EpisodeDataset
+    from lmls.data.transitions import TransitionIndex
     from lmls.models.encoder import make_trunk
     from lmls.models.lmls_model import LMLSModel
     from lmls.training import trainer as trainer_module
-    from lmls.training.frame_features import FrameFeatures
-    from lmls.training.sampler import TransitionIndex, TransitionSampler
+    from lmls.training.sampler import TransitionSampler
+    from lmls.training.trunk_features import TrunkFeatures
 
     config = _config(dataset, tmp_path / "run", cache_dir=tmp_path / "cache")
     ds = EpisodeDataset(dataset, frame_cache=True, cache_dir=tmp_path / "cache", progress=False)
     index = TransitionIndex(ds, np.arange(ds.num_episodes), "translation")
     model = LMLSModel(make_trunk("random", None, 1), 16, 3)
-    features = FrameFeatures(
+    features = TrunkFeatures(
         ds, model.trunk, config.run.augment, True, config.run.views, 0, torch.device("cpu"), tmp_path / "cache", False
     )
     embedder = trainer_module._Embedder(model, features, torch.device("cpu"))
@@ -210,7 +212,7 @@ def test_streaming_decode_in_loader_workers_matches_the_frame_cache(
     dataset: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """Fine-tune mode without the decoded-frame cache: DataLoader workers decode each batch's frames."""
-    from lmls.data.frame_loader import FrameLoader
+    from lmls.data.frame_stream import FrameLoader
     from lmls.training import trainer as trainer_module
     from lmls.training.config import TrainMode
 

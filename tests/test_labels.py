@@ -28,11 +28,12 @@ from lmls.data.labels import (
     read_labels,
     write_labels,
 )
+from lmls.data.recordings import read_gripper_csv
+from lmls.data.transitions import labelled_frames
 from lmls.errors import ConfigError, DatasetError
 from lmls.sources.import_common import OutputConfig
-from lmls.sources.import_official import ImportOfficialConfig, read_gripper_csv
+from lmls.sources.import_official import ImportOfficialConfig
 from lmls.sources.import_official import run as import_official
-from lmls.training.sampler import labelled_frames
 from test_importers import write_official_demo
 
 from conftest import frame_pattern, make_episode, write_dataset

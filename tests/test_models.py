@@ -156,8 +156,8 @@ def test_pool_grid_keeps_where_things_are(images) -> None:
 
 
 def test_standardisation_floors_dead_features() -> None:
+    from lmls.models.baselines import GoalInputs
     from lmls.models.encoder import std_floor
-    from lmls.models.policies import GoalInputs
 
     std = torch.tensor([1.0, 2.0, 3.0, 0.0])  # the last feature never varied in the statistics' frames
     floored = std_floor(std)

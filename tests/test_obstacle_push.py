@@ -7,11 +7,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from lmls.envs.expert_run import expert_finished
+from lmls.envs.metaworld_tasks import SimTask
+from lmls.envs.obstacle_push import RETREAT_Z, WALL_CLEARANCE_X
+from lmls.envs.sim_camera import SimCameraConfig
 from lmls.sources.collect import CollectConfig, collect, episode_seed
-from lmls.sources.expert_run import expert_finished
-from lmls.sources.metaworld_tasks import SimTask
-from lmls.sources.obstacle_push import RETREAT_Z, WALL_CLEARANCE_X
-from lmls.sources.sim_camera import SimCameraConfig
 
 
 def run_expert(task: SimTask, seed: int, steps: int = 400) -> tuple[bool, float, float]:

@@ -50,10 +50,10 @@ from safetensors.torch import load_file
 
 from lmls.config_io import flat_config
 from lmls.data.inspect import digest
+from lmls.envs.sim_camera import SimCameraConfig
 from lmls.evaluation.config import EvalConfig
 from lmls.evaluation.rollout import evaluate
 from lmls.sources.collect import CollectConfig, collect
-from lmls.sources.sim_camera import SimCameraConfig
 from lmls.training.config import BCConfig, IBCConfig, IQLConfig, LMLSConfig
 from lmls.training.iql import train_iql
 from lmls.training.policy_trainer import train_policy

@@ -9,10 +9,11 @@ import pytest
 import torch
 
 from lmls.config_io import flat_config
+from lmls.data.config import AugmentConfig
 from lmls.errors import DatasetError
 from lmls.models.config import EncoderConfig, TrunkWeights
 from lmls.models.encoder import make_trunk
-from lmls.training.config import AugmentConfig, LMLSConfig, PretrainConfig, SamplerConfig
+from lmls.training.config import LMLSConfig, PretrainConfig, SamplerConfig
 from lmls.training.pretrain import pretrain, time_contrastive_loss
 from lmls.training.trainer import train
 

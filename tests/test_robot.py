@@ -14,15 +14,15 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from lmls import geometry
+from lmls.arm.kinematics import ArmKinematics
+from lmls.arm.panda_scene import ARM_JOINTS, FLANGE_SITE, HOME_JOINTS, build_panda
+from lmls.arm.protocol import Robot, SafetyViolation, UnreachablePoseError
+from lmls.arm.safety import OnViolation, SafetyFilter, SafetyLimits
 from lmls.config_io import flat_config
 from lmls.control.controller import Action
 from lmls.errors import ConfigError, SourceError
 from lmls.robot.calibration import CalibrateConfig, calibrate, detect_board, solve_hand_eye
-from lmls.robot.kinematics import ArmKinematics
 from lmls.robot.loop import RobotSetup, RunConfig, drive, timing_summary
-from lmls.robot.panda_scene import ARM_JOINTS, FLANGE_SITE, HOME_JOINTS, build_panda
-from lmls.robot.protocol import Robot, SafetyViolation, UnreachablePoseError
-from lmls.robot.safety import OnViolation, SafetyFilter, SafetyLimits
 
 LIMITS = SafetyLimits()
 JOINT_LOWER = -np.ones(7) * 2.5
@@ -161,8 +161,8 @@ class Scripted:
 
 @pytest.fixture
 def arm():
-    from lmls.robot.panda_scene import PandaSceneConfig
-    from lmls.robot.sim_arm import SimArm
+    from lmls.arm.panda_scene import PandaSceneConfig
+    from lmls.envs.sim_arm import SimArm
 
     arm = SimArm(PandaSceneConfig(image_size=48))
     yield arm
@@ -290,8 +290,8 @@ def test_an_unreachable_target_is_refused_and_the_arm_holds(arm, tmp_path: Path)
 def test_a_late_setpoint_thread_follows_the_path_schedule_instead_of_bursting(monkeypatch: pytest.MonkeyPatch) -> None:
     import time
 
+    from lmls.arm.safety import EStop
     from lmls.robot.loop import SetpointStreamer
-    from lmls.robot.safety import EStop
 
     clock = [100.0]
     monkeypatch.setattr(time, "perf_counter", lambda: clock[0])
@@ -317,8 +317,8 @@ def test_timing_summary_counts_missed_deadlines() -> None:
 
 
 def test_franky_adapter_maps_calls_and_says_how_to_install(monkeypatch: pytest.MonkeyPatch) -> None:
+    from lmls.arm.protocol import RobotError
     from lmls.robot.franka import FrankyRobot
-    from lmls.robot.protocol import RobotError
 
     monkeypatch.setitem(sys.modules, "franky", None)
     with pytest.raises(RobotError, match="pip install franky-control"):
@@ -486,8 +486,8 @@ def test_calibrate_from_board_images_recovers_the_mount(tmp_path: Path) -> None:
 
 
 def test_the_knob_task_refuses_camera_options_its_panda_camera_does_not_take() -> None:
-    from lmls.sources.metaworld_tasks import make_sim_task
-    from lmls.sources.sim_camera import SimCameraConfig
+    from lmls.envs.metaworld_tasks import make_sim_task
+    from lmls.envs.sim_camera import SimCameraConfig
 
     with pytest.raises(ConfigError, match="task knob: its Panda wrist camera takes only --image-size; tilt"):
         make_sim_task("knob", SimCameraConfig(image_size=32, tilt=15.0))
@@ -495,9 +495,9 @@ def test_the_knob_task_refuses_camera_options_its_panda_camera_does_not_take() -
 
 def test_knob_expert_turns_the_knob_and_the_camera_executes_rotations(tmp_path: Path) -> None:
     from lmls.data.dataset import EpisodeDataset
+    from lmls.envs.metaworld_tasks import make_sim_task
+    from lmls.envs.sim_camera import SimCameraConfig
     from lmls.sources.collect import CollectConfig, collect
-    from lmls.sources.metaworld_tasks import make_sim_task
-    from lmls.sources.sim_camera import SimCameraConfig
 
     with make_sim_task("knob", SimCameraConfig(image_size=32)) as task:
         for seed in (0, 1):
@@ -530,8 +530,9 @@ def test_knob_expert_turns_the_knob_and_the_camera_executes_rotations(tmp_path: 
     assert info["robot_type"] == "panda"
     # A matrix-encoded checkpoint drives the simulated Panda through `lmls run` and `lmls eval`.
     from lmls.cli import main
+    from lmls.data.config import AugmentConfig
     from lmls.models.config import EncoderConfig
-    from lmls.training.config import AugmentConfig, LMLSConfig, SamplerConfig
+    from lmls.training.config import LMLSConfig, SamplerConfig
     from lmls.training.trainer import train
 
     train(

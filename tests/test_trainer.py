@@ -11,11 +11,12 @@ import torch
 from safetensors.torch import load_file
 
 from lmls.config_io import flat_config
+from lmls.data.config import AugmentConfig, GoalMode
 from lmls.errors import ConfigError, DatasetError
+from lmls.models.checkpoint import load_checkpoint
 from lmls.models.config import EncoderConfig
 from lmls.training import trainer as trainer_module
-from lmls.training.checkpoint import load_checkpoint
-from lmls.training.config import AugmentConfig, GoalMode, LMLSConfig, SamplerConfig, TrainMode
+from lmls.training.config import LMLSConfig, SamplerConfig, TrainMode
 from lmls.training.trainer import train
 
 from conftest import make_episode, write_dataset
@@ -143,12 +144,12 @@ def test_feature_statistics_leave_batch_norm_untouched(small_dataset: Path, tmp_
 
     from lmls.data.dataset import EpisodeDataset
     from lmls.models.encoder import Trunk
-    from lmls.training.frame_features import FrameFeatures
+    from lmls.training.trunk_features import TrunkFeatures
 
     ds = EpisodeDataset(small_dataset, frame_cache=True, cache_dir=tmp_path / "cache", progress=False)
     trunk = Trunk().train()
     before = trunk.resnet.bn1.running_mean.clone()
-    features = FrameFeatures(ds, trunk, AugmentConfig(input_size=32), False, 1, 0, torch.device("cpu"), progress=False)
+    features = TrunkFeatures(ds, trunk, AugmentConfig(input_size=32), False, 1, 0, torch.device("cpu"), progress=False)
     mean, std = features.statistics(np.arange(20), seed=0)
     assert torch.equal(trunk.resnet.bn1.running_mean, before) and trunk.training
     assert mean.shape == std.shape == (512,) and float(std.max()) > 0

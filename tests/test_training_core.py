@@ -10,13 +10,15 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from lmls.data.config import GoalMode
 from lmls.data.dataset import EpisodeDataset
+from lmls.data.transitions import TransitionIndex, split_episodes
 from lmls.errors import DatasetError
 from lmls.models.dynamics import Dynamics
-from lmls.training.config import GoalMode, LossConfig, NegativeMode, SamplerConfig
+from lmls.training.config import LossConfig, NegativeMode, SamplerConfig
 from lmls.training.losses import lmls_loss
 from lmls.training.optim import adam
-from lmls.training.sampler import TransitionIndex, TransitionSampler, split_episodes
+from lmls.training.sampler import TransitionSampler
 
 
 def test_split_is_by_episode_and_reproducible() -> None:

@@ -12,9 +12,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from lmls.data.augment import center_view
+from lmls.data.config import AugmentConfig
 from lmls.models.encoder import Trunk, inference_trunk
-from lmls.training.augment import center_view
-from lmls.training.config import AugmentConfig
 
 __all__ = ["ImageFeatures"]
 

@@ -21,8 +21,8 @@ from lmls.control.config import PlannerConfig
 from lmls.control.controller import Action, check_images
 from lmls.control.image_features import ImageFeatures
 from lmls.errors import ConfigError
+from lmls.models.checkpoint import load_checkpoint
 from lmls.models.lmls_model import LMLSModel
-from lmls.training.checkpoint import load_checkpoint
 
 __all__ = ["LMLSController", "gripper_command"]
 

@@ -37,16 +37,16 @@ class ControllerEntry:
 
 CONTROLLERS: Registry[ControllerEntry] = Registry("controller")
 CONTROLLERS.add("lmls", ControllerEntry("lmls.control.lmls_planner:LMLSController"))
-CONTROLLERS.add("bc", ControllerEntry("lmls.control.policies:BCController"))
-CONTROLLERS.add("ibc", ControllerEntry("lmls.control.policies:IBCController", ("policy", "planner")))
-CONTROLLERS.add("iql", ControllerEntry("lmls.control.policies:IQLController"))
+CONTROLLERS.add("bc", ControllerEntry("lmls.control.baseline_controllers:BCController"))
+CONTROLLERS.add("ibc", ControllerEntry("lmls.control.baseline_controllers:IBCController", ("policy", "planner")))
+CONTROLLERS.add("iql", ControllerEntry("lmls.control.baseline_controllers:IQLController"))
 CONTROLLERS.add("neighbours", ControllerEntry("lmls.control.neighbour_planner:NeighbourController"))
 CONTROLLERS.add("random", ControllerEntry("lmls.control.random_actions:RandomController", ("seed",)))
 
 
 def checkpoint_method(path: Path | str) -> str:
     """The method that wrote a checkpoint or run folder (lmls for checkpoints that predate the field)."""
-    from lmls.training.checkpoint import load_checkpoint_config
+    from lmls.models.checkpoint import load_checkpoint_config
 
     return str(load_checkpoint_config(Path(path)).get("method", "lmls"))
 

@@ -25,11 +25,11 @@ from lmls.control.controller import Action, check_images
 from lmls.control.image_features import ImageFeatures
 from lmls.control.lmls_planner import gripper_command
 from lmls.errors import ConfigError
+from lmls.models.checkpoint import load_checkpoint
 from lmls.models.lmls_model import LMLSModel
-from lmls.training.checkpoint import load_checkpoint
 
 if TYPE_CHECKING:
-    from lmls.training.sampler import TransitionIndex
+    from lmls.data.transitions import TransitionIndex
 
 __all__ = ["NeighbourController", "TransitionMemory", "embedded_transitions", "transition_memory"]
 
@@ -57,11 +57,11 @@ def embedded_transitions(
 
     The episodes are the run's own split (its config names the dataset, seed and validation share).
     """
+    from lmls.data.config import AugmentConfig
     from lmls.data.dataset import EpisodeDataset
-    from lmls.training.checkpoint import migrate_config
-    from lmls.training.config import AugmentConfig
-    from lmls.training.frame_features import FrameFeatures
-    from lmls.training.sampler import TransitionIndex, split_episodes
+    from lmls.data.transitions import TransitionIndex, split_episodes
+    from lmls.models.checkpoint import migrate_config
+    from lmls.training.trunk_features import TrunkFeatures
 
     train = migrate_config(saved["config"], str(saved.get("method", "lmls")))["run"]
     dataset = Path(train["dataset"])
@@ -79,7 +79,7 @@ def embedded_transitions(
     ) as ds:  # fmt: skip
         split = split_episodes(ds.num_episodes, float(train["val_fraction"]), int(train["seed"]))
         index = TransitionIndex(ds, split[1] if held_out else split[0], saved["model"]["encoding"])
-        features = FrameFeatures(
+        features = TrunkFeatures(
             ds, model.trunk, AugmentConfig(**train["augment"]), frozen, int(train["views"]), int(train["seed"]),
             device, cache_dir, progress=False,
         )  # fmt: skip

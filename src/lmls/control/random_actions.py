@@ -12,7 +12,7 @@ import numpy as np
 
 from lmls import geometry
 from lmls.control.controller import Action, check_images
-from lmls.training.checkpoint import load_checkpoint
+from lmls.models.checkpoint import load_checkpoint
 
 __all__ = ["RandomController"]
 

@@ -20,7 +20,7 @@ import numpy as np
 
 from lmls import geometry
 from lmls.data import schema
-from lmls.data.frame_cache import FrameCache
+from lmls.data.decoded_frames import FrameCache
 from lmls.data.lerobot_reader import LeRobotReader
 from lmls.errors import DatasetError
 

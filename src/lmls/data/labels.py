@@ -224,9 +224,8 @@ def _split_csv_spec(spec: str, episode: int | None) -> tuple[int | None, Path]:
 
 def csv_ranges(root: Path, spec: str, episode: int | None, reader: LeRobotReader) -> list[tuple[int, list[LabelRange]]]:
     """(episode, closed ranges) of each demonstration a --from-csv value names (the episode's other frames are
-    open), read with the importer's `read_gripper_csv`."""
-    from lmls.sources.import_common import natural_key
-    from lmls.sources.import_official import read_gripper_csv
+    open), read with `read_gripper_csv`."""
+    from lmls.data.recordings import natural_key, read_gripper_csv
 
     episode, path = _split_csv_spec(spec, episode)
     if path.is_file():

@@ -41,6 +41,7 @@ import numpy as np
 import tyro
 
 from lmls.config_io import config_to_dict
+from lmls.data.config import AugmentConfig
 from lmls.errors import ConfigError
 from lmls.evaluation.bench_folder import check_folder, evaluation_protocol
 from lmls.evaluation.statistics import wilson_interval
@@ -48,7 +49,7 @@ from lmls.evaluation.suites import PAPER_TASKS, RELATED, SUITES, Budget, Cell
 from lmls.file_lock import locked
 from lmls.methods import METHODS
 from lmls.models.config import EncoderConfig, TrunkWeights
-from lmls.training.config import AugmentConfig, PretrainConfig, RunConfig, apply_preset, set_fields
+from lmls.training.config import PretrainConfig, RunConfig, apply_preset, set_fields
 
 log = logging.getLogger(__name__)
 
@@ -138,7 +139,7 @@ class BenchConfig:
         if self.representation == "file" and self.weights_path is None:
             raise ConfigError("representation file needs --weights-path (and --weights r3m|torchvision|lmls)")
         self.weights = TrunkWeights(self.weights)
-        from lmls.sources.metaworld_tasks import TASKS
+        from lmls.envs.metaworld_tasks import TASKS
 
         if TASKS.get(self.push_task).env_name != "push-v3":
             pushes = [n for n in TASKS.names() if TASKS.get(n).env_name == "push-v3"]
@@ -194,10 +195,10 @@ def sim_task(config: BenchConfig, task: str) -> str:
 
 
 def _dataset(bench: Bench, task: str, demos: int) -> Path:
+    from lmls.envs.metaworld_tasks import TASKS
+    from lmls.envs.sim_camera import SimCameraConfig
     from lmls.evaluation.stages import collect_stage
     from lmls.sources.collect import CollectConfig
-    from lmls.sources.metaworld_tasks import TASKS
-    from lmls.sources.sim_camera import SimCameraConfig
 
     config, size = bench.config, bench.budget.image_size
     task = sim_task(config, task)
@@ -330,7 +331,7 @@ def select_cells(bench: Bench) -> list[Cell]:
 
 def task_revisions(bench: Bench) -> dict[str, int]:
     """The expert revision of each of the suite's simulated tasks that has one (a folder holds one revision)."""
-    from lmls.sources.metaworld_tasks import TASKS
+    from lmls.envs.metaworld_tasks import TASKS
 
     tasks = dict.fromkeys(sim_task(bench.config, cell.task) for cell in _cells(bench))
     return {task: TASKS.get(task).revision for task in tasks if TASKS.get(task).revision}

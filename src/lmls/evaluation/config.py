@@ -10,9 +10,9 @@ import tyro
 
 from lmls.control.config import PlannerConfig, PolicyConfig
 from lmls.control.loading import CONTROLLERS
+from lmls.envs.metaworld_tasks import TASKS
 from lmls.errors import ConfigError
 from lmls.evaluation.executors import EXECUTORS
-from lmls.sources.metaworld_tasks import TASKS
 
 __all__ = ["EvalConfig"]
 

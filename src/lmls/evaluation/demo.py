@@ -21,11 +21,12 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from lmls.control.config import PlannerConfig
+from lmls.data.config import AugmentConfig
+from lmls.envs.metaworld_tasks import TASKS
+from lmls.envs.sim_camera import SimCameraConfig
 from lmls.evaluation.config import EvalConfig
 from lmls.methods import METHODS
-from lmls.sources.metaworld_tasks import TASKS
-from lmls.sources.sim_camera import SimCameraConfig
-from lmls.training.config import CPU_EPOCHS, AugmentConfig, LMLSConfig, RunConfig, apply_preset
+from lmls.training.config import CPU_EPOCHS, LMLSConfig, RunConfig, apply_preset
 
 if TYPE_CHECKING:
     pass

@@ -19,7 +19,7 @@ import numpy as np
 from lmls.registry import Registry
 
 if TYPE_CHECKING:
-    from lmls.sources.metaworld_tasks import SimTask
+    from lmls.envs.metaworld_tasks import SimTask
 
 __all__ = ["EXECUTORS"]
 

@@ -31,13 +31,13 @@ from lmls.config_io import config_record
 from lmls.control.controller import Action, Controller
 from lmls.control.loading import checkpoint_method, load_controller
 from lmls.data.video import VideoEncoder, VideoSettings
+from lmls.envs.metaworld_tasks import TASKS, SimTask, make_sim_task
+from lmls.envs.sim_camera import SimCameraConfig
 from lmls.errors import LmlsError
 from lmls.evaluation.config import EvalConfig
 from lmls.evaluation.executors import EXECUTORS
 from lmls.evaluation.statistics import wilson_interval
 from lmls.sources.collect import episode_seed
-from lmls.sources.metaworld_tasks import TASKS, SimTask, make_sim_task
-from lmls.sources.sim_camera import SimCameraConfig
 
 __all__ = [
     "EvalResult",
@@ -241,7 +241,7 @@ def evaluate(config: EvalConfig) -> EvalResult:
 
     from tqdm import tqdm
 
-    from lmls.training.checkpoint import load_checkpoint_config
+    from lmls.models.checkpoint import load_checkpoint_config
 
     checkpoint = Path(config.checkpoint)
     config = dataclasses.replace(config, controller=config.controller or checkpoint_method(checkpoint))

@@ -76,7 +76,7 @@ def train_stage(config: Any) -> tuple[Path, int]:
     Returns the checkpoint to evaluate (checkpoints/best where the run keeps one, else checkpoints/last) and the
     epoch the run had reached before this call: 0 for a fresh run, an earlier invocation's last epoch for a
     resumed or finished one."""
-    from lmls.training.checkpoint import last_checkpoint
+    from lmls.models.checkpoint import last_checkpoint
 
     out = config.run.folder(config.method)
     last = last_checkpoint(out) / "config.json"

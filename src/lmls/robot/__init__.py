@@ -1,1 +1,2 @@
-"""The real-world path's robot side: the Robot protocol, safety limits, kinematics, adapters, the run loop."""
+"""The real-world path's robot side: `lmls run` (the control loop on an arm), the Franka adapter and hand-eye
+calibration. The arm stack they drive is `lmls.arm`."""

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from lmls.robot.protocol import RobotError
+from lmls.arm.protocol import RobotError
 
 __all__ = ["FRANKA_JOINT_LOWER", "FRANKA_JOINT_UPPER", "FrankyRobot", "OpenCVCamera"]
 

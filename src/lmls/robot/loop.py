@@ -35,12 +35,12 @@ import numpy as np
 import tyro
 
 from lmls import geometry
+from lmls.arm.motion import plan_step, setpoints
+from lmls.arm.protocol import Camera, Robot, RobotError
+from lmls.arm.safety import EStop, SafetyFilter, SafetyLimits
 from lmls.config_io import config_to_dict, save_config
 from lmls.errors import ConfigError, LmlsError
 from lmls.registry import Registry
-from lmls.robot.motion import plan_step, setpoints
-from lmls.robot.protocol import Camera, Robot, RobotError
-from lmls.robot.safety import EStop, SafetyFilter, SafetyLimits
 
 __all__ = ["ROBOTS", "RobotSetup", "RunConfig", "RunResult", "SetpointStreamer", "drive", "run_robot", "timing_summary"]
 
@@ -54,7 +54,7 @@ class RobotSetup:
     robot: Robot
     camera: Camera
     kinematics_model: Any
-    """MjModel with the arm's joints and flange site (lmls.robot.panda_scene names)."""
+    """MjModel with the arm's joints and flange site (lmls.arm.panda_scene names)."""
     hand_eye: np.ndarray | None = None
     """T_cr known without calibration (simulated arms), else None."""
     close: Callable[[], None] = lambda: None
@@ -70,8 +70,8 @@ class RobotSetup:
 
 def _sim_panda(config: RunConfig) -> RobotSetup:
     """The knob scene from `sim_seed`'s start; without --goal, the goal image is the scripted expert's end view."""
-    from lmls.sources.panda_knob import KnobTask
-    from lmls.sources.sim_camera import SimCameraConfig
+    from lmls.envs.panda_knob import KnobTask
+    from lmls.envs.sim_camera import SimCameraConfig
 
     task = KnobTask("knob", SimCameraConfig(image_size=config.image_size), setpoint_hz=config.setpoint_hz)
     goal = None
@@ -90,8 +90,8 @@ def _sim_panda(config: RunConfig) -> RobotSetup:
 
 
 def _franka(config: RunConfig) -> RobotSetup:
+    from lmls.arm.panda_scene import PandaSceneConfig, build_panda
     from lmls.robot.franka import FrankyRobot, OpenCVCamera
-    from lmls.robot.panda_scene import PandaSceneConfig, build_panda
 
     if config.robot_host is None:
         raise ConfigError("--robot franka needs --robot-host (the arm's FCI address, e.g. 172.16.0.2)")
@@ -163,7 +163,7 @@ class RunConfig:
     @property
     def image_size(self) -> int:
         """The checkpoint's image side, pixels (the camera is rendered or resized to it)."""
-        from lmls.training.checkpoint import load_checkpoint_config
+        from lmls.models.checkpoint import load_checkpoint_config
 
         return int(load_checkpoint_config(self.checkpoint)["model"]["image_shape"][0])
 
@@ -372,8 +372,8 @@ def drive(config: RunConfig, controller: Any, setup: RobotSetup, goal: np.ndarra
 
 
 def _drive(config: RunConfig, controller: Any, setup: RobotSetup, goal: np.ndarray, out: Path) -> RunResult:
-    from lmls.robot.kinematics import ArmKinematics
-    from lmls.robot.panda_scene import ARM_JOINTS, FLANGE_SITE
+    from lmls.arm.kinematics import ArmKinematics
+    from lmls.arm.panda_scene import ARM_JOINTS, FLANGE_SITE
 
     if setup.realtime_only and not config.realtime:
         raise ConfigError(f"--no-realtime is for simulated arms; {config.robot} is a real one")

@@ -21,10 +21,10 @@ from lmls.config_io import config_record, config_to_dict
 from lmls.data.episode import Episode
 from lmls.data.video import VideoSettings
 from lmls.data.writer import DatasetWriter
+from lmls.envs.expert_run import SettleAfterSolved
+from lmls.envs.metaworld_tasks import TASKS, SimTask, make_sim_task
+from lmls.envs.sim_camera import SimCameraConfig
 from lmls.errors import ConfigError, SourceError
-from lmls.sources.expert_run import SettleAfterSolved
-from lmls.sources.metaworld_tasks import TASKS, SimTask, make_sim_task
-from lmls.sources.sim_camera import SimCameraConfig
 
 __all__ = ["CollectConfig", "CollectResult", "collect", "episode_seed", "record_episode"]
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import re
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -15,7 +14,7 @@ from lmls.data.video import VideoSettings
 from lmls.data.writer import DatasetWriter
 from lmls.errors import SourceError
 
-__all__ = ["OutputConfig", "fit_frames", "natural_key", "write_episodes"]
+__all__ = ["OutputConfig", "fit_frames", "write_episodes"]
 
 
 @dataclass
@@ -32,11 +31,6 @@ class OutputConfig:
     """Resize frames to (height, width) pixels; None keeps the source size (odd sizes lose one row/column)."""
     video: VideoSettings = field(default_factory=VideoSettings)
     """Video encoding."""
-
-
-def natural_key(path: Path) -> list[object]:
-    """Sort key that orders frame2 before frame10 (numbers compared as numbers)."""
-    return [int(part) if part.isdigit() else part.lower() for part in re.split(r"(\d+)", path.name)]
 
 
 def fit_frames(frames: np.ndarray, size: tuple[int, int] | None) -> np.ndarray:

@@ -25,8 +25,9 @@ import tyro
 
 from lmls import geometry
 from lmls.data.episode import GRIPPER_UNLABELLED, Episode
+from lmls.data.recordings import natural_key
 from lmls.errors import GeometryError, SourceError
-from lmls.sources.import_common import OutputConfig, fit_frames, natural_key, write_episodes
+from lmls.sources.import_common import OutputConfig, fit_frames, write_episodes
 
 __all__ = ["CONFIG", "ImportFramesConfig", "read_pose_csv", "run"]
 

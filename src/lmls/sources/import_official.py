@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import logging
 import pickle
-import re
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -27,9 +26,10 @@ import numpy as np
 import tyro
 
 from lmls import geometry
-from lmls.data.episode import GRIPPER_UNLABELLED, Episode
+from lmls.data.episode import Episode
+from lmls.data.recordings import natural_key, read_gripper_csv
 from lmls.errors import GeometryError, SourceError
-from lmls.sources.import_common import OutputConfig, fit_frames, natural_key, write_episodes
+from lmls.sources.import_common import OutputConfig, fit_frames, write_episodes
 
 __all__ = ["CONFIG", "ImportOfficialConfig", "read_demonstration", "run"]
 
@@ -89,25 +89,6 @@ def _decode_image(record: dict, path: Path) -> np.ndarray:
     if image.ndim != 3 or image.shape[2] != 3:
         raise SourceError(f"{path}: image under {key!r} has shape {image.shape}, expected (H, W, 3)")
     return np.ascontiguousarray(image[..., ::-1]).astype(np.uint8)  # BGR -> RGB
-
-
-def read_gripper_csv(folder: Path, length: int) -> np.ndarray:
-    """Per-frame labels from the folder's CSV: closed from the first number on (open again
-    from the second, if given); all unlabelled when there is no CSV."""
-    files = sorted(folder.glob("*.csv"))
-    labels = np.full(length, GRIPPER_UNLABELLED, np.int64)
-    if not files:
-        return labels
-    numbers = [int(n) for n in re.findall(r"-?\d+", files[0].read_text())]
-    if not numbers:
-        raise SourceError(f"{files[0]}: expected the frame index where the gripper closes, found no number")
-    close = numbers[0]
-    reopen = numbers[1] if len(numbers) > 1 else length
-    if not 0 <= close <= length or reopen < close:
-        raise SourceError(f"{files[0]}: gripper close frame {close} is outside the demonstration's {length} frames")
-    labels[:] = 0
-    labels[close:reopen] = 1
-    return labels
 
 
 def read_demonstration(folder: Path, config: ImportOfficialConfig) -> Episode:

@@ -26,9 +26,10 @@ import tyro
 
 from lmls import geometry
 from lmls.data.episode import GRIPPER_UNLABELLED, Episode
+from lmls.data.recordings import natural_key
 from lmls.errors import ConfigError, SourceError
 from lmls.sources import boards
-from lmls.sources.import_common import OutputConfig, natural_key, write_episodes
+from lmls.sources.import_common import OutputConfig, write_episodes
 from lmls.sources.import_frames import IMAGE_SUFFIXES
 
 __all__ = [

@@ -9,8 +9,8 @@
         config.json         the training config and what the model expects (encoding, sizes)
         training_state.pt   optimizer, sampler, RNG states (tensors and primitives only)
 
-Every file of a checkpoint has the same permissions (the process's umask applied to rw for all). Nothing is
-unpickled beyond `torch.load(weights_only=True)`.
+Writing them; reading them is `lmls.models.checkpoint`'s. Every file of a checkpoint has the same permissions
+(the process's umask applied to rw for all). Nothing is unpickled beyond `torch.load(weights_only=True)`.
 """
 
 from __future__ import annotations
@@ -21,27 +21,17 @@ import shutil
 from pathlib import Path
 
 import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 
-from lmls.errors import ConfigError, LmlsError
-from lmls.models.encoder import Trunk
-from lmls.models.lmls_model import LMLSModel
+from lmls.errors import ConfigError
+from lmls.models.checkpoint import CANDIDATES_KEY, last_checkpoint, migrate_config
 
 __all__ = [
-    "CANDIDATES_KEY",
     "check_resumable",
-    "last_checkpoint",
-    "load_checkpoint",
-    "load_checkpoint_config",
     "load_training_state",
-    "load_weights",
-    "migrate_config",
-    "resolve_checkpoint",
     "save_checkpoint",
     "save_epoch",
 ]
-
-CANDIDATES_KEY = "planner.candidates"
 
 
 def save_checkpoint(
@@ -76,18 +66,6 @@ def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
     return mask
-
-
-def _pointed(path: Path) -> Path:
-    """`path`, or the epoch folder it names when it is a pointer file (checkpoints/last without symlinks)."""
-    if path.is_file() and path.stat().st_size < 256:
-        return path.parent / path.read_text().strip()
-    return path
-
-
-def last_checkpoint(run_dir: Path) -> Path:
-    """A run folder's newest checkpoint: checkpoints/last (a symlink) or the folder its pointer file names."""
-    return _pointed(Path(run_dir) / "checkpoints" / "last")
 
 
 def save_epoch(
@@ -129,101 +107,12 @@ def _point_last(folder: Path, name: str) -> None:
     os.replace(tmp, last)
 
 
-def resolve_checkpoint(path: Path) -> Path:
-    """The checkpoint folder of `path`: itself, or a run folder's checkpoints/last."""
-    path = _pointed(Path(path))
-    for candidate in (path, last_checkpoint(path)):
-        if (candidate / "model.safetensors").is_file() and (candidate / "config.json").is_file():
-            return candidate
-    raise LmlsError(
-        f"{path}: no checkpoint here (expected model.safetensors and config.json, or a run folder "
-        "with checkpoints/last)"
-    )
-
-
-def load_checkpoint_config(path: Path) -> dict:
-    """The config.json of a checkpoint or run folder, without loading any weights."""
-    return json.loads((resolve_checkpoint(path) / "config.json").read_text())
-
-
-def load_checkpoint(path: Path, device: torch.device | str = "cpu") -> tuple[LMLSModel, torch.Tensor, dict]:
-    """(model in eval mode, planner candidates (N, |a|), config dict) from a checkpoint or run folder."""
-    folder = resolve_checkpoint(path)
-    config = load_checkpoint_config(folder)
-    method = config.get("method", "lmls")
-    if method != "lmls":
-        raise LmlsError(
-            f"{folder / 'config.json'}: a {method} checkpoint, not an LMLS model; `lmls eval {path}` "
-            "evaluates any method, and lmls.control.policies.load_controller loads one"
-        )
-    try:
-        model_info = config["model"]
-        model = LMLSModel(
-            Trunk(int(model_info.get("pool_grid", 1))),
-            int(model_info["embedding_dim"]),
-            int(model_info["action_dim"]),
-            bool(model_info["standardize_features"]),
-        )
-    except KeyError as err:
-        raise LmlsError(
-            f"{folder / 'config.json'}: the field {err} is missing; was it written by lmls train?"
-        ) from None
-    candidates = load_weights(folder, model)
-    return model.to(device).eval(), candidates.to(device), config
-
-
-def load_weights(folder: Path, model: torch.nn.Module) -> torch.Tensor:
-    """Loads a checkpoint folder's model.safetensors into `model`; returns the stored candidate actions."""
-    tensors = load_file(Path(folder) / "model.safetensors")
-    candidates = tensors.pop(CANDIDATES_KEY, None)
-    if candidates is None:
-        raise LmlsError(f"{folder / 'model.safetensors'}: has no stored candidate actions ({CANDIDATES_KEY})")
-    try:
-        model.load_state_dict(tensors)
-    except RuntimeError as err:
-        raise LmlsError(
-            f"{folder / 'model.safetensors'}: does not match its config.json ({' '.join(str(err).split())[:400]})"
-        ) from None
-    return candidates
-
-
 def load_training_state(path: Path) -> dict | None:
     """The training state of a checkpoint folder, or None if it has none."""
     file = Path(path) / "training_state.pt"
     if not file.is_file():
         return None
     return torch.load(file, map_location="cpu", weights_only=True)
-
-
-# Where each setting of a run saved before the shared RunConfig lives now (`migrate_config`).
-_RUN_FIELDS = (
-    "dataset", "encoding", "stride", "goal", "val_fraction", "seed", "mode", "views", "encoder", "augment",
-    "gripper_frames", "gripper_weight", "candidates", "out", "device", "cache_dir", "frame_cache", "progress",
-    "save_every", "keep_checkpoints", "keep_best",
-)  # fmt: skip
-_OPTIM_FIELDS = ("epochs", "batch_size", "lr")
-
-
-def migrate_config(saved: dict, method: str) -> dict:
-    """A run's saved training config in today's layout (a nested `run`, LMLS's and BC's `optim`).
-
-    Runs saved before the shared RunConfig kept every setting at the top level, LMLS's goal and validation
-    share under `sampler`, and IQL's learning rate as `learning_rate`; their values move, unchanged."""
-    if "run" in saved:
-        return saved
-    saved = dict(saved)
-    sampler = dict(saved.get("sampler", {}))
-    for name in ("goal", "val_fraction"):
-        if name in sampler:
-            saved[name] = sampler.pop(name)
-    if "sampler" in saved:
-        saved["sampler"] = sampler
-    if "learning_rate" in saved:
-        saved["lr"] = saved.pop("learning_rate")
-    migrated: dict = {"run": {k: saved.pop(k) for k in _RUN_FIELDS if k in saved}}
-    if method != "iql":
-        migrated["optim"] = {k: saved.pop(k) for k in _OPTIM_FIELDS if k in saved}
-    return migrated | saved
 
 
 def _flat(value: dict, prefix: str = "") -> dict[str, object]:

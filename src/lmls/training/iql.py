@@ -24,51 +24,28 @@ from __future__ import annotations
 import json
 import logging
 import time
-import types
-from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from lmls.data.config import GoalMode
 from lmls.data.dataset import EpisodeDataset
-from lmls.errors import ConfigError, DatasetError, LmlsError
-from lmls.models.encoder import Trunk
-from lmls.models.gripper import GripperClassifier
-from lmls.models.policies import GoalInputs
-from lmls.training.checkpoint import last_checkpoint, load_weights, resolve_checkpoint, save_epoch
-from lmls.training.config import GoalMode, IQLConfig
+from lmls.errors import ConfigError, DatasetError
+from lmls.models.baselines import IQLPolicy, import_d3rlpy
+from lmls.models.checkpoint import last_checkpoint
+from lmls.training.checkpoint import save_epoch
+from lmls.training.config import IQLConfig
 from lmls.training.optim import adam
 from lmls.training.run import TrainingRun, TrainResult
 
-__all__ = ["IQLPolicy", "event_rewards", "load_iql", "train_iql"]
+__all__ = ["event_rewards", "train_iql"]
 
 log = logging.getLogger(__name__)
 
 STATE_KEY = "observation.environment_state"
 SUCCESS_KEY = "next.success"
-
-
-class IQLPolicy(nn.Module):
-    """Trunk, goal inputs, projection, G and d3rlpy's actor: s_t = [P f_t; P f_g] -> a_t."""
-
-    def __init__(self, trunk: Trunk, pca_dim: int, actor: nn.Module) -> None:
-        super().__init__()
-        self.trunk = trunk
-        self.inputs = GoalInputs(trunk.feature_dim)
-        self.gripper = GripperClassifier(trunk.feature_dim)
-        self.register_buffer("pca_basis", torch.zeros(trunk.feature_dim, min(pca_dim, trunk.feature_dim)))
-        self.actor = actor
-
-    def observe(self, features: torch.Tensor, goal_features: torch.Tensor) -> torch.Tensor:
-        """(B, F), (B, F) trunk features -> (B, 2k) observations."""
-        project = self.inputs.standardize
-        return torch.cat([project(features) @ self.pca_basis, project(goal_features) @ self.pca_basis], dim=-1)
-
-    def gripper_logits(self, features: torch.Tensor) -> torch.Tensor:
-        return self.gripper(self.inputs.standardize(features))
 
 
 def event_rewards(ds: EpisodeDataset, episode: int, reach_radius: float, reach: float, goal: float) -> np.ndarray:
@@ -90,12 +67,6 @@ def event_rewards(ds: EpisodeDataset, episode: int, reach_radius: float, reach: 
     reached = np.linalg.norm(state[:, 0:3] - state[:, 4:7], axis=1) < reach_radius
     after = np.arange(1, ds.episode_length(episode)) * ds.stride  # raw state reached by each transition
     return np.where(solved[after], goal, np.where(reached[after], reach, 0.0)).astype(np.float32)
-
-
-def _devices(name: str) -> tuple[torch.device, str]:
-    """(torch device, d3rlpy device string) of cuda, cpu or auto."""
-    cuda = name.startswith("cuda") or (name == "auto" and torch.cuda.is_available())
-    return (torch.device("cuda"), "cuda:0") if cuda else (torch.device("cpu"), "cpu:0")
 
 
 def _projection(features: torch.Tensor, k: int, seed: int) -> torch.Tensor:
@@ -127,28 +98,9 @@ def _fit_gripper(
     return {"train/gripper_accuracy": accuracy}
 
 
-def _d3rlpy() -> types.ModuleType:
-    """d3rlpy, imported quietly (gym's import banner, d3rlpy's per-epoch info logs)."""
-    import contextlib
-    import io
-
-    try:
-        with contextlib.redirect_stderr(io.StringIO()):
-            import d3rlpy
-        import structlog
-
-        structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.WARNING))
-    except ImportError:
-        raise LmlsError(
-            "IQL needs d3rlpy: pip install --no-deps d3rlpy==2.8.1 (its gymnasium==1.0 pin conflicts with "
-            "metaworld's; lmls already depends on the rest of what it needs)"
-        ) from None
-    return d3rlpy
-
-
 def train_iql(config: IQLConfig) -> TrainResult:
     """Builds the offline dataset, trains IQL with d3rlpy and writes checkpoints/last."""
-    d3rlpy = _d3rlpy()
+    d3rlpy = import_d3rlpy()
 
     started = time.perf_counter()
     folder = config.run.folder(config.method)
@@ -247,19 +199,3 @@ def train_iql(config: IQLConfig) -> TrainResult:
         seconds,
         config.steps * config.batch_size / seconds,
     )
-
-
-def load_iql(path: Path | str, device: str = "cpu") -> tuple[IQLPolicy, Any, torch.Tensor, dict]:
-    """(IQLPolicy, the d3rlpy algorithm whose actor it holds, stored actions, config) from a checkpoint."""
-    d3rlpy = _d3rlpy()
-
-    folder = resolve_checkpoint(Path(path))
-    saved = json.loads((folder / "config.json").read_text())
-    if saved.get("method") != "iql":
-        raise LmlsError(f"{folder / 'config.json'}: a {saved.get('method', 'lmls')} checkpoint, not IQL")
-    info = saved["model"]
-    algo = d3rlpy.algos.IQLConfig.deserialize_from_dict(info["d3rlpy_config"]).create(device=_devices(device)[1])
-    algo.create_impl((int(info["observation_dim"]),), int(info["action_dim"]))
-    policy = IQLPolicy(Trunk(int(info.get("pool_grid", 1))), int(info["pca_dim"]), algo.impl.modules.policy)
-    candidates = load_weights(folder, policy)
-    return policy.to(_devices(device)[0]).eval(), algo, candidates, saved

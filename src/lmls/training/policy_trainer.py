@@ -14,28 +14,25 @@ loss (held-out episodes, centre views, fixed goals and counter-examples).
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
+from functools import partial
 from typing import Any
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
-from lmls.errors import LmlsError
+from lmls.data.transitions import TransitionIndex
+from lmls.models.baselines import BCPolicy, IBCEnergy, make_policy_network
 from lmls.models.encoder import Trunk
-from lmls.models.policies import BCPolicy, IBCEnergy
 from lmls.registry import Registry
-from lmls.training.checkpoint import load_weights, resolve_checkpoint
 from lmls.training.config import BCConfig, IBCConfig
-from lmls.training.frame_features import FrameFeatures
 from lmls.training.optim import adam
 from lmls.training.run import TrainingRun, TrainResult
-from lmls.training.sampler import TransitionIndex
+from lmls.training.trunk_features import TrunkFeatures
 
-__all__ = ["POLICY_METHODS", "load_policy", "train_policy"]
+__all__ = ["POLICY_METHODS", "train_policy"]
 
 
 # --- methods -------------------------------------------------------------------------------------------------
@@ -78,15 +75,13 @@ def _ibc_loss(
 POLICY_METHODS: Registry[PolicyMethod] = Registry("baseline")
 POLICY_METHODS.add(
     "bc",
-    PolicyMethod(BCConfig, lambda trunk, action_dim, info: BCPolicy(trunk, action_dim), _bc_loss, lambda c: {}),
+    PolicyMethod(BCConfig, partial(make_policy_network, "bc"), _bc_loss, lambda c: {}),
 )
 POLICY_METHODS.add(
     "ibc",
     PolicyMethod(
         IBCConfig,
-        lambda trunk, action_dim, info: IBCEnergy(
-            trunk, action_dim, int(info["embedding_dim"]), float(info["temperature"])
-        ),
+        partial(make_policy_network, "ibc"),
         _ibc_loss,
         lambda c: {"temperature": c.temperature},
     ),
@@ -199,7 +194,7 @@ def _validation_batch(index: TransitionIndex, config: BCConfig | IBCConfig, pool
 def _validate(
     model: torch.nn.Module,
     method: PolicyMethod,
-    features: FrameFeatures,
+    features: TrunkFeatures,
     batch: _ValidationBatch | None,
     gripper: tuple[np.ndarray, np.ndarray | None],
     device: torch.device,
@@ -226,19 +221,3 @@ def _validate(
             target = torch.from_numpy(labels.astype(np.float32)).to(device)
             out["val/gripper_accuracy"] = ((logits > 0).float() == target).float().mean().item()
     return out
-
-
-def load_policy(path: Path | str, device: torch.device | str = "cpu") -> tuple[torch.nn.Module, torch.Tensor, dict]:
-    """(BC or IBC network in eval mode, stored training actions, config dict) from a checkpoint or run folder."""
-
-    folder = resolve_checkpoint(Path(path))
-    saved = json.loads((folder / "config.json").read_text())
-    name = saved.get("method", "lmls")
-    if name not in POLICY_METHODS:
-        raise LmlsError(
-            f"{folder / 'config.json'}: a {name} checkpoint, not BC or IBC; valid: {POLICY_METHODS.names()}"
-        )
-    info = saved["model"]
-    model = POLICY_METHODS.get(name).build(Trunk(int(info.get("pool_grid", 1))), int(info["action_dim"]), info)
-    candidates = load_weights(folder, model)
-    return model.to(device).eval(), candidates.to(device), saved

@@ -27,10 +27,10 @@ import torch.nn.functional as F
 from safetensors.torch import save_file
 
 from lmls.config_io import config_record
+from lmls.data.augment import augment
 from lmls.data.dataset import EpisodeDataset
 from lmls.errors import DatasetError
 from lmls.models.encoder import make_trunk
-from lmls.training.augment import augment
 from lmls.training.config import PretrainConfig
 from lmls.training.optim import adam
 

@@ -33,13 +33,14 @@ import torch
 from lmls import geometry
 from lmls.config_io import config_record, config_to_dict
 from lmls.data.dataset import EpisodeDataset
+from lmls.data.transitions import TransitionIndex, labelled_frames, split_episodes
 from lmls.errors import ConfigError
+from lmls.models.checkpoint import CANDIDATES_KEY, last_checkpoint
 from lmls.models.encoder import Trunk, make_trunk
 from lmls.training import distributed
-from lmls.training.checkpoint import CANDIDATES_KEY, check_resumable, last_checkpoint, save_checkpoint, save_epoch
+from lmls.training.checkpoint import check_resumable, save_checkpoint, save_epoch
 from lmls.training.config import RunConfig, TrainMode
-from lmls.training.frame_features import FrameFeatures
-from lmls.training.sampler import TransitionIndex, labelled_frames, split_episodes
+from lmls.training.trunk_features import TrunkFeatures
 
 __all__ = ["TrainResult", "TrainingRun", "check_batch", "describe_model"]
 
@@ -160,11 +161,11 @@ class TrainingRun:
         encoder = self.settings.encoder
         return make_trunk(encoder.weights, encoder.weights_path, encoder.pool_grid)
 
-    def features(self, trunk: Trunk) -> FrameFeatures:
+    def features(self, trunk: Trunk) -> TrunkFeatures:
         """Trunk features of dataset frames: the shared feature cache (frozen) or the trunk itself (fine-tune)."""
         run = self.settings
         with distributed.main_first(self.world):  # rank 0 builds the feature cache
-            return FrameFeatures(
+            return TrunkFeatures(
                 self.ds,
                 trunk,
                 run.augment,

@@ -25,25 +25,26 @@ import torch
 import torch.nn.functional as F
 
 from lmls import geometry
-from lmls.data.frame_loader import FrameLoader
+from lmls.data.frame_stream import FrameLoader
+from lmls.data.transitions import TransitionIndex
 from lmls.errors import ConfigError
+from lmls.models.checkpoint import last_checkpoint
 from lmls.models.lmls_model import LMLSModel
 from lmls.training import distributed
-from lmls.training.checkpoint import last_checkpoint
 from lmls.training.config import LMLSConfig, Precision, TrainMode
-from lmls.training.frame_features import FrameFeatures
 from lmls.training.losses import lmls_loss
 from lmls.training.optim import adam
 from lmls.training.run import TrainingRun, TrainResult, check_batch
-from lmls.training.sampler import Batch, TransitionIndex, TransitionSampler
+from lmls.training.sampler import Batch, TransitionSampler
+from lmls.training.trunk_features import TrunkFeatures
 
 __all__ = ["train"]
 
 
 class _Embedder:
-    """Embeddings of frame addresses: head(trunk features), the features from `FrameFeatures`."""
+    """Embeddings of frame addresses: head(trunk features), the features from `TrunkFeatures`."""
 
-    def __init__(self, model: LMLSModel, features: FrameFeatures, device: torch.device) -> None:
+    def __init__(self, model: LMLSModel, features: TrunkFeatures, device: torch.device) -> None:
         self.model, self.features, self.device = model, features, device
 
     def embed(
@@ -97,7 +98,7 @@ def _gripper_loss(
     return F.binary_cross_entropy_with_logits(logits, target), accuracy
 
 
-def _set_statistics(model: LMLSModel, features: FrameFeatures, run: TrainingRun) -> None:
+def _set_statistics(model: LMLSModel, features: TrunkFeatures, run: TrainingRun) -> None:
     """Action statistics for F and trunk-feature statistics for the head and G, from training data."""
     index, device = run.train_index, run.device
     actions = torch.from_numpy(index.actions)
@@ -106,7 +107,7 @@ def _set_statistics(model: LMLSModel, features: FrameFeatures, run: TrainingRun)
     model.head.set_feature_stats(mean, std, run.settings.encoder.std_floor)
 
 
-def _accelerate(model: LMLSModel, features: FrameFeatures, config: LMLSConfig, world: distributed.World) -> None:
+def _accelerate(model: LMLSModel, features: TrunkFeatures, config: LMLSConfig, world: distributed.World) -> None:
     """GPU options: channels-last convolutions, SyncBatchNorm across processes, torch.compile (in place)."""
     finetune = config.run.mode is TrainMode.FINETUNE
     if finetune and world.device.type == "cuda":
@@ -233,7 +234,7 @@ def _train(config: LMLSConfig, world: distributed.World) -> TrainResult:
 
 
 def _streamed(
-    sampler: TransitionSampler, features: FrameFeatures, loader: FrameLoader | None, world: distributed.World
+    sampler: TransitionSampler, features: TrunkFeatures, loader: FrameLoader | None, world: distributed.World
 ) -> Iterator[Batch]:
     """The epoch's batches; with a loader, each one's frames (this process's share) decoded ahead by its workers."""
     if loader is None:
@@ -251,7 +252,7 @@ def _streamed(
         yield batch
 
 
-def _keep_gripper_frames(features: FrameFeatures, loader: FrameLoader, frames: np.ndarray, limit: int = 4096) -> None:
+def _keep_gripper_frames(features: TrunkFeatures, loader: FrameLoader, frames: np.ndarray, limit: int = 4096) -> None:
     """Decodes G's labelled frames once, in memory, when there are at most `limit` (the paper: < 100)."""
     unique = np.unique(frames)
     if 0 < len(unique) <= limit:

@@ -12,7 +12,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from lmls.training.config import AugmentConfig
+from lmls.data.config import AugmentConfig
 
 __all__ = ["apply_augment", "augment", "augment_params", "center_view", "to_float_images"]
 

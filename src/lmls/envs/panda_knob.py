@@ -23,14 +23,14 @@ from __future__ import annotations
 import numpy as np
 
 from lmls import geometry
+from lmls.arm.kinematics import ArmKinematics
+from lmls.arm.motion import plan_step, setpoints
+from lmls.arm.panda_scene import ARM_JOINTS, FLANGE_SITE, HOME_JOINTS, PandaSceneConfig
+from lmls.arm.protocol import UnreachablePoseError
+from lmls.arm.safety import SafetyFilter, SafetyLimits
+from lmls.envs.expert_run import SettleAfterSolved
+from lmls.envs.sim_camera import SimCameraConfig
 from lmls.errors import ConfigError
-from lmls.robot.kinematics import ArmKinematics
-from lmls.robot.motion import plan_step, setpoints
-from lmls.robot.panda_scene import ARM_JOINTS, FLANGE_SITE, HOME_JOINTS, PandaSceneConfig
-from lmls.robot.protocol import UnreachablePoseError
-from lmls.robot.safety import SafetyFilter, SafetyLimits
-from lmls.sources.expert_run import SettleAfterSolved
-from lmls.sources.sim_camera import SimCameraConfig
 
 __all__ = ["GRASP_HEIGHT", "SUCCESS_DEG", "YAW_UNIT_DEG", "KnobExpert", "KnobTask"]
 
@@ -106,14 +106,14 @@ class KnobExpert:
 
 
 class KnobTask:
-    """The knob task on the simulated Panda, with the interface of `lmls.sources.metaworld_tasks.SimTask`."""
+    """The knob task on the simulated Panda, with the interface of `lmls.envs.metaworld_tasks.SimTask`."""
 
     fps = 5
     """Control steps per second."""
 
     def __init__(self, name: str, camera: SimCameraConfig | None = None, setpoint_hz: float = 100.0) -> None:
-        from lmls.robot.sim_arm import SimArm
-        from lmls.sources.metaworld_tasks import TASKS
+        from lmls.envs.metaworld_tasks import TASKS
+        from lmls.envs.sim_arm import SimArm
 
         self.name = name
         self.spec = TASKS.get(name)
@@ -241,7 +241,7 @@ class KnobTask:
         return bool(self.knob_error_deg() < SUCCESS_DEG and not self.arm.gripper_closed and lifted)
 
     def _observe(self, render: bool = True):
-        from lmls.sources.metaworld_tasks import SimStep
+        from lmls.envs.metaworld_tasks import SimStep
 
         image = self.arm.read() if render else np.zeros((0, 0, 3), np.uint8)
         error = self.knob_error_deg()

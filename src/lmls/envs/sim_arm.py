@@ -14,7 +14,7 @@ import threading
 import numpy as np
 
 from lmls import geometry
-from lmls.robot.panda_scene import (
+from lmls.arm.panda_scene import (
     ARM_JOINTS,
     FINGER_ACTUATORS,
     FINGER_CLOSED,
@@ -26,7 +26,7 @@ from lmls.robot.panda_scene import (
     PandaSceneConfig,
     build_panda,
 )
-from lmls.sources.sim_camera import make_renderer
+from lmls.envs.sim_camera import make_renderer
 
 __all__ = ["SimArm"]
 

@@ -12,14 +12,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from lmls.data.augment import augment, center_view
+from lmls.data.config import AugmentConfig
 from lmls.data.dataset import EpisodeDataset
-from lmls.data.frame_cache import FrameCache
+from lmls.data.decoded_frames import FrameCache
 from lmls.data.lerobot_reader import LeRobotReader
 from lmls.file_lock import locked
 from lmls.models.encoder import make_trunk
-from lmls.training.augment import augment, center_view
-from lmls.training.config import AugmentConfig
-from lmls.training.feature_cache import TrunkFeatureCache
+from lmls.training.trunk_features import TrunkFeatureCache
 
 
 def _in_thread(build, results: list) -> threading.Thread:

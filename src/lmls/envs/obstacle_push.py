@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from lmls.sources.carry_expert import GAIN, CarryExpert
+from lmls.envs.carry_expert import GAIN, CarryExpert
 
 __all__ = ["WALL_CLEARANCE_X", "ObstacleExpert", "centre_the_wall"]
 

@@ -71,7 +71,7 @@ class BCController(_FeaturePolicy):
     def from_pretrained(
         cls, path: Path | str, execution: PlannerConfig | None = None, device: str = "cpu"
     ) -> BCController:
-        from lmls.training.policy_trainer import load_policy
+        from lmls.models.checkpoint import load_policy
 
         network, _, saved = load_policy(path, device)
         return cls(network, saved, execution or PlannerConfig(), torch.device(device))
@@ -107,7 +107,7 @@ class IBCController(_FeaturePolicy):
         execution: PlannerConfig | None = None,
         device: str = "cpu",
     ) -> IBCController:
-        from lmls.training.policy_trainer import load_policy
+        from lmls.models.checkpoint import load_policy
 
         network, candidates, saved = load_policy(path, device)
         return cls(
@@ -155,7 +155,7 @@ class IQLController(_FeaturePolicy):
     def from_pretrained(
         cls, path: Path | str, execution: PlannerConfig | None = None, device: str = "cpu"
     ) -> IQLController:
-        from lmls.training.iql import load_iql
+        from lmls.models.checkpoint import load_iql
 
         network, algo, _, saved = load_iql(path, device)
         return cls(network, saved, execution or PlannerConfig(), torch.device(device), algo)

@@ -33,12 +33,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from lmls import geometry
+from lmls.arm.protocol import SafetyViolation
 from lmls.errors import ConfigError
-from lmls.robot.protocol import SafetyViolation
 
 __all__ = ["EStop", "JointVerdict", "OnViolation", "PoseVerdict", "SafetyEvent", "SafetyFilter", "SafetyLimits"]
 
-log = logging.getLogger("lmls.robot.safety")
+log = logging.getLogger("lmls.arm.safety")
 
 
 class OnViolation(str, enum.Enum):

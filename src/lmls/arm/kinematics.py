@@ -13,7 +13,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from lmls import geometry
-from lmls.robot.protocol import UnreachablePoseError
+from lmls.arm.protocol import UnreachablePoseError
 
 __all__ = ["ArmKinematics"]
 

@@ -11,9 +11,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lmls.robot.kinematics import ArmKinematics
-from lmls.robot.protocol import UnreachablePoseError
-from lmls.robot.safety import SafetyFilter
+from lmls.arm.kinematics import ArmKinematics
+from lmls.arm.protocol import UnreachablePoseError
+from lmls.arm.safety import SafetyFilter
 
 __all__ = ["JointStep", "plan_step", "setpoints"]
 

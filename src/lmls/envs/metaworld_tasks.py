@@ -20,12 +20,12 @@ from typing import Any
 import numpy as np
 
 from lmls import geometry
+from lmls.envs.carry_expert import CarryExpert, CorrectingExpert
+from lmls.envs.expert_run import SettleAfterSolved
+from lmls.envs.obstacle_push import ObstacleExpert, centre_the_wall
+from lmls.envs.sim_camera import SimCameraConfig, apply_camera_config, load_triton_before_mesa, make_renderer
 from lmls.errors import SourceError
 from lmls.registry import Registry
-from lmls.sources.carry_expert import CarryExpert, CorrectingExpert
-from lmls.sources.expert_run import SettleAfterSolved
-from lmls.sources.obstacle_push import ObstacleExpert, centre_the_wall
-from lmls.sources.sim_camera import SimCameraConfig, apply_camera_config, load_triton_before_mesa, make_renderer
 
 __all__ = ["CAMERA_NAME", "TASKS", "SimStep", "SimTask", "SimTaskSpec", "make_sim_task"]
 
@@ -67,7 +67,7 @@ TASKS.add(
     "push-carry",
     SimTaskSpec(
         "push-v3",
-        "lmls.sources.carry_expert.CarryExpert",
+        "lmls.envs.carry_expert.CarryExpert",
         "push the puck to the goal (the expert grips it, holds still, then carries it)",
         experts=(CarryExpert,),
         expert_names=("carry",),
@@ -77,7 +77,7 @@ TASKS.add(
     "push-correct",
     SimTaskSpec(
         "push-v3",
-        "lmls.sources.carry_expert.CorrectingExpert",
+        "lmls.envs.carry_expert.CorrectingExpert",
         "push the puck to the goal (the expert approaches up to 1.5 cm off, slides onto the puck, grips, carries)",
         experts=(CorrectingExpert,),
         expert_names=("correct",),
@@ -92,7 +92,7 @@ TASKS.add(
     "obstacle-push",
     SimTaskSpec(
         "push-wall-v3",
-        "lmls.sources.obstacle_push.ObstacleExpert",
+        "lmls.envs.obstacle_push.ObstacleExpert",
         "push the puck around the wall to the goal",
         max_steps=400,
         experts=(partial(ObstacleExpert, -1), partial(ObstacleExpert, 1)),
@@ -104,7 +104,7 @@ TASKS.add(
 
 
 def _make_knob(name: str, camera: SimCameraConfig | None) -> Any:
-    from lmls.sources.panda_knob import KnobTask
+    from lmls.envs.panda_knob import KnobTask
 
     return KnobTask(name, camera)
 
@@ -113,7 +113,7 @@ TASKS.add(
     "knob",
     SimTaskSpec(
         "panda-knob",
-        "lmls.sources.panda_knob.KnobExpert",
+        "lmls.envs.panda_knob.KnobExpert",
         "turn the knob to the goal angle",
         max_steps=60,
         make=_make_knob,

@@ -11,21 +11,27 @@ training statistics and concatenated, [f(I_t); f(I_g)] (2F values).
           action embedding h = normalise(MLP |a| -> 32 -> 64 -> 128)(a)
           energy E(a | I_t, I_g) = -cos(e, h) / temperature, trained with InfoNCE against sampled actions.
 
-Both carry the trunk (so a checkpoint is self-contained) and a gripper
+    IQL:  s = [P f_t; P f_g], the standardised features projected onto their first principal components,
+          -> d3rlpy's actor (built and trained by d3rlpy, held here so one checkpoint has every weight).
+
+All carry the trunk (so a checkpoint is self-contained) and a gripper
 classifier G (one linear layer on the standardised current features), trained
-beside the action loss on the same labelled frames as LMLS's G.
+on the same labelled frames as LMLS's G.
 """
 
 from __future__ import annotations
+
+import types
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from lmls.errors import LmlsError
 from lmls.models.encoder import Trunk, std_floor
 from lmls.models.gripper import GripperClassifier
 
-__all__ = ["BCPolicy", "GoalInputs", "IBCEnergy"]
+__all__ = ["BCPolicy", "GoalInputs", "IBCEnergy", "IQLPolicy", "import_d3rlpy", "make_policy_network"]
 
 
 class GoalInputs(nn.Module):
@@ -119,3 +125,52 @@ class IBCEnergy(_GoalConditioned):
         h = self.action_embedding(actions)
         cos = image_embedding @ h.T if h.dim() == 2 else torch.einsum("bd,bnd->bn", image_embedding, h)
         return -cos / self.temperature
+
+
+class IQLPolicy(nn.Module):
+    """Trunk, goal inputs, projection, G and d3rlpy's actor: s_t = [P f_t; P f_g] -> a_t."""
+
+    def __init__(self, trunk: Trunk, pca_dim: int, actor: nn.Module) -> None:
+        super().__init__()
+        self.trunk = trunk
+        self.inputs = GoalInputs(trunk.feature_dim)
+        self.gripper = GripperClassifier(trunk.feature_dim)
+        self.register_buffer("pca_basis", torch.zeros(trunk.feature_dim, min(pca_dim, trunk.feature_dim)))
+        self.actor = actor
+
+    def observe(self, features: torch.Tensor, goal_features: torch.Tensor) -> torch.Tensor:
+        """(B, F), (B, F) trunk features -> (B, 2k) observations."""
+        project = self.inputs.standardize
+        return torch.cat([project(features) @ self.pca_basis, project(goal_features) @ self.pca_basis], dim=-1)
+
+    def gripper_logits(self, features: torch.Tensor) -> torch.Tensor:
+        return self.gripper(self.inputs.standardize(features))
+
+
+def make_policy_network(method: str, trunk: Trunk, action_dim: int, info: dict) -> nn.Module:
+    """The BC or IBC network of a checkpoint's model info (`info`: what training stored under "model")."""
+    if method == "bc":
+        return BCPolicy(trunk, action_dim)
+    if method == "ibc":
+        return IBCEnergy(trunk, action_dim, int(info["embedding_dim"]), float(info["temperature"]))
+    raise ValueError(f"no BC/IBC network for method {method!r}")
+
+
+def import_d3rlpy() -> types.ModuleType:
+    """d3rlpy (IQL's implementation), imported quietly: gym's import banner, d3rlpy's per-epoch info logs."""
+    import contextlib
+    import io
+    import logging
+
+    try:
+        with contextlib.redirect_stderr(io.StringIO()):
+            import d3rlpy
+        import structlog
+
+        structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.WARNING))
+    except ImportError:
+        raise LmlsError(
+            "IQL needs d3rlpy: pip install --no-deps d3rlpy==2.8.1 (its gymnasium==1.0 pin conflicts with "
+            "metaworld's; lmls already depends on the rest of what it needs)"
+        ) from None
+    return d3rlpy

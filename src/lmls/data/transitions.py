@@ -1,0 +1,88 @@
+"""A dataset's transitions (i_t, a_t, i_{t+1}) with their goal ranges, the episode split, G's labelled frames.
+
+Frames are named by their global index in the dataset (the row of the frame in
+the data files), so images, decoded-frame caches and trunk-feature caches all
+share one address. With a read-time stride k, a transition is frame t -> t + k.
+
+- goal `last` (paper): i_g is the episode's last (sub-sampled) frame;
+  goal `later` (the authors' code): a uniformly random later frame of the episode.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from lmls import geometry
+from lmls.data.config import GoalMode
+from lmls.data.dataset import EpisodeDataset
+from lmls.errors import DatasetError
+
+__all__ = ["TransitionIndex", "labelled_frames", "split_episodes"]
+
+
+def split_episodes(num_episodes: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """(train, val) episode indices; at least one of each when val_fraction > 0 and there are >= 2 episodes."""
+    if num_episodes < 1:
+        raise DatasetError("the dataset has no episodes")
+    order = np.random.default_rng([seed, 17]).permutation(num_episodes)
+    wanted = round(val_fraction * num_episodes)
+    n_val = min(max(wanted, 1), num_episodes - 1) if val_fraction > 0 and num_episodes >= 2 else 0
+    return np.sort(order[n_val:]), np.sort(order[:n_val])
+
+
+class TransitionIndex:
+    """Every transition of some episodes: frame addresses, actions, goal ranges."""
+
+    def __init__(self, ds: EpisodeDataset, episodes: np.ndarray, encoding: geometry.ActionEncoding | str) -> None:
+        self.encoding = geometry.ActionEncoding.parse(encoding)
+        frames, nexts, goal_first, goal_last, actions, owners = [], [], [], [], [], []
+        for episode in np.asarray(episodes, dtype=int):
+            length = ds.episode_length(int(episode))
+            if length < 2:
+                continue
+            base = int(ds.reader.from_index[episode])
+            raw = base + np.arange(length) * ds.stride  # global indices of the sub-sampled frames
+            frames.append(raw[:-1])
+            nexts.append(raw[1:])
+            goal_first.append(np.arange(1, length))  # positions, for `later` goals
+            goal_last.append(np.full(length - 1, length - 1))
+            actions.append(ds.actions(int(episode), self.encoding))
+            owners.append(np.full(length - 1, episode))
+        if not frames:
+            raise DatasetError(f"{ds.root}: no episode has two frames (after stride {ds.stride}); nothing to train on")
+        self.stride = ds.stride
+        self.frame = np.concatenate(frames)
+        self.next_frame = np.concatenate(nexts)
+        self.episode = np.concatenate(owners)
+        self.goal_first = np.concatenate(goal_first)
+        self.goal_last = np.concatenate(goal_last)
+        self.actions = np.concatenate(actions).astype(np.float32)
+        self.episode_base = {int(e): int(ds.reader.from_index[e]) for e in np.unique(self.episode)}
+
+    def __len__(self) -> int:
+        return len(self.frame)
+
+    def goal_frames(self, rows: np.ndarray, mode: GoalMode, rng: np.random.Generator) -> np.ndarray:
+        """Global frame indices of the goals of transitions `rows`."""
+        last = self.goal_last[rows]
+        position = last if mode is GoalMode.LAST else rng.integers(self.goal_first[rows], last + 1)
+        base = np.array([self.episode_base[int(e)] for e in self.episode[rows]])
+        return base + position * self.stride
+
+
+def labelled_frames(
+    ds: EpisodeDataset, episodes: np.ndarray, limit: int | None, seed: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """(global frame indices, 0/1 labels) of the gripper-labelled frames of `episodes`, at most `limit`."""
+    frames, labels = [], []
+    for episode in episodes:
+        raw = int(ds.reader.from_index[episode]) + np.arange(ds.episode_length(int(episode))) * ds.stride
+        values = ds.gripper_labels(int(episode))
+        keep = values >= 0
+        frames.append(raw[keep])
+        labels.append(values[keep])
+    frames_arr, labels_arr = np.concatenate(frames), np.concatenate(labels)
+    if limit is not None and limit < len(frames_arr):
+        chosen = np.sort(np.random.default_rng([seed, 41]).choice(len(frames_arr), size=limit, replace=False))
+        frames_arr, labels_arr = frames_arr[chosen], labels_arr[chosen]
+    return frames_arr, labels_arr

@@ -1,0 +1,230 @@
+"""Trunk features of dataset frames, for every trainer (LMLS and the baselines).
+
+`TrunkFeatures` gives features(frames) -> (B, F): frozen mode looks them up in
+the `TrunkFeatureCache` (one random augmented view per sample in training, the
+centre view in validation); fine-tune mode decodes, augments and encodes the
+frames every step, so gradients reach the trunk. Methods trained on the same
+dataset, trunk and augmentation share the cache, so a benchmark cell encodes
+its frames once.
+
+The cache holds frozen-trunk features of every used frame, per augmented view,
+memory-mapped on disk. View 0 is the centre crop (validation, statistics);
+views 1..V are random training augmentations drawn from (seed, view, frame),
+so a rebuilt cache is identical. The cache is keyed by the dataset, the
+trunk's weights, the augmentation settings, the stride and V, and is reused
+across runs: the paper's 500-epoch schedule then trains only the head, F and G
+on these. The trunk runs traced and frozen on a CPU (`inference_trunk`, as the
+controllers run it); its features equal the eager trunk's to about 1e-5, so
+caches built either way are interchangeable and the key does not say which.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from lmls.data.augment import apply_augment, augment, augment_params, center_view
+from lmls.data.config import AugmentConfig
+from lmls.data.dataset import EpisodeDataset
+from lmls.data.decoded_frames import default_cache_dir
+from lmls.file_lock import locked
+from lmls.models.encoder import Trunk, inference_trunk
+
+__all__ = ["TrunkFeatureCache", "TrunkFeatures", "trunk_fingerprint", "used_frames"]
+
+
+def trunk_fingerprint(trunk: Trunk) -> str:
+    """A hash of the trunk's weights and buffers."""
+    digest = hashlib.sha1()
+    for name, tensor in sorted(trunk.state_dict().items()):
+        digest.update(name.encode())
+        digest.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+    return digest.hexdigest()[:16]
+
+
+def used_frames(ds: EpisodeDataset) -> np.ndarray:
+    """Global indices of the sub-sampled frames of every episode."""
+    return np.concatenate(
+        [int(ds.reader.from_index[e]) + np.arange(ds.episode_length(e)) * ds.stride for e in range(ds.num_episodes)]
+    )
+
+
+class TrunkFeatureCache:
+    """features[row(frame), view] -> (F,) float32 trunk features."""
+
+    def __init__(
+        self,
+        ds: EpisodeDataset,
+        trunk: Trunk,
+        augment_config: AugmentConfig,
+        views: int,
+        seed: int,
+        device: torch.device,
+        cache_dir: Path | None = None,
+        batch_size: int = 64,
+        progress: bool = True,
+    ) -> None:
+        self.frames = used_frames(ds)
+        self.views = views
+        self._row = np.full(int(ds.reader.lengths.sum()), -1, dtype=np.int64)
+        self._row[self.frames] = np.arange(len(self.frames))
+        key = json.dumps(
+            {
+                "dataset": str(ds.root.resolve()),
+                "info": (ds.root / "meta/info.json").stat().st_mtime_ns,
+                "trunk": trunk_fingerprint(trunk),
+                "pool_grid": trunk.pool_grid,
+                "augment": augment_config.__dict__,
+                "views": views,
+                "seed": seed,
+                "stride": ds.stride,
+                "camera": ds.camera_key,
+            },
+            sort_keys=True,
+        )
+        folder = Path(cache_dir or default_cache_dir()) / "features" / hashlib.sha1(key.encode()).hexdigest()[:16]
+        self.path = folder / "features.npy"
+        # One process builds a key; another asking for it meanwhile waits and then reads the finished cache.
+        with locked(folder / ".lock", f"{folder}: another process is computing these trunk features; waiting"):
+            if not (folder / "done.json").is_file():
+                self._build(ds, trunk, augment_config, seed, device, batch_size, folder, progress)
+                (folder / "done.json").write_text(key)
+        self.features = np.load(self.path, mmap_mode="r")
+
+    def _build(
+        self,
+        ds: EpisodeDataset,
+        trunk: Trunk,
+        config: AugmentConfig,
+        seed: int,
+        device: torch.device,
+        batch_size: int,
+        folder: Path,
+        progress: bool,
+    ) -> None:
+        from tqdm import tqdm
+
+        folder.mkdir(parents=True, exist_ok=True)
+        partial = folder / f"features.partial-{os.getpid()}-{id(self)}.npy"  # renamed into place when complete
+        out = np.lib.format.open_memmap(
+            partial, mode="w+", dtype=np.float32, shape=(len(self.frames), self.views + 1, trunk.feature_dim)
+        )
+        trunk = inference_trunk(trunk.to(device), config.input_size, device)
+        chunks = range(0, len(self.frames), batch_size)
+        with torch.inference_mode():
+            for start in tqdm(chunks, desc="trunk features", unit="batch", disable=not progress, leave=False):
+                frames = self.frames[start : start + batch_size]
+                images = torch.from_numpy(np.stack([ds.image_at(int(f)) for f in frames]))
+                out[start : start + len(frames), 0] = trunk(center_view(images, config).to(device)).cpu().numpy()
+                for view in range(1, self.views + 1):
+                    generator = torch.Generator().manual_seed(
+                        int(np.random.SeedSequence([seed, view, start]).generate_state(1)[0])
+                    )
+                    x = augment(images, config, generator).to(device)
+                    out[start : start + len(frames), view] = trunk(x).cpu().numpy()
+        out.flush()
+        del out
+        os.replace(partial, self.path)
+
+    def rows(self, frames: np.ndarray) -> np.ndarray:
+        rows = self._row[frames]
+        if np.any(rows < 0):
+            raise KeyError("a requested frame is not in the feature cache")
+        return rows
+
+    def lookup(self, frames: np.ndarray, views: np.ndarray) -> torch.Tensor:
+        """(B,) frames and (B,) views -> (B, F) float32 features."""
+        return torch.from_numpy(np.ascontiguousarray(self.features[self.rows(frames), views]))
+
+    def centre_features(self) -> np.ndarray:
+        """(N, F) view-0 features of every cached frame (for statistics)."""
+        return np.asarray(self.features[:, 0])
+
+
+class TrunkFeatures:
+    """features(frames) -> (B, F) trunk features, from the cache (frozen) or the trunk (fine-tune)."""
+
+    def __init__(
+        self,
+        ds: EpisodeDataset,
+        trunk: Trunk,
+        augment_config: AugmentConfig,
+        frozen: bool,
+        views: int,
+        seed: int,
+        device: torch.device,
+        cache_dir: Path | None = None,
+        progress: bool = True,
+    ) -> None:
+        self.ds, self.trunk, self.augment, self.views, self.device = ds, trunk, augment_config, views, device
+        self.channels_last = False
+        """Fine-tune mode on CUDA: feed the trunk channels-last images (set by the trainer)."""
+        self._batch: dict[int, np.ndarray] = {}
+        """Fine-tune mode: the current batch's frames, decoded elsewhere (a streaming FrameLoader), by global index."""
+        self._kept: dict[int, np.ndarray] = {}
+        """Fine-tune mode: frames decoded once and kept for the whole run (G's labelled frames)."""
+        self.cache = (
+            TrunkFeatureCache(ds, trunk, augment_config, views, seed, device, cache_dir, progress=progress)
+            if frozen
+            else None
+        )
+
+    def __call__(
+        self, frames: np.ndarray, generator: torch.Generator, train: bool, rows: np.ndarray | None = None
+    ) -> torch.Tensor:
+        """(B,) global frame indices -> features of a random training view (or the centre view).
+
+        The random draws are made for all B frames; with `rows`, only those frames are
+        encoded (a data-parallel process's share of a global batch): (len(rows), F)."""
+        if self.cache is not None:
+            views = (
+                torch.randint(1, self.views + 1, (len(frames),), generator=generator).numpy()
+                if train
+                else np.zeros(len(frames), dtype=np.int64)
+            )
+            if rows is not None:
+                frames, views = frames[rows], views[rows]
+            return self.cache.lookup(frames, views).to(self.device)
+        params = augment_params(len(frames), self.augment, generator) if train else None
+        if rows is not None:
+            frames = frames[rows]
+            params = None if params is None else {k: v[torch.from_numpy(rows)] for k, v in params.items()}
+        images = torch.from_numpy(np.stack([self._image(int(f)) for f in frames]))
+        x = apply_augment(images, self.augment, params) if params is not None else center_view(images, self.augment)
+        x = x.to(self.device)
+        if self.channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)
+        return self.trunk(x)
+
+    def _image(self, index: int) -> np.ndarray:
+        decoded = self._batch.get(index)
+        if decoded is None:
+            decoded = self._kept.get(index)
+        return decoded if decoded is not None else self.ds.image_at(index)
+
+    def provide(self, frames: np.ndarray, images: np.ndarray, keep: bool = False) -> None:
+        """Frames decoded elsewhere: the next batch's (replacing the previous batch's), or kept for the run."""
+        decoded = {int(index): image for index, image in zip(frames, images, strict=True)}
+        if keep:
+            self._kept.update(decoded)
+        else:
+            self._batch = decoded
+
+    def statistics(self, frames: np.ndarray, seed: int, limit: int = 2048) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-feature (mean, std) of centre-view features of up to `limit` of `frames`."""
+        frames = np.unique(frames)
+        if len(frames) > limit:
+            frames = np.sort(np.random.default_rng([seed, 43]).choice(frames, limit, replace=False))
+        was_training = self.trunk.training
+        self.trunk.eval()  # statistics must not move batch-norm running statistics
+        with torch.no_grad():
+            features = torch.cat(
+                [self(frames[i : i + 256], torch.Generator(), train=False) for i in range(0, len(frames), 256)]
+            )
+        self.trunk.train(was_training)
+        return features.mean(0), features.std(0)
