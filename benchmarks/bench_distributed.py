@@ -72,7 +72,9 @@ def run(dataset: Path, work: Path, processes: int, mode: list[str], epochs: int)
     peak = int(done.stdout.split()[-1])
     lines = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines() if line]
     seconds = sum(m["train/epoch_seconds"] for m in lines[1:])  # the first epoch warms up
-    saved = json.loads((out / "checkpoints" / "last" / "config.json").read_text())
+    from lmls.models.checkpoint import last_checkpoint
+
+    saved = json.loads((last_checkpoint(out) / "config.json").read_text())
     per_epoch = saved["samples_seen"] / len(lines)
     return {
         "processes": processes,

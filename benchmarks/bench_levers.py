@@ -37,7 +37,7 @@ DATASETS: dict[str, list[str]] = {
         "--task push --episodes 100 --image-size 128 --action-noise 0.0 --seed 0 --fov 120 --mount-offset 0 -0.1 0.1"
     ),
     "push200-clean": shlex.split("--task push --episodes 200 --image-size 128 --action-noise 0.0 --seed 0"),
-    # the same push-v3 starts, other scripted experts (src/lmls/sources/carry_expert.py)
+    # the same push-v3 starts, other scripted experts (src/lmls/envs/carry_expert.py)
     "push-carry100": shlex.split("--task push-carry --episodes 100 --image-size 128 --seed 0"),
     "push-correct100": shlex.split("--task push-correct --episodes 100 --image-size 128 --seed 0"),
     "push-correct100-tilt30": shlex.split("--task push-correct --episodes 100 --image-size 128 --seed 0 --tilt 30"),
@@ -285,7 +285,9 @@ def run_cell(name: str, cell: Cell, work: Path, episodes: int, max_steps: int, w
     train = [str(dataset), "--out", str(run), *base, *cell.train, "--no-progress"]
     commands.append("lmls train " + shlex.join(train))
     epochs = int(cell.train[cell.train.index("--epochs") + 1])
-    last = run / "checkpoints" / "last" / "config.json"
+    from lmls.models.checkpoint import last_checkpoint
+
+    last = last_checkpoint(run) / "config.json"
     if not (last.is_file() and json.loads(last.read_text())["epoch"] >= epochs):
         lmls(["train", *train], log)
     checkpoint = run / "checkpoints" / cell.checkpoint

@@ -101,6 +101,31 @@ def test_train_takes_the_preset_and_lets_options_override_it(
     assert seen[0].method == "lmls" and seen[0].loss.dynamics_weight == 0.0 and seen[0].optim.epochs == 40
 
 
+def test_help_lists_exactly_the_registered_names(capsys: pytest.CaptureFixture[str]) -> None:
+    """Help strings that name choices name the registries' entries, so a new entry cannot be left out."""
+    from lmls.control.loading import CONTROLLERS
+    from lmls.evaluation.suites import SUITES
+
+    for args, names in ((["eval", "--help"], CONTROLLERS), (["bench", "--help"], SUITES)):
+        with pytest.raises(SystemExit):
+            main(args)
+        out = " ".join(capsys.readouterr().out.replace("│", " ").split())
+        missing = [n for n in names if n not in out]
+        assert not missing, (args, missing)
+
+
+def test_a_method_variant_trains_into_its_own_folder(
+    capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    from lmls import methods
+
+    seen = []
+    monkeypatch.setattr(methods.Method, "train", lambda self, config: seen.append(config) or _Done())
+    run(capsys, "train", str(tmp_path), "--method", "lmls-nodyn", "--device", "cpu")
+    run(capsys, "train", str(tmp_path), "--device", "cpu")
+    assert [c.run.folder(c.method) for c in seen] == [Path("runs/lmls-nodyn"), Path("runs/lmls")]
+
+
 class _Done:
     epochs, metrics, seconds, samples_per_second, checkpoint = 1, {}, 1.0, 1.0, Path("x")
 

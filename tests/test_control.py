@@ -310,8 +310,11 @@ def test_demo_runs_end_to_end_and_reports(tmp_path: Path) -> None:
     assert (tmp_path / "demo" / "run" / "eval-push-correct-lmls" / "rollout-000.mp4").is_file()
     data = tmp_path / "demo" / "push-correct-demos" / "meta" / "info.json"
     collected = data.stat().st_mtime_ns
-    rerun = run_demo(tiny)  # resumes: nothing is collected or trained again
+    evaluated = [(tmp_path / "demo" / "run" / f"eval-push-correct-{m}" / "eval_info.json") for m in ("lmls", "random")]
+    stamps = [e.stat().st_mtime_ns for e in evaluated]
+    rerun = run_demo(tiny)  # resumes: nothing is collected, trained or evaluated again
     assert "Final validation metrics: {'val/" in rerun.read_text() and data.stat().st_mtime_ns == collected
+    assert [e.stat().st_mtime_ns for e in evaluated] == stamps
     other = run_demo(dataclasses.replace(tiny, tilt=0.0))  # other settings: collected and trained again
     saved = json.loads((tmp_path / "demo" / "push-correct-demos" / "meta" / "lmls_config.json").read_text())
     assert saved["config"]["camera"]["tilt"] == 0.0 and "pitched 0 degrees forward" in other.read_text()

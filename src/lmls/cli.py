@@ -122,11 +122,17 @@ def _run_train(config: Any) -> None:
 
 
 _TRAIN_HELP = (
-    "--method lmls|lmls-nodyn|bc|ibc|iql picks the method (each has its own options); --preset paper|cpu picks the "
-    "defaults: "
-    "paper is the paper's hyper-parameters (every weight trains: a GPU job), cpu the frozen-trunk recipe that "
-    "the bench suites and lmls demo run. Options given on the command line override the preset."
+    "--method {methods} picks the method (each has its own options); --preset {presets} picks the defaults: paper "
+    "is the paper's hyper-parameters (every weight trains: a GPU job), cpu the frozen-trunk recipe that the bench "
+    "suites and lmls demo run. Options given on the command line override the preset."
 )
+
+
+def _train_help() -> str:
+    from lmls.methods import trainable_methods
+    from lmls.training.config import PRESETS
+
+    return _TRAIN_HELP.format(methods="|".join(trainable_methods()), presets="|".join(PRESETS))
 
 
 def _option(args: list[str], name: str) -> tuple[str | None, list[str]]:
@@ -176,6 +182,8 @@ def _train_config(args: list[str]) -> tuple[type, Any, list[str], str]:
     if preset not in PRESETS:
         raise UnknownNameError("preset", preset, list(PRESETS))
     defaults = set_fields(apply_preset(entry.config(run=RunConfig(dataset=tyro.MISSING)), preset), entry.overrides)
+    if method != entry.config.method:  # a variant (lmls-nodyn) keeps its runs apart from its method's
+        defaults = set_fields(defaults, {"run.out": Path("runs") / method})
     chosen = f"method {method} ({entry.summary}); preset {preset} ({why})"
     return entry.config, defaults, args, chosen
 
@@ -330,7 +338,7 @@ def _commands() -> dict[str, Command]:
         "train": Command(
             "lmls.training.config:LMLSConfig",
             _run_train,
-            "train a method (--method lmls, bc, ibc or iql) on a dataset; defaults from --preset paper or cpu",
+            "train a method (--method: LMLS or a baseline) on a dataset, with the defaults of a --preset",
         ),
         "pretrain": Command(
             "lmls.training.config:PretrainConfig",
@@ -431,7 +439,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         kind, defaults, description = command.config_type(), None, command.summary
         if name == "train":
             kind, defaults, rest, chosen = _train_config(rest)
-            description = f"{command.summary}.\n\nThe options below are for {chosen}. {_TRAIN_HELP}"
+            description = f"{command.summary}.\n\nThe options below are for {chosen}. {_train_help()}"
             if "-h" not in rest and "--help" not in rest:
                 print(f"lmls train: {chosen}")
         try:

@@ -12,7 +12,7 @@ import numpy as np
 
 from lmls import geometry
 from lmls.control.controller import Action, check_images
-from lmls.models.checkpoint import load_checkpoint
+from lmls.models.checkpoint import load_candidates, load_checkpoint_config, resolve_checkpoint
 
 __all__ = ["RandomController"]
 
@@ -31,8 +31,10 @@ class RandomController:
 
     @classmethod
     def from_pretrained(cls, path: Path | str, seed: int = 0) -> RandomController:
-        """Uses the candidate actions stored with a checkpoint."""
-        _, candidates, saved = load_checkpoint(Path(path))
+        """Uses the candidate actions stored with a checkpoint of any method."""
+        folder = resolve_checkpoint(Path(path))
+        saved = load_checkpoint_config(folder)
+        candidates = load_candidates(folder)
         return cls(candidates.numpy(), saved["model"]["encoding"], float(saved["model"]["median_step_m"]), seed)
 
     def reset(self, seed: int | None = None) -> None:

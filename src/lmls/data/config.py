@@ -34,7 +34,9 @@ class AugmentConfig:
         if not 16 <= self.input_size <= 512:
             raise ConfigError(f"input_size must be in [16, 512] pixels, got {self.input_size}")
         if not 0 <= self.jitter < 1 or not 0 <= self.grayscale_p <= 1:
-            raise ConfigError("jitter must be in [0, 1) and grayscale_p in [0, 1]")
+            raise ConfigError(
+                f"jitter must be in [0, 1) and grayscale_p in [0, 1], got {self.jitter} and {self.grayscale_p}"
+            )
 
     @property
     def resize_size(self) -> int:

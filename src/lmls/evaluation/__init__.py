@@ -1,1 +1,2 @@
-"""Evaluation: closed-loop rollouts in the simulator, statistics, reports."""
+"""Evaluation: closed-loop rollouts in the simulator, statistics, lmls demo and the bench (suites, cached
+stages, results folders, reports)."""

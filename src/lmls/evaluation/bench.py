@@ -151,7 +151,9 @@ class Bench:
     """A bench invocation resolved once: its options, and the suite's budget with the options given over it."""
 
     config: BenchConfig
+    """The options as given (a budget option left unset is None here)."""
     budget: Budget
+    """The suite's budget, with every budget option that was given in its place."""
 
     def setting(self, name: str) -> Any:
         """A budget field, or else an option, by name (what a method's `budget` names)."""

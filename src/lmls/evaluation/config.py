@@ -70,6 +70,12 @@ class EvalConfig:
             CONTROLLERS.get(self.controller)
         EXECUTORS.get(self.executor)
         if self.substeps < 1 or self.tolerance <= 0 or self.gripper_steps < 0:
-            raise ConfigError("substeps must be >= 1, tolerance > 0 and gripper_steps >= 0")
+            raise ConfigError(
+                "substeps must be >= 1, tolerance > 0 and gripper_steps >= 0, got "
+                f"{self.substeps}, {self.tolerance} and {self.gripper_steps}"
+            )
         if self.episodes < 1 or self.max_steps < 1 or self.workers < 1:
-            raise ConfigError("episodes, max_steps and workers must be >= 1")
+            raise ConfigError(
+                "episodes, max_steps and workers must be >= 1, got "
+                f"{self.episodes}, {self.max_steps} and {self.workers}"
+            )

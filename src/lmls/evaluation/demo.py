@@ -18,7 +18,6 @@ import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 from lmls.control.config import PlannerConfig
 from lmls.data.config import AugmentConfig
@@ -27,9 +26,6 @@ from lmls.envs.sim_camera import SimCameraConfig
 from lmls.evaluation.config import EvalConfig
 from lmls.methods import METHODS
 from lmls.training.config import CPU_EPOCHS, LMLSConfig, RunConfig, apply_preset
-
-if TYPE_CHECKING:
-    pass
 
 __all__ = ["DemoConfig", "run_demo"]
 
@@ -96,6 +92,7 @@ def _plot_losses(metrics: Path, out: Path) -> Path:
 def run_demo(config: DemoConfig) -> Path:
     """Runs (or completes) the demo; returns the report's path."""
     from lmls.evaluation.stages import collect_stage, collected_as, evaluate_stage, train_stage
+    from lmls.models.checkpoint import last_checkpoint
     from lmls.sources.collect import CollectConfig
 
     started = time.perf_counter()
@@ -172,7 +169,7 @@ def run_demo(config: DemoConfig) -> Path:
             f"| {name} | {result['successes']}/{result['episodes']} | {100 * result['success_rate']:.0f}% | "
             f"{100 * low:.0f}-{100 * high:.0f}% |"
         )
-    last = json.loads((run / "checkpoints" / "last" / "config.json").read_text())
+    last = json.loads((last_checkpoint(run) / "config.json").read_text())
     val = {k: round(v, 3) for k, v in last["metrics"].items() if k.startswith("val/")}
     lines += [
         "",

@@ -14,6 +14,7 @@ So an interrupted experiment repeats only what is missing.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import shutil
@@ -36,17 +37,29 @@ _HOW = ("out", "progress", "overwrite")
 """CollectConfig fields that say where and how a collection reports, not what it collects."""
 
 
+def _flat(value: dict, prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, item in value.items():
+        out |= _flat(item, f"{prefix}{key}.") if isinstance(item, dict) else {f"{prefix}{key}": item}
+    return out
+
+
+def _same_settings(have: dict, wanted: dict, defaults: dict, how: tuple[str, ...]) -> bool:
+    """Whether a saved config (`have`) is `wanted`'s, field by field at every depth, leaving out the `how` fields;
+    a field the saved one lacks (an option added to lmls since) must be at its default, which is what it ran with."""
+    have, defaults = _flat(have), _flat(defaults)
+    return all(have.get(k, defaults.get(k)) == v for k, v in _flat(wanted).items() if k.split(".")[0] not in how)
+
+
 def collected_as(dataset: Path, wanted: CollectConfig) -> bool:
-    """Whether `dataset` holds demonstrations collected with `wanted`'s settings. A setting the saved record
-    lacks (an option added to lmls since) must be at its default, which is what the dataset was made with."""
+    """Whether `dataset` holds demonstrations collected with `wanted`'s settings (how it reported aside)."""
     from lmls.sources.collect import CollectConfig
 
     saved = dataset / "meta" / "lmls_config.json"
     if not (dataset / "meta" / "info.json").is_file() or not saved.is_file():
         return False
     have = json.loads(saved.read_text())["config"]
-    defaults = config_to_dict(CollectConfig())
-    return all(have.get(k, defaults.get(k)) == v for k, v in config_to_dict(wanted).items() if k not in _HOW)
+    return _same_settings(have, config_to_dict(wanted), config_to_dict(CollectConfig()), _HOW)
 
 
 def collect_stage(config: CollectConfig) -> Path:
@@ -87,22 +100,25 @@ def train_stage(config: Any) -> tuple[Path, int]:
             shutil.rmtree(out, ignore_errors=True)  # an unfinished step-based run has no resumable state
         METHODS.get(config.method).train(config)
     best = out / "checkpoints" / "best"
-    return (best if (best / "config.json").is_file() else out / "checkpoints" / "last"), reached
+    return (best if (best / "config.json").is_file() else last_checkpoint(out)), reached
 
 
 def evaluate_stage(config: EvalConfig) -> dict:
     """The evaluation `config` describes (its eval_info.json, with eval_dir added), run unless config.out holds
-    one made with the same settings (how it reported aside)."""
+    one made with the same settings (how it ran aside)."""
+    from lmls.control.loading import checkpoint_method
+    from lmls.evaluation.config import EvalConfig
     from lmls.evaluation.rollout import evaluate
 
     if config.out is None:
         raise ValueError("evaluate_stage needs an EvalConfig with out set")
+    # eval_info.json records the controller it ran, the checkpoint's own method where none was named
+    config = dataclasses.replace(config, controller=config.controller or checkpoint_method(config.checkpoint))
     saved = config.out / "eval_info.json"
-    how = ("progress", "workers", "out")  # where and how it ran: the episodes are the same either way
-    wanted = {k: v for k, v in config_to_dict(config).items() if k not in how}
     if saved.is_file():
         have = json.loads(saved.read_text()).get("config", {})
-        if {k: v for k, v in have.items() if k not in how} != wanted:
+        defaults = config_to_dict(EvalConfig(checkpoint=config.checkpoint))
+        if not _same_settings(have, config_to_dict(config), defaults, ("progress", "workers", "out")):
             shutil.rmtree(config.out)
     if not saved.is_file():
         evaluate(config)

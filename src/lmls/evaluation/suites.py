@@ -30,10 +30,15 @@ class Cell:
     """One run of a suite: a method trained and evaluated on one task's demonstrations."""
 
     method: str
+    """A name of lmls.methods.METHODS."""
     task: str
+    """The suite's task name (the paper's push runs on the bench's --push-task)."""
     demos: int
+    """Demonstrations collected for its training."""
     representation: str
+    """Its trunk: pretrain, random or file."""
     seed: int
+    """Training seed."""
 
     @property
     def group(self) -> tuple[str, str, int, str]:
@@ -46,8 +51,11 @@ class Grid:
     """Every combination of these methods, tasks and demonstration counts, for each training seed."""
 
     methods: tuple[str, ...]
+    """Names of lmls.methods.METHODS."""
     tasks: tuple[str, ...]
+    """Task names."""
     demos: tuple[int, ...]
+    """Demonstration counts."""
     representation: str | None = None
     """The trunk of these cells; None: the bench's --representation."""
 
@@ -113,7 +121,9 @@ class Suite:
     """What a suite runs and the budget it defaults to."""
 
     grids: tuple[Grid, ...]
+    """Its cells, grid by grid, in the order they run."""
     budget: Budget
+    """The sizes its runs default to."""
 
     def cells(self, representation: str, seeds: int) -> list[Cell]:
         """Every cell of the suite, in order, each once (a grid whose trunk is the bench's adds nothing twice)."""

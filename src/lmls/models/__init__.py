@@ -1,1 +1,2 @@
-"""Pure nn.Modules: encoder (trunk + head), dynamics F, gripper classifier G."""
+"""Pure nn.Modules: encoder (trunk + head), dynamics F, gripper classifier G, the baselines' networks; reading
+checkpoints."""

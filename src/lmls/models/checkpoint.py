@@ -24,6 +24,7 @@ from lmls.models.lmls_model import LMLSModel
 __all__ = [
     "CANDIDATES_KEY",
     "last_checkpoint",
+    "load_candidates",
     "load_checkpoint",
     "load_checkpoint_config",
     "load_iql",
@@ -73,7 +74,7 @@ def load_checkpoint(path: Path, device: torch.device | str = "cpu") -> tuple[LML
     if method != "lmls":
         raise LmlsError(
             f"{folder / 'config.json'}: a {method} checkpoint, not an LMLS model; `lmls eval {path}` "
-            "evaluates any method, and lmls.control.baseline_controllers.load_controller loads one"
+            "evaluates any method, and lmls.control.loading.load_controller loads one"
         )
     try:
         model_info = config["model"]
@@ -89,6 +90,17 @@ def load_checkpoint(path: Path, device: torch.device | str = "cpu") -> tuple[LML
         ) from None
     candidates = load_weights(folder, model)
     return model.to(device).eval(), candidates.to(device), config
+
+
+def load_candidates(folder: Path) -> torch.Tensor:
+    """(N, |a|) the candidate actions stored in a checkpoint folder's model.safetensors, without its model."""
+    from safetensors import safe_open
+
+    file = Path(folder) / "model.safetensors"
+    with safe_open(str(file), framework="pt") as handle:
+        if CANDIDATES_KEY not in handle.keys():  # noqa: SIM118 (safe_open has keys(), not __contains__)
+            raise LmlsError(f"{file}: has no stored candidate actions ({CANDIDATES_KEY})")
+        return handle.get_tensor(CANDIDATES_KEY)
 
 
 def load_weights(folder: Path, model: torch.nn.Module) -> torch.Tensor:

@@ -25,7 +25,7 @@ class TrunkWeights(str, enum.Enum):
     TORCHVISION = "torchvision"
     """An ImageNet ResNet-18 state dict from torchvision (the paper's weaker ablation)."""
     LMLS = "lmls"
-    """A trunk pre-trained by `lmls pretrain` (model.safetensors)."""
+    """A trunk pre-trained by `lmls pretrain` (its trunk.safetensors)."""
 
     @classmethod
     def parse(cls, value: str | TrunkWeights) -> TrunkWeights:

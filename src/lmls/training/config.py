@@ -123,7 +123,8 @@ class RunConfig:
     keep_checkpoints: int = 3
     """How many of the epoch-NNNN folders kept by save_every to keep (the most recent; the newest epoch stays)."""
     keep_best: bool = True
-    """Also keep checkpoints/best: the epoch with the lowest validation loss (needs validation episodes)."""
+    """Also keep checkpoints/best: the epoch with the lowest validation loss (LMLS: its InfoNCE distance loss;
+    needs validation episodes)."""
 
     def __post_init__(self) -> None:
         self.encoding = geometry.ActionEncoding.parse(self.encoding)
@@ -198,7 +199,10 @@ class LossConfig:
         if self.chunk is not None and self.chunk < 1:
             raise ConfigError(f"chunk must be >= 1 or None, got {self.chunk}")
         if self.distance_weight < 0 or self.dynamics_weight < 0:
-            raise ConfigError("distance_weight and dynamics_weight must be >= 0")
+            raise ConfigError(
+                "distance_weight and dynamics_weight must be >= 0, got "
+                f"{self.distance_weight} and {self.dynamics_weight}"
+            )
 
 
 @dataclass
@@ -283,7 +287,9 @@ class IQLConfig:
     method: ClassVar[str] = "iql"
 
     run: RunConfig
-    """Data (it must hold the simulator state the rewards come from), trunk, gripper."""
+    """Data (it must hold the simulator state the rewards come from), trunk, gripper. IQL trains on the frozen
+    trunk's centre views in one go (d3rlpy's fit) and fits G by itself afterwards, so the augmentations,
+    gripper_weight, embedding_dim and the checkpoint schedule do not apply."""
     steps: int = 500_000
     """Gradient steps (paper: 500k)."""
     steps_per_epoch: int = 10_000
@@ -310,7 +316,10 @@ class IQLConfig:
     def __post_init__(self) -> None:
         _at_least_one(self, "steps", "steps_per_epoch", "batch_size", "pca_dim")
         if self.reach_radius <= 0 or not 0 < self.gamma <= 1 or self.lr <= 0:
-            raise ConfigError("reach_radius must be > 0, gamma in (0, 1] and lr > 0")
+            raise ConfigError(
+                f"reach_radius must be > 0, gamma in (0, 1] and lr > 0, got {self.reach_radius}, {self.gamma} and "
+                f"{self.lr}"
+            )
         if self.run.mode is not TrainMode.FROZEN:
             raise ConfigError("IQL trains on frozen trunk features only; leave --mode at frozen")
         if self.run.goal is not GoalMode.LAST:

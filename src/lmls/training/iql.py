@@ -104,8 +104,11 @@ def train_iql(config: IQLConfig) -> TrainResult:
 
     started = time.perf_counter()
     folder = config.run.folder(config.method)
-    if (last_checkpoint(folder) / "config.json").is_file():
-        raise ConfigError(f"{folder}: already holds a trained IQL run; choose another --out or delete it")
+    saved = last_checkpoint(folder) / "config.json"
+    if saved.is_file():  # IQL trains in one go (d3rlpy's fit): a finished run is kept, not continued
+        method = json.loads(saved.read_text()).get("method", "lmls")
+        held = "a trained IQL run" if method == "iql" else f"a {method} run"
+        raise ConfigError(f"{folder}: already holds {held}; choose another --out or delete it")
     run = TrainingRun(config, epochs=config.steps)
     settings, ds, index = config.run, run.ds, run.train_index
     rewards = np.concatenate(

@@ -8,7 +8,7 @@ Every method (LMLS, BC, IBC, IQL) trains the same way around its own step:
     state = run.resume(model, optimizer)   # the method's own saved state, or None for a fresh run
     for epoch in run.epochs():
         ...                                # the method's step, over the epoch's batches
-        run.end_epoch(metrics, model, optimizer, state)
+        run.end_epoch(epoch, metrics, samples, model, optimizer, state)
     return run.result()
 
 `end_epoch` appends metrics.jsonl and TensorBoard, writes checkpoints/last
@@ -35,7 +35,7 @@ from lmls.config_io import config_record, config_to_dict
 from lmls.data.dataset import EpisodeDataset
 from lmls.data.transitions import TransitionIndex, labelled_frames, split_episodes
 from lmls.errors import ConfigError
-from lmls.models.checkpoint import CANDIDATES_KEY, last_checkpoint
+from lmls.models.checkpoint import last_checkpoint, load_weights
 from lmls.models.encoder import Trunk, make_trunk
 from lmls.training import distributed
 from lmls.training.checkpoint import check_resumable, save_checkpoint, save_epoch
@@ -72,11 +72,17 @@ class TrainResult:
     """What a training run produced."""
 
     run_dir: Path
+    """The run folder."""
     checkpoint: Path
+    """Its checkpoints/last."""
     epochs: int
+    """Epochs trained in all (gradient steps for IQL)."""
     metrics: dict[str, float]
+    """The last epoch's metrics (train/..., val/...)."""
     seconds: float
+    """Training time of this invocation (a resumed run: only what it added)."""
     samples_per_second: float
+    """Training transitions per second in this invocation."""
 
 
 def describe_model(run: RunConfig, ds: EpisodeDataset, train_index: TransitionIndex) -> dict[str, object]:
@@ -118,6 +124,8 @@ class TrainingRun:
         self.best_metric = best_metric
         self.total_epochs = int(epochs if epochs is not None else config.optim.epochs)
         self.frozen = self.settings.mode is TrainMode.FROZEN
+        # refuse a folder holding another run before any dataset is opened or cache built
+        self.saved_state = check_resumable(self.dir, self.method, config_to_dict(config), self._defaults(), OPERATIONAL)
         torch.manual_seed(self.settings.seed)
         run = self.settings
         progress = run.progress and self.world.main
@@ -128,7 +136,6 @@ class TrainingRun:
         self.train_episodes, self.val_episodes = split_episodes(self.ds.num_episodes, run.val_fraction, run.seed)
         self.train_index = TransitionIndex(self.ds, self.train_episodes, run.encoding)
         self.val_index = TransitionIndex(self.ds, self.val_episodes, run.encoding) if len(self.val_episodes) else None
-        self.saved_state = check_resumable(self.dir, self.method, config_to_dict(config), self._defaults(), OPERATIONAL)
         rng = np.random.default_rng([run.seed, 47])
         rows = rng.choice(len(self.train_index), run.candidates, replace=len(self.train_index) < run.candidates)
         self.candidates = torch.from_numpy(self.train_index.actions[rows])
@@ -182,12 +189,8 @@ class TrainingRun:
         training state (the method's own entries included) or None for a fresh run."""
         state = self.saved_state
         if state is not None:
-            from safetensors.torch import load_file
-
             last = last_checkpoint(self.dir)
-            weights = load_file(last / "model.safetensors")
-            self.candidates = weights.pop(CANDIDATES_KEY)
-            model.load_state_dict(weights)
+            self.candidates = load_weights(last, model)
             optimizer.load_state_dict(state["optimizer"])
             self.start_epoch = int(state["epoch"])
             saved = json.loads((last / "config.json").read_text())
