@@ -35,14 +35,14 @@ def child(method: str, setting: str, steps: int, batch: int, feature_dim: int) -
     import torch
 
     from lmls.malloc import keep_large_buffers
-    from lmls.training.policy_trainer import POLICY_METHODS
+    from lmls.training.policy_trainer import bc_loss, ibc_loss
 
     if setting == "keep" and not keep_large_buffers():
         raise SystemExit("keep_large_buffers did nothing: not glibc, or MALLOC_* / LMLS_MALLOC set")
     torch.set_num_threads(1)
     model = build(method, feature_dim)
     optimizer = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=1e-3, fused=True)
-    loss_of = POLICY_METHODS.get(method).loss
+    loss_of = {"bc": bc_loss, "ibc": ibc_loss}[method]
     generator = torch.Generator().manual_seed(1)
 
     def step() -> None:

@@ -42,11 +42,11 @@ def measure(method: str, kind: str, steps: int, batch: int, feature_dim: int) ->
     import numpy as np
     import torch
 
-    from lmls.training.policy_trainer import POLICY_METHODS
+    from lmls.training.policy_trainer import bc_loss, ibc_loss
 
     model = build(method, feature_dim)
     optimizer = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=1e-3, **KINDS[kind])
-    loss_of = POLICY_METHODS.get(method).loss
+    loss_of = {"bc": bc_loss, "ibc": ibc_loss}[method]
     generator = torch.Generator().manual_seed(1)
     parts: dict[str, list[float]] = {"forward": [], "backward": [], "step": []}
     for _ in range(steps):

@@ -18,13 +18,18 @@ from lmls.data.config import AugmentConfig
 from lmls.data.dataset import EpisodeDataset
 from lmls.data.episode import Episode
 from lmls.errors import ConfigError, DatasetError, LmlsError
+from lmls.methods import METHODS
 from lmls.models.checkpoint import load_checkpoint, load_iql
 from lmls.models.config import EncoderConfig
 from lmls.training.config import BCConfig, IBCConfig, IQLConfig
 from lmls.training.iql import event_rewards, train_iql
-from lmls.training.policy_trainer import train_policy
 
 from conftest import frame_pattern, make_episode, random_trajectory, write_dataset
+
+
+def train_policy(config):
+    """BC or IBC, through the method registry (what lmls train --method runs)."""
+    return METHODS.get(config.method).train(config)
 
 
 def sim_like_episode(length: int, seed: int, reach_at: int, solved_at: int) -> Episode:

@@ -53,10 +53,10 @@ from lmls.data.inspect import digest
 from lmls.envs.sim_camera import SimCameraConfig
 from lmls.evaluation.config import EvalConfig
 from lmls.evaluation.rollout import evaluate
+from lmls.methods import METHODS
 from lmls.sources.collect import CollectConfig, collect
 from lmls.training.config import BCConfig, IBCConfig, IQLConfig, LMLSConfig
 from lmls.training.iql import train_iql
-from lmls.training.policy_trainer import train_policy
 from lmls.training.trainer import train
 from test_baselines import sim_like_episode
 
@@ -148,6 +148,11 @@ EVAL_LMLS_TRAIN = {
 }
 EVAL_BC_TRAIN = {**BC, "stride": 2, "epochs": 2, "batch_size": 16, "lr": 1e-3, "gripper_frames": None}
 EVAL = {"task": "push-correct", "episodes": 2, "seed": 1000, "max_steps": 5, "workers": 1, "trace": True}
+
+
+def train_policy(config):
+    """BC or IBC, through the method registry (what lmls train --method runs)."""
+    return METHODS.get(config.method).train(config)
 
 
 def _run_fields(dataset: Path, out: Path, s: dict[str, Any]) -> dict[str, Any]:

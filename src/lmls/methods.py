@@ -89,7 +89,7 @@ METHODS.add(
     Method(
         "behaviour cloning: the action from (image, goal)",
         BCConfig,
-        "lmls.training.policy_trainer:train_policy",
+        "lmls.training.policy_trainer:train_bc",
         budget={"optim.epochs": "bc_epochs"},
     ),
 )
@@ -98,7 +98,7 @@ METHODS.add(
     Method(
         "implicit BC: an action energy, InfoNCE over counter-examples",
         IBCConfig,
-        "lmls.training.policy_trainer:train_policy",
+        "lmls.training.policy_trainer:train_ibc",
         budget={"optim.epochs": "ibc_epochs", "negatives": "ibc_negatives", "temperature": "temperature"},
     ),
 )

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from functools import partial
 from typing import Any
 
 import numpy as np
@@ -25,40 +24,35 @@ import torch.nn.functional as F
 
 from lmls.data.transitions import TransitionIndex
 from lmls.models.baselines import BCPolicy, IBCEnergy, make_policy_network
-from lmls.models.encoder import Trunk
-from lmls.registry import Registry
 from lmls.training.config import BCConfig, IBCConfig
 from lmls.training.optim import adam
 from lmls.training.run import TrainingRun, TrainResult
 from lmls.training.trunk_features import TrunkFeatures
 
-__all__ = ["POLICY_METHODS", "train_policy"]
+__all__ = ["bc_loss", "ibc_loss", "train_bc", "train_ibc"]
 
 
 # --- methods -------------------------------------------------------------------------------------------------
 
 
 @dataclass(frozen=True)
-class PolicyMethod:
-    """How one baseline builds its network and scores a batch."""
+class _Objective:
+    """What differs between BC and IBC around the shared step: the loss and the model info it stores."""
 
-    config: type
-    build: Callable[[Trunk, int, dict[str, Any]], torch.nn.Module]
-    """(trunk, action_dim, model info) -> the network."""
     loss: Callable[..., tuple[torch.Tensor, dict[str, float]]]
     """(model, f_t, f_g, actions, negatives or None) -> (loss, logged parts)."""
-    info: Callable[[Any], dict[str, Any]]
-    """Method-specific model info from the config (stored in the checkpoint)."""
+    info: dict[str, Any]
+    """Method-specific model info (stored in the checkpoint; the loaders rebuild the network from it)."""
 
 
-def _bc_loss(
+def bc_loss(
     model: BCPolicy, f_t: torch.Tensor, f_g: torch.Tensor, actions: torch.Tensor, negatives: torch.Tensor | None
 ) -> tuple[torch.Tensor, dict[str, float]]:
     loss = F.mse_loss(model(f_t, f_g), model.standardize_actions(actions))
     return loss, {"loss_action": loss.item()}
 
 
-def _ibc_loss(
+def ibc_loss(
     model: IBCEnergy, f_t: torch.Tensor, f_g: torch.Tensor, actions: torch.Tensor, negatives: torch.Tensor | None
 ) -> tuple[torch.Tensor, dict[str, float]]:
     assert negatives is not None
@@ -70,22 +64,6 @@ def _ibc_loss(
     loss = F.cross_entropy(logits, target)
     top1 = (logits.argmax(1) == 0).float().mean().item()
     return loss, {"loss_action": loss.item(), "top1": top1}
-
-
-POLICY_METHODS: Registry[PolicyMethod] = Registry("baseline")
-POLICY_METHODS.add(
-    "bc",
-    PolicyMethod(BCConfig, partial(make_policy_network, "bc"), _bc_loss, lambda c: {}),
-)
-POLICY_METHODS.add(
-    "ibc",
-    PolicyMethod(
-        IBCConfig,
-        partial(make_policy_network, "ibc"),
-        _ibc_loss,
-        lambda c: {"temperature": c.temperature},
-    ),
-)
 
 
 # --- training ------------------------------------------------------------------------------------------------
@@ -103,7 +81,7 @@ def _negatives(
 
 
 def _score(
-    method: PolicyMethod,
+    method: _Objective,
     model: torch.nn.Module,
     f_t: torch.Tensor,
     f_g: torch.Tensor,
@@ -116,16 +94,24 @@ def _score(
     return method.loss(model, f_t, f_g, torch.from_numpy(actions).to(device), to)
 
 
-def train_policy(config: BCConfig | IBCConfig) -> TrainResult:
-    """Trains (or resumes) a BC or IBC run in its run folder; returns where the checkpoint is."""
-    method = POLICY_METHODS.get(config.method)
+def train_bc(config: BCConfig) -> TrainResult:
+    """Trains (or resumes) a BC run in its run folder; returns where the checkpoint is."""
+    return _train_policy(config, _Objective(bc_loss, {}))
+
+
+def train_ibc(config: IBCConfig) -> TrainResult:
+    """Trains (or resumes) an IBC run in its run folder; returns where the checkpoint is."""
+    return _train_policy(config, _Objective(ibc_loss, {"temperature": config.temperature}))
+
+
+def _train_policy(config: BCConfig | IBCConfig, method: _Objective) -> TrainResult:
     run = TrainingRun(config)
     settings, device, index = config.run, run.device, run.train_index
-    info = {**run.model_info, **method.info(config), "method": config.method}
+    info = {**run.model_info, **method.info, "method": config.method}
     info["action_low"] = index.actions.min(0).tolist()
     info["action_high"] = index.actions.max(0).tolist()
     run.model_info = info
-    model = method.build(run.make_trunk(), int(info["action_dim"]), info).to(device)
+    model = make_policy_network(config.method, run.make_trunk(), int(info["action_dim"]), info).to(device)
     features = run.features(model.trunk)
     model.inputs.set_feature_stats(*features.statistics(index.frame, settings.seed))
     actions = torch.from_numpy(index.actions)
@@ -193,7 +179,7 @@ def _validation_batch(index: TransitionIndex, config: BCConfig | IBCConfig, pool
 
 def _validate(
     model: torch.nn.Module,
-    method: PolicyMethod,
+    method: _Objective,
     features: TrunkFeatures,
     batch: _ValidationBatch | None,
     gripper: tuple[np.ndarray, np.ndarray | None],
