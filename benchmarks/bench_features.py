@@ -5,7 +5,7 @@
 A ResNet-18 trunk with the bench's 4 x 4 pooled features, batches of 64
 images at 128 px (the bench's input size), one thread, in eval mode under
 `torch.inference_mode`: the eager module against the traced, frozen and
-optimised one that `lmls.training.trunk_features` and the controllers use on a
+optimised one that `lmls.data.trunk_features` and the controllers use on a
 CPU. The two alternate within each repeat so that they share the machine's
 load; the JSON holds each one's median seconds per batch, images/s, the ratio
 and the largest feature difference between them.

@@ -13,11 +13,9 @@ import pytest
 
 from lmls.config_io import config_to_dict
 from lmls.errors import ConfigError, UnknownNameError
-from lmls.evaluation import bench, rollout
+from lmls.evaluation import bench, cell_stages, rollout
 from lmls.evaluation.bench import (
     BenchConfig,
-    _digest,
-    _evaluate,
     _identity,
     _sides,
     plan_bench,
@@ -25,11 +23,11 @@ from lmls.evaluation.bench import (
     run_bench,
     run_key,
     select_cells,
-    sim_task,
     task_revisions,
 )
 from lmls.evaluation.bench_folder import PROTOCOL_VERSION, check_folder, evaluation_protocol, migrate_folder
 from lmls.evaluation.bench_report import differing_inputs, write_report
+from lmls.evaluation.cell_stages import digest, sim_task
 from lmls.evaluation.suites import SUITES, Cell
 from lmls.file_lock import locked
 from lmls.models.config import TrunkWeights
@@ -161,17 +159,18 @@ def test_other_evaluation_defaults_are_refused_by_the_folder_and_get_their_own_e
     checkpoint.mkdir()  # what the stage reads of it: the method that trained it
     (checkpoint / "config.json").write_text(json.dumps({"method": "lmls"}))
     (checkpoint / "model.safetensors").write_bytes(b"")
-    _evaluate(config, cell, checkpoint)
-    _evaluate(config, cell, checkpoint)  # cached
+    cell_stages.evaluate(config, cell, checkpoint)
+    cell_stages.evaluate(config, cell, checkpoint)  # cached
     budget = config.budget
     key = {"episodes": budget.episodes, "max_steps": budget.max_steps, "checkpoint": str(checkpoint)}
-    assert len(evaluated) == 1 and evaluated[0].name.endswith(_digest(key | {"protocol": evaluation_protocol()}))
+    assert len(evaluated) == 1 and evaluated[0].name.endswith(digest(key | {"protocol": evaluation_protocol()}))
 
     changed = evaluation_protocol() | {"planner.gripper_threshold": 0.7}  # as if lmls eval's default changed
     monkeypatch.setattr(bench, "evaluation_protocol", lambda: changed)
+    monkeypatch.setattr(cell_stages, "evaluation_protocol", lambda: changed)
     with pytest.raises(ConfigError, match=r"evaluation.planner.gripper_threshold=0.5 \(now 0.7\); evaluation.\* are"):
         _check_folder(out, config)
-    _evaluate(config, cell, checkpoint)
+    cell_stages.evaluate(config, cell, checkpoint)
     assert len(evaluated) == 2 and evaluated[1] != evaluated[0]  # not the other protocol's evaluation
 
 
@@ -343,11 +342,10 @@ def test_runs_of_one_group_on_different_files_are_listed(tmp_path: Path) -> None
 
 
 def test_two_invocations_filling_one_folder_keep_each_others_runs(tmp_path: Path, monkeypatch) -> None:
-    from lmls.evaluation import bench
 
-    monkeypatch.setattr(bench, "_dataset", lambda config, task, demos: tmp_path / task)
-    monkeypatch.setattr(bench, "_train", lambda config, cell, dataset: (tmp_path / cell.method, 0))
-    monkeypatch.setattr(bench, "_trunk", lambda config, cell: (TrunkWeights.RANDOM, None))  # nothing to pre-train
+    monkeypatch.setattr(cell_stages, "dataset", lambda config, task, demos: tmp_path / task)
+    monkeypatch.setattr(cell_stages, "train", lambda config, cell, dataset: (tmp_path / cell.method, 0))
+    monkeypatch.setattr(cell_stages, "trunk", lambda config, cell: (TrunkWeights.RANDOM, None))  # nothing to pre-train
     monkeypatch.setattr("lmls.data.inspect.digest", lambda root: {"data": "stub", "videos": "stub"})  # no dataset
 
     def evaluate(resolved: bench.Bench, cell: Cell, checkpoint: Path) -> dict:
@@ -361,7 +359,7 @@ def test_two_invocations_filling_one_folder_keep_each_others_runs(tmp_path: Path
             "records": [],
         }
 
-    monkeypatch.setattr(bench, "_evaluate", evaluate)
+    monkeypatch.setattr(cell_stages, "evaluate", evaluate)
     config = BenchConfig("table1", out=tmp_path / "results", tasks=("push",), methods=("lmls",), seeds=1)
     run_bench(replace(config, progress=False))
     record = json.loads((tmp_path / "results" / "results.json").read_text())
@@ -370,20 +368,19 @@ def test_two_invocations_filling_one_folder_keep_each_others_runs(tmp_path: Path
 
 
 def test_a_run_on_a_trunk_rebuilt_differently_is_warned_about(tmp_path: Path, monkeypatch, caplog) -> None:
-    from lmls.evaluation import bench
 
     def trunk(config: BenchConfig, cell: bench.Cell) -> tuple[TrunkWeights, Path]:
         path = tmp_path / f"trunk-s{cell.seed}.safetensors"  # seed 1's cell finds a trunk rebuilt elsewhere
         path.write_bytes(b"rebuilt" if cell.seed == 1 else b"first")
         return TrunkWeights.LMLS, path
 
-    monkeypatch.setattr(bench, "_dataset", lambda config, task, demos: tmp_path / task)
-    monkeypatch.setattr(bench, "_train", lambda config, cell, dataset: (tmp_path / f"{cell.method}{cell.seed}", 0))
-    monkeypatch.setattr(bench, "_trunk", trunk)
+    monkeypatch.setattr(cell_stages, "dataset", lambda config, task, demos: tmp_path / task)
+    monkeypatch.setattr(cell_stages, "train", lambda config, cell, dataset: (tmp_path / f"{cell.method}{cell.seed}", 0))
+    monkeypatch.setattr(cell_stages, "trunk", trunk)
     monkeypatch.setattr("lmls.data.inspect.digest", lambda root: {"data": "stub", "videos": "stub"})
     evaluation = {"episodes": 4, "successes": 1, "success_rate": 0.25, "ci95": [0.1, 0.9], "seconds": 1.0}
     evaluation |= {"seeds": {"base_seed": 1000}, "eval_dir": str(tmp_path / "eval"), "records": []}
-    monkeypatch.setattr(bench, "_evaluate", lambda config, cell, checkpoint: evaluation)
+    monkeypatch.setattr(cell_stages, "evaluate", lambda config, cell, checkpoint: evaluation)
     caplog.set_level(logging.WARNING, logger="lmls.evaluation.bench")
     config = BenchConfig("table1", out=tmp_path / "results", tasks=("push",), methods=("bc",), seeds=2)
     run_bench(replace(config, progress=False))
@@ -410,17 +407,17 @@ def test_a_resumed_run_reports_the_epoch_it_went_on_from(tmp_path: Path, monkeyp
 
     from lmls.methods import Method
 
-    monkeypatch.setattr(bench, "_trunk", lambda config, cell: (TrunkWeights.RANDOM, None))
+    monkeypatch.setattr(cell_stages, "trunk", lambda config, cell: (TrunkWeights.RANDOM, None))
     config = resolve(BenchConfig("scaling", work=tmp_path / "work", bc_epochs=5, progress=False))
     cell, dataset = Cell("bc", "push", 50, "random", 0), tmp_path / "push-correct-50"
     monkeypatch.setattr(Method, "train", killed)
     with pytest.raises(RuntimeError, match="killed"):
-        bench._train(config, cell, dataset)
+        cell_stages.train(config, cell, dataset)
     monkeypatch.setattr(Method, "train", rest)
-    checkpoint, reached = bench._train(config, cell, dataset)
+    checkpoint, reached = cell_stages.train(config, cell, dataset)
     assert reached == 2 and json.loads((checkpoint / "config.json").read_text())["epoch"] == 5
     monkeypatch.setattr(Method, "train", never)
-    assert bench._train(config, cell, dataset) == (checkpoint, 5)  # reused whole: nothing left to train
+    assert cell_stages.train(config, cell, dataset) == (checkpoint, 5)  # reused whole: nothing left to train
 
 
 def test_every_suite_method_is_one_registry_entry_that_trains_or_evaluates_a_trained_one() -> None:

@@ -180,11 +180,11 @@ def test_weighted_shares_of_a_batch_add_up_to_its_loss(dataset: Path, tmp_path: 
     """What each process computes: its rows' loss, weighted by its share, sums to the global batch's loss."""
     from lmls.data.dataset import EpisodeDataset
     from lmls.data.transitions import TransitionIndex
+    from lmls.data.trunk_features import TrunkFeatures
     from lmls.models.encoder import make_trunk
     from lmls.models.lmls_model import LMLSModel
     from lmls.training import trainer as trainer_module
     from lmls.training.sampler import TransitionSampler
-    from lmls.training.trunk_features import TrunkFeatures
 
     config = _config(dataset, tmp_path / "run", cache_dir=tmp_path / "cache")
     ds = EpisodeDataset(dataset, frame_cache=True, cache_dir=tmp_path / "cache", progress=False)

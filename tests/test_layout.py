@@ -38,13 +38,13 @@ def test_no_package_imports_one_that_imports_it_back() -> None:
 
 
 def test_the_lower_packages_stay_below_the_ones_that_use_them() -> None:
-    """data and models import no other lmls package; the simulated tasks only the arm stack; training neither
-    control nor evaluation; control not evaluation."""
+    """models import no other lmls package, data only models (a trunk's features of its frames); the simulated
+    tasks only the arm stack; training neither control nor evaluation; control neither training nor evaluation."""
     edges = package_imports()
-    assert edges.get("data", set()) == set() and edges.get("models", set()) == set()
+    assert edges.get("models", set()) == set() and edges.get("data", set()) <= {"models"}
     assert edges.get("arm", set()) == set() and edges.get("envs", set()) <= {"arm"}
     assert not edges.get("training", set()) & {"control", "evaluation", "robot", "sources", "envs"}
-    assert "evaluation" not in edges.get("control", set())
+    assert not edges.get("control", set()) & {"training", "evaluation"}
 
 
 def test_the_check_sees_an_import_cycle(tmp_path: Path, monkeypatch) -> None:

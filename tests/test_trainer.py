@@ -143,8 +143,8 @@ def test_feature_statistics_leave_batch_norm_untouched(small_dataset: Path, tmp_
     import numpy as np
 
     from lmls.data.dataset import EpisodeDataset
+    from lmls.data.trunk_features import TrunkFeatures
     from lmls.models.encoder import Trunk
-    from lmls.training.trunk_features import TrunkFeatures
 
     ds = EpisodeDataset(small_dataset, frame_cache=True, cache_dir=tmp_path / "cache", progress=False)
     trunk = Trunk().train()

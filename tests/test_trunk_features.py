@@ -17,9 +17,9 @@ from lmls.data.config import AugmentConfig
 from lmls.data.dataset import EpisodeDataset
 from lmls.data.decoded_frames import FrameCache
 from lmls.data.lerobot_reader import LeRobotReader
+from lmls.data.trunk_features import TrunkFeatureCache
 from lmls.file_lock import locked
 from lmls.models.encoder import make_trunk
-from lmls.training.trunk_features import TrunkFeatureCache
 
 
 def _in_thread(build, results: list) -> threading.Thread:

@@ -130,7 +130,7 @@ _TRAIN_HELP = (
 
 def _train_help() -> str:
     from lmls.methods import trainable_methods
-    from lmls.training.config import PRESETS
+    from lmls.training.presets import PRESETS
 
     return _TRAIN_HELP.format(methods="|".join(trainable_methods()), presets="|".join(PRESETS))
 
@@ -161,7 +161,8 @@ def _train_config(args: list[str]) -> tuple[type, Any, list[str], str]:
     """`lmls train`'s config type, its defaults (the preset applied) and the remaining arguments, with a line
     saying which method and preset they are. --method and --preset choose them (before tyro parses the rest)."""
     from lmls.methods import METHODS, trainable_methods
-    from lmls.training.config import PRESETS, RunConfig, apply_preset, set_fields
+    from lmls.training.config import RunConfig
+    from lmls.training.presets import PRESETS, apply_preset, set_fields
 
     method, args = _option(args, "method")
     preset, args = _option(args, "preset")

@@ -60,8 +60,8 @@ def embedded_transitions(
     from lmls.data.config import AugmentConfig
     from lmls.data.dataset import EpisodeDataset
     from lmls.data.transitions import TransitionIndex, split_episodes
+    from lmls.data.trunk_features import TrunkFeatures
     from lmls.models.checkpoint import migrate_config
-    from lmls.training.trunk_features import TrunkFeatures
 
     train = migrate_config(saved["config"], str(saved.get("method", "lmls")))["run"]
     dataset = Path(train["dataset"])

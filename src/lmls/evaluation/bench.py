@@ -25,7 +25,6 @@ uses --weights/--weights-path (e.g. the user's R3M) for every cell.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import logging
 import math
@@ -41,19 +40,17 @@ import numpy as np
 import tyro
 
 from lmls.config_io import config_to_dict
-from lmls.data.config import AugmentConfig
 from lmls.errors import ConfigError
+from lmls.evaluation import cell_stages
 from lmls.evaluation.bench_folder import check_folder, evaluation_protocol
 from lmls.evaluation.statistics import wilson_interval
-from lmls.evaluation.suites import PAPER_TASKS, RELATED, SUITES, Budget, Cell
+from lmls.evaluation.suites import SUITES, Budget, Cell
 from lmls.file_lock import locked
-from lmls.methods import METHODS
-from lmls.models.config import EncoderConfig, TrunkWeights
-from lmls.training.config import PretrainConfig, RunConfig, apply_preset, set_fields
+from lmls.models.config import TrunkWeights
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Bench", "BenchConfig", "plan_bench", "resolve", "run_bench", "run_key", "select_cells", "sim_task"]
+__all__ = ["Bench", "BenchConfig", "plan_bench", "resolve", "run_bench", "run_key", "select_cells"]
 
 
 @dataclass
@@ -175,121 +172,6 @@ def _cells(bench: Bench, seeds: int | None = None) -> list[Cell]:
     return SUITES.get(bench.config.suite).cells(bench.config.representation, seeds or bench.budget.seeds)
 
 
-# --- the stages of a cell, in folders named by what they hold -----------------------------------------------
-
-
-def _digest(value: object) -> str:
-    return hashlib.sha1(json.dumps(value, sort_keys=True, default=str).encode()).hexdigest()[:8]
-
-
-def _file_digest(path: Path) -> str:
-    """The first 16 hex digits of the file's SHA-1: a rebuilt trunk is the same file if these are."""
-    return hashlib.sha1(path.read_bytes()).hexdigest()[:16]
-
-
-def _tilt_tag(config: BenchConfig) -> str:
-    return f"-tilt{config.tilt:g}" if config.tilt else ""
-
-
-def sim_task(config: BenchConfig, task: str) -> str:
-    """The registered task a suite's task runs on: the paper's push is --push-task, the others themselves."""
-    return config.push_task if task == "push" else task
-
-
-def _dataset(bench: Bench, task: str, demos: int) -> Path:
-    from lmls.envs.metaworld_tasks import TASKS
-    from lmls.envs.sim_camera import SimCameraConfig
-    from lmls.evaluation.stages import collect_stage
-    from lmls.sources.collect import CollectConfig
-
-    config, size = bench.config, bench.budget.image_size
-    task = sim_task(config, task)
-    revision = TASKS.get(task).revision
-    tag = _tilt_tag(config) + (f"-r{revision}" if revision else "")  # a new revision of the experts: new data
-    out = config.work / "data" / f"{task}-{demos}-{size}px{tag}"
-    camera = SimCameraConfig(image_size=size, tilt=config.tilt)
-    return collect_stage(
-        CollectConfig(task=task, episodes=demos, out=out, camera=camera, overwrite=True, progress=config.progress)
-    )
-
-
-def _trunk(bench: Bench, cell: Cell) -> tuple[TrunkWeights, Path | None]:
-    """The trunk weights of a cell: (kind, local file or None)."""
-    from lmls.evaluation.stages import pretrain_stage
-
-    config, budget = bench.config, bench.budget
-    if cell.representation == "random":
-        return TrunkWeights.RANDOM, None
-    if cell.representation == "file":
-        return config.weights, config.weights_path
-    held_out = {cell.task, RELATED.get(cell.task, cell.task)}
-    others = [t for t in PAPER_TASKS if t not in held_out]  # never the cell's own task (or its relative)
-    name = "+".join(others) + f"-{budget.pretrain_demos}demos-{budget.pretrain_steps}steps-{budget.image_size}px"
-    out = config.work / "trunks" / (name + _tilt_tag(config))
-    if not (out / "trunk.safetensors").is_file():
-        datasets = [_dataset(bench, task, budget.pretrain_demos) for task in others]
-        pretrain_stage(
-            PretrainConfig(
-                datasets=datasets,
-                out=out,
-                steps=budget.pretrain_steps,
-                stride=config.stride,
-                progress=config.progress,
-                augment=AugmentConfig(input_size=min(128, budget.image_size)),
-            )
-        )
-    return TrunkWeights.LMLS, out / "trunk.safetensors"
-
-
-def _train(bench: Bench, cell: Cell, dataset: Path) -> tuple[Path, int]:
-    """Trains the run the cell's method evaluates (or resumes or reuses it): `stages.train_stage`'s result.
-
-    The run's folder is named by its method, seed and a digest of what it is (trunk, augmentation, data and the
-    settings its method's budget names), so a new budget is a new run."""
-    from lmls.evaluation.stages import train_stage
-
-    config = bench.config
-    method = METHODS.get(cell.method).evaluates or cell.method
-    entry = METHODS.get(method)
-    weights, path = _trunk(bench, cell)
-    encoder = EncoderConfig(weights=weights, weights_path=path, pool_grid=config.pool_grid)
-    augment = AugmentConfig(input_size=min(128, bench.budget.image_size))
-    identity = {"dataset": dataset, "stride": config.stride, "seed": cell.seed}
-    sizes = {name: bench.setting(field) for name, field in entry.budget.items()}
-    budget = {name.rsplit(".", 1)[-1]: value for name, value in sizes.items()}
-    settings = {"method": method, "encoder": asdict(encoder), "augment": asdict(augment), **identity, **budget}
-    out = config.work / "runs" / f"{dataset.name}-{method}-s{cell.seed}-{_digest(settings)}"
-    # The cpu preset, the method's own settings (lmls-nodyn's loss), its budget, then the bench's run settings.
-    preset = apply_preset(entry.config(run=RunConfig(dataset=dataset)), "cpu")
-    run = {f"run.{k}": v for k, v in identity.items()} | {"run.out": out, "run.progress": config.progress}
-    run |= {"run.encoder": encoder, "run.augment": augment}
-    return train_stage(set_fields(preset, {**entry.overrides, **sizes, **run}))
-
-
-def _evaluate(bench: Bench, cell: Cell, checkpoint: Path) -> dict:
-    from lmls.evaluation.config import EvalConfig
-    from lmls.evaluation.stages import evaluate_stage
-
-    config, budget = bench.config, bench.budget
-    settings = {"episodes": budget.episodes, "max_steps": budget.max_steps, "checkpoint": str(checkpoint)}
-    settings |= {"protocol": evaluation_protocol()}  # evaluations under other lmls eval defaults are not reused
-    task = sim_task(config, cell.task)
-    name = f"{task}-{cell.demos}-{cell.method}-{cell.representation}-s{cell.seed}-{_digest(settings)}"
-    return evaluate_stage(
-        EvalConfig(
-            checkpoint=checkpoint,  # the camera (with its tilt) is the one the checkpoint's data was collected with
-            task=task,
-            episodes=budget.episodes,
-            max_steps=budget.max_steps,
-            controller=METHODS.get(cell.method).controller,  # None: the checkpoint's own
-            out=config.work / "evals" / name,
-            videos=1,
-            workers=budget.workers,
-            progress=config.progress,
-        )
-    )
-
-
 # --- the whole suite --------------------------------------------------------------------------------------------
 
 _FILTERS = {
@@ -335,7 +217,7 @@ def task_revisions(bench: Bench) -> dict[str, int]:
     """The expert revision of each of the suite's simulated tasks that has one (a folder holds one revision)."""
     from lmls.envs.metaworld_tasks import TASKS
 
-    tasks = dict.fromkeys(sim_task(bench.config, cell.task) for cell in _cells(bench))
+    tasks = dict.fromkeys(cell_stages.sim_task(bench.config, cell.task) for cell in _cells(bench))
     return {task: TASKS.get(task).revision for task in tasks if TASKS.get(task).revision}
 
 
@@ -401,10 +283,10 @@ def run_bench(config: BenchConfig) -> Path:
     suite_cells = len(_cells(bench, suite_seeds))
     for cell in cells:
         t0 = time.perf_counter()
-        dataset = _dataset(bench, cell.task, cell.demos)
-        checkpoint, reached = _train(bench, cell, dataset)
-        _, trunk = _trunk(bench, cell)  # built by _train; None for the random-init trunk
-        info = _evaluate(bench, cell, checkpoint)
+        dataset = cell_stages.dataset(bench, cell.task, cell.demos)
+        checkpoint, reached = cell_stages.train(bench, cell, dataset)
+        _, trunk = cell_stages.trunk(bench, cell)  # built by _train; None for the random-init trunk
+        info = cell_stages.evaluate(bench, cell, checkpoint)
         done.append(
             {
                 **asdict(cell),
@@ -414,7 +296,7 @@ def run_bench(config: BenchConfig) -> Path:
                 "ci95": info["ci95"],
                 "eval_base_seed": info["seeds"]["base_seed"],
                 "dataset_digest": digest(dataset),  # a re-collected dataset is the same if these are
-                **({"trunk_digest": _file_digest(trunk)} if trunk is not None and trunk.is_file() else {}),
+                **({"trunk_digest": cell_stages.file_digest(trunk)} if trunk is not None and trunk.is_file() else {}),
                 "checkpoint": str(checkpoint),
                 "eval_dir": info["eval_dir"],
                 "eval_seconds": info["seconds"],

@@ -25,7 +25,8 @@ from lmls.envs.metaworld_tasks import TASKS
 from lmls.envs.sim_camera import SimCameraConfig
 from lmls.evaluation.config import EvalConfig
 from lmls.methods import METHODS
-from lmls.training.config import CPU_EPOCHS, LMLSConfig, RunConfig, apply_preset
+from lmls.training.config import LMLSConfig, RunConfig
+from lmls.training.presets import CPU_EPOCHS, apply_preset
 
 __all__ = ["DemoConfig", "run_demo"]
 

@@ -5,28 +5,25 @@ seed, the device and caches, the trunk and its augmentation, the stored
 candidate actions, the gripper classifier G and the checkpoints. Each method's
 config nests one `RunConfig` and adds its own model and optimisation settings;
 `lmls.training.run.TrainingRun` carries any of them out. The defaults are the
-paper's hyper-parameters with a frozen trunk; `PRESETS` (`apply_preset`) are
+paper's hyper-parameters with a frozen trunk; `lmls.training.presets` holds
 named sets of overrides, e.g. `cpu`, the recipe the bench and `lmls demo` run.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import enum
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any, ClassVar
+from typing import Annotated, ClassVar
 
 import tyro
 
 from lmls import geometry
 from lmls.data.config import AugmentConfig, GoalMode
-from lmls.errors import ConfigError, UnknownNameError
+from lmls.errors import ConfigError
 from lmls.models.config import EncoderConfig, TrunkWeights
 
 __all__ = [
-    "CPU_EPOCHS",
-    "PRESETS",
     "BCConfig",
     "IBCConfig",
     "IQLConfig",
@@ -39,8 +36,6 @@ __all__ = [
     "RunConfig",
     "SamplerConfig",
     "TrainMode",
-    "apply_preset",
-    "set_fields",
 ]
 
 
@@ -372,52 +367,3 @@ class PretrainConfig:
         if not self.datasets:
             raise ConfigError("pretrain needs at least one dataset")
         _at_least_one(self, "steps", "batch_size", "window", "stride")
-
-
-# --- presets -------------------------------------------------------------------------------------------------
-
-# Overrides by dotted field name, per method. `paper` is the paper's supplement (every weight trains, a GPU job);
-# `cpu` is the frozen-trunk recipe the bench suites and `lmls demo` run (docs/LEARNING.md measures each lever).
-CPU_EPOCHS = 40
-"""LMLS epochs of the `cpu` preset."""
-_CPU_RUN = {
-    "run.mode": TrainMode.FROZEN,
-    "run.stride": 2,
-    "run.goal": GoalMode.LATER,
-    "run.encoder.pool_grid": 4,
-    "run.augment.input_size": 128,
-}
-PRESETS: dict[str, dict[str, dict[str, Any]]] = {
-    "paper": {
-        "lmls": {"run.mode": TrainMode.FINETUNE},
-        "bc": {"run.mode": TrainMode.FINETUNE},
-        "ibc": {"run.mode": TrainMode.FINETUNE},
-        "iql": {},  # IQL trains on frozen features (the paper's supplement: 500k steps)
-    },
-    "cpu": {
-        "lmls": {**_CPU_RUN, "optim.epochs": CPU_EPOCHS, "sampler.negatives": 256, "loss.temperature": 0.1},
-        "bc": dict(_CPU_RUN),
-        "ibc": {**_CPU_RUN, "optim.epochs": 100, "negatives": 1024, "temperature": 0.1},
-        "iql": {**{k: v for k, v in _CPU_RUN.items() if k != "run.goal"}, "steps": 20_000},
-    },
-}
-
-
-def _replace(config: Any, path: list[str], value: Any) -> Any:
-    if len(path) == 1:
-        return dataclasses.replace(config, **{path[0]: value})
-    return dataclasses.replace(config, **{path[0]: _replace(getattr(config, path[0]), path[1:], value)})
-
-
-def set_fields(config: Any, values: dict[str, Any]) -> Any:
-    """A copy of `config` with fields named by dotted paths (`"loss.temperature"`, `"run.stride"`) set."""
-    for name, value in values.items():
-        config = _replace(config, name.split("."), value)
-    return config
-
-
-def apply_preset(config: Any, preset: str) -> Any:
-    """`config` (any method's) with `preset`'s overrides applied; fields the preset does not name are kept."""
-    if preset not in PRESETS:
-        raise UnknownNameError("preset", preset, list(PRESETS))
-    return set_fields(config, PRESETS[preset][config.method])

@@ -23,11 +23,11 @@ import torch
 import torch.nn.functional as F
 
 from lmls.data.transitions import TransitionIndex
+from lmls.data.trunk_features import TrunkFeatures
 from lmls.models.baselines import BCPolicy, IBCEnergy, make_policy_network
 from lmls.training.config import BCConfig, IBCConfig
 from lmls.training.optim import adam
 from lmls.training.run import TrainingRun, TrainResult
-from lmls.training.trunk_features import TrunkFeatures
 
 __all__ = ["bc_loss", "ibc_loss", "train_bc", "train_ibc"]
 

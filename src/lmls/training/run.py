@@ -34,13 +34,13 @@ from lmls import geometry
 from lmls.config_io import config_record, config_to_dict
 from lmls.data.dataset import EpisodeDataset
 from lmls.data.transitions import TransitionIndex, labelled_frames, split_episodes
+from lmls.data.trunk_features import TrunkFeatures
 from lmls.errors import ConfigError
 from lmls.models.checkpoint import last_checkpoint, load_weights
 from lmls.models.encoder import Trunk, make_trunk
 from lmls.training import distributed
 from lmls.training.checkpoint import check_resumable, save_checkpoint, save_epoch
 from lmls.training.config import RunConfig, TrainMode
-from lmls.training.trunk_features import TrunkFeatures
 
 __all__ = ["TrainResult", "TrainingRun", "check_batch", "describe_model"]
 

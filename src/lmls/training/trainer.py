@@ -27,6 +27,7 @@ import torch.nn.functional as F
 from lmls import geometry
 from lmls.data.frame_stream import FrameLoader
 from lmls.data.transitions import TransitionIndex
+from lmls.data.trunk_features import TrunkFeatures
 from lmls.errors import ConfigError
 from lmls.models.checkpoint import last_checkpoint
 from lmls.models.lmls_model import LMLSModel
@@ -36,7 +37,6 @@ from lmls.training.losses import lmls_loss
 from lmls.training.optim import adam
 from lmls.training.run import TrainingRun, TrainResult, check_batch
 from lmls.training.sampler import Batch, TransitionSampler
-from lmls.training.trunk_features import TrunkFeatures
 
 __all__ = ["train"]
 

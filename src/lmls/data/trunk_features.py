@@ -1,4 +1,4 @@
-"""Trunk features of dataset frames, for every trainer (LMLS and the baselines).
+"""Trunk features of dataset frames, for every trainer (LMLS and the baselines) and the distance-only planner.
 
 `TrunkFeatures` gives features(frames) -> (B, F): frozen mode looks them up in
 the `TrunkFeatureCache` (one random augmented view per sample in training, the

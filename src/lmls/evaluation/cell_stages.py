@@ -1,0 +1,136 @@
+"""The stages of one bench cell, each in a folder of `--work` named by what it holds, so a new setting is a new
+folder and a finished stage is reused: the cell's dataset, its trunk, the run its method evaluates and the
+evaluation. `lmls.evaluation.stages` does the work; this module decides what each stage is given.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from lmls.evaluation.bench_folder import evaluation_protocol
+from lmls.evaluation.suites import PAPER_TASKS, RELATED, Cell
+from lmls.methods import METHODS
+from lmls.models.config import EncoderConfig, TrunkWeights
+from lmls.training.config import AugmentConfig, PretrainConfig, RunConfig
+from lmls.training.presets import apply_preset, set_fields
+
+if TYPE_CHECKING:
+    from lmls.evaluation.bench import Bench, BenchConfig
+
+__all__ = ["dataset", "digest", "evaluate", "file_digest", "sim_task", "train", "trunk"]
+
+
+def digest(value: object) -> str:
+    return hashlib.sha1(json.dumps(value, sort_keys=True, default=str).encode()).hexdigest()[:8]
+
+
+def file_digest(path: Path) -> str:
+    """The first 16 hex digits of the file's SHA-1: a rebuilt trunk is the same file if these are."""
+    return hashlib.sha1(path.read_bytes()).hexdigest()[:16]
+
+
+def _tilt_tag(config: BenchConfig) -> str:
+    return f"-tilt{config.tilt:g}" if config.tilt else ""
+
+
+def sim_task(config: BenchConfig, task: str) -> str:
+    """The registered task a suite's task runs on: the paper's push is --push-task, the others themselves."""
+    return config.push_task if task == "push" else task
+
+
+def dataset(bench: Bench, task: str, demos: int) -> Path:
+    from lmls.envs.metaworld_tasks import TASKS
+    from lmls.envs.sim_camera import SimCameraConfig
+    from lmls.evaluation.stages import collect_stage
+    from lmls.sources.collect import CollectConfig
+
+    config, size = bench.config, bench.budget.image_size
+    task = sim_task(config, task)
+    revision = TASKS.get(task).revision
+    tag = _tilt_tag(config) + (f"-r{revision}" if revision else "")  # a new revision of the experts: new data
+    out = config.work / "data" / f"{task}-{demos}-{size}px{tag}"
+    camera = SimCameraConfig(image_size=size, tilt=config.tilt)
+    return collect_stage(
+        CollectConfig(task=task, episodes=demos, out=out, camera=camera, overwrite=True, progress=config.progress)
+    )
+
+
+def trunk(bench: Bench, cell: Cell) -> tuple[TrunkWeights, Path | None]:
+    """The trunk weights of a cell: (kind, local file or None)."""
+    from lmls.evaluation.stages import pretrain_stage
+
+    config, budget = bench.config, bench.budget
+    if cell.representation == "random":
+        return TrunkWeights.RANDOM, None
+    if cell.representation == "file":
+        return config.weights, config.weights_path
+    held_out = {cell.task, RELATED.get(cell.task, cell.task)}
+    others = [t for t in PAPER_TASKS if t not in held_out]  # never the cell's own task (or its relative)
+    name = "+".join(others) + f"-{budget.pretrain_demos}demos-{budget.pretrain_steps}steps-{budget.image_size}px"
+    out = config.work / "trunks" / (name + _tilt_tag(config))
+    if not (out / "trunk.safetensors").is_file():
+        datasets = [dataset(bench, task, budget.pretrain_demos) for task in others]
+        pretrain_stage(
+            PretrainConfig(
+                datasets=datasets,
+                out=out,
+                steps=budget.pretrain_steps,
+                stride=config.stride,
+                progress=config.progress,
+                augment=AugmentConfig(input_size=min(128, budget.image_size)),
+            )
+        )
+    return TrunkWeights.LMLS, out / "trunk.safetensors"
+
+
+def train(bench: Bench, cell: Cell, dataset: Path) -> tuple[Path, int]:
+    """Trains the run the cell's method evaluates (or resumes or reuses it): `stages.train_stage`'s result.
+
+    The run's folder is named by its method, seed and a digest of what it is (trunk, augmentation, data and the
+    settings its method's budget names), so a new budget is a new run."""
+    from lmls.evaluation.stages import train_stage
+
+    config = bench.config
+    method = METHODS.get(cell.method).evaluates or cell.method
+    entry = METHODS.get(method)
+    weights, path = trunk(bench, cell)
+    encoder = EncoderConfig(weights=weights, weights_path=path, pool_grid=config.pool_grid)
+    augment = AugmentConfig(input_size=min(128, bench.budget.image_size))
+    identity = {"dataset": dataset, "stride": config.stride, "seed": cell.seed}
+    sizes = {name: bench.setting(field) for name, field in entry.budget.items()}
+    budget = {name.rsplit(".", 1)[-1]: value for name, value in sizes.items()}
+    settings = {"method": method, "encoder": asdict(encoder), "augment": asdict(augment), **identity, **budget}
+    out = config.work / "runs" / f"{dataset.name}-{method}-s{cell.seed}-{digest(settings)}"
+    # The cpu preset, the method's own settings (lmls-nodyn's loss), its budget, then the bench's run settings.
+    preset = apply_preset(entry.config(run=RunConfig(dataset=dataset)), "cpu")
+    run = {f"run.{k}": v for k, v in identity.items()} | {"run.out": out, "run.progress": config.progress}
+    run |= {"run.encoder": encoder, "run.augment": augment}
+    return train_stage(set_fields(preset, {**entry.overrides, **sizes, **run}))
+
+
+def evaluate(bench: Bench, cell: Cell, checkpoint: Path) -> dict:
+    from lmls.evaluation.config import EvalConfig
+    from lmls.evaluation.stages import evaluate_stage
+
+    config, budget = bench.config, bench.budget
+    settings = {"episodes": budget.episodes, "max_steps": budget.max_steps, "checkpoint": str(checkpoint)}
+    settings |= {"protocol": evaluation_protocol()}  # evaluations under other lmls eval defaults are not reused
+    task = sim_task(config, cell.task)
+    name = f"{task}-{cell.demos}-{cell.method}-{cell.representation}-s{cell.seed}-{digest(settings)}"
+    return evaluate_stage(
+        EvalConfig(
+            checkpoint=checkpoint,  # the camera (with its tilt) is the one the checkpoint's data was collected with
+            task=task,
+            episodes=budget.episodes,
+            max_steps=budget.max_steps,
+            controller=METHODS.get(cell.method).controller,  # None: the checkpoint's own
+            out=config.work / "evals" / name,
+            videos=1,
+            workers=budget.workers,
+            progress=config.progress,
+        )
+    )
