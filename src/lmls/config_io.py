@@ -18,7 +18,7 @@ from typing import Any, TypeVar
 
 from lmls import __version__
 
-__all__ = ["config_record", "config_to_dict", "flat_config", "save_config"]
+__all__ = ["config_record", "config_to_dict", "differing_settings", "flat_config", "flatten", "save_config"]
 
 T = TypeVar("T")
 
@@ -100,3 +100,26 @@ def flat_config(cls: type[T], **values: Any) -> T:
     if unknown:
         raise TypeError(f"{cls.__name__} has no field {', '.join(unknown)}; fields: {', '.join(sorted(known))}")
     return _build(cls, dict(values))
+
+
+def flatten(value: dict, prefix: str = "") -> dict[str, Any]:
+    """A nested dict (a config as JSON) with dotted keys: {"run": {"seed": 0}} -> {"run.seed": 0}."""
+    out: dict[str, Any] = {}
+    for key, item in value.items():
+        out |= flatten(item, f"{prefix}{key}.") if isinstance(item, dict) else {f"{prefix}{key}": item}
+    return out
+
+
+def differing_settings(
+    saved: dict, current: dict, defaults: dict, skip: tuple[str, ...] = ()
+) -> list[tuple[str, Any, Any]]:
+    """(dotted name, saved value, current value) of each setting of `current` that `saved` (both configs as
+    dicts) holds otherwise. A setting `saved` lacks (an option added to lmls since) counts as its default, which
+    is what the saved run was made with. Names in `skip`, and the fields under them, are not compared."""
+    saved, default = flatten(saved), flatten(defaults)
+    skipped = lambda key: any(key == s or key.startswith(f"{s}.") for s in skip)  # noqa: E731
+    return [
+        (key, saved.get(key, default.get(key)), value)
+        for key, value in flatten(current).items()
+        if not skipped(key) and saved.get(key, default.get(key)) != value
+    ]

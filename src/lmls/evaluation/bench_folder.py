@@ -36,17 +36,11 @@ def evaluation_protocol() -> dict[str, Any]:
     """How `lmls eval` runs every cell beyond its episodes and steps: its defaults for the starts' base seed, the
     planner, IBC's inference and the executor, flattened (planner.grid, ...). They enter each evaluation's cache
     key and the folder's identity, so evaluations under other defaults are neither reused nor mixed."""
-    from lmls.config_io import config_to_dict
+    from lmls.config_io import config_to_dict, flatten
     from lmls.evaluation.config import EvalConfig
 
-    def flat(value: dict, prefix: str = "") -> dict[str, Any]:
-        out: dict[str, Any] = {}
-        for k, v in value.items():
-            out |= flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v}
-        return out
-
     defaults = config_to_dict(EvalConfig(checkpoint=Path(".")))
-    return flat({k: v for k, v in defaults.items() if k not in _PER_CELL})
+    return flatten({k: v for k, v in defaults.items() if k not in _PER_CELL})
 
 
 # Version 1 (no protocol_version field) left out settings whose values its runs all shared: the paper's push on

@@ -21,7 +21,7 @@ import shutil
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from lmls.config_io import config_to_dict
+from lmls.config_io import config_to_dict, differing_settings
 from lmls.methods import METHODS
 
 if TYPE_CHECKING:
@@ -37,20 +37,6 @@ _HOW = ("out", "progress", "overwrite")
 """CollectConfig fields that say where and how a collection reports, not what it collects."""
 
 
-def _flat(value: dict, prefix: str = "") -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for key, item in value.items():
-        out |= _flat(item, f"{prefix}{key}.") if isinstance(item, dict) else {f"{prefix}{key}": item}
-    return out
-
-
-def _same_settings(have: dict, wanted: dict, defaults: dict, how: tuple[str, ...]) -> bool:
-    """Whether a saved config (`have`) is `wanted`'s, field by field at every depth, leaving out the `how` fields;
-    a field the saved one lacks (an option added to lmls since) must be at its default, which is what it ran with."""
-    have, defaults = _flat(have), _flat(defaults)
-    return all(have.get(k, defaults.get(k)) == v for k, v in _flat(wanted).items() if k.split(".")[0] not in how)
-
-
 def collected_as(dataset: Path, wanted: CollectConfig) -> bool:
     """Whether `dataset` holds demonstrations collected with `wanted`'s settings (how it reported aside)."""
     from lmls.sources.collect import CollectConfig
@@ -59,7 +45,7 @@ def collected_as(dataset: Path, wanted: CollectConfig) -> bool:
     if not (dataset / "meta" / "info.json").is_file() or not saved.is_file():
         return False
     have = json.loads(saved.read_text())["config"]
-    return _same_settings(have, config_to_dict(wanted), config_to_dict(CollectConfig()), _HOW)
+    return not differing_settings(have, config_to_dict(wanted), config_to_dict(CollectConfig()), _HOW)
 
 
 def collect_stage(config: CollectConfig) -> Path:
@@ -118,7 +104,7 @@ def evaluate_stage(config: EvalConfig) -> dict:
     if saved.is_file():
         have = json.loads(saved.read_text()).get("config", {})
         defaults = config_to_dict(EvalConfig(checkpoint=config.checkpoint))
-        if not _same_settings(have, config_to_dict(config), defaults, ("progress", "workers", "out")):
+        if differing_settings(have, config_to_dict(config), defaults, ("progress", "workers", "out")):
             shutil.rmtree(config.out)
     if not saved.is_file():
         evaluate(config)

@@ -23,6 +23,7 @@ from pathlib import Path
 import torch
 from safetensors.torch import save_file
 
+from lmls.config_io import differing_settings
 from lmls.errors import ConfigError
 from lmls.models.checkpoint import CANDIDATES_KEY, last_checkpoint, migrate_config
 
@@ -115,13 +116,6 @@ def load_training_state(path: Path) -> dict | None:
     return torch.load(file, map_location="cpu", weights_only=True)
 
 
-def _flat(value: dict, prefix: str = "") -> dict[str, object]:
-    out: dict[str, object] = {}
-    for key, item in value.items():
-        out |= _flat(item, f"{prefix}{key}.") if isinstance(item, dict) else {f"{prefix}{key}": item}
-    return out
-
-
 def check_resumable(
     run_dir: Path, method: str, current: dict, defaults: dict, operational: tuple[str, ...]
 ) -> dict | None:
@@ -139,11 +133,10 @@ def check_resumable(
     saved_method = record.get("method", "lmls")
     if saved_method != method:
         raise ConfigError(f"{run_dir}: holds a {saved_method} run, not {method}; choose another --out")
-    saved, now, default = _flat(migrate_config(record["config"], method)), _flat(current), _flat(defaults)
+    saved = migrate_config(record["config"], method)
     different = [
-        f"{key.rsplit('.', 1)[-1]} (saved {saved.get(key, default.get(key))!r}, now {value!r})"
-        for key, value in now.items()
-        if not key.startswith(operational) and saved.get(key, default.get(key)) != value
+        f"{key.rsplit('.', 1)[-1]} (saved {was!r}, now {now!r})"
+        for key, was, now in differing_settings(saved, current, defaults, operational)
     ]
     if different:
         raise ConfigError(
