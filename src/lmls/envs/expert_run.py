@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-__all__ = ["SettleAfterSolved", "expert_finished"]
+__all__ = ["SettleAfterSolved", "expert_finished", "run_expert"]
 
 
 def expert_finished(task: Any) -> bool:
@@ -29,3 +29,16 @@ class SettleAfterSolved:
         if step.success and self.solved_at is None and expert_finished(self.task):
             self.solved_at = self.steps
         return self.solved_at is not None and self.steps - self.solved_at >= self.settle_steps
+
+
+def run_expert(task: Any, seed: int, max_steps: int, settle_steps: int) -> bool:
+    """Runs the task's expert from the start of `seed` without rendering until `SettleAfterSolved` ends it (or
+    `max_steps` pass); returns whether the last step solved the task. The task is left in the final state, for
+    the caller to render its goal view."""
+    task.reset(seed)
+    end, step = SettleAfterSolved(task, settle_steps), None
+    for _ in range(max_steps):
+        step = task.step(task.expert_action(), render=False)
+        if end.over(step):
+            break
+    return bool(step is not None and step.success)

@@ -21,7 +21,7 @@ import numpy as np
 
 from lmls import geometry
 from lmls.envs.carry_expert import CarryExpert, CorrectingExpert
-from lmls.envs.expert_run import SettleAfterSolved
+from lmls.envs.expert_run import run_expert
 from lmls.envs.obstacle_push import ObstacleExpert, centre_the_wall
 from lmls.envs.sim_camera import SimCameraConfig, apply_camera_config, load_triton_before_mesa, make_renderer
 from lmls.errors import SourceError
@@ -254,13 +254,8 @@ class SimTask:
         """(goal image, solved): runs the expert from the configuration of `seed` without
         rendering until the task is solved (and the expert finished), then `settle_steps` more,
         and renders the final view."""
-        self.reset(seed)
-        end, step = SettleAfterSolved(self, settle_steps), None
-        for _ in range(max_steps):
-            step = self.step(self.expert_action(), render=False)
-            if end.over(step):
-                break
-        return self.render(), bool(step is not None and step.success)
+        solved = run_expert(self, seed, max_steps, settle_steps)
+        return self.render(), solved
 
     def select_expert(self, k: int) -> str:
         """Uses expert k mod n from now on (tasks with several experts, e.g. left and right); returns its name."""

@@ -28,7 +28,7 @@ from lmls.arm.motion import plan_step, setpoints
 from lmls.arm.panda_scene import ARM_JOINTS, FLANGE_SITE, HOME_JOINTS, PandaSceneConfig
 from lmls.arm.protocol import UnreachablePoseError
 from lmls.arm.safety import SafetyFilter, SafetyLimits
-from lmls.envs.expert_run import SettleAfterSolved
+from lmls.envs.expert_run import run_expert
 from lmls.envs.sim_camera import SimCameraConfig
 from lmls.errors import ConfigError
 
@@ -166,13 +166,8 @@ class KnobTask:
         return self.expert.action(self)
 
     def expert_goal(self, seed: int, max_steps: int, settle_steps: int = 2) -> tuple[np.ndarray, bool]:
-        self.reset(seed)
-        end, step = SettleAfterSolved(self, settle_steps), None
-        for _ in range(max_steps):
-            step = self.step(self.expert_action(), render=False)
-            if end.over(step):
-                break
-        return self.arm.read(), bool(step is not None and step.success)
+        solved = run_expert(self, seed, max_steps, settle_steps)
+        return self.arm.read(), solved
 
     # --- acting --------------------------------------------------------------------------------
 
