@@ -27,7 +27,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 def bench_collect(out: Path, episodes: int, image_size: int) -> dict[str, float]:
     from lmls.envs.metaworld_tasks import SimTask
     from lmls.envs.sim_camera import SimCameraConfig
-    from lmls.sources.collect import CollectConfig, collect, episode_seed, record_episode
+    from lmls.envs.starts import episode_seed
+    from lmls.sources.collect import CollectConfig, collect, record_episode
 
     camera = SimCameraConfig(image_size=image_size)
     with SimTask("push", camera) as task:

@@ -1,4 +1,4 @@
-"""The levers of push success, each measured with `lmls` commands on the same held-out starts.
+"""The levers of push success, each measured with `lmls` commands on the validation starts.
 
     python benchmarks/bench_levers.py --cells rand-frozen grid4-frozen --episodes 50
     python benchmarks/bench_levers.py --list
@@ -6,9 +6,10 @@
 A cell is a dataset (an `lmls collect` command), a training run (`lmls train`)
 and an evaluation (`lmls eval`), each written under --work and skipped when it
 is already complete, so cells share datasets and runs and a rerun only does
-what is missing. Evaluation starts are always base seed 1000, episode k drawn
-from SeedSequence([1000, k]): the first 20 starts of a 50-episode cell are the
-starts of a 20-episode one. Results (one record per cell, with the commands)
+what is missing. Levers are chosen on the val starts (--split val, the default:
+base seed 1000, episode k drawn from SeedSequence([1000, k]), so the first 20
+starts of a 50-episode cell are the starts of a 20-episode one); --split test
+exists to report a chosen configuration once, never to choose one. Results (one record per cell, with the commands)
 go to --out as JSON and a markdown table.
 """
 
@@ -271,7 +272,9 @@ def run_key(cell: Cell) -> str:
     return f"{key}-{cell.revision}" if cell.revision else key
 
 
-def run_cell(name: str, cell: Cell, work: Path, episodes: int, max_steps: int, workers: int) -> dict[str, object]:
+def run_cell(
+    name: str, cell: Cell, work: Path, episodes: int, max_steps: int, workers: int, split: str, goal: str
+) -> dict[str, object]:
     log = work / "logs" / f"{name}.log"
     dataset = work / "data" / cell.dataset
     commands = []
@@ -291,8 +294,9 @@ def run_cell(name: str, cell: Cell, work: Path, episodes: int, max_steps: int, w
     if not (last.is_file() and json.loads(last.read_text())["epoch"] >= epochs):
         lmls(["train", *train], log)
     checkpoint = run / "checkpoints" / cell.checkpoint
-    out = work / "evals" / f"{name}-{episodes}"
+    out = work / "evals" / f"{name}-{episodes}-{split}-{goal}"
     evaluate = [str(checkpoint), "--task", cell.task, "--episodes", str(episodes), "--max-steps", str(max_steps)]
+    evaluate += ["--split", split, "--goal", goal]
     evaluate += [*cell.planner, "--workers", str(workers), "--out", str(out), "--no-progress"]
     commands.append("lmls eval " + shlex.join(evaluate))
     if not (out / "eval_info.json").is_file():
@@ -308,7 +312,10 @@ def run_cell(name: str, cell: Cell, work: Path, episodes: int, max_steps: int, w
         "successes": info["successes"],
         "success_rate": info["success_rate"],
         "ci95": info["ci95"],
+        "successes_any": info["successes_any"],
         "task": cell.task,
+        "split": info["split"],
+        "goal": info["goal"],
         "eval_base_seed": info["seeds"]["base_seed"],
         "max_steps": max_steps,
         "executor": info.get("executor", "command"),  # evaluations older than the servo used one command
@@ -324,15 +331,17 @@ def run_cell(name: str, cell: Cell, work: Path, episodes: int, max_steps: int, w
 
 def markdown(rows: list[dict[str, object]]) -> str:
     lines = [
-        "| cell | lever | successes | rate | 95% CI | val top-1 | epoch |",
-        "|---|---|---|---|---|---|---|",
+        "| cell | lever | starts, goals | success_end | rate | 95% CI | success_any | val top-1 | epoch |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         low, high = r["ci95"]
         top1 = "—" if r["val_top1"] is None else f"{r['val_top1']:.2f}"
+        protocol = f"{r.get('split', 'val')}, {r.get('goal', 'replica')}"  # records made before both were options
+        anywhere = r.get("successes_any", r["successes"] if "split" not in r else "—")
         lines.append(
-            f"| {r['cell']} | {r['lever']} | {r['successes']}/{r['episodes']} | {r['success_rate']:.0%} | "
-            f"{low:.0%}–{high:.0%} | {top1} | {r['checkpoint_epoch']} |"
+            f"| {r['cell']} | {r['lever']} | {protocol} | {r['successes']}/{r['episodes']} | {r['success_rate']:.0%} | "
+            f"{low:.0%}–{high:.0%} | {anywhere} | {top1} | {r['checkpoint_epoch']} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -344,6 +353,18 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=20, help="evaluation episodes per cell")
     parser.add_argument("--max-steps", type=int, default=150, help="controller steps per episode")
     parser.add_argument("--workers", type=int, default=2, help="evaluation processes")
+    parser.add_argument(
+        "--split",
+        choices=("val", "test"),
+        default="val",
+        help="evaluation starts: val to choose levers on, test to report",
+    )
+    parser.add_argument(
+        "--goal",
+        choices=("independent", "replica", "perturbed"),
+        default="independent",
+        help="goal images (lmls eval --goal)",
+    )
     parser.add_argument("--work", type=Path, default=Path("runs/levers"), help="datasets, runs and evals")
     parser.add_argument("--out", type=Path, default=Path("results/levers.json"))
     args = parser.parse_args()
@@ -356,12 +377,12 @@ def main() -> None:
         raise SystemExit(f"unknown cells {unknown}; valid: {', '.join(CELLS)}")
     os.environ.setdefault("MUJOCO_GL", "egl")
     previous = json.loads(args.out.read_text())["cells"] if args.out.is_file() else []
-    rows = {(r["cell"], r["episodes"]): r for r in previous}
+    rows = {(r["cell"], r["episodes"], r.get("split", "val"), r.get("goal", "replica")): r for r in previous}
     for name in args.cells:
         started = time.perf_counter()
-        row = run_cell(name, CELLS[name], args.work, args.episodes, args.max_steps, args.workers)
+        row = run_cell(name, CELLS[name], args.work, args.episodes, args.max_steps, args.workers, args.split, args.goal)
         row["wall_seconds"] = time.perf_counter() - started
-        rows[(name, row["episodes"])] = row
+        rows[(name, row["episodes"], args.split, args.goal)] = row
         print(markdown([row]).splitlines()[-1], flush=True)
         args.out.parent.mkdir(parents=True, exist_ok=True)
         record = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count()}, "cells": list(rows.values())}

@@ -54,7 +54,9 @@ def test_smoke_suite_runs_every_method_on_the_same_starts_then_resumes(tmp_path:
         ("bc", "obstacle-push", "pretrain"),
     }
     for run in runs:
-        assert run["episodes"] == 2 and run["eval_base_seed"] == 1000 and 0 <= run["successes"] <= 2
+        assert run["episodes"] == 2 and run["eval_base_seed"] == 2000 and run["eval_split"] == "test"
+        assert 0 <= run["success_end"] <= 2 and 0 <= run["success_any"] <= 2 and len(run["outcomes_end"]) == 2
+        assert run["eval_goal"] == "independent" and run["goal_camera_offset_cm"] >= 0
         info = json.loads((Path(run["eval_dir"]) / "eval_info.json").read_text())
         assert [r["seed"] for r in info["records"]] == [r["seed"] for r in first_records(runs)]  # identical starts
         assert info["controller"] == {"lmls-nodyn": "lmls", "distance-only": "neighbours"}.get(
@@ -112,15 +114,20 @@ def test_a_folder_of_protocol_version_1_is_refused_until_migrated_then_checked_a
     old = {k: v for k, v in _identity(config).items() if not k.startswith("evaluation.")}
     del old["push_task"], old["tilt"]  # what bench_config.json held before the two fields existed
     (out / "bench_config.json").write_text(json.dumps(old))
-    with pytest.raises(ConfigError, match=r"protocol version 1, and this lmls writes version 2; .* --migrate"):
+    with pytest.raises(ConfigError, match=r"protocol version 1, and this lmls writes version 3; .* --migrate"):
         _check_folder(out, config)
-    assert migrate_folder(out).endswith("migrated from protocol version 1 to 2")
+    assert migrate_folder(out).endswith("migrated from protocol version 1 to 3")
     migrated = json.loads((out / "bench_config.json").read_text())
-    assert migrated["protocol_version"] == PROTOCOL_VERSION and migrated["evaluation.seed"] == 1000
+    assert migrated["protocol_version"] == PROTOCOL_VERSION and migrated["split"] == "val"
+    assert migrated["goal"] == "replica" and "evaluation.seed" not in migrated  # seed 1000 is the val split
     assert migrate_folder(out).endswith("nothing to migrate")
-    with pytest.raises(ConfigError, match=r"push_task='push' \(now 'push-correct'\), tilt=0.0 \(now 15.0\)"):
+    with pytest.raises(
+        ConfigError,
+        match=r"goal='replica' \(now 'independent'\), push_task='push' \(now 'push-correct'\), "
+        r"split='val' \(now 'test'\), tilt=0.0 \(now 15.0\)",
+    ):
         _check_folder(out, config)
-    old_values = replace(config.config, push_task="push", tilt=0.0)
+    old_values = replace(config.config, push_task="push", tilt=0.0, split="val", goal="replica")
     _check_folder(out, resolve(old_values))  # accepted: the values its runs were made with
     assert json.loads((out / "bench_config.json").read_text())["push_task"] == "push"
 
@@ -145,7 +152,8 @@ def test_other_evaluation_defaults_are_refused_by_the_folder_and_get_their_own_e
     config = resolve(BenchConfig("smoke", out=out, work=tmp_path / "work"))
     _check_folder(out, config)
     saved = json.loads((out / "bench_config.json").read_text())
-    assert saved["evaluation.seed"] == 1000 and saved["evaluation.planner.gripper_threshold"] == 0.5
+    assert saved["split"] == "test" and saved["goal"] == "independent"
+    assert saved["evaluation.planner.gripper_threshold"] == 0.5 and "evaluation.split" not in saved
 
     evaluated: list[Path] = []
 
@@ -163,6 +171,7 @@ def test_other_evaluation_defaults_are_refused_by_the_folder_and_get_their_own_e
     cell_stages.evaluate(config, cell, checkpoint)  # cached
     budget = config.budget
     key = {"episodes": budget.episodes, "max_steps": budget.max_steps, "checkpoint": str(checkpoint)}
+    key |= {"split": "test", "goal": "independent", "goal_offset": [1.0, 2.0]}
     assert len(evaluated) == 1 and evaluated[0].name.endswith(digest(key | {"protocol": evaluation_protocol()}))
 
     changed = evaluation_protocol() | {"planner.gripper_threshold": 0.7}  # as if lmls eval's default changed
@@ -232,6 +241,30 @@ def test_cell_filters_choose_cells_and_refuse_names_the_suite_lacks() -> None:
         select_cells(resolve(BenchConfig("scaling", train_seeds=(3,))))
 
 
+def fake_evaluation(successes: int, episodes: int, eval_dir: Path) -> dict:
+    """What cell_stages.evaluate returns, for an evaluation whose first `successes` episodes ended solved (and
+    one more solved at some step)."""
+    records = [
+        {"success_end": k < successes, "success_any": k <= successes, "seed": k, "episode": k} for k in range(episodes)
+    ]
+    return {
+        "episodes": episodes,
+        "successes": successes,
+        "success_rate": successes / episodes,
+        "ci95": [0.1, 0.9],
+        "successes_any": sum(r["success_any"] for r in records),
+        "split": "test",
+        "goal": "independent",
+        "goal_camera_offset_cm": 1.0,
+        "goal_camera_offset_deg": 0.0,
+        "goal_fallbacks": 0,
+        "seeds": {"base_seed": 2000},
+        "eval_dir": str(eval_dir),
+        "seconds": 1.0,
+        "records": records,
+    }
+
+
 def first_records(runs: list[dict]) -> list[dict]:
     return json.loads((Path(runs[0]["eval_dir"]) / "eval_info.json").read_text())["records"]
 
@@ -281,10 +314,16 @@ def test_tables_follow_the_papers_layout(tmp_path: Path) -> None:
             "demos": 100,
             "representation": representation,
             "seeds": [0],
+            "rule": "success_end",
+            "per_seed": [successes],
+            "per_seed_any": [successes + 1],
             "episodes": 20,
             "successes": successes,
             "rate": successes / 20,
             "ci95": [0.1, 0.5],
+            "success_any": successes + 1,
+            "rate_any": (successes + 1) / 20,
+            "ci95_any": [0.2, 0.6],
             "seed_rate_mean": successes / 20,
             "seed_rate_std": 0.0,
             **extra,
@@ -293,21 +332,31 @@ def test_tables_follow_the_papers_layout(tmp_path: Path) -> None:
     base = REPORT_BASE | {"finished_cells": 3}
     write_report(tmp_path, {**base, "suite": "table1", "aggregates": [row("lmls", "push", 9), row("bc", "push", 4)]})
     tables = (tmp_path / "tables.md").read_text()
-    assert "| Pushing | 9/20 (45%, 10–50) (85%) | 4/20 (20%, 10–50) (70%) | — (70%) | — (65%) | — (—) |" in tables
+    assert "| Pushing | 45% (10–50) (85%) | 20% (10–50) (70%) | — (70%) | — (65%) | — (—) |" in tables
+    assert "| LMLS | push | 100 | pretrain | 1 | 9 of 20 | 45% | 10–50% | 10 of 20 | 50% | 20–60% |" in tables
     sides = {"left": 5, "right": 4, "neither": 11, "goal_side": 6}
     write_report(tmp_path, {**base, "suite": "multimodal", "aggregates": [row("bc", "obstacle-push", 2, sides=sides)]})
-    assert "| BC | 2/20 (10%, 10–50) (0%) | 5 / 4 / 11 | 6 |" in (tmp_path / "tables.md").read_text()
+    assert "| BC | 10% (10–50) (0%) | 5 / 4 / 11 | 6 |" in (tmp_path / "tables.md").read_text()
     ablation = [row("lmls", "push", 9), row("lmls", "push", 5, "random"), row("distance-only", "push", 3)]
     write_report(tmp_path, {**base, "suite": "ablation", "aggregates": ablation})
     assert (
-        "| Pushing | 9/20 (45%, 10–50) (90%) | 5/20 (25%, 10–50) (40%) | — (60%) | 3/20 (15%, 10–50) (60%) |"
+        "| Pushing | 45% (10–50) (90%) | 25% (10–50) (40%) | — (60%) | 15% (10–50) (60%) |"
         in (tmp_path / "tables.md").read_text()
     )
     # scaling: a curve over demo counts beside a method with one run (drawn as an error bar, not a band)
     scaling = [row("lmls", "push", 9) | {"demos": d} for d in (50, 100)] + [row("bc", "push", 4)]
     write_report(tmp_path, {**base, "suite": "scaling", "aggregates": scaling})
-    assert "| 50 | 9/20 (45%, 10–50) (70%) | — (50%) | — (40%) |" in (tmp_path / "tables.md").read_text()
+    assert "| 50 | 45% (10–50) (70%) | — (50%) | — (40%) |" in (tmp_path / "tables.md").read_text()
     assert (tmp_path / "success_vs_demos.png").stat().st_size > 0
+    # runs made before success_end was recorded report success_any, marked so
+    old = row("lmls", "push", 9) | {"rule": "success_any", "rate": 0.5, "per_seed": [10]}
+    write_report(tmp_path, {**base, "suite": "table1", "aggregates": [old]})
+    tables = (tmp_path / "tables.md").read_text()
+    assert "| Pushing | 50% (10–50) any (85%) |" in tables and "| 1 | not recorded | — | — | 10 of 20 |" in tables
+    comparison = {"task": "push", "demos": 100, "representation": "pretrain", "method": "lmls", "versus": "bc"}
+    comparison |= {"difference": 0.25, "ci95": [0.05, 0.45], "verdict": "better", "seeds": [1, 1], "starts": 20}
+    write_report(tmp_path, {**base, "suite": "table1", "aggregates": [old], "comparisons": [comparison]})
+    assert "| push | 100 | pretrain | BC | +25 | +5 to +45 | LMLS better |" in (tmp_path / "tables.md").read_text()
 
 
 def test_runs_of_one_group_on_different_files_are_listed(tmp_path: Path) -> None:
@@ -351,19 +400,13 @@ def test_two_invocations_filling_one_folder_keep_each_others_runs(tmp_path: Path
     def evaluate(resolved: bench.Bench, cell: Cell, checkpoint: Path) -> dict:
         if cell.method == "lmls":  # meanwhile a second invocation (the bc slice) records its run in the folder
             run_bench(replace(resolved.config, methods=("bc",)))
-        successes = {"lmls": 3, "bc": 1}[cell.method]
-        return {"episodes": 4, "successes": successes, "success_rate": successes / 4, "ci95": [0.1, 0.9]} | {
-            "seeds": {"base_seed": 1000},
-            "eval_dir": str(tmp_path / "eval"),
-            "seconds": 1.0,
-            "records": [],
-        }
+        return fake_evaluation({"lmls": 3, "bc": 1}[cell.method], 4, tmp_path / "eval")
 
     monkeypatch.setattr(cell_stages, "evaluate", evaluate)
     config = BenchConfig("table1", out=tmp_path / "results", tasks=("push",), methods=("lmls",), seeds=1)
     run_bench(replace(config, progress=False))
     record = json.loads((tmp_path / "results" / "results.json").read_text())
-    assert sorted((r["method"], r["successes"]) for r in record["runs"]) == [("bc", 1), ("lmls", 3)]
+    assert sorted((r["method"], r["success_end"]) for r in record["runs"]) == [("bc", 1), ("lmls", 3)]
     assert record["finished_cells"] == 2 and record["suite_cells"] == 5 * 4 * 3  # the suite's default 3 seeds
 
 
@@ -378,8 +421,7 @@ def test_a_run_on_a_trunk_rebuilt_differently_is_warned_about(tmp_path: Path, mo
     monkeypatch.setattr(cell_stages, "train", lambda config, cell, dataset: (tmp_path / f"{cell.method}{cell.seed}", 0))
     monkeypatch.setattr(cell_stages, "trunk", trunk)
     monkeypatch.setattr("lmls.data.inspect.digest", lambda root: {"data": "stub", "videos": "stub"})
-    evaluation = {"episodes": 4, "successes": 1, "success_rate": 0.25, "ci95": [0.1, 0.9], "seconds": 1.0}
-    evaluation |= {"seeds": {"base_seed": 1000}, "eval_dir": str(tmp_path / "eval"), "records": []}
+    evaluation = fake_evaluation(1, 4, tmp_path / "eval")
     monkeypatch.setattr(cell_stages, "evaluate", lambda config, cell, checkpoint: evaluation)
     caplog.set_level(logging.WARNING, logger="lmls.evaluation.bench")
     config = BenchConfig("table1", out=tmp_path / "results", tasks=("push",), methods=("bc",), seeds=2)

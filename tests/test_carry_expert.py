@@ -8,7 +8,7 @@ import pytest
 from lmls.envs.carry_expert import GRIPPED_OPENING, TIGHT_XY
 from lmls.envs.metaworld_tasks import SimTask
 from lmls.envs.sim_camera import SimCameraConfig
-from lmls.sources.collect import episode_seed
+from lmls.envs.starts import episode_seed
 
 
 def hand_motion_while_gripping(task: SimTask, seed: int, steps: int = 300) -> tuple[bool, float]:

@@ -15,8 +15,9 @@ from lmls.data.dataset import EpisodeDataset
 from lmls.data.inspect import digest
 from lmls.envs.metaworld_tasks import TASKS, SimTask, make_sim_task
 from lmls.envs.sim_camera import SimCameraConfig, TableTexture
+from lmls.envs.starts import episode_seed
 from lmls.errors import SourceError, UnknownNameError
-from lmls.sources.collect import CollectConfig, collect, episode_seed, record_episode
+from lmls.sources.collect import CollectConfig, collect, record_episode
 
 
 def push_config(out: Path) -> CollectConfig:

@@ -226,7 +226,10 @@ def test_eval_writes_records_ci_and_videos(checkpoint: Path, tmp_path: Path) -> 
     info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
     assert info["episodes"] == 2 and len(info["records"]) == 2
     assert info["ci95"] == list(wilson_interval(info["successes"], 2))
-    assert {"seed", "success", "steps", "final_distance"} <= set(info["records"][0])
+    assert {"seed", "success_end", "success_any", "steps", "final_distance", "goal"} <= set(info["records"][0])
+    assert info["split"] == "val" and info["seeds"]["base_seed"] == 1000 and info["goal"] == "independent"
+    assert info["successes"] == sum(r["success_end"] for r in info["records"])
+    assert info["successes_any"] == sum(r["success_any"] for r in info["records"])
     assert info["records"][0]["seed"] != info["records"][1]["seed"]
     assert (tmp_path / "eval" / "rollout-000.mp4").stat().st_size > 0
     assert info["task_revision"] == 0 and info["revision_mismatch"] is None  # push's data and goals: revision 0

@@ -11,7 +11,8 @@ from lmls.envs.expert_run import expert_finished
 from lmls.envs.metaworld_tasks import SimTask
 from lmls.envs.obstacle_push import RETREAT_Z, WALL_CLEARANCE_X
 from lmls.envs.sim_camera import SimCameraConfig
-from lmls.sources.collect import CollectConfig, collect, episode_seed
+from lmls.envs.starts import episode_seed
+from lmls.sources.collect import CollectConfig, collect
 
 
 def run_expert(task: SimTask, seed: int, steps: int = 400) -> tuple[bool, float, float]:

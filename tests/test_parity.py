@@ -147,7 +147,10 @@ EVAL_LMLS_TRAIN = {
     "val_fraction": 0.5,
 }
 EVAL_BC_TRAIN = {**BC, "stride": 2, "epochs": 2, "batch_size": 16, "lr": 1e-3, "gripper_frames": None}
-EVAL = {"task": "push-correct", "episodes": 2, "seed": 1000, "max_steps": 5, "workers": 1, "trace": True}
+EVAL = {
+    **{"task": "push-correct", "episodes": 2, "split": "val", "goal": "replica"},
+    **{"max_steps": 5, "workers": 1, "trace": True},
+}
 
 
 def train_policy(config):
@@ -209,7 +212,8 @@ def build_eval(checkpoint: Path, out: Path, settings: dict[str, Any]) -> EvalCon
         checkpoint=checkpoint,
         task=s["task"],
         episodes=s["episodes"],
-        seed=s["seed"],
+        split=s["split"],
+        goal=s["goal"],
         max_steps=s["max_steps"],
         workers=s["workers"],
         trace=s["trace"],

@@ -198,9 +198,10 @@ def _run_eval(config: Any) -> None:
     result = evaluate(config)
     low, high = result.ci95
     print(
-        f"{result.controller} on {config.task}: {result.successes}/{result.episodes} successes "
-        f"({100 * result.rate:.0f}%, 95% CI {100 * low:.0f}-{100 * high:.0f}%), {result.seconds:.0f} s "
-        f"-> {result.out / 'eval_info.json'}"
+        f"{result.controller} on {config.task} ({config.split.value} starts, {config.goal.value} goals): "
+        f"{result.successes}/{result.episodes} solved at the end ({100 * result.rate:.0f}%, 95% CI "
+        f"{100 * low:.0f}-{100 * high:.0f}%), {result.successes_any}/{result.episodes} at any step, "
+        f"{result.seconds:.0f} s -> {result.out / 'eval_info.json'}"
     )
 
 
@@ -222,11 +223,10 @@ def _run_pretrain(config: Any) -> None:
 
 
 def _run_bench(config: Any) -> None:
-    from lmls.evaluation.bench import plan_bench, results_folder, run_bench
-    from lmls.evaluation.bench_folder import migrate_folder
+    from lmls.evaluation.bench import migrate, plan_bench, run_bench
 
     if config.migrate:
-        print(migrate_folder(results_folder(config)))
+        print(migrate(config))
         return
     if config.plan:
         print(plan_bench(config))

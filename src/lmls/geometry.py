@@ -52,6 +52,7 @@ __all__ = [
     "pose_to_position_quat",
     "project_to_so3",
     "quat_to_matrix",
+    "random_offset",
     "relative_transform",
     "relative_transforms",
     "robot_motion_to_camera_motion",
@@ -232,6 +233,15 @@ def from_rotation_vector(rotvec: np.ndarray, translation: np.ndarray | None = No
     rotation = _rotation().from_rotvec(rotvec.reshape(-1, 3)).as_matrix().reshape(*rotvec.shape[:-1], 3, 3)
     shift = np.zeros(rotvec.shape) if translation is None else np.asarray(translation, dtype=np.float64)
     return make_transform(rotation, shift)
+
+
+def random_offset(rng: np.random.Generator, translation: float, rotation: float) -> np.ndarray:
+    """A (4, 4) transform translating by `translation` metres along a direction uniform on the sphere and rotating
+    by `rotation` radians about an axis drawn the same way (independently)."""
+    direction, axis = rng.normal(size=(2, 3))
+    direction /= np.linalg.norm(direction)
+    axis /= np.linalg.norm(axis)
+    return from_rotation_vector(axis * rotation, direction * translation)
 
 
 def clamp_motion(motion: np.ndarray, max_translation: float, max_rotation: float) -> np.ndarray:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
+
 __all__ = ["SettleAfterSolved", "expert_finished", "run_expert"]
 
 
@@ -31,14 +33,23 @@ class SettleAfterSolved:
         return self.solved_at is not None and self.steps - self.solved_at >= self.settle_steps
 
 
-def run_expert(task: Any, seed: int, max_steps: int, settle_steps: int) -> bool:
+def run_expert(
+    task: Any, seed: int, max_steps: int, settle_steps: int, noise: float = 0.0, rng: np.random.Generator | None = None
+) -> bool:
     """Runs the task's expert from the start of `seed` without rendering until `SettleAfterSolved` ends it (or
     `max_steps` pass); returns whether the last step solved the task. The task is left in the final state, for
-    the caller to render its goal view."""
+    the caller to render its goal view. With `noise` > 0, Gaussian noise of that std drawn from `rng` is added
+    to the xyz part of every command (the expert corrects it, as a second demonstrator's hand would differ)."""
+    if noise > 0 and rng is None:
+        raise ValueError("run_expert: noise needs an rng")
     task.reset(seed)
     end, step = SettleAfterSolved(task, settle_steps), None
     for _ in range(max_steps):
-        step = task.step(task.expert_action(), render=False)
+        action = task.expert_action()
+        if noise > 0:
+            action = action.copy()
+            action[:3] = np.clip(action[:3] + rng.normal(0.0, noise, size=3), -1.0, 1.0)
+        step = task.step(action, render=False)
         if end.over(step):
             break
     return bool(step is not None and step.success)

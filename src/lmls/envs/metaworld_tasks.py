@@ -13,7 +13,7 @@ import importlib
 import os
 import warnings
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import partial
 from typing import Any
 
@@ -23,7 +23,13 @@ from lmls import geometry
 from lmls.envs.carry_expert import CarryExpert, CorrectingExpert
 from lmls.envs.expert_run import run_expert
 from lmls.envs.obstacle_push import ObstacleExpert, centre_the_wall
-from lmls.envs.sim_camera import SimCameraConfig, apply_camera_config, load_triton_before_mesa, make_renderer
+from lmls.envs.sim_camera import (
+    SimCameraConfig,
+    apply_camera_config,
+    load_triton_before_mesa,
+    make_renderer,
+    render_displaced,
+)
 from lmls.errors import SourceError
 from lmls.registry import Registry
 
@@ -59,6 +65,9 @@ class SimTaskSpec:
     """The simulator family, recorded as the dataset's source kind."""
     revision: int = 0
     """Bumped when the experts change what they demonstrate (lmls bench names its datasets by it)."""
+    independent_goals: bool = True
+    """Whether `lmls eval --goal independent` can make its goals with a noisy run of the expert (else it falls
+    back to `perturbed`)."""
 
 
 TASKS: Registry[SimTaskSpec] = Registry("task")
@@ -139,6 +148,9 @@ class SimStep:
     """Whether the task is solved in this state."""
     info: dict
     """Meta-World's info dict (near_object, grasp_success, obj_to_target, ...)."""
+    success_any: bool = False
+    """Whether any simulator step since the previous observation solved the task (a servo move runs several);
+    `success` is whether this state solves it."""
 
 
 class SimTask:
@@ -232,29 +244,39 @@ class SimTask:
         data = self.env.data
         hand_target = target - (pose[:3, 3] - data.body("hand").xpos)  # the camera rides rigidly on the hand
         grip = 1.0 if gripper_close else -1.0
-        step, count = None, 0
+        step, count, solved = None, 0, False
         for count in range(1, substeps + 1):  # noqa: B007 - count is the number of steps afterwards
             delta = np.clip((hand_target - data.mocap_pos[0]) / self.env.action_scale, -1.0, 1.0)
             step = self.step(np.concatenate([delta, [grip]]), render=False)
-            if step.success or np.linalg.norm(target - step.camera_pose[:3, 3]) < tolerance:
+            solved = solved or step.success
+            if np.linalg.norm(target - step.camera_pose[:3, 3]) < tolerance:
                 break
         assert step is not None
-        return SimStep(self.render(), step.camera_pose, step.state, step.reward, step.success, step.info), count
+        return replace(step, image=self.render(), success_any=solved), count
 
     def actuate_gripper(self, close: bool, steps: int) -> tuple[SimStep, int]:
         """Opens or closes the gripper over `steps` simulator steps, the hand's target held where it is."""
         command = np.array([0.0, 0.0, 0.0, 1.0 if close else -1.0])
-        step = None
+        step, solved = None, False
         for _ in range(steps):
             step = self.step(command, render=False)
+            solved = solved or step.success
         assert step is not None
-        return SimStep(self.render(), step.camera_pose, step.state, step.reward, step.success, step.info), steps
+        return replace(step, image=self.render(), success_any=solved), steps
 
-    def expert_goal(self, seed: int, max_steps: int, settle_steps: int = 5) -> tuple[np.ndarray, bool]:
+    def expert_goal(
+        self,
+        seed: int,
+        max_steps: int,
+        settle_steps: int = 5,
+        noise: float = 0.0,
+        rng: np.random.Generator | None = None,
+    ) -> tuple[np.ndarray, bool]:
         """(goal image, solved): runs the expert from the configuration of `seed` without
         rendering until the task is solved (and the expert finished), then `settle_steps` more,
-        and renders the final view."""
-        solved = run_expert(self, seed, max_steps, settle_steps)
+        and renders the final view. With `noise`, Gaussian noise of that std (Meta-World units,
+        1 = 1 cm) drawn from `rng` is added to each xyz command, as in `collect --action-noise`."""
+        solved = run_expert(self, seed, max_steps, settle_steps, noise, rng)
         return self.render(), solved
 
     def select_expert(self, k: int) -> str:
@@ -279,9 +301,13 @@ class SimTask:
         self._renderer.update_scene(self.env.data, camera=self.camera_id)
         return self._renderer.render().copy()
 
+    def render_displaced(self, offset: np.ndarray) -> np.ndarray:
+        """The wrist camera's image from its pose moved by `offset` ((4, 4), camera frame), the scene unchanged."""
+        return render_displaced(self._renderer, self.env.data, self.camera_id, offset)
+
     def _observe(self, reward: float, success: bool, info: dict, render: bool = True) -> SimStep:
         image = self.render() if render else np.zeros((0, 0, 3), np.uint8)
-        return SimStep(image, self.camera_pose(), self._state.copy(), reward, success, dict(info))
+        return SimStep(image, self.camera_pose(), self._state.copy(), reward, success, dict(info), success)
 
     def close(self) -> None:
         self._renderer.close()

@@ -165,8 +165,15 @@ class KnobTask:
     def expert_action(self) -> np.ndarray:
         return self.expert.action(self)
 
-    def expert_goal(self, seed: int, max_steps: int, settle_steps: int = 2) -> tuple[np.ndarray, bool]:
-        solved = run_expert(self, seed, max_steps, settle_steps)
+    def expert_goal(
+        self,
+        seed: int,
+        max_steps: int,
+        settle_steps: int = 2,
+        noise: float = 0.0,
+        rng: np.random.Generator | None = None,
+    ) -> tuple[np.ndarray, bool]:
+        solved = run_expert(self, seed, max_steps, settle_steps, noise, rng)
         return self.arm.read(), solved
 
     # --- acting --------------------------------------------------------------------------------
@@ -242,13 +249,16 @@ class KnobTask:
         error = self.knob_error_deg()
         success = self.success()
         info = {"knob_error_deg": error, "success": float(success)}
-        return SimStep(image, self.arm.camera_pose(), self.state(), -error, success, info)
+        return SimStep(image, self.arm.camera_pose(), self.state(), -error, success, info, success)
 
     def camera_pose(self) -> np.ndarray:
         return self.arm.camera_pose()
 
     def render(self) -> np.ndarray:
         return self.arm.read()
+
+    def render_displaced(self, offset: np.ndarray) -> np.ndarray:
+        return self.arm.read_displaced(offset)
 
     def close(self) -> None:
         self.arm.close()

@@ -26,7 +26,7 @@ from lmls.arm.panda_scene import (
     PandaSceneConfig,
     build_panda,
 )
-from lmls.envs.sim_camera import make_renderer
+from lmls.envs.sim_camera import make_renderer, render_displaced
 
 __all__ = ["SimArm"]
 
@@ -132,6 +132,11 @@ class SimArm:
         with self._lock:
             self._renderer.update_scene(self.data, camera=self._camera)
             return self._renderer.render().copy()
+
+    def read_displaced(self, offset: np.ndarray) -> np.ndarray:
+        """The wrist camera's image from its pose moved by `offset` ((4, 4), camera frame), the scene unchanged."""
+        with self._lock:
+            return render_displaced(self._renderer, self.data, self._camera, offset)
 
     def close(self) -> None:
         self._renderer.close()

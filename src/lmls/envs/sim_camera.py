@@ -23,6 +23,7 @@ __all__ = [
     "apply_camera_config",
     "load_triton_before_mesa",
     "make_renderer",
+    "render_displaced",
     "table_texture_image",
 ]
 
@@ -157,3 +158,21 @@ def make_renderer(model, height: int, width: int):
             f"cannot render off-screen with MUJOCO_GL={os.environ.get('MUJOCO_GL')} ({err}); "
             "install libegl1 libgl1-mesa-dri (or libosmesa6 and set MUJOCO_GL=osmesa): `make gl`"
         ) from None
+
+
+def render_displaced(renderer, data, camera_id: int, offset: np.ndarray) -> np.ndarray:
+    """(H, W, 3) uint8 image from camera `camera_id` moved by `offset` (a (4, 4) motion in its own OpenCV frame),
+    the scene unchanged: what a camera held slightly off the mounted one would see. The simulation's state is
+    left as it was (only the camera's world pose is set for this render, then restored)."""
+    pose = geometry.opengl_to_opencv_camera(
+        geometry.make_transform(data.cam_xmat[camera_id].reshape(3, 3), data.cam_xpos[camera_id])
+    )
+    moved = geometry.opengl_to_opencv_camera(geometry.compose(pose, offset))  # the map is its own inverse
+    position, orientation = data.cam_xpos[camera_id].copy(), data.cam_xmat[camera_id].copy()
+    data.cam_xpos[camera_id] = moved[:3, 3]
+    data.cam_xmat[camera_id] = moved[:3, :3].ravel()
+    try:
+        renderer.update_scene(data, camera=camera_id)
+        return renderer.render().copy()
+    finally:
+        data.cam_xpos[camera_id], data.cam_xmat[camera_id] = position, orientation

@@ -2,9 +2,10 @@
 
 A suite (`lmls.evaluation.suites`) is a list of cells: method x task x demos x
 representation x seed. Each cell collects its demonstrations, trains its
-method and evaluates it on the same held-out starts (base seed 1000) and goal
-images as every other method of the same task, so differences are the
-methods'. Every stage (`lmls.evaluation.stages`) is cached under `--work`
+method and evaluates it on the same starts (--split: test, base seed 2000, by
+default) and goal images (--goal: independent demonstrations by default) as
+every other method of the same task, so differences are the methods' and are
+compared paired. Every stage (`lmls.evaluation.stages`) is cached under `--work`
 (shared by all suites) and skipped when finished, so an interrupted bench
 resumes; `results/<suite>/` gets results.json (every run and the pooled
 aggregates, wall time and memory), tables.md in the layout of the paper's
@@ -40,17 +41,20 @@ import numpy as np
 import tyro
 
 from lmls.config_io import config_to_dict
+from lmls.envs.starts import Split
 from lmls.errors import ConfigError
 from lmls.evaluation import cell_stages
 from lmls.evaluation.bench_folder import check_folder, evaluation_protocol
-from lmls.evaluation.statistics import wilson_interval
+from lmls.evaluation.config import choice
+from lmls.evaluation.goal_images import GoalImage
+from lmls.evaluation.statistics import paired_difference, seed_interval
 from lmls.evaluation.suites import SUITES, Budget, Cell
 from lmls.file_lock import locked
 from lmls.models.config import TrunkWeights
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Bench", "BenchConfig", "plan_bench", "resolve", "run_bench", "run_key", "select_cells"]
+__all__ = ["Bench", "BenchConfig", "migrate", "plan_bench", "resolve", "run_bench", "run_key", "select_cells"]
 
 
 @dataclass
@@ -106,6 +110,14 @@ class BenchConfig:
     """LMLS InfoNCE negatives."""
     temperature: float = 0.1
     """InfoNCE temperature of LMLS and IBC (paper: 1, raw cosines)."""
+    split: Split = Split.TEST
+    """Evaluation starts of every cell: test (base seed 2000, to report) or val (base seed 1000, the starts
+    levers and defaults are chosen on)."""
+    goal: GoalImage = GoalImage.INDEPENDENT
+    """Goal images of every cell: independent (a second, noisy demonstration's end view), replica (the expert's
+    own, pixel-exact) or perturbed (the replica's scene from a displaced camera, --goal-offset)."""
+    goal_offset: tuple[float, float] = (1.0, 2.0)
+    """perturbed goals: the camera's displacement, centimetres and degrees."""
     tasks: tuple[str, ...] = ()
     """Run only the suite's cells on these tasks (default: all); finished cells of the folder are kept."""
     methods: tuple[str, ...] = ()
@@ -131,6 +143,9 @@ class BenchConfig:
 
     def __post_init__(self) -> None:
         SUITES.get(self.suite)
+        self.split = choice(Split, self.split, "split")
+        self.goal = choice(GoalImage, self.goal, "goal")
+        self.goal_offset = (float(self.goal_offset[0]), float(self.goal_offset[1]))
         if self.representation not in ("pretrain", "random", "file"):
             raise ConfigError(f"representation must be pretrain, random or file, got {self.representation!r}")
         if self.representation == "file" and self.weights_path is None:
@@ -234,18 +249,25 @@ def _sides(records: list[dict], past: float = 0.1) -> dict[str, int]:
 
 
 def _aggregate(runs: list[dict]) -> list[dict]:
+    """One row per group (runs that differ only in seed): per-seed counts, the headline success rate (mean over
+    seeds of success_end; success_any for runs made before it was recorded) with its seed-aware interval, and
+    success_any beside it."""
     groups: dict[tuple, list[dict]] = {}
     for run in runs:
         groups.setdefault((run["method"], run["task"], run["demos"], run["representation"]), []).append(run)
     rows = []
     for (method, task, demos, representation), members in groups.items():
-        successes = sum(r["successes"] for r in members)
-        episodes = sum(r["episodes"] for r in members)
-        low, high = wilson_interval(successes, episodes)
-        rates = [r["rate"] for r in members]
+        members = sorted(members, key=lambda r: r["seed"])
+        rule = "success_end" if all("success_end" in r for r in members) else "success_any"
+        episodes = [r["episodes"] for r in members]
+        headline = [r[rule] for r in members]
+        anywhere = [r["success_any"] for r in members]
+        interval = seed_interval(headline, episodes)
+        any_interval = seed_interval(anywhere, episodes)
         sides = [r["sides"] for r in members if "sides" in r]
         common = [k for k in sides[0] if all(k in s for s in sides)] if sides else []  # older runs lack goal_side
         extra = {"sides": {k: sum(s[k] for s in sides) for k in common}} if sides else {}
+        rates = [k / n for k, n in zip(headline, episodes, strict=True)]
         rows.append(
             {
                 **extra,
@@ -253,15 +275,58 @@ def _aggregate(runs: list[dict]) -> list[dict]:
                 "task": task,
                 "demos": demos,
                 "representation": representation,
-                "seeds": sorted(r["seed"] for r in members),
-                "episodes": episodes,
-                "successes": successes,
-                "rate": successes / episodes,
-                "ci95": [low, high],
+                "seeds": [r["seed"] for r in members],
+                "rule": rule,
+                "per_seed": headline,
+                "per_seed_any": anywhere,
+                "episodes": sum(episodes),
+                "successes": sum(headline),
+                "rate": interval.estimate,
+                "ci95": interval.as_list(),
+                "success_any": sum(anywhere),
+                "rate_any": any_interval.estimate,
+                "ci95_any": any_interval.as_list(),
+                "ci_method": "hierarchical bootstrap over seeds and episodes, 95%",
                 "seed_rate_mean": float(np.mean(rates)),
                 "seed_rate_std": float(np.std(rates)),
             }
         )
+    return rows
+
+
+def _comparisons(runs: list[dict], reference: str = "lmls") -> list[dict]:
+    """Paired differences of success_end between `reference` and every other method of the same task, demos and
+    trunk, where both groups record every episode's outcome on the same starts."""
+    groups: dict[tuple, dict[str, list[dict]]] = {}
+    for run in runs:
+        if "outcomes_end" in run:
+            key = (run["task"], run["demos"], run["representation"])
+            groups.setdefault(key, {}).setdefault(run["method"], []).append(run)
+    rows = []
+    for (task, demos, representation), methods in sorted(groups.items()):
+        if reference not in methods:
+            continue
+        ours = np.array([r["outcomes_end"] for r in sorted(methods[reference], key=lambda r: r["seed"])])
+        for method, members in sorted(methods.items()):
+            theirs = np.array([r["outcomes_end"] for r in sorted(members, key=lambda r: r["seed"])])
+            if method == reference or ours.shape[1:] != theirs.shape[1:]:
+                continue
+            difference = paired_difference(ours, theirs)
+            verdict = "better" if difference.low > 0 else "worse" if difference.high < 0 else "not distinguishable"
+            rows.append(
+                {
+                    "task": task,
+                    "demos": demos,
+                    "representation": representation,
+                    "method": reference,
+                    "versus": method,
+                    "difference": difference.estimate,
+                    "ci95": difference.as_list(),
+                    "verdict": verdict,
+                    "seeds": [int(ours.shape[0]), int(theirs.shape[0])],
+                    "starts": int(ours.shape[1]),
+                }
+            )
     return rows
 
 
@@ -291,10 +356,18 @@ def run_bench(config: BenchConfig) -> Path:
             {
                 **asdict(cell),
                 "episodes": info["episodes"],
-                "successes": info["successes"],
+                "success_end": info["successes"],
+                "success_any": info["successes_any"],
                 "rate": info["success_rate"],
                 "ci95": info["ci95"],
+                "outcomes_end": [int(r["success_end"]) for r in info["records"]],  # by start: paired comparisons
+                "outcomes_any": [int(r["success_any"]) for r in info["records"]],
+                "eval_split": info["split"],
+                "eval_goal": info["goal"],
                 "eval_base_seed": info["seeds"]["base_seed"],
+                "goal_camera_offset_cm": info["goal_camera_offset_cm"],
+                "goal_camera_offset_deg": info["goal_camera_offset_deg"],
+                "goal_fallbacks": info["goal_fallbacks"],
                 "dataset_digest": digest(dataset),  # a re-collected dataset is the same if these are
                 **({"trunk_digest": cell_stages.file_digest(trunk)} if trunk is not None and trunk.is_file() else {}),
                 "checkpoint": str(checkpoint),
@@ -320,6 +393,7 @@ def run_bench(config: BenchConfig) -> Path:
                 "suite_cells": suite_cells,
                 "runs": runs,
                 "aggregates": _aggregate(runs),
+                "comparisons": _comparisons(runs),
             }
             (out / "results.json").write_text(json.dumps(record, indent=2) + "\n")
             write_report(out, record)  # after every cell, so a long suite can be read while it runs
@@ -385,6 +459,19 @@ def plan_bench(config: BenchConfig) -> str:
             + (f"; {unknown} cells have no recorded run of their method to go by" if unknown else "")
         )
     return "\n".join(lines)
+
+
+def migrate(config: BenchConfig) -> str:
+    """`lmls bench SUITE --migrate`: converts the results folder to this protocol version once (its runs'
+    aggregates and tables.md recomputed); says what it did."""
+    from lmls.evaluation.bench_folder import migrate_folder
+    from lmls.evaluation.bench_report import write_report
+
+    out = results_folder(config)
+    said = migrate_folder(out, lambda runs: {"aggregates": _aggregate(runs), "comparisons": _comparisons(runs)})
+    if (out / "results.json").is_file():
+        write_report(out, _earlier(out))
+    return said
 
 
 def results_folder(config: BenchConfig) -> Path:

@@ -20,13 +20,14 @@ from typing import Any
 from lmls.errors import ConfigError
 from lmls.file_lock import locked
 
-__all__ = ["MIGRATIONS", "PROTOCOL_VERSION", "check_folder", "evaluation_protocol", "migrate_folder"]
+__all__ = ["MIGRATIONS", "PROTOCOL_VERSION", "RUN_MIGRATIONS", "check_folder", "evaluation_protocol", "migrate_folder"]
 
-PROTOCOL_VERSION = 2
+PROTOCOL_VERSION = 3
 """The version of bench_config.json this lmls writes."""
 
 _PER_CELL = (
     *("checkpoint", "task", "episodes", "max_steps", "controller"),  # the cell's
+    *("split", "goal", "goal_offset"),  # the bench's own options (its identity holds them)
     *("out", "videos", "video_fps", "progress", "workers", "trace"),  # where and how it reports
 )
 """EvalConfig fields a cell sets itself or that only change what is reported; the rest are the protocol."""
@@ -80,8 +81,29 @@ def _from_version_1(saved: dict) -> dict:
     return saved | {k: v for k, v in _VERSION_1.items() if k not in saved} | {"protocol_version": 2}
 
 
-MIGRATIONS: dict[int, Callable[[dict], dict]] = {1: _from_version_1}
+# Version 2 evaluated on one stream of starts (base seed 1000, now the val split) with the scripted expert's own
+# end view as the goal (now `replica`), and its runs' `successes` counted success at any step (now success_any;
+# success_end was not recorded).
+def _from_version_2(saved: dict) -> dict:
+    saved = {k: v for k, v in saved.items() if k != "evaluation.seed"}
+    return saved | {"split": "val", "goal": "replica", "goal_offset": [1.0, 2.0], "protocol_version": 3}
+
+
+def _runs_from_version_2(runs: list[dict]) -> list[dict]:
+    renamed = []
+    for run in runs:
+        run = dict(run)
+        if "successes" in run:
+            run["success_any"] = run.pop("successes")
+        renamed.append(run | {"eval_split": "val", "eval_goal": "replica"})
+    return renamed
+
+
+MIGRATIONS: dict[int, Callable[[dict], dict]] = {1: _from_version_1, 2: _from_version_2}
 """version -> the function that turns a bench_config.json of that version into the next version's."""
+RUN_MIGRATIONS: dict[int, Callable[[list[dict]], list[dict]]] = {2: _runs_from_version_2}
+"""version -> the function that turns results.json's runs of that version into the next version's (versions
+missing here kept their runs' layout)."""
 
 
 def _version(saved: dict) -> int:
@@ -116,19 +138,36 @@ def check_folder(out: Path, identity: dict[str, Any], write: bool = True) -> Non
             saved_file.write_text(json.dumps(identity, indent=2) + "\n")
 
 
-def migrate_folder(out: Path) -> str:
-    """Converts `out`/bench_config.json to this protocol version, one version at a time; says what it did."""
+def migrate_folder(out: Path, aggregate: Callable[[list[dict]], dict] | None = None) -> str:
+    """Converts `out`/bench_config.json (and results.json's runs) to this protocol version, one version at a
+    time; `aggregate` turns the converted runs into the record's new aggregate fields. Says what it did."""
     saved_file = out / "bench_config.json"
     if not saved_file.is_file():
         raise ConfigError(f"{saved_file}: no such file, so there is no results folder to migrate")
+    results_file = out / "results.json"
     with locked(out / ".lock"):
         saved = json.loads(saved_file.read_text())
+        record = json.loads(results_file.read_text()) if results_file.is_file() else None
         start = _version(saved)
         if start > PROTOCOL_VERSION:
             raise ConfigError(f"{saved_file}: protocol version {start} is newer than this lmls ({PROTOCOL_VERSION})")
         while _version(saved) < PROTOCOL_VERSION:
-            saved = MIGRATIONS[_version(saved)](saved)
-        saved_file.write_text(json.dumps(saved, indent=2) + "\n")
+            version = _version(saved)
+            saved = MIGRATIONS[version](saved)
+            if record is not None and version in RUN_MIGRATIONS:
+                record["runs"] = RUN_MIGRATIONS[version](record["runs"])
+        if record is not None and start < PROTOCOL_VERSION:
+            if aggregate is not None:
+                record |= aggregate(record["runs"])
+            _write(results_file, record)
+        _write(saved_file, saved)
     if start == PROTOCOL_VERSION:
         return f"{saved_file}: already protocol version {PROTOCOL_VERSION}; nothing to migrate"
     return f"{saved_file}: migrated from protocol version {start} to {PROTOCOL_VERSION}"
+
+
+def _write(path: Path, record: dict) -> None:
+    """Replaces `path` with `record` as JSON in one rename, so an interrupted migration leaves the old file."""
+    partial = path.with_name(path.name + ".partial")
+    partial.write_text(json.dumps(record, indent=2) + "\n")
+    partial.replace(path)

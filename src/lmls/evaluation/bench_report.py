@@ -1,9 +1,11 @@
 """Tables and plots of a bench run, in the layout of the paper's Tables 1-3 and the multimodal result.
 
-Every number is the pooled success over a group's seeds ("k/n, rate, 95%
-Wilson CI"); the paper's own number (real robot, 20 trials) sits beside it
-where the paper reports one. Plots: success against demonstrations with CI
-bands (where a suite varies the demos) and per-task bars.
+A cell is a group's headline success: success_end (solved at the episode's last step) as the mean of its
+seeds' rates, with a 95% interval from a hierarchical bootstrap over seeds and episodes
+(`lmls.evaluation.statistics`); the paper's own number (real robot, 20 trials) sits beside it where the paper
+reports one. "Every group" lists per-seed counts and success_any beside it; "Paired comparisons" gives LMLS
+minus each method on the same starts and goals, and calls a difference only where its interval excludes zero.
+Plots: success against demonstrations with interval bands (where a suite varies the demos) and per-task bars.
 """
 
 from __future__ import annotations
@@ -55,7 +57,8 @@ def _cell(row: dict | None) -> str:
     if row is None:
         return "—"
     low, high = row["ci95"]
-    return f"{row['successes']}/{row['episodes']} ({100 * row['rate']:.0f}%, {100 * low:.0f}–{100 * high:.0f})"
+    rule = "" if row.get("rule", "success_end") == "success_end" else " any"  # folders made before success_end
+    return f"{100 * row['rate']:.0f}% ({100 * low:.0f}–{100 * high:.0f}){rule}"
 
 
 def _paper(value: int | None) -> str:
@@ -148,15 +151,40 @@ _LAYOUTS = {"table1": _table1, "scaling": _scaling, "ablation": _ablation, "mult
 
 def _all_groups(rows: list[dict]) -> list[str]:
     lines = [
-        "| method | task | demos | trunk | seeds | successes | rate | 95% CI | per-seed mean ± std |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| method | task | demos | trunk | seeds | success_end per seed | success_end | 95% CI | "
+        "success_any per seed | success_any | 95% CI |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in sorted(rows, key=lambda r: (r["task"], r["demos"], r["representation"], r["method"])):
-        low, high = r["ci95"]
+        per_seed = r["episodes"] // max(1, len(r["seeds"]))
+        ended = r.get("rule", "success_end") == "success_end"
+        end = (
+            f"{', '.join(map(str, r['per_seed']))} of {per_seed} | {100 * r['rate']:.0f}% | "
+            f"{100 * r['ci95'][0]:.0f}–{100 * r['ci95'][1]:.0f}%"
+            if ended
+            else "not recorded | — | —"
+        )
+        anywhere = (
+            f"{', '.join(map(str, r['per_seed_any']))} of {per_seed} | {100 * r['rate_any']:.0f}% | "
+            f"{100 * r['ci95_any'][0]:.0f}–{100 * r['ci95_any'][1]:.0f}%"
+        )
         lines.append(
             f"| {METHOD_NAMES.get(r['method'], r['method'])} | {r['task']} | {r['demos']} | {r['representation']} | "
-            f"{len(r['seeds'])} | {r['successes']}/{r['episodes']} | {100 * r['rate']:.0f}% | "
-            f"{100 * low:.0f}–{100 * high:.0f}% | {100 * r['seed_rate_mean']:.0f} ± {100 * r['seed_rate_std']:.0f}% |"
+            f"{len(r['seeds'])} | {end} | {anywhere} |"
+        )
+    return lines
+
+
+def _comparisons(comparisons: list[dict]) -> list[str]:
+    lines = [
+        "| task | demos | trunk | LMLS minus | difference (points) | 95% CI | verdict |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for c in comparisons:
+        low, high = c["ci95"]
+        lines.append(
+            f"| {c['task']} | {c['demos']} | {c['representation']} | {METHOD_NAMES.get(c['versus'], c['versus'])} | "
+            f"{100 * c['difference']:+.0f} | {100 * low:+.0f} to {100 * high:+.0f} | LMLS {c['verdict']} |"
         )
     return lines
 
@@ -271,15 +299,27 @@ def write_report(out: Path, record: dict) -> Path:
         f"Trunk: {config['representation']}, frozen, {config['image_size']} px demos, pool grid {config['pool_grid']}, "
         f"stride {config['stride']}; the paper's push runs on {config.get('push_task', 'push')}, the wrist camera "
         f"pitched {config.get('tilt', 0.0):g} degrees forward; each group's training seeds (the seeds column) "
-        f"x {config['episodes']} evaluation episodes "
-        f"(starts from base seed 1000, the same for every method), max {config['max_steps']} steps. "
-        "Cells: k/n successes pooled over seeds (rate, 95% Wilson CI); in brackets the paper's real-robot rate.",
+        f"x {config['episodes']} evaluation episodes on the {config.get('split', 'val')} starts with "
+        f"{config.get('goal', 'replica')} goal images (the same for every method), max {config['max_steps']} steps. "
+        "Cells: success_end, the mean of the seeds' rates (95% interval of a hierarchical bootstrap over seeds and "
+        "episodes); 'any' marks success_any where the runs predate success_end; in brackets the paper's "
+        "real-robot rate.",
         "",
     ]
     layout = _LAYOUTS.get(suite)
     if layout is not None:
         lines += [*layout(rows, record), ""]
     lines += ["## Every group", "", *_all_groups(rows), ""]
+    if record.get("comparisons"):
+        lines += [
+            "## Paired comparisons",
+            "",
+            "success_end of LMLS minus each method's, on the same starts and goals; the interval resamples each "
+            "method's seeds and, for both at once, the starts. 'better' or 'worse' only where it excludes zero.",
+            "",
+            *_comparisons(record["comparisons"]),
+            "",
+        ]
     differing = differing_inputs(record.get("runs", []))
     if differing:
         lines += [

@@ -118,6 +118,7 @@ def evaluate(bench: Bench, cell: Cell, checkpoint: Path) -> dict:
 
     config, budget = bench.config, bench.budget
     settings = {"episodes": budget.episodes, "max_steps": budget.max_steps, "checkpoint": str(checkpoint)}
+    settings |= {"split": config.split.value, "goal": config.goal.value, "goal_offset": list(config.goal_offset)}
     settings |= {"protocol": evaluation_protocol()}  # evaluations under other lmls eval defaults are not reused
     task = sim_task(config, cell.task)
     name = f"{task}-{cell.demos}-{cell.method}-{cell.representation}-s{cell.seed}-{digest(settings)}"
@@ -127,6 +128,9 @@ def evaluate(bench: Bench, cell: Cell, checkpoint: Path) -> dict:
             task=task,
             episodes=budget.episodes,
             max_steps=budget.max_steps,
+            split=config.split,
+            goal=config.goal,
+            goal_offset=config.goal_offset,
             controller=METHODS.get(cell.method).controller,  # None: the checkpoint's own
             out=config.work / "evals" / name,
             videos=1,

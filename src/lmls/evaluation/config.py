@@ -2,19 +2,22 @@
 
 from __future__ import annotations
 
+import enum
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import tyro
 
 from lmls.control.config import PlannerConfig, PolicyConfig
 from lmls.control.loading import CONTROLLERS
 from lmls.envs.metaworld_tasks import TASKS
+from lmls.envs.starts import SPLIT_SEEDS, Split
 from lmls.errors import ConfigError
 from lmls.evaluation.executors import EXECUTORS
+from lmls.evaluation.goal_images import GoalImage
 
-__all__ = ["EvalConfig"]
+__all__ = ["EvalConfig", "choice"]
 
 
 @dataclass
@@ -27,8 +30,17 @@ class EvalConfig:
     """Simulated task to evaluate on."""
     episodes: int = 50
     """Evaluation episodes (starts)."""
-    seed: int = 1000
-    """Base seed of the evaluation starts (collect's default is 0, so they differ from training)."""
+    split: Split = Split.VAL
+    """Evaluation starts: val (base seed 1000: tune levers, defaults and checkpoint rules on these) or test
+    (base seed 2000: report on these, once per configuration). Collection's starts (base seed 0 by default)
+    are neither."""
+    goal: GoalImage = GoalImage.INDEPENDENT
+    """Goal images: replica (the scripted expert's own end view from the same start, pixel-exact), independent
+    (the end view of a second, noisy demonstration from the same start) or perturbed (the replica's end scene
+    seen from the wrist camera displaced by --goal-offset)."""
+    goal_offset: tuple[float, float] = (1.0, 2.0)
+    """perturbed goals (and independent's fallback): the camera's displacement, centimetres and degrees, each in
+    a random direction."""
     max_steps: int = 300
     """Controller steps before an episode counts as failed."""
     controller: str | None = None
@@ -66,6 +78,13 @@ class EvalConfig:
 
     def __post_init__(self) -> None:
         TASKS.get(self.task)
+        self.split = choice(Split, self.split, "split")
+        self.goal = choice(GoalImage, self.goal, "goal")
+        if len(self.goal_offset) != 2 or not (0 <= self.goal_offset[0] <= 20 and 0 <= self.goal_offset[1] <= 45):
+            raise ConfigError(
+                f"goal_offset must be CM DEG within [0, 20] cm and [0, 45] degrees, got {self.goal_offset}"
+            )
+        self.goal_offset = (float(self.goal_offset[0]), float(self.goal_offset[1]))
         if self.controller is not None:
             CONTROLLERS.get(self.controller)
         EXECUTORS.get(self.executor)
@@ -79,3 +98,17 @@ class EvalConfig:
                 "episodes, max_steps and workers must be >= 1, got "
                 f"{self.episodes}, {self.max_steps} and {self.workers}"
             )
+
+    @property
+    def base_seed(self) -> int:
+        """The base seed of the split's starts."""
+        return SPLIT_SEEDS[self.split]
+
+
+def choice(kind: type[enum.Enum], value: object, name: str) -> Any:
+    """`value` as a member of `kind`; a ConfigError listing the valid values otherwise."""
+    try:
+        return kind(value)
+    except ValueError:
+        valid = ", ".join(m.value for m in kind)
+        raise ConfigError(f"{name} must be one of {valid}, got {value!r}") from None

@@ -2,7 +2,8 @@
 
 collect push demonstrations (Meta-World's push-v3, from an expert that corrects a
 small miss at the puck: task push-correct) -> train LMLS -> evaluate it and the random-action
-baseline on the same held-out starts -> report.md with success rates and 95%
+baseline on the same test starts with independent goal images -> report.md
+with success rates (success_end: the task solved at the episode's end) and 95%
 Wilson intervals, loss curves (PNG) and a rollout video. Each stage is skipped
 when its output already exists, so a rerun only repeats what is missing; a
 dataset collected with other settings (--demos, --tilt, ...) is collected again
@@ -23,7 +24,9 @@ from lmls.control.config import PlannerConfig
 from lmls.data.config import AugmentConfig
 from lmls.envs.metaworld_tasks import TASKS
 from lmls.envs.sim_camera import SimCameraConfig
-from lmls.evaluation.config import EvalConfig
+from lmls.envs.starts import Split
+from lmls.evaluation.config import EvalConfig, choice
+from lmls.evaluation.goal_images import GoalImage
 from lmls.methods import METHODS
 from lmls.training.config import LMLSConfig, RunConfig
 from lmls.training.presets import CPU_EPOCHS, apply_preset
@@ -58,13 +61,21 @@ class DemoConfig:
     max_steps: int = 150
     """Controller steps per evaluation episode (the expert needs about 60)."""
     seed: int = 0
-    """Seed of collection and training (evaluation starts use seed 1000)."""
+    """Seed of collection and training (evaluation starts are the split's: val 1000, test 2000)."""
+    split: Split = Split.TEST
+    """Evaluation starts: test (to report) or val (to tune on)."""
+    goal: GoalImage = GoalImage.INDEPENDENT
+    """Goal images: independent (a second, noisy demonstration's end view), replica or perturbed."""
     workers: int = 2
     """Evaluation processes (episodes run in parallel; results equal a serial run's)."""
     progress: bool = True
     """Show progress bars."""
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     """Planner settings."""
+
+    def __post_init__(self) -> None:
+        self.split = choice(Split, self.split, "split")
+        self.goal = choice(GoalImage, self.goal, "goal")
 
 
 def _plot_losses(metrics: Path, out: Path) -> Path:
@@ -138,6 +149,8 @@ def run_demo(config: DemoConfig) -> Path:
                 task=config.task,
                 episodes=config.episodes,
                 max_steps=config.max_steps,
+                split=config.split,
+                goal=config.goal,
                 controller=METHODS.get(method).controller,
                 videos=2 if method == "lmls" else 0,
                 progress=config.progress,
@@ -158,17 +171,18 @@ def run_demo(config: DemoConfig) -> Path:
         f"wrist camera pitched {config.tilt:g} degrees forward), "
         f"frozen random-init ResNet-18 trunk ({pooling}), {config.epochs} epochs of head + dynamics, "
         f"checkpoint `{checkpoint.name}` (epoch {epoch}, lowest validation InfoNCE), "
-        f"{config.episodes} evaluation episodes per controller on the same held-out starts (base seed 1000), "
-        "actions executed by the servo (camera driven to each target pose).",
+        f"{config.episodes} evaluation episodes per controller on the same {config.split.value} starts with "
+        f"{config.goal.value} goal images, actions executed by the servo (camera driven to each target pose). "
+        "success_end: the task solved at the episode's last step; success_any: at any step.",
         "",
-        "| controller | successes | rate | 95% CI (Wilson) |",
-        "|---|---|---|---|",
+        "| controller | success_end | rate | 95% CI (Wilson) | success_any |",
+        "|---|---|---|---|---|",
     ]
     for name, result in results.items():
         low, high = result["ci95"]
         lines.append(
             f"| {name} | {result['successes']}/{result['episodes']} | {100 * result['success_rate']:.0f}% | "
-            f"{100 * low:.0f}-{100 * high:.0f}% |"
+            f"{100 * low:.0f}-{100 * high:.0f}% | {result['successes_any']}/{result['episodes']} |"
         )
     last = json.loads((last_checkpoint(run) / "config.json").read_text())
     val = {k: round(v, 3) for k, v in last["metrics"].items() if k.startswith("val/")}

@@ -1,18 +1,25 @@
 """`lmls eval`: closed-loop rollouts of a controller in the simulator.
 
-For every evaluation start (seed), the scripted expert is run from that start
-without rendering to produce the goal image (its final wrist view); the task is
-then reset to the same start and the controller acts from the wrist camera until
-it stops, the task is solved, or `max_steps` pass. Its camera-frame actions are
-executed by a servo that drives the camera to its target pose over up to
+For every evaluation start (seed), a goal image is made from that start
+(`lmls.evaluation.goal_images`: the scripted expert's own end view, an
+independent noisy demonstration's, or a displaced photo of the end scene); the
+task is then reset to the same start and the controller acts from the wrist
+camera until it says it is done or `max_steps` pass. Its camera-frame actions
+are executed by a servo that drives the camera to its target pose over up to
 `substeps` simulator steps (`SimTask.move_camera`, what a robot's position
 controller does), or, as an option, by one Meta-World command each
-(`SimTask.command_for_motion`, which the hand's lag cuts to about half). Starts are drawn from
-`seed` (default 1000) exactly as `collect` draws them from its seed (default 0),
-so evaluation starts are not training starts.
+(`SimTask.command_for_motion`, which the hand's lag cuts to about half).
 
-Writes eval_info.json (per-episode records and the success rate with a 95%
-Wilson interval) and MP4s of the first few rollouts (observation | goal).
+An episode records two outcomes: `success_any`, whether the task was solved at
+any simulator step (Meta-World's flag, what most reports count), and
+`success_end`, whether it is still solved at the episode's last step, when the
+controller stopped or the steps ran out: the task done and left done. The
+headline is `success_end`.
+
+Starts come from the split's stream (`lmls.envs.starts`): val (base seed 1000)
+to tune on, test (base seed 2000) to report on, both disjoint from collection's.
+Writes eval_info.json (per-episode records, both success counts with 95% Wilson
+intervals) and MP4s of the first few rollouts (observation | goal).
 """
 
 from __future__ import annotations
@@ -33,11 +40,12 @@ from lmls.control.loading import checkpoint_method, load_controller
 from lmls.data.video import VideoEncoder, VideoSettings
 from lmls.envs.metaworld_tasks import TASKS, SimTask, make_sim_task
 from lmls.envs.sim_camera import SimCameraConfig
+from lmls.envs.starts import episode_seed
 from lmls.errors import LmlsError
 from lmls.evaluation.config import EvalConfig
 from lmls.evaluation.executors import EXECUTORS
+from lmls.evaluation.goal_images import GoalImage, make_goal
 from lmls.evaluation.statistics import wilson_interval
-from lmls.sources.collect import episode_seed
 
 __all__ = [
     "EvalResult",
@@ -56,6 +64,9 @@ class EvalResult:
 
     out: Path
     successes: int
+    """Episodes that ended with the task solved (success_end)."""
+    successes_any: int
+    """Episodes that solved the task at any step (success_any)."""
     episodes: int
     rate: float
     ci95: tuple[float, float]
@@ -136,16 +147,20 @@ def run_episode(
     max_steps: int,
     frames: list[np.ndarray] | None = None,
     execution: Execution | None = None,
+    goal_kind: GoalImage = GoalImage.REPLICA,
+    goal_offset: tuple[float, float] = (1.0, 2.0),
 ) -> dict[str, object]:
     """One closed-loop episode from the start drawn from `seed`; returns its record."""
     execution = execution or Execution()
     execute = EXECUTORS.get(execution.executor)
-    goal, expert_solved = task.expert_goal(seed, task.spec.max_steps)
+    made = make_goal(task, seed, goal_kind, goal_offset)
+    goal = made.image
     step = task.reset(seed)
     controller.reset(seed)
     success, steps, distance, done, sim_steps = False, 0, float("nan"), False, 0
     object_x = [float(step.state[4])]  # Meta-World's object x: which way round an obstacle it went
     closed = False  # the gripper is open after a reset
+    solved_at: int | None = None
     trace: list[dict[str, object]] = []
     started = time.perf_counter()
     for steps in range(1, max_steps + 1):  # steps is the episode length afterwards
@@ -167,19 +182,21 @@ def run_episode(
         if execution.trace:
             trace.append(_trace_step(steps, action, bool(close), before, step.state))
         object_x.append(float(step.state[4]))
-        success = success or step.success
-        if success:
-            break
+        success = success or step.success_any
+        solved_at = solved_at or (steps if step.success_any else None)
     if frames is not None:
         frames.append(np.concatenate([step.image, goal], axis=1))
     return {
         "seed": seed,
-        "success": bool(success),
+        "success_end": bool(step.success),  # the state the episode ended in
+        "success_any": bool(success),
+        "first_success_step": solved_at,
         "steps": steps,
         "sim_steps": sim_steps,
         "final_distance": distance,
         "stopped_by_controller": done,
-        "expert_solved": expert_solved,
+        "expert_solved": made.solved,
+        **made.record(),
         "expert": task.expert_name,
         "object_x_range": [min(object_x), max(object_x)],
         "final_info": {k: float(v) for k, v in step.info.items() if isinstance(v, int | float | np.floating)},
@@ -212,7 +229,7 @@ def _start_worker(config: EvalConfig, camera: SimCameraConfig, out: Path, thread
 
         torch.set_num_threads(threads)
     _WORKER["controller"] = load_controller(
-        Path(config.checkpoint), config.controller, config.planner, config.policy, config.seed
+        Path(config.checkpoint), config.controller, config.planner, config.policy, config.base_seed
     )
     _WORKER["task"] = make_sim_task(config.task, camera)
     _WORKER["config"], _WORKER["out"] = config, out
@@ -223,12 +240,21 @@ def _run_job(k: int) -> dict[str, object]:
     config, out = _WORKER["config"], _WORKER["out"]
     assert isinstance(config, EvalConfig) and isinstance(out, Path)
     frames: list[np.ndarray] | None = [] if k < config.videos else None
-    seed = episode_seed(config.seed, k)
+    seed = episode_seed(config.base_seed, k)
     _WORKER["task"].select_expert(k)  # type: ignore[union-attr]  # the goal's expert, in turn as in collect
     execution = Execution(
         config.executor, config.substeps, config.tolerance, config.gripper_steps, config.oracle_gripper, config.trace
     )
-    record = run_episode(_WORKER["task"], _WORKER["controller"], seed, config.max_steps, frames, execution)
+    record = run_episode(
+        _WORKER["task"],
+        _WORKER["controller"],
+        seed,
+        config.max_steps,
+        frames,
+        execution,
+        config.goal,
+        config.goal_offset,
+    )
     record["episode"] = k
     if frames:
         _write_video(out / f"rollout-{k:03d}.mp4", frames, config.video_fps)
@@ -277,7 +303,7 @@ def evaluate(config: EvalConfig) -> EvalResult:
         for record in results:
             records.append(record)
             bar.update(1)
-            bar.set_postfix(success=f"{sum(r['success'] for r in records)}/{len(records)}")
+            bar.set_postfix(success=f"{sum(r['success_end'] for r in records)}/{len(records)}")
     finally:
         bar.close()
         if pool is not None:
@@ -286,23 +312,48 @@ def evaluate(config: EvalConfig) -> EvalResult:
             _WORKER.pop("task").close()  # type: ignore[union-attr]
             _WORKER.clear()  # the serial run's controller is not kept alive after it
     records.sort(key=lambda r: int(r["episode"]))
-    successes = sum(r["success"] for r in records)
+    successes = sum(r["success_end"] for r in records)
+    successes_any = sum(r["success_any"] for r in records)
     low, high = wilson_interval(successes, len(records))
+    fallbacks = [r["episode"] for r in records if "goal_fallback" in r]
+    if fallbacks:
+        log.warning(
+            "%s: %d of %d goals are not %s goals (%s); each record's goal_fallback says why",
+            out,
+            len(fallbacks),
+            len(records),
+            config.goal.value,
+            records[fallbacks[0]]["goal_fallback"],
+        )
     summary = {
         **config_record("eval", config),
         "task": config.task,
         "controller": config.controller,
         "task_revision": TASKS.get(config.task).revision,  # the experts that made the goal images
         "revision_mismatch": mismatch,
+        "split": config.split.value,
+        "goal": config.goal.value,
+        "goal_offset": list(config.goal_offset),
+        "goal_fallbacks": len(fallbacks),
+        "goal_camera_offset_cm": _mean(records, "goal_camera_offset_cm"),
+        "goal_camera_offset_deg": _mean(records, "goal_camera_offset_deg"),
         "oracle_gripper": config.oracle_gripper,
         "executor": config.executor,
         "gripper_steps": config.gripper_steps,
         "episodes": len(records),
+        "success_rule": "success_end: solved at the episode's last step (success_any: at any simulator step)",
         "successes": successes,
         "success_rate": successes / len(records),
         "ci95": [low, high],
-        "ci_method": "Wilson score, 95%",
-        "seeds": {"base_seed": config.seed, "episode_seed": "SeedSequence([base_seed, k])"},
+        "successes_any": successes_any,
+        "success_rate_any": successes_any / len(records),
+        "ci95_any": list(wilson_interval(successes_any, len(records))),
+        "ci_method": "Wilson score, 95% (scipy.stats.binomtest)",
+        "seeds": {
+            "split": config.split.value,
+            "base_seed": config.base_seed,
+            "episode_seed": "SeedSequence([base_seed, k])",
+        },
         "mean_steps": float(np.mean([r["steps"] for r in records])),
         "mean_sim_steps": float(np.mean([r["sim_steps"] for r in records])),
         "expert_solved": int(sum(r["expert_solved"] for r in records)),
@@ -311,8 +362,19 @@ def evaluate(config: EvalConfig) -> EvalResult:
     }
     (out / "eval_info.json").write_text(json.dumps(summary, indent=2) + "\n")
     return EvalResult(
-        out, successes, len(records), successes / len(records), (low, high), summary["seconds"], config.controller
+        out,
+        successes,
+        successes_any,
+        len(records),
+        successes / len(records),
+        (low, high),
+        summary["seconds"],
+        config.controller,
     )
+
+
+def _mean(records: list[dict[str, object]], key: str) -> float:
+    return float(np.mean([float(r[key]) for r in records]))  # type: ignore[arg-type]
 
 
 def _write_video(path: Path, frames: list[np.ndarray], fps: int) -> None:

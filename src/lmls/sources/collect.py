@@ -24,9 +24,10 @@ from lmls.data.writer import DatasetWriter
 from lmls.envs.expert_run import SettleAfterSolved
 from lmls.envs.metaworld_tasks import TASKS, SimTask, make_sim_task
 from lmls.envs.sim_camera import SimCameraConfig
+from lmls.envs.starts import SPLIT_SEEDS, episode_seed
 from lmls.errors import ConfigError, SourceError
 
-__all__ = ["CollectConfig", "CollectResult", "collect", "episode_seed", "record_episode"]
+__all__ = ["CollectConfig", "CollectResult", "collect", "record_episode"]
 
 log = logging.getLogger(__name__)
 
@@ -46,7 +47,8 @@ class CollectConfig:
     out: Path = Path("runs/push")
     """Output dataset folder (LeRobot v3 layout)."""
     seed: int = 0
-    """Base seed: attempt k uses the configuration and noise drawn from (seed, k)."""
+    """Base seed: attempt k uses the configuration and noise drawn from (seed, k); never 1000 or 2000, the base
+    seeds of lmls eval's val and test starts."""
     # Demonstrations
     action_noise: float = 0.0
     """Std of Gaussian noise added to the expert's xyz command, Meta-World units (1 = 1 cm per step)."""
@@ -74,6 +76,12 @@ class CollectConfig:
             raise ConfigError(f"episodes must be >= 1, got {self.episodes}")
         if self.action_noise < 0:
             raise ConfigError(f"action_noise must be >= 0, got {self.action_noise}")
+        evaluation = {seed: split.value for split, seed in SPLIT_SEEDS.items()}
+        if self.seed in evaluation:
+            raise ConfigError(
+                f"seed {self.seed} is the base seed of lmls eval's {evaluation[self.seed]} starts: demonstrations "
+                "from it would train on the starts they are evaluated on; choose another --seed"
+            )
         if self.max_steps is not None and self.max_steps < 1:
             raise ConfigError(f"max_steps must be >= 1, got {self.max_steps}")
         if self.settle_steps < 0:
@@ -97,11 +105,6 @@ class CollectResult:
     @property
     def frames_per_second(self) -> float:
         return self.frames / max(self.seconds, 1e-9)
-
-
-def episode_seed(seed: int, attempt: int) -> int:
-    """The reset seed of attempt `attempt` under base seed `seed`."""
-    return int(np.random.SeedSequence([seed, attempt]).generate_state(1)[0])
 
 
 def record_episode(
