@@ -42,7 +42,8 @@ class EvalConfig:
     """perturbed goals (and independent's fallback): the camera's displacement, centimetres and degrees, each in
     a random direction."""
     max_steps: int = 300
-    """Controller steps before an episode counts as failed."""
+    """Controller steps per episode: it ends there unless the controller says it is done first (success_end is
+    whether the task is solved then)."""
     controller: str | None = None
     """Controller: None for the checkpoint's own method (lmls, bc, ibc, iql), random (random training actions) or
     neighbours (an LMLS checkpoint planned without F: recorded next states of its nearest training states)."""
