@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["CARRY_Z", "GRIPPED_OPENING", "HELD_XY", "TIGHT_XY", "CarryExpert", "CorrectingExpert"]
+__all__ = ["CARRY_Z", "GRIPPED_OPENING", "HELD_XY", "TIGHT_XY", "CarryExpert", "CorrectingExpert", "command_towards"]
 
 CARRY_Z = 0.05
 """Hand height while carrying the puck (its height when gripping the puck on the table)."""
@@ -49,13 +49,23 @@ class CarryExpert:
             target = obj + np.array([0.0, 0.0, 0.2])  # above the puck
         elif not low:
             target = obj + np.array([0.0, 0.0, 0.03])  # down around it
-        elif opening > GRIPPED_OPENING:
-            target = hand  # hold still while the fingers close
         else:
-            step = self.waypoint(obj, goal)[:2] - obj[:2]
-            target = np.array([hand[0] + step[0], hand[1] + step[1], CARRY_Z])
-        delta = np.clip(GAIN * (target - hand), -1.0, 1.0)
-        return np.concatenate([delta, [grab]]).astype(np.float32)
+            target = self.grip_target(hand, opening, obj, goal)
+        return command_towards(target, hand, grab)
+
+    def grip_target(self, hand: np.ndarray, opening: float, obj: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        """Where the hand goes once it is around the puck: nowhere while the fingers close, then on at CARRY_Z
+        by the puck's step towards `waypoint`."""
+        if opening > GRIPPED_OPENING:
+            return hand  # hold still while the fingers close
+        step = self.waypoint(obj, goal)[:2] - obj[:2]
+        return np.array([hand[0] + step[0], hand[1] + step[1], CARRY_Z])
+
+
+def command_towards(target: np.ndarray, hand: np.ndarray, grab: float) -> np.ndarray:
+    """Meta-World action [dx, dy, dz, grab] moving the hand towards `target` with the experts' gain."""
+    delta = np.clip(GAIN * (target - hand), -1.0, 1.0)
+    return np.concatenate([delta, [grab]]).astype(np.float32)
 
 
 APPROACH_OFFSET = 0.015
@@ -104,10 +114,6 @@ class CorrectingExpert(CarryExpert):
             target = aim + np.array([0.0, 0.0, 0.03])
         elif self.phase == "slide":
             target = obj + np.array([0.0, 0.0, 0.03])
-        elif opening > GRIPPED_OPENING:
-            target = hand  # hold still while the fingers close
         else:
-            step = self.waypoint(obj, goal)[:2] - obj[:2]
-            target = np.array([hand[0] + step[0], hand[1] + step[1], CARRY_Z])
-        delta = np.clip(GAIN * (target - hand), -1.0, 1.0)
-        return np.concatenate([delta, [grab]]).astype(np.float32)
+            target = self.grip_target(hand, opening, obj, goal)
+        return command_towards(target, hand, grab)

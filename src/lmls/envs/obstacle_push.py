@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from lmls.envs.carry_expert import GAIN, CarryExpert
+from lmls.envs.carry_expert import CarryExpert, command_towards
 
 __all__ = ["WALL_CLEARANCE_X", "ObstacleExpert", "centre_the_wall"]
 
@@ -96,8 +96,7 @@ class ObstacleExpert(CarryExpert):
         else:
             target = above_goal
         self.retreated = bool(np.linalg.norm(above_goal - hand) <= RETREAT_TOLERANCE)
-        delta = np.clip(GAIN * (target - hand), -1.0, 1.0)
-        return np.concatenate([delta, [-1.0]]).astype(np.float32)
+        return command_towards(target, hand, -1.0)
 
     def waypoint(self, obj: np.ndarray, goal: np.ndarray) -> np.ndarray:
         """Where the puck should head next: the side lane, up the lane past the wall, then the goal."""
