@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import json
+import socket
 import threading
 import urllib.error
 import urllib.request
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
+from urllib.parse import parse_qs, urlsplit
 
 import cv2
 import numpy as np
@@ -20,7 +23,7 @@ from lmls.data import schema
 from lmls.data.dataset import EpisodeDataset
 from lmls.data.episode import Episode
 from lmls.data.inspect import summarize
-from lmls.data.label_server import make_labeller_server
+from lmls.data.label_server import MAX_BODY, TOKEN_HEADER, make_labeller_server
 from lmls.data.labels import (
     LABELS_RECORD,
     LabelConfig,
@@ -256,64 +259,134 @@ def test_config_errors_name_the_field(fields: dict, message: str) -> None:
 # --- the web page -------------------------------------------------------------------------------
 
 
+@dataclass
+class Page:
+    """The labelling server under test: its address and the session's token."""
+
+    base: str
+    token: str
+    port: int
+
+    def fetch(
+        self, path: str, payload: object | None = None, token: str | None = "header", **headers: str
+    ) -> tuple[int, bytes]:
+        """(status, body) of GET `path` (POST with `payload`), the token in the header unless told otherwise
+        (None: no token; any other string: that one)."""
+        data = None if payload is None else json.dumps(payload).encode()
+        sent = {"Content-Type": "application/json", **headers}
+        if token is not None:
+            sent[TOKEN_HEADER] = self.token if token == "header" else token
+        request = urllib.request.Request(self.base + path, data=data, headers=sent)
+        try:
+            with urllib.request.urlopen(request, timeout=10) as response:
+                return response.status, response.read()
+        except urllib.error.HTTPError as err:
+            return err.code, err.read()
+
+
 @pytest.fixture
-def server(unlabelled: Path) -> Iterator[str]:
+def server(unlabelled: Path) -> Iterator[Page]:
     httpd = make_labeller_server(unlabelled, port=0, display_px=96, start_episode=1, user="web-user")
     thread = threading.Thread(target=httpd.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True)
     thread.start()
-    yield f"http://127.0.0.1:{httpd.server_address[1]}"
+    port = httpd.server_address[1]
+    token = parse_qs(urlsplit(httpd.url).query)["token"][0]
+    assert httpd.url == f"http://127.0.0.1:{port}/?token={token}" and len(token) >= 32
+    yield Page(f"http://127.0.0.1:{port}", token, port)
     httpd.shutdown()
     httpd.server_close()
 
 
-def fetch(url: str, payload: object | None = None) -> tuple[int, bytes]:
-    data = None if payload is None else json.dumps(payload).encode()
-    request = urllib.request.Request(url, data=data, headers={"Content-Type": "application/json"})
-    try:
-        with urllib.request.urlopen(request, timeout=10) as response:
-            return response.status, response.read()
-    except urllib.error.HTTPError as err:
-        return err.code, err.read()
-
-
-def test_web_api_serves_frames_and_saves_labels(server: str, unlabelled: Path) -> None:
-    status, page = fetch(server + "/")
-    assert status == 200 and b"/api/episodes" in page and b"keydown" in page
-    episodes = json.loads(fetch(server + "/api/episodes")[1])
+def test_web_api_serves_frames_and_saves_labels(server: Page, unlabelled: Path) -> None:
+    status, page = server.fetch(f"/?token={server.token}", token=None)  # the URL the command prints
+    assert status == 200 and b"/api/episodes" in page and b"keydown" in page and b"X-Lmls-Token" in page
+    episodes = json.loads(server.fetch("/api/episodes")[1])
     assert episodes["start"] == 1 and [e["length"] for e in episodes["episodes"]] == list(LENGTHS)
-    status, png = fetch(server + "/api/frame/1/4.png")
+    status, png = server.fetch(f"/api/frame/1/4.png?token={server.token}", token=None)  # as an <img> asks
     image = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)[..., ::-1]
     assert status == 200 and image.shape == (64, 96, 3)  # 32 x 48 frames scaled up to 96 px
     assert abs(image[..., 0].mean() - frame_pattern(104, 32, 48)[..., 0].mean()) < 3.0
-    assert fetch(server + "/api/frame/1/4.jpg")[0] == 200
-    assert json.loads(fetch(server + "/api/labels/1")[1])["labels"] == [-1] * 15
+    assert server.fetch("/api/frame/1/4.jpg")[0] == 200
+    assert json.loads(server.fetch("/api/labels/1")[1])["labels"] == [-1] * 15
     labels = [0] * 5 + [1] * 7 + [-1] * 3
-    status, body = fetch(server + "/api/labels/1", {"labels": labels})
+    own = f"http://127.0.0.1:{server.port}"
+    status, body = server.fetch("/api/labels/1", {"labels": labels}, Origin=own)  # what the page itself sends
     assert status == 200 and json.loads(body)["closed_ranges"] == [[5, 12]]
     assert read_labels(unlabelled)[1].tolist() == labels
-    assert json.loads(fetch(server + "/api/labels/1")[1])["labels"] == labels
+    assert json.loads(server.fetch("/api/labels/1")[1])["labels"] == labels
     record = json.loads((unlabelled / "meta" / LABELS_RECORD).read_text())
     assert record["history"][-1]["method"] == "web" and record["history"][-1]["user"] == "web-user"
 
 
-def test_web_api_refuses_bad_requests(server: str, unlabelled: Path) -> None:
+def test_web_api_refuses_bad_requests(server: Page, unlabelled: Path) -> None:
     before = snapshot(unlabelled)
-    status, body = fetch(server + "/api/labels/1", {"labels": [1] * 14})
+    status, body = server.fetch("/api/labels/1", {"labels": [1] * 14})
     assert status == 400 and "episode 1 has 15 frames, got 14 labels" in json.loads(body)["error"]
-    status, body = fetch(server + "/api/labels/0", {"labels": "closed"})
+    status, body = server.fetch("/api/labels/0", {"labels": "closed"})
     assert status == 400 and "takes" in json.loads(body)["error"]
-    status, body = fetch(server + "/api/frame/0/12.png")
+    status, body = server.fetch("/api/frame/0/12.png")
     assert status == 400 and "frame 12 is outside episode 0" in json.loads(body)["error"]
-    status, body = fetch(server + "/api/labels/7")
+    status, body = server.fetch("/api/labels/7")
     assert status == 400 and "episode 7 does not exist" in json.loads(body)["error"]
-    assert fetch(server + "/api/nothing")[0] == 404
+    assert server.fetch("/api/nothing")[0] == 404
     assert snapshot(unlabelled) == before
 
 
-def test_web_server_refuses_a_taken_port_and_a_missing_episode(server: str, unlabelled: Path) -> None:
-    port = int(server.rsplit(":", 1)[1])
-    with pytest.raises(ConfigError, match=rf"port {port}: cannot listen on 127\.0\.0\.1 .*--port"):
-        make_labeller_server(unlabelled, port=port)
+def _raw(server: Page, request: bytes) -> tuple[int, bytes]:
+    """Sends `request` as it is (headers a browser or an attacker writes) and returns (status, body)."""
+    with socket.create_connection(("127.0.0.1", server.port), timeout=10) as conn:
+        conn.sendall(request)
+        answer = b""
+        while chunk := conn.recv(65536):
+            answer += chunk
+    head, _, body = answer.partition(b"\r\n\r\n")
+    return int(head.split()[1]), body
+
+
+def test_web_api_refuses_what_another_page_or_host_sends(server: Page, unlabelled: Path) -> None:
+    """A page open in the same browser, a name rebound to 127.0.0.1, a missing or wrong token, path traversal and
+    an oversized body are all refused, and the dataset is unchanged."""
+    before = snapshot(unlabelled)
+    attack = json.dumps({"labels": [1] * 15}).encode()
+    host = f"127.0.0.1:{server.port}"
+    # a "simple" cross-origin POST (text/plain: no CORS preflight), as evil.example's page can send
+    simple = (
+        f"POST /api/labels/0 HTTP/1.1\r\nHost: {host}\r\nOrigin: http://evil.example\r\n"
+        f"Content-Type: text/plain\r\nContent-Length: {len(attack)}\r\nConnection: close\r\n\r\n"
+    ).encode()
+    status, body = _raw(server, simple + attack)
+    assert status == 403 and "a page from http://evil.example may not write here" in json.loads(body)["error"]
+    status, body = _raw(server, simple.replace(b"Origin: http://evil.example\r\n", b"") + attack)
+    assert status == 403 and "missing or wrong session token" in json.loads(body)["error"]  # no Origin, no token
+    status, body = server.fetch("/api/labels/0", {"labels": [1] * 15}, Origin="http://evil.example")
+    assert status == 403 and "may not write here" in json.loads(body)["error"]  # even with the token
+    # DNS rebinding: the browser names the attacker's host, which now resolves to 127.0.0.1
+    status, body = server.fetch("/api/labels/0", {"labels": [1] * 15}, Host=f"rebound.example:{server.port}")
+    assert status == 403 and "is not this server's address" in json.loads(body)["error"]
+    assert server.fetch("/api/episodes", Host=f"rebound.example:{server.port}")[0] == 403
+    assert server.fetch("/api/episodes", Host="127.0.0.1:1")[0] == 403  # another port is another origin
+    for token in (None, "", "x" * 32, server.token[:-1]):  # missing, empty, wrong, almost right
+        assert server.fetch("/api/labels/0", {"labels": [1] * 15}, token=token)[0] == 403
+        assert server.fetch("/api/episodes", token=token)[0] == 403
+    assert server.fetch("/", token=None)[0] == 403  # the page itself needs the printed URL
+    assert server.fetch(f"/api/labels/0?token={server.token}", {"labels": [1] * 15}, token=None)[0] == 403
+    # path traversal in the frame route, plain and percent-encoded
+    for path in ("/api/frame/../../meta/info.json", "/api/frame/0/..%2f..%2fmeta%2finfo.json", "/api/frame/0/1.png/.."):
+        assert server.fetch(path)[0] == 404
+    # an oversized body is refused before it is read
+    huge = (
+        f"POST /api/labels/0 HTTP/1.1\r\nHost: {host}\r\n{TOKEN_HEADER}: {server.token}\r\n"
+        f"Content-Type: application/json\r\nContent-Length: {MAX_BODY + 1}\r\nConnection: close\r\n\r\n"
+    ).encode()
+    status, body = _raw(server, huge + b"[")
+    assert status == 413 and f"at most {MAX_BODY} bytes" in json.loads(body)["error"]
+    assert snapshot(unlabelled) == before
+    assert server.fetch("/api/labels/0", {"labels": [1] * 12}, Host=f"localhost:{server.port}")[0] == 200  # ssh -L
+
+
+def test_web_server_refuses_a_taken_port_and_a_missing_episode(server: Page, unlabelled: Path) -> None:
+    with pytest.raises(ConfigError, match=rf"port {server.port}: cannot listen on 127\.0\.0\.1 .*--port"):
+        make_labeller_server(unlabelled, port=server.port)
     with pytest.raises(DatasetError, match=r"--episode: episode 3 does not exist"):
         make_labeller_server(unlabelled, start_episode=3)
 

@@ -263,7 +263,7 @@ def _run_label(config: Any) -> None:
     server = make_labeller_server(config.dataset, config.port, config.display_px, config.episode or 0, config.user)
     host, port = server.server_address[:2]
     print(
-        f"labelling {config.dataset} at http://{host}:{port}/ (on a remote machine, first "
+        f"labelling {config.dataset} at {server.url} (on a remote machine, first "
         f"`ssh -L {port}:{host}:{port} <machine>`); Ctrl-C stops"
     )
     try:

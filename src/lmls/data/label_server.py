@@ -4,26 +4,47 @@ Served by the standard library's http.server on 127.0.0.1; saving goes through
 `lmls.data.labels.write_labels`, the same path as the non-interactive form.
 Endpoints: GET /, /api/episodes, /api/labels/<ep>, /api/frame/<ep>/<frame>.png|jpg;
 POST /api/labels/<ep> with {"labels": [...]}.
+
+Other web pages open in the same browser must not be able to change a dataset, so every
+request is checked before anything is read or written, and a refused one gets 403:
+- its `Host` must be this server's own address (127.0.0.1, localhost or [::1] at its port),
+  which stops a name rebound by DNS to 127.0.0.1;
+- it must carry the session's token, a random string made when the server starts and
+  printed in the URL the command shows: the page reads it from its own URL and sends it as
+  the X-Lmls-Token header (images, which cannot send headers, as ?token=); a write takes it
+  from the header only, which no cross-origin "simple" request can set;
+- a write whose `Origin` is another site's is refused even with the token;
+- a body over MAX_BODY bytes is refused (413) before it is read.
 """
 
 from __future__ import annotations
 
+import hmac
 import json
 import logging
 import re
+import secrets
 import threading
 from collections import OrderedDict
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
+from urllib.parse import parse_qs, urlsplit
 
 import numpy as np
 
 from lmls.data.labels import episode_length, read_labels, summarize_labels, write_labels
 from lmls.errors import ConfigError, DatasetError, LmlsError
 
-__all__ = ["make_labeller_server"]
+__all__ = ["MAX_BODY", "TOKEN_HEADER", "make_labeller_server"]
 
 log = logging.getLogger(__name__)
+
+MAX_BODY = 8 * 2**20
+"""Largest request body, bytes: the labels of an episode of a million frames fit."""
+TOKEN_HEADER = "X-Lmls-Token"
+"""The header that carries the session's token."""
+_LOCAL_NAMES = ("127.0.0.1", "localhost", "[::1]")
+"""How a browser on this machine (or at the end of an ssh tunnel to the same port) names the server."""
 
 
 class _Labeller:
@@ -85,6 +106,10 @@ class _Handler(BaseHTTPRequestHandler):
     """GET /, /api/episodes, /api/labels/<ep>, /api/frame/<ep>/<frame>.png|jpg; POST /api/labels/<ep>."""
 
     labeller: _Labeller
+    token: str
+    """The session's token (the URL the command prints carries it)."""
+    hosts: frozenset[str]
+    """The Host values this server answers to."""
 
     def _route(self, method: str, path: str, body: dict) -> object:
         """The answer: a JSON-ready object or (content type, bytes); None when nothing is there."""
@@ -107,10 +132,34 @@ class _Handler(BaseHTTPRequestHandler):
     def do_POST(self) -> None:
         self._answer("POST")
 
+    def _refusal(self, method: str, query: dict[str, list[str]]) -> str | None:
+        """Why this request may not be answered (see the module's docstring), or None."""
+        host = self.headers.get("Host", "")
+        if host not in self.hosts:
+            return f"Host {host!r} is not this server's address"
+        origin = self.headers.get("Origin")
+        if method == "POST" and origin is not None and urlsplit(origin).netloc not in self.hosts:
+            return f"a page from {origin} may not write here"
+        given = self.headers.get(TOKEN_HEADER)
+        if given is None and method == "GET":
+            given = (query.get("token") or [None])[0]
+        if given is None or not hmac.compare_digest(given.encode(), self.token.encode()):
+            return "missing or wrong session token: open the URL `lmls label` printed"
+        return None
+
     def _answer(self, method: str) -> None:
-        path = self.path.split("?", 1)[0]
+        path, _, raw_query = self.path.partition("?")
+        refusal = self._refusal(method, parse_qs(raw_query))
+        if refusal is not None:
+            return self._send(403, {"error": refusal})
         try:
-            body = json.loads(self.rfile.read(int(self.headers.get("Content-Length") or 0)) or b"{}")
+            length = int(self.headers.get("Content-Length") or 0)
+        except ValueError:
+            return self._send(400, {"error": "Content-Length is not a number"})
+        if not 0 <= length <= MAX_BODY:
+            return self._send(413, {"error": f"the request body must be at most {MAX_BODY} bytes, got {length}"})
+        try:
+            body = json.loads(self.rfile.read(length) or b"{}")
             if not isinstance(body, dict):
                 raise DatasetError("the request body must be a JSON object")
             answer = self._route(method, path, body)
@@ -126,6 +175,12 @@ class _Handler(BaseHTTPRequestHandler):
         self.send_header("Content-Type", kind)
         self.send_header("Content-Length", str(len(data)))
         self.send_header("Cache-Control", "no-store")
+        self.send_header("X-Content-Type-Options", "nosniff")
+        self.send_header("Referrer-Policy", "no-referrer")  # the page's URL carries the token
+        self.send_header(
+            "Content-Security-Policy",
+            "default-src 'self'; script-src 'unsafe-inline'; style-src 'unsafe-inline'; frame-ancestors 'none'",
+        )
         self.end_headers()
         self.wfile.write(data)
 
@@ -137,13 +192,18 @@ def make_labeller_server(
     root: Path, port: int = 0, display_px: int = 512, start_episode: int = 0, user: str | None = None
 ) -> ThreadingHTTPServer:
     """The labelling web page's server on 127.0.0.1:`port` (0: a free port), not yet serving; its
-    `server_address` gives the port. Saving goes through `write_labels`."""
-    handler = type("LabelHandler", (_Handler,), {"labeller": _Labeller(Path(root), display_px, start_episode, user)})
+    `server_address` gives the port and its `url` the address to open, with the session's token.
+    Saving goes through `write_labels`."""
+    labeller = _Labeller(Path(root), display_px, start_episode, user)
+    handler = type("LabelHandler", (_Handler,), {"labeller": labeller, "token": secrets.token_urlsafe(24)})
     try:
         server = ThreadingHTTPServer(("127.0.0.1", port), handler)
     except OSError as err:
         raise ConfigError(f"port {port}: cannot listen on 127.0.0.1 ({err}); choose another with --port") from None
+    bound = server.server_address[1]
+    handler.hosts = frozenset(f"{name}:{bound}" for name in _LOCAL_NAMES)
     server.daemon_threads = True
+    server.url = f"http://127.0.0.1:{bound}/?token={handler.token}"  # type: ignore[attr-defined]
     return server
 
 
@@ -168,7 +228,9 @@ const NAME = {"1": "closed", "0": "open", "-1": "unlabelled"};
 const edits = {}, saved = {}, $ = (id) => document.getElementById(id);
 let episodes = [], ep = 0, i = 0, labels = [];
 
-async function api(url, options) {
+const TOKEN = new URLSearchParams(location.search).get("token") || "";
+async function api(url, options = {}) {
+  options.headers = {...(options.headers || {}), "X-Lmls-Token": TOKEN};
   const response = await fetch(url, options), body = await response.json();
   if (!response.ok) throw new Error(body.error);
   return body;
@@ -185,8 +247,9 @@ async function load(e) {
   show();
 }
 function show() {
-  $("frame").src = `/api/frame/${ep}/${i}.png`;
-  for (let k = i + 1; k < Math.min(i + 4, labels.length); k++) new Image().src = `/api/frame/${ep}/${k}.png`;
+  const frame = (k) => `/api/frame/${ep}/${k}.png?token=${encodeURIComponent(TOKEN)}`;
+  $("frame").src = frame(i);
+  for (let k = i + 1; k < Math.min(i + 4, labels.length); k++) new Image().src = frame(k);
   draw();
 }
 function draw() {
