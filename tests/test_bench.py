@@ -165,7 +165,7 @@ def test_other_evaluation_defaults_are_refused_by_the_folder_and_get_their_own_e
     monkeypatch.setattr(rollout, "evaluate", fake_evaluate)
     cell, checkpoint = Cell("lmls", "push", 1, "pretrain", 0), tmp_path / "checkpoint"
     checkpoint.mkdir()  # what the stage reads of it: the method that trained it
-    (checkpoint / "config.json").write_text(json.dumps({"method": "lmls"}))
+    (checkpoint / "config.json").write_text(json.dumps({"method": "lmls", "model": {}}))
     (checkpoint / "model.safetensors").write_bytes(b"")
     cell_stages.evaluate(config, cell, checkpoint)
     cell_stages.evaluate(config, cell, checkpoint)  # cached

@@ -224,3 +224,11 @@ def test_inspect_verify_reports_a_truncated_video(capsys: pytest.CaptureFixture[
     code, _, err = run(capsys, "inspect", str(dataset_root), "--verify")
     assert code == 1 and "file-000.mp4" in err and ("truncated" in err or "corrupt" in err)
     assert len(err.strip().splitlines()) == 1
+
+
+def test_inspect_names_a_truncated_data_parquet(capsys: pytest.CaptureFixture[str], dataset_root: Path) -> None:
+    data = dataset_root / "data/chunk-000/file-000.parquet"
+    data.write_bytes(data.read_bytes()[: data.stat().st_size // 2])
+    code, _, err = run(capsys, "inspect", str(dataset_root))
+    assert code == 1 and "file-000.parquet: cannot read" in err and "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1

@@ -339,6 +339,19 @@ def test_a_checkpoint_whose_config_does_not_match_its_weights_is_refused(checkpo
         load_checkpoint(copy)
     with pytest.raises(LmlsError, match="no checkpoint here"):
         load_checkpoint(tmp_path / "nothing")
+    for workers in (1, 2):  # lmls eval says so in one line and leaves no output folder behind
+        out = tmp_path / f"eval-{workers}"
+        with pytest.raises(LmlsError, match="does not match its config.json"):
+            evaluate(EvalConfig(checkpoint=copy, episodes=2, max_steps=2, videos=1, workers=workers, out=out))
+        assert not out.exists() and not list(tmp_path.glob(f".eval-{workers}*"))
+    del config["model"]
+    (copy / "config.json").write_text(json.dumps(config))
+    with pytest.raises(LmlsError, match=r"ckpt/config.json: has no 'model' object"):
+        evaluate(EvalConfig(checkpoint=copy, episodes=1, max_steps=1, out=tmp_path / "eval-no-model"))
+    (copy / "config.json").write_text("{not json")
+    with pytest.raises(LmlsError, match=r"ckpt/config.json: not valid JSON"):
+        evaluate(EvalConfig(checkpoint=copy, episodes=1, max_steps=1, out=tmp_path / "eval-no-json"))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ckpt"]
 
 
 def test_oracle_gripper_takes_the_experts_gripper_command() -> None:

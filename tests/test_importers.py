@@ -12,11 +12,11 @@ import pytest
 
 from lmls import geometry
 from lmls.data.dataset import EpisodeDataset
-from lmls.errors import SourceError
+from lmls.errors import GeometryError, SourceError
 from lmls.sources.import_common import OutputConfig
 from lmls.sources.import_frames import ImportFramesConfig, read_pose_csv
 from lmls.sources.import_frames import run as run_frames
-from lmls.sources.import_lerobot import ImportLeRobotConfig, PoseLayout
+from lmls.sources.import_lerobot import ImportLeRobotConfig, PoseLayout, decode_pose_rows
 from lmls.sources.import_lerobot import run as run_lerobot
 from lmls.sources.import_official import ImportOfficialConfig
 from lmls.sources.import_official import run as run_official
@@ -164,6 +164,20 @@ def test_pose_csv_errors_name_the_file_and_row(tmp_path: Path) -> None:
         read_pose_csv(path)
     with pytest.raises(SourceError, match="missing"):
         read_pose_csv(tmp_path / "absent.csv")
+
+
+def test_a_quaternion_off_unit_norm_is_refused_beyond_one_percent_and_normalised_within(tmp_path: Path) -> None:
+    """Rows are named in the file's order (before sorting by time); a norm of 1.7 is not a rounding error."""
+    path = tmp_path / "poses.csv"
+    scaled = 1.7 * np.array([0.0, 0.0, np.sin(0.2), np.cos(0.2)])
+    path.write_text("t,x,y,z,qx,qy,qz,qw\n1,0,0,0,0,0,0,1\n0,0,0,0," + ",".join(map(str, scaled)) + "\n")
+    with pytest.raises(SourceError, match=r"poses\.csv: row 2: its quaternion has norm 1\.7, not 1 within 0\.01"):
+        read_pose_csv(path)
+    path.write_text("t,x,y,z,qx,qy,qz,qw\n0,0,0,0,0,0,0,1.004\n1,0,0,0,0,0,0,0.996\n")
+    _, poses, _ = read_pose_csv(path)
+    np.testing.assert_allclose(poses[:, :3, :3], np.broadcast_to(np.eye(3), (2, 3, 3)), atol=1e-12)
+    with pytest.raises(GeometryError, match=r"frame 3: its quaternion has norm 0\.5.*\(2 such rows\)"):
+        decode_pose_rows(np.array([[0, 0, 0, 0, 0, 0, 1]] * 3 + [[0, 0, 0, 0, 0, 0, 0.5]] * 2), PoseLayout.XYZ_XYZW)
 
 
 def test_frames_without_times_need_fps(tmp_path: Path) -> None:

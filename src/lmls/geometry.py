@@ -30,12 +30,14 @@ import numpy as np
 from lmls.errors import GeometryError, UnknownNameError
 
 __all__ = [
+    "QUAT_UNIT_TOLERANCE",
     "ActionEncoding",
     "CameraConvention",
     "QuatOrder",
     "action_dim",
     "camera_motion_to_robot_motion",
     "check_se3",
+    "check_unit_quaternions",
     "clamp_motion",
     "compose",
     "decode_action",
@@ -342,6 +344,27 @@ def interpolate_poses(times: np.ndarray, poses: np.ndarray, query_times: np.ndar
 def _check_order(order: str) -> None:
     if order not in ("xyzw", "wxyz"):
         raise UnknownNameError("quaternion order", order, ["xyzw", "wxyz"])
+
+
+QUAT_UNIT_TOLERANCE = 0.01
+"""How far a recorded quaternion's norm may be from 1 to be normalised rather than refused (1%: rounding of a
+unit quaternion printed to 3 digits; a norm further off says the columns are not a quaternion)."""
+
+
+def check_unit_quaternions(
+    quat: np.ndarray, what: str | None = "quaternion", first: int = 1, tolerance: float = QUAT_UNIT_TOLERANCE
+) -> None:
+    """Raises GeometryError naming the first of the (N, 4) quaternions whose norm is off 1 by more than
+    `tolerance` ("`what` k", counting from `first`; no name when `what` is None) and its norm."""
+    norms = np.linalg.norm(np.asarray(quat, dtype=np.float64).reshape(-1, 4), axis=-1)
+    bad = np.flatnonzero(~(np.abs(norms - 1.0) <= tolerance))  # NaN counts as bad
+    if bad.size:
+        where = "" if what is None else f"{what} {int(bad[0]) + first}: its "
+        more = f" ({bad.size} such rows)" if bad.size > 1 else ""
+        raise GeometryError(
+            f"{where}quaternion has norm {norms[bad[0]]:.4g}, not 1 within {tolerance:g}{more}; a rotation needs a "
+            "unit quaternion"
+        )
 
 
 def quat_to_matrix(quat: np.ndarray, order: QuatOrder) -> np.ndarray:

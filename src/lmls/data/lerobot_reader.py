@@ -67,7 +67,7 @@ class LeRobotReader:
         return columns
 
     def _check_counts(self) -> None:
-        rows = sum(pq.ParquetFile(p).metadata.num_rows for p in self._data_files)
+        rows = sum(_parquet_rows(p) for p in self._data_files)
         if rows != int(self.info["total_frames"]) or rows != int(self.lengths.sum()):
             raise DatasetError(
                 f"{self.root}: inconsistent lengths: {rows} frames in data/, total_frames "
@@ -173,3 +173,11 @@ class LeRobotReader:
         for reader in self._readers.values():
             reader.close()
         self._readers.clear()
+
+
+def _parquet_rows(path: Path) -> int:
+    """The row count in a parquet file's footer; DatasetError naming the file when it is not readable parquet."""
+    try:
+        return pq.ParquetFile(path).metadata.num_rows
+    except (pa.ArrowInvalid, OSError) as err:
+        raise DatasetError(f"{path}: cannot read ({err})") from None

@@ -17,6 +17,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from lmls.atomic import write_text
 from lmls.errors import ConfigError
 from lmls.file_lock import locked
 
@@ -168,6 +169,4 @@ def migrate_folder(out: Path, aggregate: Callable[[list[dict]], dict] | None = N
 
 def _write(path: Path, record: dict) -> None:
     """Replaces `path` with `record` as JSON in one rename, so an interrupted migration leaves the old file."""
-    partial = path.with_name(path.name + ".partial")
-    partial.write_text(json.dumps(record, indent=2) + "\n")
-    partial.replace(path)
+    write_text(path, json.dumps(record, indent=2) + "\n")

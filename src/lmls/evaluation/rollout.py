@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from lmls import geometry
+from lmls.atomic import written_whole
 from lmls.config_io import config_record
 from lmls.control.controller import Action, Controller
 from lmls.control.loading import checkpoint_method, load_controller
@@ -223,20 +224,26 @@ _WORKER: dict[str, object] = {}
 
 
 def _start_worker(config: EvalConfig, camera: SimCameraConfig, out: Path, threads: int | None) -> None:
-    """Builds this process's controller and simulator (once per worker)."""
+    """Builds this process's controller and simulator (once per worker). A pool restarts a worker whose
+    initializer raises, forever, so an error (a checkpoint that does not load) is kept for its first job to raise."""
     if threads is not None:
         import torch
 
         torch.set_num_threads(threads)
-    _WORKER["controller"] = load_controller(
-        Path(config.checkpoint), config.controller, config.planner, config.policy, config.base_seed
-    )
-    _WORKER["task"] = make_sim_task(config.task, camera)
     _WORKER["config"], _WORKER["out"] = config, out
+    try:
+        _WORKER["controller"] = load_controller(
+            Path(config.checkpoint), config.controller, config.planner, config.policy, config.base_seed
+        )
+        _WORKER["task"] = make_sim_task(config.task, camera)
+    except LmlsError as err:
+        _WORKER["error"] = err
 
 
 def _run_job(k: int) -> dict[str, object]:
     """Episode k of the evaluation, in whichever process runs it."""
+    if "error" in _WORKER:
+        raise _WORKER["error"]  # type: ignore[misc]  # pickled back to the parent, which says it in one line
     config, out = _WORKER["config"], _WORKER["out"]
     assert isinstance(config, EvalConfig) and isinstance(out, Path)
     frames: list[np.ndarray] | None = [] if k < config.videos else None
@@ -262,22 +269,40 @@ def _run_job(k: int) -> dict[str, object]:
 
 
 def evaluate(config: EvalConfig) -> EvalResult:
-    import multiprocessing
-    import os
-
-    from tqdm import tqdm
-
+    """Runs `lmls eval`: writes config.out (default <run>/eval-<task>-<controller>) whole, or nothing."""
     from lmls.models.checkpoint import load_checkpoint_config
 
     checkpoint = Path(config.checkpoint)
     config = dataclasses.replace(config, controller=config.controller or checkpoint_method(checkpoint))
     out = config.out or _default_out(checkpoint, config)
-    out.mkdir(parents=True, exist_ok=True)
     saved = load_checkpoint_config(checkpoint)  # the controller has the weights; only the config is needed
     camera = _camera_for(saved)
     mismatch = revision_mismatch(checkpoint, saved["model"].get("source", {}), config.task)
     if mismatch:
         log.warning("%s", mismatch)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with written_whole(out) as staged:  # a failed or interrupted evaluation leaves no folder (or the old one)
+        summary = _run_episodes(config, camera, staged, mismatch)
+        (staged / "eval_info.json").write_text(json.dumps(summary, indent=2) + "\n")
+    return EvalResult(
+        out,
+        summary["successes"],
+        summary["successes_any"],
+        summary["episodes"],
+        summary["success_rate"],
+        tuple(summary["ci95"]),
+        summary["seconds"],
+        config.controller,
+    )
+
+
+def _run_episodes(config: EvalConfig, camera: SimCameraConfig, out: Path, mismatch: str | None) -> dict:
+    """Runs the evaluation's episodes (videos into `out`) and returns eval_info.json's contents."""
+    import multiprocessing
+    import os
+
+    from tqdm import tqdm
+
     records: list[dict[str, object]] = []
     started = time.perf_counter()
     bar = tqdm(
@@ -309,7 +334,9 @@ def evaluate(config: EvalConfig) -> EvalResult:
         if pool is not None:
             pool.terminate()
         else:
-            _WORKER.pop("task").close()  # type: ignore[union-attr]
+            task = _WORKER.pop("task", None)  # none when the controller did not load
+            if task is not None:
+                task.close()  # type: ignore[attr-defined]
             _WORKER.clear()  # the serial run's controller is not kept alive after it
     records.sort(key=lambda r: int(r["episode"]))
     successes = sum(r["success_end"] for r in records)
@@ -360,17 +387,7 @@ def evaluate(config: EvalConfig) -> EvalResult:
         "seconds": time.perf_counter() - started,
         "records": records,
     }
-    (out / "eval_info.json").write_text(json.dumps(summary, indent=2) + "\n")
-    return EvalResult(
-        out,
-        successes,
-        successes_any,
-        len(records),
-        successes / len(records),
-        (low, high),
-        summary["seconds"],
-        config.controller,
-    )
+    return summary
 
 
 def _mean(records: list[dict[str, object]], key: str) -> float:

@@ -62,8 +62,17 @@ def resolve_checkpoint(path: Path) -> Path:
 
 
 def load_checkpoint_config(path: Path) -> dict:
-    """The config.json of a checkpoint or run folder, without loading any weights."""
-    return json.loads((resolve_checkpoint(path) / "config.json").read_text())
+    """The config.json of a checkpoint or run folder, without loading any weights; LmlsError naming the file when
+    it is not JSON, not an object, or has no `model` object (what every lmls checkpoint records of its model)."""
+    file = resolve_checkpoint(path) / "config.json"
+    try:
+        config = json.loads(file.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise LmlsError(f"{file}: not valid JSON ({err}); was it written by lmls train?") from None
+    if not isinstance(config, dict) or not isinstance(config.get("model"), dict):
+        got = "has no 'model' object" if isinstance(config, dict) else f"is a JSON {type(config).__name__}"
+        raise LmlsError(f"{file}: {got}; a checkpoint's config.json records its model there (written by lmls train)")
+    return config
 
 
 def load_checkpoint(path: Path, device: torch.device | str = "cpu") -> tuple[LMLSModel, torch.Tensor, dict]:

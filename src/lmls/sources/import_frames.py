@@ -63,7 +63,8 @@ class ImportFramesConfig:
     fps: int | None = None
     """Frame rate of the stored video (and of the frames, if they have no times); None: from the frame times."""
     quat_order: Literal["xyzw", "wxyz"] = "xyzw"
-    """Quaternion order of a CSV without a header (a header names the components itself)."""
+    """Quaternion order of a CSV without a header (a header names the components itself). A quaternion whose norm
+    is within 1% of 1 is normalised; one further off is an error naming its row."""
     pose_convention: geometry.CameraConvention = geometry.CameraConvention.OPENCV
     """Axis convention of the poses; opengl (y up, looking along -z, e.g. ARKit, T265) is converted."""
     max_time_gap: float = 0.1
@@ -132,11 +133,16 @@ def read_pose_csv(
     if np.any(~np.isfinite(table[:, :8])):
         bad = int(np.flatnonzero(~np.isfinite(table[:, :8]).all(axis=1))[0])
         raise SourceError(f"{path}: row {bad + 1} has NaN or infinite values")
+    quats = np.stack([values[k] for k in ("qx", "qy", "qz", "qw")], axis=-1)
+    try:
+        geometry.check_unit_quaternions(quats, "row")
+    except GeometryError as err:
+        raise SourceError(f"{path}: {err}") from None
     order = np.argsort(times, kind="stable")
     times = times[order]
     if np.any(np.diff(times) <= 0):
         raise SourceError(f"{path}: timestamps repeat; each pose needs its own time")
-    quats = np.stack([values[k] for k in ("qx", "qy", "qz", "qw")], axis=-1)[order]
+    quats = quats[order]
     position = np.stack([values[k] for k in ("x", "y", "z")], axis=-1)[order]
     try:
         poses = geometry.pose_from_position_quat(position, quats, "xyzw")

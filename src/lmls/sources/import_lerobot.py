@@ -57,7 +57,8 @@ class ImportLeRobotConfig:
     pose_offset: int = 0
     """Index inside pose_key where the pose starts."""
     pose_layout: PoseLayout = PoseLayout.XYZ_XYZW
-    """How the pose is laid out."""
+    """How the pose is laid out. A quaternion whose norm is within 1% of 1 is normalised; one further off is an
+    error naming its frame."""
     pose_convention: geometry.CameraConvention = geometry.CameraConvention.OPENCV
     """Axis convention of the camera pose; opengl (y up, looking along -z) is converted."""
     position_scale: float = 1.0
@@ -81,6 +82,7 @@ def decode_pose_rows(rows: np.ndarray, layout: PoseLayout, position_scale: float
     rows = np.asarray(rows, dtype=np.float64)
     if layout in (PoseLayout.XYZ_XYZW, PoseLayout.XYZ_WXYZ):
         order = "xyzw" if layout is PoseLayout.XYZ_XYZW else "wxyz"
+        geometry.check_unit_quaternions(rows[:, 3:7], "frame", first=0)
         return geometry.pose_from_position_quat(rows[:, :3] * position_scale, rows[:, 3:7], order)
     matrices = geometry.identity((len(rows),))
     matrices[:, :3, :] = rows[:, :12].reshape(-1, 3, 4)

@@ -109,6 +109,7 @@ def read_demonstration(folder: Path, config: ImportOfficialConfig) -> Episode:
         if not isinstance(record, dict) or "p" not in record or "r" not in record:
             raise SourceError(f"{path}: expected a dict with 'p' (position) and 'r' (quaternion xyzw)")
         try:
+            geometry.check_unit_quaternions(np.asarray(record["r"], float), None)
             pose = geometry.pose_from_position_quat(
                 np.asarray(record["p"], float).reshape(3), np.asarray(record["r"], float).reshape(4), "xyzw"
             )

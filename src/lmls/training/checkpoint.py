@@ -23,6 +23,7 @@ from pathlib import Path
 import torch
 from safetensors.torch import save_file
 
+from lmls.atomic import publish_folder, staging_folder
 from lmls.config_io import differing_settings
 from lmls.errors import ConfigError
 from lmls.models.checkpoint import CANDIDATES_KEY, last_checkpoint, migrate_config
@@ -40,9 +41,7 @@ def save_checkpoint(
 ) -> Path:
     """Writes a checkpoint folder atomically (a temporary sibling, then a rename)."""
     folder = Path(folder)
-    tmp = folder.parent / f".{folder.name}.partial"
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
+    tmp = staging_folder(folder)
     tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
     tensors[CANDIDATES_KEY] = candidates.detach().cpu().contiguous().float()
     save_file(tensors, tmp / "model.safetensors")
@@ -52,14 +51,7 @@ def save_checkpoint(
     mode = 0o666 & ~_umask()
     for file in tmp.iterdir():  # safetensors writes its file owner-only; the others follow the umask
         file.chmod(mode)
-    if folder.exists():
-        old = folder.parent / f".{folder.name}.old"
-        shutil.rmtree(old, ignore_errors=True)
-        os.replace(folder, old)
-        os.replace(tmp, folder)
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        os.replace(tmp, folder)
+    publish_folder(tmp, folder)
     return folder
 
 
