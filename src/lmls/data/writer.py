@@ -9,7 +9,6 @@ source), so the `action` column and the poses cannot disagree.
 from __future__ import annotations
 
 import json
-import os
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
@@ -19,6 +18,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from lmls import geometry
+from lmls.atomic import publish_folder, staging_folder
 from lmls.data import lerobot_format as fmt
 from lmls.data import schema
 from lmls.data.episode import GRIPPER_UNLABELLED, Episode
@@ -77,9 +77,7 @@ class DatasetWriter:
         self.source = dict(source or {})
         self.data_file_size_mb = data_file_size_mb
         self.video_file_size_mb = video_file_size_mb
-        self._tmp = self.root.parent / f".{self.root.name}.partial-{os.getpid()}"
-        shutil.rmtree(self._tmp, ignore_errors=True)
-        self._tmp.mkdir(parents=True)
+        self._tmp = staging_folder(self.root)
         self._features: dict[str, dict] | None = None
         self._cameras: dict[str, tuple[int, int]] = {}
         self._extras: dict[str, tuple[str, list[int]]] = {}
@@ -284,10 +282,7 @@ class DatasetWriter:
         fmt.write_json(self._tmp / fmt.INFO_PATH, self._info())
         for name, payload in self._meta_files.items():
             fmt.write_json(self._tmp / "meta" / name, payload)
-        if self.root.exists():
-            shutil.rmtree(self.root)
-        self.root.parent.mkdir(parents=True, exist_ok=True)
-        os.replace(self._tmp, self.root)
+        publish_folder(self._tmp, self.root)  # the old dataset stays whole until the new one replaces it
         self._done = True
         return self.root
 
