@@ -63,6 +63,10 @@ def test_unknown_split_or_goal_lists_the_valid_ones(tmp_path: Path) -> None:
         EvalConfig(checkpoint=tmp_path, goal="photo")  # type: ignore[arg-type]
     with pytest.raises(ConfigError, match="goal_offset must be CM DEG"):
         EvalConfig(checkpoint=tmp_path, goal_offset=(-1.0, 2.0))
+    with pytest.raises(ConfigError, match="goal_offset must be CM DEG"):  # the bench says so before it trains
+        BenchConfig("smoke", goal_offset=(30.0, 2.0))
+    with pytest.raises(ConfigError, match="split must be one of val, test"):
+        BenchConfig("smoke", split="train")  # type: ignore[arg-type]
     assert EvalConfig(checkpoint=tmp_path).base_seed == 1000
     assert EvalConfig(checkpoint=tmp_path, split="test").base_seed == 2000  # type: ignore[arg-type]
     for argv in (["--split", "train"], ["--goal", "photo"]):  # the command line says the same, in one line

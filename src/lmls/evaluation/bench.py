@@ -45,7 +45,7 @@ from lmls.envs.starts import Split
 from lmls.errors import ConfigError
 from lmls.evaluation import cell_stages
 from lmls.evaluation.bench_folder import check_folder, evaluation_protocol
-from lmls.evaluation.config import choice
+from lmls.evaluation.config import check_protocol
 from lmls.evaluation.goal_images import GoalImage
 from lmls.evaluation.statistics import paired_difference, seed_interval
 from lmls.evaluation.suites import SUITES, Budget, Cell
@@ -143,9 +143,7 @@ class BenchConfig:
 
     def __post_init__(self) -> None:
         SUITES.get(self.suite)
-        self.split = choice(Split, self.split, "split")
-        self.goal = choice(GoalImage, self.goal, "goal")
-        self.goal_offset = (float(self.goal_offset[0]), float(self.goal_offset[1]))
+        self.split, self.goal, self.goal_offset = check_protocol(self.split, self.goal, self.goal_offset)
         if self.representation not in ("pretrain", "random", "file"):
             raise ConfigError(f"representation must be pretrain, random or file, got {self.representation!r}")
         if self.representation == "file" and self.weights_path is None:

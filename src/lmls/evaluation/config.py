@@ -17,7 +17,7 @@ from lmls.errors import ConfigError
 from lmls.evaluation.executors import EXECUTORS
 from lmls.evaluation.goal_images import GoalImage
 
-__all__ = ["EvalConfig", "choice"]
+__all__ = ["EvalConfig", "check_protocol", "choice"]
 
 
 @dataclass
@@ -79,13 +79,7 @@ class EvalConfig:
 
     def __post_init__(self) -> None:
         TASKS.get(self.task)
-        self.split = choice(Split, self.split, "split")
-        self.goal = choice(GoalImage, self.goal, "goal")
-        if len(self.goal_offset) != 2 or not (0 <= self.goal_offset[0] <= 20 and 0 <= self.goal_offset[1] <= 45):
-            raise ConfigError(
-                f"goal_offset must be CM DEG within [0, 20] cm and [0, 45] degrees, got {self.goal_offset}"
-            )
-        self.goal_offset = (float(self.goal_offset[0]), float(self.goal_offset[1]))
+        self.split, self.goal, self.goal_offset = check_protocol(self.split, self.goal, self.goal_offset)
         if self.controller is not None:
             CONTROLLERS.get(self.controller)
         EXECUTORS.get(self.executor)
@@ -104,6 +98,17 @@ class EvalConfig:
     def base_seed(self) -> int:
         """The base seed of the split's starts."""
         return SPLIT_SEEDS[self.split]
+
+
+def check_protocol(
+    split: object, goal: object, goal_offset: tuple[float, float] = (1.0, 2.0)
+) -> tuple[Split, GoalImage, tuple[float, float]]:
+    """The evaluation protocol's options (lmls eval's, bench's, demo's) as their types; ConfigError naming the
+    option that is out of range (and listing the valid names)."""
+    if len(goal_offset) != 2 or not (0 <= goal_offset[0] <= 20 and 0 <= goal_offset[1] <= 45):
+        raise ConfigError(f"goal_offset must be CM DEG within [0, 20] cm and [0, 45] degrees, got {goal_offset}")
+    offset = (float(goal_offset[0]), float(goal_offset[1]))
+    return choice(Split, split, "split"), choice(GoalImage, goal, "goal"), offset
 
 
 def choice(kind: type[enum.Enum], value: object, name: str) -> Any:

@@ -25,7 +25,7 @@ from lmls.data.config import AugmentConfig
 from lmls.envs.metaworld_tasks import TASKS
 from lmls.envs.sim_camera import SimCameraConfig
 from lmls.envs.starts import Split
-from lmls.evaluation.config import EvalConfig, choice
+from lmls.evaluation.config import EvalConfig, check_protocol
 from lmls.evaluation.goal_images import GoalImage
 from lmls.methods import METHODS
 from lmls.training.config import LMLSConfig, RunConfig
@@ -74,8 +74,7 @@ class DemoConfig:
     """Planner settings."""
 
     def __post_init__(self) -> None:
-        self.split = choice(Split, self.split, "split")
-        self.goal = choice(GoalImage, self.goal, "goal")
+        self.split, self.goal, _ = check_protocol(self.split, self.goal)
 
 
 def _plot_losses(metrics: Path, out: Path) -> Path:
