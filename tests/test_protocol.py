@@ -262,6 +262,8 @@ def test_aggregates_report_per_seed_counts_and_comparisons_are_paired_by_start()
     (comparison,) = _comparisons(runs)
     assert comparison["versus"] == "bc" and comparison["difference"] == pytest.approx(25 / starts)
     assert comparison["verdict"] == "better" and comparison["seeds"] == [3, 2]
+    (lone,) = _comparisons([r for r in runs if r["method"] == "lmls"] + [run("bc", 0, [1] * 5 + [0] * 35)])
+    assert lone["verdict"] == "not called: fewer than 2 seeds"  # one BC seed says nothing of its seed spread
     old = [{k: v for k, v in r.items() if k not in ("success_end", "outcomes_end")} for r in runs]
     assert {r["rule"] for r in _aggregate(old)} == {"success_any"} and _comparisons(old) == []
 

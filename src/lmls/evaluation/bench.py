@@ -311,6 +311,8 @@ def _comparisons(runs: list[dict], reference: str = "lmls") -> list[dict]:
                 continue
             difference = paired_difference(ours, theirs)
             verdict = "better" if difference.low > 0 else "worse" if difference.high < 0 else "not distinguishable"
+            if min(len(ours), len(theirs)) < 2:  # one seed says nothing of the spread between seeds
+                verdict = "not called: fewer than 2 seeds"
             rows.append(
                 {
                     "task": task,

@@ -184,7 +184,8 @@ def _comparisons(comparisons: list[dict]) -> list[str]:
         low, high = c["ci95"]
         lines.append(
             f"| {c['task']} | {c['demos']} | {c['representation']} | {METHOD_NAMES.get(c['versus'], c['versus'])} | "
-            f"{100 * c['difference']:+.0f} | {100 * low:+.0f} to {100 * high:+.0f} | LMLS {c['verdict']} |"
+            f"{100 * c['difference']:+.0f} | {100 * low:+.0f} to {100 * high:+.0f} | "
+            f"{'LMLS ' if c['verdict'] in ('better', 'worse', 'not distinguishable') else ''}{c['verdict']} |"
         )
     return lines
 
