@@ -6,7 +6,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["SettleAfterSolved", "expert_finished", "run_expert"]
+__all__ = ["SettleAfterSolved", "expert_finished", "noisy_command", "run_expert"]
 
 
 def expert_finished(task: Any) -> bool:
@@ -33,6 +33,17 @@ class SettleAfterSolved:
         return self.solved_at is not None and self.steps - self.solved_at >= self.settle_steps
 
 
+def noisy_command(command: np.ndarray, noise: float, rng: np.random.Generator | None) -> np.ndarray:
+    """The expert's `command` with Gaussian noise of std `noise` (Meta-World units) drawn from `rng` on its xyz
+    part, clipped to [-1, 1]; the command itself (a copy) when `noise` is 0."""
+    action = np.array(command)  # a copy in the command's own dtype, as the simulator receives it
+    if noise > 0:
+        if rng is None:
+            raise ValueError("noise needs an rng")
+        action[:3] += rng.normal(0.0, noise, size=3)
+    return np.clip(action, -1.0, 1.0)
+
+
 def run_expert(
     task: Any, seed: int, max_steps: int, settle_steps: int, noise: float = 0.0, rng: np.random.Generator | None = None
 ) -> bool:
@@ -40,16 +51,10 @@ def run_expert(
     `max_steps` pass); returns whether the last step solved the task. The task is left in the final state, for
     the caller to render its goal view. With `noise` > 0, Gaussian noise of that std drawn from `rng` is added
     to the xyz part of every command (the expert corrects it, as a second demonstrator's hand would differ)."""
-    if noise > 0 and rng is None:
-        raise ValueError("run_expert: noise needs an rng")
     task.reset(seed)
     end, step = SettleAfterSolved(task, settle_steps), None
     for _ in range(max_steps):
-        action = task.expert_action()
-        if noise > 0:
-            action = action.copy()
-            action[:3] = np.clip(action[:3] + rng.normal(0.0, noise, size=3), -1.0, 1.0)
-        step = task.step(action, render=False)
+        step = task.step(noisy_command(task.expert_action(), noise, rng), render=False)
         if end.over(step):
             break
     return bool(step is not None and step.success)

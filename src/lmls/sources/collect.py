@@ -21,7 +21,7 @@ from lmls.config_io import config_record, config_to_dict
 from lmls.data.episode import Episode
 from lmls.data.video import VideoSettings
 from lmls.data.writer import DatasetWriter
-from lmls.envs.expert_run import SettleAfterSolved
+from lmls.envs.expert_run import SettleAfterSolved, noisy_command
 from lmls.envs.metaworld_tasks import TASKS, SimTask, make_sim_task
 from lmls.envs.sim_camera import SimCameraConfig
 from lmls.envs.starts import SPLIT_SEEDS, episode_seed
@@ -117,10 +117,7 @@ def record_episode(
     end = SettleAfterSolved(task, settle_steps)
     for _ in range(max_steps):
         command = task.expert_action()
-        action = command.copy()
-        if action_noise > 0:
-            action[:3] += noise_rng.normal(0.0, action_noise, size=3)
-        action = np.clip(action, -1.0, 1.0)
+        action = noisy_command(command, action_noise, noise_rng)
         step = task.step(action)
         expert.append(command)
         executed.append(action)
