@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -195,8 +196,66 @@ def test_iql_trains_with_d3rlpy_and_reloads_to_the_same_actions(dataset: Path, t
         observation = policy.observe(controller.images(image), controller.images(goal)).numpy()
     assert observation.shape == (1, 16) and saved["model"]["observation_dim"] == 16
     np.testing.assert_allclose(action.motion[:3, 3], algo.predict(observation)[0], atol=1e-6)
-    with pytest.raises(ConfigError, match="already holds a trained IQL run"):
-        train_iql(config)
+    before = (tmp_path / "iql" / "checkpoints" / "last" / "model.safetensors").read_bytes()
+    assert train_iql(config).epochs == 3  # a finished run is kept as it is
+    assert (tmp_path / "iql" / "checkpoints" / "last" / "model.safetensors").read_bytes() == before
+    with pytest.raises(ConfigError, match="different expectile"):
+        train_iql(dataclasses.replace(config, expectile=0.9))
+
+
+def iql_config(dataset: Path, out: Path, steps: int = 30) -> IQLConfig:
+    settings = _settings(dataset, out, batch_size=16, steps=steps, steps_per_epoch=10, pca_dim=8)
+    del settings["epochs"]  # IQL counts gradient steps
+    return flat_config(IQLConfig, **settings)
+
+
+@pytest.mark.parametrize("method", ["bc", "ibc", "iql"])
+def test_a_run_killed_mid_epoch_resumes_to_the_weights_of_an_uninterrupted_run(
+    method: str, dataset: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Every baseline resumes exactly, as LMLS does (tests/test_trainer.py): killed after training its second
+    epoch but before checkpointing it, then rerun, it ends with the uninterrupted run's weights, bit for bit."""
+    from lmls.training.run import TrainingRun
+
+    def make(out: Path):
+        if method == "iql":
+            return iql_config(dataset, out)
+        maker = bc_config if method == "bc" else ibc_config
+        return maker(dataset, out, epochs=3)
+
+    train = train_iql if method == "iql" else train_policy
+    train(make(tmp_path / "straight"))
+    real, calls = TrainingRun.end_epoch, {"n": 0}
+
+    def dying(self, *args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+        return real(self, *args, **kwargs)
+
+    monkeypatch.setattr(TrainingRun, "end_epoch", dying)
+    with pytest.raises(KeyboardInterrupt):
+        train(make(tmp_path / "killed"))
+    monkeypatch.setattr(TrainingRun, "end_epoch", real)
+    assert json.loads((tmp_path / "killed/checkpoints/last/config.json").read_text())["epoch"] == 1
+    train(make(tmp_path / "killed"))
+    a = load_file(tmp_path / "straight" / "checkpoints" / "last" / "model.safetensors")
+    b = load_file(tmp_path / "killed" / "checkpoints" / "last" / "model.safetensors")
+    assert a.keys() == b.keys()
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], rtol=0, atol=0, msg=key)
+
+
+def test_an_iql_run_given_more_steps_continues_a_finished_one(dataset: Path, tmp_path: Path) -> None:
+    train_iql(iql_config(dataset, tmp_path / "straight", steps=30))
+    train_iql(iql_config(dataset, tmp_path / "longer", steps=20))
+    train_iql(iql_config(dataset, tmp_path / "longer", steps=30))
+    a = load_file(tmp_path / "straight" / "checkpoints" / "last" / "model.safetensors")
+    b = load_file(tmp_path / "longer" / "checkpoints" / "last" / "model.safetensors")
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], rtol=0, atol=0, msg=key)
+    lines = (tmp_path / "longer" / "metrics.jsonl").read_text().splitlines()
+    assert [json.loads(line)["epoch"] for line in lines] == [1, 2, 3]
 
 
 def test_iql_refuses_a_dataset_without_simulator_state(tmp_path: Path) -> None:

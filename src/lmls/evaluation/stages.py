@@ -5,8 +5,7 @@ given and skips its work when the folder already holds it:
 
 - collect: a dataset collected with the same settings (its meta/lmls_config.json says so) is kept;
 - pretrain: a folder with its trunk.safetensors is kept;
-- train: a run whose newest checkpoint reached the config's epochs is kept, an unfinished one resumes
-  (an unfinished IQL run, which has no resumable state, starts over);
+- train: a run whose newest checkpoint reached the config's epochs is kept, an unfinished one resumes;
 - evaluate: a folder whose eval_info.json was made with the same settings is kept.
 
 So an interrupted experiment repeats only what is missing.
@@ -80,10 +79,8 @@ def train_stage(config: Any) -> tuple[Path, int]:
     out = config.run.folder(config.method)
     last = last_checkpoint(out) / "config.json"
     reached = int(json.loads(last.read_text())["epoch"]) if last.is_file() else 0
-    optim = getattr(config, "optim", None)  # IQL counts steps: its run is finished once it has a checkpoint
-    if not last.is_file() or (optim is not None and reached < optim.epochs):
-        if optim is None:
-            shutil.rmtree(out, ignore_errors=True)  # an unfinished step-based run has no resumable state
+    epochs = config.optim.epochs if hasattr(config, "optim") else config.epochs  # IQL: epochs of steps_per_epoch
+    if reached < epochs:
         METHODS.get(config.method).train(config)
     best = out / "checkpoints" / "best"
     return (best if (best / "config.json").is_file() else last_checkpoint(out)), reached

@@ -283,12 +283,12 @@ class IQLConfig:
 
     run: RunConfig
     """Data (it must hold the simulator state the rewards come from), trunk, gripper. IQL trains on the frozen
-    trunk's centre views in one go (d3rlpy's fit) and fits G by itself afterwards, so the augmentations,
-    gripper_weight, embedding_dim and the checkpoint schedule do not apply."""
+    trunk's centre views and fits G by itself beforehand, so the augmentations, gripper_weight and
+    embedding_dim do not apply; its checkpoints follow the run's schedule, one per epoch of steps_per_epoch."""
     steps: int = 500_000
     """Gradient steps (paper: 500k)."""
     steps_per_epoch: int = 10_000
-    """Steps between lines of metrics.jsonl."""
+    """Gradient steps per epoch: a line of metrics.jsonl and a resumable checkpoint after each."""
     batch_size: int = 256
     """Transitions per step (d3rlpy's default)."""
     lr: float = 3e-4
@@ -317,6 +317,11 @@ class IQLConfig:
             )
         if self.run.mode is not TrainMode.FROZEN:
             raise ConfigError("IQL trains on frozen trunk features only; leave --mode at frozen")
+
+    @property
+    def epochs(self) -> int:
+        """Epochs of steps_per_epoch gradient steps (the last one shorter when steps is not a multiple)."""
+        return -(-self.steps // self.steps_per_epoch)
         if self.run.goal is not GoalMode.LAST:
             raise ConfigError(
                 "IQL's goal is the episode's last frame, which its rewards refer to; leave --goal at last"

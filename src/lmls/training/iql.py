@@ -21,9 +21,8 @@ d3rlpy's own config is saved as JSON, so loading unpickles nothing.
 
 from __future__ import annotations
 
-import json
 import logging
-import time
+import random
 
 import numpy as np
 import torch
@@ -32,10 +31,8 @@ from torch import nn
 
 from lmls.data.config import GoalMode
 from lmls.data.dataset import EpisodeDataset
-from lmls.errors import ConfigError, DatasetError
+from lmls.errors import DatasetError
 from lmls.models.baselines import IQLPolicy, import_d3rlpy
-from lmls.models.checkpoint import last_checkpoint
-from lmls.training.checkpoint import save_epoch
 from lmls.training.config import IQLConfig
 from lmls.training.optim import adam
 from lmls.training.run import TrainingRun, TrainResult
@@ -98,18 +95,46 @@ def _fit_gripper(
     return {"train/gripper_accuracy": accuracy}
 
 
+def _rng_state() -> dict:
+    """The global generators d3rlpy draws from (numpy's for its batches, torch's, Python's), as tensors and
+    primitives for training_state.pt."""
+    kind, keys, position, has_gauss, gauss = np.random.get_state()
+    return {
+        "numpy": {"kind": kind, "keys": torch.from_numpy(keys.astype(np.int64)), "position": int(position),
+                  "has_gauss": int(has_gauss), "gauss": float(gauss)},
+        "torch": torch.get_rng_state(),
+        "python": random.getstate(),
+    }  # fmt: skip
+
+
+def _set_rng_state(state: dict) -> None:
+    numpy = state["numpy"]
+    keys = numpy["keys"].numpy().astype(np.uint32)
+    np.random.set_state((numpy["kind"], keys, numpy["position"], numpy["has_gauss"], numpy["gauss"]))
+    torch.set_rng_state(state["torch"])
+    version, internal, gauss = state["python"]
+    random.setstate((version, tuple(internal), gauss))
+
+
+def _d3rlpy_state(algo) -> dict:
+    """Every network and optimizer of d3rlpy's IQL (critics, their targets, value function, actor, optimizers)."""
+    modules = algo.impl.modules.create_checkpointer(algo.impl.device).modules
+    return {name: module.state_dict() for name, module in modules.items()}
+
+
+def _load_d3rlpy_state(algo, state: dict) -> None:
+    modules = algo.impl.modules.create_checkpointer(algo.impl.device).modules
+    for name, module in modules.items():
+        module.load_state_dict(state[name])
+
+
 def train_iql(config: IQLConfig) -> TrainResult:
-    """Builds the offline dataset, trains IQL with d3rlpy and writes checkpoints/last."""
+    """Builds the offline dataset and trains (or resumes) IQL with d3rlpy, a checkpoint per epoch of
+    `steps_per_epoch` gradient steps; a rerun of the same command resumes from checkpoints/last to the same
+    weights as an uninterrupted run, and more `steps` continue a finished run."""
     d3rlpy = import_d3rlpy()
 
-    started = time.perf_counter()
-    folder = config.run.folder(config.method)
-    saved = last_checkpoint(folder) / "config.json"
-    if saved.is_file():  # IQL trains in one go (d3rlpy's fit): a finished run is kept, not continued
-        method = json.loads(saved.read_text()).get("method", "lmls")
-        held = "a trained IQL run" if method == "iql" else f"a {method} run"
-        raise ConfigError(f"{folder}: already holds {held}; choose another --out or delete it")
-    run = TrainingRun(config, epochs=config.steps)
+    run = TrainingRun(config, epochs=config.epochs)
     settings, ds, index = config.run, run.ds, run.train_index
     rewards = np.concatenate(
         [
@@ -129,7 +154,7 @@ def train_iql(config: IQLConfig) -> TrainResult:
     goals = torch.cat(
         [features(goal_frames[i : i + 512], generator, train=False) for i in range(0, len(index), 512)]
     ).cpu()
-    policy = IQLPolicy(trunk.cpu(), config.pca_dim, nn.Identity())  # d3rlpy's actor replaces it after fit
+    policy = IQLPolicy(trunk.cpu(), config.pca_dim, nn.Identity())  # d3rlpy's actor replaces it once built
     policy.inputs.set_feature_stats(centre.mean(0), centre.std(0))
     policy.pca_basis = _projection(policy.inputs.standardize(centre), config.pca_dim, settings.seed)
     with torch.no_grad():
@@ -150,16 +175,12 @@ def train_iql(config: IQLConfig) -> TrainResult:
             minimum=actions.min(0) - 1e-6, maximum=actions.max(0) + 1e-6
         ),
     )
+    # d3rlpy's fit, step for step (seed, build from one sampled transition, then sample and update), written out
+    # so that each epoch can be checkpointed with the generators it draws from
     d3rlpy.seed(settings.seed)
     algo = algo_config.create(device=algo_device)
     dataset = d3rlpy.dataset.MDPDataset(observations, actions, rewards, terminals)
-    history = algo.fit(
-        dataset,
-        n_steps=config.steps,
-        n_steps_per_epoch=min(config.steps_per_epoch, config.steps),
-        show_progress=settings.progress,
-        logger_adapter=d3rlpy.logging.NoopAdapterFactory(),
-    )
+    algo.build_with_dataset(dataset)
     policy.actor = algo.impl.modules.policy
     labelled, labels = run.gripper_frames, run.gripper_labels
     gripper_features = (
@@ -167,38 +188,29 @@ def train_iql(config: IQLConfig) -> TrainResult:
         if len(labelled)
         else torch.zeros(0, trunk.feature_dim)
     )
-    metrics: dict[str, float] = {}
-    run.write_record()
-    with (run.dir / "metrics.jsonl").open("w") as handle:
-        for epoch, values in history:
-            line = {f"train/{k}": float(v) for k, v in values.items()} | {"epoch": int(epoch)}
-            handle.write(json.dumps(line) + "\n")
-            metrics = line
-    metrics = {**metrics, **_fit_gripper(policy, gripper_features, labels, settings.seed)}
-    metrics["train/reward_mean"] = float(rewards.mean())
-    metrics["train/reward_goal_share"] = float((rewards == config.goal_reward).mean())
-    info = {
+    gripper_metrics = _fit_gripper(policy, gripper_features, labels, settings.seed)  # G does not depend on IQL
+    run.model_info = {
         **run.model_info,
         "method": "iql",
         "pca_dim": int(policy.pca_basis.shape[1]),  # fewer than asked when there are fewer frames
         "observation_dim": int(observations.shape[1]),
         "d3rlpy_config": algo_config.serialize_to_dict(),
     }
-    epochs = int(history[-1][0]) if history else 0
-    checkpoint_config = {
-        **run.record,
-        "model": info,
-        "epoch": epochs,
-        "gripper_trained": bool(len(labels)),
-        "metrics": metrics,
-    }
-    save_epoch(run.dir / "checkpoints", epochs, policy, run.candidates, checkpoint_config, None, 1, 1)
-    seconds = time.perf_counter() - started
-    return TrainResult(
-        run.dir,
-        run.dir / "checkpoints" / "last",
-        config.steps,
-        metrics,
-        seconds,
-        config.steps * config.batch_size / seconds,
-    )
+    saved = run.resume(policy, None)
+    if saved is not None:
+        _load_d3rlpy_state(algo, saved["d3rlpy"])
+        _set_rng_state(saved["rng"])
+        algo.set_grad_step(int(saved["grad_step"]))
+    for epoch in run.epochs():
+        steps = min(config.steps_per_epoch, config.steps - epoch * config.steps_per_epoch)
+        losses: dict[str, list[float]] = {}
+        for _ in range(steps):
+            for name, value in algo.update(dataset.sample_transition_batch(config.batch_size)).items():
+                losses.setdefault(name, []).append(float(value))
+        metrics = {f"train/{name}": float(np.mean(values)) for name, values in losses.items()}
+        metrics |= gripper_metrics
+        metrics["train/reward_mean"] = float(rewards.mean())
+        metrics["train/reward_goal_share"] = float((rewards == config.goal_reward).mean())
+        state = {"d3rlpy": _d3rlpy_state(algo), "rng": _rng_state(), "grad_step": int(algo.grad_step)}
+        run.end_epoch(epoch, metrics, steps * config.batch_size, policy, None, state)
+    return run.result()

@@ -58,6 +58,7 @@ OPERATIONAL = (
     "run.keep_checkpoints",
     "run.keep_best",
     "optim.epochs",
+    "steps",
     "processes",
     "dist_timeout",
     "precision",
@@ -184,14 +185,16 @@ class TrainingRun:
                 run.progress and self.world.main,
             )
 
-    def resume(self, model: torch.nn.Module, optimizer: torch.optim.Optimizer) -> dict | None:
+    def resume(self, model: torch.nn.Module, optimizer: torch.optim.Optimizer | None) -> dict | None:
         """Loads checkpoints/last into `model` and `optimizer` when the folder holds this run; returns the saved
-        training state (the method's own entries included) or None for a fresh run."""
+        training state (the method's own entries included) or None for a fresh run. A method whose optimizer
+        lives in its own state (IQL's, inside d3rlpy) passes None and restores it from the returned state."""
         state = self.saved_state
         if state is not None:
             last = last_checkpoint(self.dir)
             self.candidates = load_weights(last, model)
-            optimizer.load_state_dict(state["optimizer"])
+            if optimizer is not None:
+                optimizer.load_state_dict(state["optimizer"])
             self.start_epoch = int(state["epoch"])
             saved = json.loads((last / "config.json").read_text())
             self.metrics, self.best = saved.get("metrics", {}), saved.get("best", self.best)
@@ -239,7 +242,7 @@ class TrainingRun:
         metrics: dict[str, float],
         samples: int,
         model: torch.nn.Module,
-        optimizer: torch.optim.Optimizer,
+        optimizer: torch.optim.Optimizer | None,
         state: dict[str, Any] | None = None,
     ) -> None:
         """Records epoch `epoch` (0-based): its `metrics` (train/... and val/...), the `samples` it trained on; writes
@@ -272,7 +275,8 @@ class TrainingRun:
             "dataset_frames": self.ds.num_frames,
             "samples_seen": int(self.samples),
         }
-        training_state = {"optimizer": optimizer.state_dict(), "epoch": epoch + 1, **(state or {})}
+        optimizer_state = {} if optimizer is None else {"optimizer": optimizer.state_dict()}
+        training_state = {**optimizer_state, "epoch": epoch + 1, **(state or {})}
         run = self.settings
         folder = self.dir / "checkpoints"
         save_epoch(
