@@ -9,11 +9,13 @@ MuJoCo and pycolmap load only when a command runs.
 
 from __future__ import annotations
 
+import contextlib
 import importlib
+import io
 import logging
 import os
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any
@@ -403,6 +405,52 @@ def _print_overview(commands: dict[str, Command]) -> None:
         print(f"  {name:<{width}}  {command.summary}")
 
 
+class _ParseError(Exception):
+    """tyro's message for a command line it refused, as one line."""
+
+
+@contextlib.contextmanager
+def _parse_errors_on_one_line(name: str, enabled: bool) -> Iterator[None]:
+    """Turns tyro's boxed error message (and its exit) into a _ParseError of one line; help is left alone."""
+    if not enabled:
+        yield
+        return
+    buffer, columns = io.StringIO(), os.environ.get("COLUMNS")
+    os.environ["COLUMNS"] = "100000"  # the box as wide as its text, so no line is wrapped mid-path
+    try:
+        with contextlib.redirect_stderr(buffer):
+            yield
+    except SystemExit as exit:
+        if exit.code in (0, None):
+            raise
+        text = buffer.getvalue()
+        raise _ParseError(_box_text(text) or text.strip() or f"bad command line (exit {exit.code})") from None
+    finally:
+        if columns is None:
+            os.environ.pop("COLUMNS", None)
+        else:
+            os.environ["COLUMNS"] = columns
+    sys.stderr.write(buffer.getvalue())  # what tyro said without refusing (e.g. a deprecation note)
+
+
+def _box_text(text: str) -> str:
+    """The text of tyro's error message (a rich box on a terminal, indented lines elsewhere): its title and lines,
+    without borders, rules or the help hint."""
+    parts = []
+    for line in text.splitlines():
+        inner = line.strip().strip("╭╮╰╯│─ ")
+        if set(inner) <= {"-"}:  # a rule (drawn with hyphens where the output is not a terminal)
+            continue
+        hint = inner.startswith("For full helptext") or (inner.startswith("lmls ") and inner.endswith(" --help"))
+        if inner and not hint:
+            parts.append(inner)
+    if len(parts) > 1:  # the first line is the title
+        title = parts.pop(0)
+        if not parts[0].lower().startswith(title.lower()):
+            parts.insert(0, f"{title}:")
+    return " ".join(parts)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the `lmls` console script."""
     args = list(sys.argv[1:] if argv is None else argv)
@@ -444,12 +492,16 @@ def main(argv: Sequence[str] | None = None) -> int:
             if "-h" not in rest and "--help" not in rest:
                 print(f"lmls train: {chosen}")
         try:
-            config = tyro.cli(
-                kind, args=rest, default=defaults, prog=f"lmls {name}", description=description, config=_TYRO_CONFIG
-            )
+            with _parse_errors_on_one_line(name, enabled="-h" not in rest and "--help" not in rest):
+                config = tyro.cli(
+                    kind, args=rest, default=defaults, prog=f"lmls {name}", description=description, config=_TYRO_CONFIG
+                )
         except LmlsError as err:  # a config's __post_init__ rejected a value
             if debug:
                 raise
+            print(f"lmls {name}: error: {err}", file=sys.stderr)
+            return 2
+        except _ParseError as err:  # tyro refused the command line (an unknown option, a bad value, ...)
             print(f"lmls {name}: error: {err}", file=sys.stderr)
             return 2
         command.run(config)

@@ -17,8 +17,17 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from lmls import __version__
+from lmls.errors import LmlsError
 
-__all__ = ["config_record", "config_to_dict", "differing_settings", "flat_config", "flatten", "save_config"]
+__all__ = [
+    "config_record",
+    "config_to_dict",
+    "differing_settings",
+    "flat_config",
+    "flatten",
+    "read_json",
+    "save_config",
+]
 
 T = TypeVar("T")
 
@@ -123,3 +132,21 @@ def differing_settings(
         for key, value in flatten(current).items()
         if not skipped(key) and saved.get(key, default.get(key)) != value
     ]
+
+
+def read_json(path: Path, error: type[LmlsError] = LmlsError, expect: type = dict, fix: str = "") -> Any:
+    """The JSON value of the file at `path`, which must be a JSON `expect` (dict or list); otherwise `error`
+    naming the file and what is wrong, with `fix` (how to repair it) appended."""
+    hint = f"; {fix}" if fix else ""
+    try:
+        value = json.loads(Path(path).read_bytes())
+    except FileNotFoundError:
+        raise error(f"{path}: no such file{hint}") from None
+    except IsADirectoryError:
+        raise error(f"{path}: a folder, not a JSON file{hint}") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise error(f"{path}: not valid JSON ({err}){hint}") from None
+    if not isinstance(value, expect):
+        name = {dict: "object", list: "list"}.get(expect, expect.__name__)
+        raise error(f"{path}: expected a JSON {name}, got a JSON {type(value).__name__}{hint}")
+    return value

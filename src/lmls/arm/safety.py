@@ -76,7 +76,10 @@ class SafetyLimits:
         if low.shape != (3,) or high.shape != (3,) or not np.all(np.isfinite(np.r_[low, high])):
             raise ConfigError("workspace_min and workspace_max must be three finite numbers each (metres)")
         if np.any(low >= high):
-            raise ConfigError(f"workspace_min {tuple(low)} must be below workspace_max {tuple(high)} on every axis")
+            raise ConfigError(
+                f"workspace_min {[float(v) for v in low]} must be below workspace_max {[float(v) for v in high]} "
+                "on every axis (metres)"
+            )
         if not low[2] <= self.min_height < high[2]:
             raise ConfigError(f"min_height {self.min_height} must lie in the workspace's z range [{low[2]}, {high[2]})")
         for name in ("max_translation", "max_rotation_deg", "max_joint_velocity"):

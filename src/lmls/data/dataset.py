@@ -66,7 +66,14 @@ class EpisodeDataset:
         self._poses = self._load_poses()
         if check_actions:
             self._check_actions()
-        self._cache = FrameCache(self.reader, self.camera_key, cache_dir, progress=progress) if frame_cache else None
+        self._cache: FrameCache | None = None
+        if frame_cache:
+            self.use_frame_cache(cache_dir, progress)
+
+    def use_frame_cache(self, cache_dir: Path | None = None, progress: bool = True) -> None:
+        """Decodes every frame of the camera once into the shared frame cache (or reuses it) and reads frames
+        from there from now on."""
+        self._cache = FrameCache(self.reader, self.camera_key, cache_dir, progress=progress)
 
     # --- loading and checks ----------------------------------------------------------------
 

@@ -19,7 +19,6 @@ from __future__ import annotations
 import datetime as _dt
 import getpass
 import itertools
-import json
 import logging
 import os
 from collections.abc import Iterable, Sequence
@@ -33,6 +32,7 @@ import pyarrow.parquet as pq
 import tyro
 
 from lmls import __version__
+from lmls.config_io import read_json
 from lmls.data import lerobot_format as fmt
 from lmls.data import schema
 from lmls.data.episode import GRIPPER_CLOSED, GRIPPER_OPEN, GRIPPER_UNLABELLED
@@ -354,13 +354,7 @@ def _write_temp_json(path: Path, payload: object, pending: list[tuple[Path, Path
 
 
 def _read_json(path: Path) -> dict:
-    try:
-        payload = json.loads(path.read_text())
-    except json.JSONDecodeError as err:
-        raise DatasetError(f"{path}: not valid JSON ({err}); restore it or delete it") from None
-    if not isinstance(payload, dict):
-        raise DatasetError(f"{path}: expected a JSON object; restore it or delete it")
-    return payload
+    return read_json(path, DatasetError, fix="restore it or delete it")
 
 
 def _compression(meta: pq.FileMetaData) -> str:

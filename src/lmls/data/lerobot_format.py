@@ -78,7 +78,7 @@ def read_info(root: Path) -> dict:
     """meta/info.json of the dataset at `root`, checked for the v3 layout."""
     path = Path(root) / INFO_PATH
     if not Path(root).is_dir():
-        raise DatasetError(f"{root}: dataset folder does not exist")
+        raise DatasetError(f"{root}: {'not a folder' if Path(root).exists() else 'dataset folder does not exist'}")
     if not path.is_file():
         raise DatasetError(f"{path}: missing; is {root} a LeRobot v3 dataset?")
     try:

@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from lmls.atomic import write_text
+from lmls.config_io import read_json
 from lmls.errors import ConfigError
 from lmls.file_lock import locked
 
@@ -112,31 +113,35 @@ def _version(saved: dict) -> int:
 
 
 def check_folder(out: Path, identity: dict[str, Any], write: bool = True) -> None:
-    """Refuses a folder made with another identity or protocol version; saves this one's unless only checking."""
-    if not write and not out.is_dir():
-        return  # a folder not made yet holds nothing to refuse
+    """Refuses a folder made with another identity or protocol version; saves this one's unless only checking.
+    A refused folder is left as it was (no lock file is made to refuse it)."""
     saved_file = out / "bench_config.json"
     identity = {"protocol_version": PROTOCOL_VERSION, **identity}
+    if saved_file.exists():
+        _refuse_other(saved_file, identity)
+    if not write:
+        return
     out.mkdir(parents=True, exist_ok=True)
-    with locked(out / ".lock"):  # another invocation filling the folder may be writing the file
-        if saved_file.is_file():
-            saved = json.loads(saved_file.read_text())
-            if _version(saved) != PROTOCOL_VERSION:
-                raise ConfigError(
-                    f"{saved_file}: results of protocol version {_version(saved)}, and this lmls writes version "
-                    f"{PROTOCOL_VERSION}; run the same command with --migrate once to convert the folder"
-                )
-            different = sorted(k for k in identity if saved.get(k) != identity.get(k))
-            if different:
-                was = ", ".join(f"{k}={saved.get(k)!r} (now {identity.get(k)!r})" for k in different)
-                fix = "pass those values to add to them, or --out to write a new results folder"
-                if any(k.startswith("evaluation.") for k in different):
-                    fix = (
-                        "evaluation.* are lmls eval's defaults, which differ in this version: --out starts a new folder"
-                    )
-                raise ConfigError(f"{saved_file}: these results were made with {was}; {fix} (results are never mixed)")
-        if write:
-            saved_file.write_text(json.dumps(identity, indent=2) + "\n")
+    with locked(out / ".lock"):  # another invocation filling the folder may have written the file meanwhile
+        if saved_file.exists():
+            _refuse_other(saved_file, identity)
+        write_text(saved_file, json.dumps(identity, indent=2) + "\n")
+
+
+def _refuse_other(saved_file: Path, identity: dict[str, Any]) -> None:
+    saved = read_json(saved_file, ConfigError, fix="restore it from a copy or pass --out to start a new folder")
+    if _version(saved) != PROTOCOL_VERSION:
+        raise ConfigError(
+            f"{saved_file}: results of protocol version {_version(saved)}, and this lmls writes version "
+            f"{PROTOCOL_VERSION}; run the same command with --migrate once to convert the folder"
+        )
+    different = sorted(k for k in identity if saved.get(k) != identity.get(k))
+    if different:
+        was = ", ".join(f"{k}={saved.get(k)!r} (now {identity.get(k)!r})" for k in different)
+        fix = "pass those values to add to them, or --out to write a new results folder"
+        if any(k.startswith("evaluation.") for k in different):
+            fix = "evaluation.* are lmls eval's defaults, which differ in this version: --out starts a new folder"
+        raise ConfigError(f"{saved_file}: these results were made with {was}; {fix} (results are never mixed)")
 
 
 def migrate_folder(out: Path, aggregate: Callable[[list[dict]], dict] | None = None) -> str:
@@ -147,8 +152,8 @@ def migrate_folder(out: Path, aggregate: Callable[[list[dict]], dict] | None = N
         raise ConfigError(f"{saved_file}: no such file, so there is no results folder to migrate")
     results_file = out / "results.json"
     with locked(out / ".lock"):
-        saved = json.loads(saved_file.read_text())
-        record = json.loads(results_file.read_text()) if results_file.is_file() else None
+        saved = read_json(saved_file, ConfigError)
+        record = read_json(results_file, ConfigError) if results_file.is_file() else None
         start = _version(saved)
         if start > PROTOCOL_VERSION:
             raise ConfigError(f"{saved_file}: protocol version {start} is newer than this lmls ({PROTOCOL_VERSION})")

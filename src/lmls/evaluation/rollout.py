@@ -240,6 +240,14 @@ def _start_worker(config: EvalConfig, camera: SimCameraConfig, out: Path, thread
         _WORKER["error"] = err
 
 
+def _close_worker() -> None:
+    """Closes this process's simulator and lets go of its controller."""
+    task = _WORKER.pop("task", None)  # none when the controller did not load
+    if task is not None:
+        task.close()  # type: ignore[attr-defined]
+    _WORKER.clear()
+
+
 def _run_job(k: int) -> dict[str, object]:
     """Episode k of the evaluation, in whichever process runs it."""
     if "error" in _WORKER:
@@ -305,16 +313,22 @@ def _run_episodes(config: EvalConfig, camera: SimCameraConfig, out: Path, mismat
 
     records: list[dict[str, object]] = []
     started = time.perf_counter()
+    jobs = range(config.episodes)
+    workers = min(config.workers, config.episodes)  # a process with no episode to run would only cost its start
+    # the controller and simulator are built here first, so a checkpoint that does not load is refused at once
+    _start_worker(config, camera, out, None)
+    if "error" in _WORKER or workers > 1:  # the pool's workers build their own
+        error = _WORKER.get("error")
+        _close_worker()
+        if error is not None:
+            raise error
     bar = tqdm(
         total=config.episodes,
         desc=f"eval {config.task} ({config.controller})",
         unit="ep",
         disable=not config.progress,
     )
-    jobs = range(config.episodes)
-    workers = min(config.workers, config.episodes)  # a process with no episode to run would only cost its start
     if workers == 1:
-        _start_worker(config, camera, out, None)
         results = map(_run_job, jobs)
         pool = None
     else:  # each worker owns a simulator and a controller; episodes are independent of their order
@@ -334,10 +348,7 @@ def _run_episodes(config: EvalConfig, camera: SimCameraConfig, out: Path, mismat
         if pool is not None:
             pool.terminate()
         else:
-            task = _WORKER.pop("task", None)  # none when the controller did not load
-            if task is not None:
-                task.close()  # type: ignore[attr-defined]
-            _WORKER.clear()  # the serial run's controller is not kept alive after it
+            _close_worker()  # the serial run's controller is not kept alive after it
     records.sort(key=lambda r: int(r["episode"]))
     successes = sum(r["success_end"] for r in records)
     successes_any = sum(r["success_any"] for r in records)

@@ -57,11 +57,16 @@ class Trunk(nn.Module):
 
 
 def make_trunk(
-    weights: TrunkWeights | str = TrunkWeights.RANDOM, path: Path | None = None, pool_grid: int = 1
+    weights: TrunkWeights | str = TrunkWeights.RANDOM,
+    path: Path | None = None,
+    pool_grid: int = 1,
+    state: dict[str, torch.Tensor] | None = None,
 ) -> Trunk:
-    """A ResNet-18 trunk with the requested weights (random init is logged as a warning)."""
+    """A ResNet-18 trunk with the requested weights (random init is logged as a warning); `state`: the weights
+    already read from `path` by `load_trunk_state_dict`."""
     trunk = Trunk(pool_grid)
-    state = load_trunk_state_dict(weights, path)
+    if state is None:
+        state = load_trunk_state_dict(weights, path)
     if state is None:
         log.warning(
             "ResNet-18 trunk is RANDOMLY INITIALISED: expect a weak representation; pass --weights "

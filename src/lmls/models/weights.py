@@ -40,7 +40,7 @@ def _torch_load(path: Path) -> object:
     except Exception as err:  # torch raises UnpicklingError, RuntimeError, ... for bad files
         raise LmlsError(
             f"{path}: cannot be read as a weights-only torch checkpoint ({type(err).__name__}: "
-            f"{str(err).splitlines()[0]})"
+            f"{str(err).splitlines()[0].split('. ')[0]})"
         ) from None
 
 

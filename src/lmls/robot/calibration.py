@@ -28,6 +28,8 @@ import numpy as np
 import tyro
 
 from lmls import geometry
+from lmls.atomic import write_text
+from lmls.config_io import read_json
 from lmls.errors import ConfigError, SourceError
 from lmls.registry import Registry
 from lmls.sources import boards
@@ -230,13 +232,13 @@ def _pose(value: object, where: str) -> np.ndarray:
 
 
 def _read_json(path: Path) -> list[dict]:
-    try:
-        records = json.loads(path.read_text())
-    except (OSError, json.JSONDecodeError) as err:
-        raise SourceError(f"{path}: cannot read ({err})") from None
-    if not isinstance(records, list):
-        raise SourceError(f"{path}: expected a JSON list of pairs")
-    return records
+    return read_json(path, SourceError, expect=list, fix="calibrate reads a JSON list of pose records")
+
+
+def _check_records(records: list, path: Path) -> None:
+    bad = next((k for k, r in enumerate(records) if not isinstance(r, dict)), None)
+    if bad is not None:
+        raise SourceError(f"{path}: entry {bad} is a JSON {type(records[bad]).__name__}, not an object of poses")
 
 
 def load_pairs(config: CalibrateConfig) -> tuple[np.ndarray, np.ndarray, list[str]]:
@@ -246,14 +248,19 @@ def load_pairs(config: CalibrateConfig) -> tuple[np.ndarray, np.ndarray, list[st
     path = config.pairs
     if path.is_file():
         records = _read_json(path)
+        _check_records(records, path)
         flange = [_pose(r.get("flange_pose"), f"{path}: pair {k}: flange_pose") for k, r in enumerate(records)]
         target = [_pose(r.get("target_pose"), f"{path}: pair {k}: target_pose") for k, r in enumerate(records)]
         return np.array(flange).reshape(-1, 4, 4), np.array(target).reshape(-1, 4, 4), []
     poses = path / "poses.json"
     if not poses.is_file():
-        raise SourceError(f"{path}: neither a pairs.json file nor a folder with poses.json")
+        what = "a folder without poses.json" if path.is_dir() else "no such file or folder"
+        raise SourceError(f"{path}: {what}; pass a pairs.json file or a folder of board images with poses.json")
+    config.camera_matrix  # noqa: B018  # refuses a folder without --intrinsics before any image is read
+    records = _read_json(poses)
+    _check_records(records, poses)
     flange, target, notes = [], [], []
-    for k, record in enumerate(_read_json(poses)):
+    for k, record in enumerate(records):
         image_path = path / str(record.get("image", ""))
         image = cv2.imread(str(image_path), cv2.IMREAD_COLOR)
         if image is None:
@@ -282,5 +289,5 @@ def calibrate(config: CalibrateConfig) -> tuple[HandEyeResult, Path, list[str]]:
         "all_methods": {r.method: {"residual_mm": r.residual_mm, "residual_deg": r.residual_deg} for r in results},
     }
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(record, indent=2) + "\n")
+    write_text(out, json.dumps(record, indent=2) + "\n")
     return best, out, notes

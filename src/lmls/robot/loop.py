@@ -330,6 +330,8 @@ def _load_goal(path: Path, size: int) -> np.ndarray:
     import av  # noqa: F401 - PyAV is a dependency anyway; images go through OpenCV
     import cv2
 
+    if not Path(path).is_file():
+        raise LmlsError(f"{path}: no such goal image")
     image = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if image is None:
         raise LmlsError(f"{path}: cannot read the goal image (PNG or JPEG expected)")

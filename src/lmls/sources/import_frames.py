@@ -83,14 +83,19 @@ def _seconds(values: np.ndarray, unit: str) -> np.ndarray:
 def _read_rows(path: Path) -> tuple[list[str] | None, list[list[str]]]:
     if not path.is_file():
         raise SourceError(f"{path}: missing")
-    with path.open(newline="") as handle:
-        rows = [[c.strip() for c in row] for row in csv.reader(handle) if row and any(c.strip() for c in row)]
+    try:
+        with path.open(newline="", encoding="utf-8") as handle:
+            rows = [[c.strip() for c in row] for row in csv.reader(handle) if row and any(c.strip() for c in row)]
+    except (UnicodeDecodeError, csv.Error) as err:
+        raise SourceError(f"{path}: not a text CSV ({err})") from None
     if not rows:
         raise SourceError(f"{path}: empty")
     try:
         [float(c) for c in rows[0]]
         return None, rows
     except ValueError:
+        if len(rows) == 1:
+            raise SourceError(f"{path}: a header and no rows") from None
         return [c.lower() for c in rows[0]], rows[1:]
 
 
@@ -124,10 +129,14 @@ def read_pose_csv(
         missing = [n for n in ("t", "x", "y", "z", "qx", "qy", "qz", "qw") if n not in columns]
         if missing:
             raise SourceError(f"{path}: no column for {', '.join(missing)} in header {header}")
-    try:
-        table = np.array([[float(r[i]) for i in columns.values()] for r in rows], dtype=np.float64)
-    except (ValueError, IndexError) as err:
-        raise SourceError(f"{path}: a row is not numeric or too short ({err})") from None
+    table = np.empty((len(rows), len(columns)), np.float64)
+    for k, row in enumerate(rows):
+        try:
+            table[k] = [float(row[i]) for i in columns.values()]
+        except IndexError:
+            raise SourceError(f"{path}: row {k + 1} has {len(row)} columns, fewer than the header's") from None
+        except ValueError as err:
+            raise SourceError(f"{path}: row {k + 1} is not numeric ({err})") from None
     values = dict(zip(columns, table.T, strict=True))
     times = _seconds(values["t"], time_unit)
     if np.any(~np.isfinite(table[:, :8])):
@@ -177,7 +186,7 @@ def _episode_folders(inputs: list[Path]) -> list[Path]:
     folders = []
     for path in inputs:
         if not path.is_dir():
-            raise SourceError(f"{path}: not a folder")
+            raise SourceError(f"{path}: {'not a folder' if path.exists() else 'no such folder'}")
         if any(p.suffix.lower() in IMAGE_SUFFIXES for p in path.iterdir()):
             folders.append(path)
         else:

@@ -57,7 +57,7 @@ class ImportOfficialConfig:
 
 def _demo_folders(source: Path) -> list[Path]:
     if not source.is_dir():
-        raise SourceError(f"{source}: not a folder")
+        raise SourceError(f"{source}: {'not a folder' if source.exists() else 'no such folder'}")
 
     def has_pickles(folder: Path) -> bool:
         return any(p.suffix in PICKLE_SUFFIXES for p in folder.iterdir())

@@ -37,7 +37,7 @@ from lmls.training.config import IQLConfig
 from lmls.training.optim import adam
 from lmls.training.run import TrainingRun, TrainResult
 
-__all__ = ["event_rewards", "train_iql"]
+__all__ = ["check_reward_features", "event_rewards", "train_iql"]
 
 log = logging.getLogger(__name__)
 
@@ -45,14 +45,19 @@ STATE_KEY = "observation.environment_state"
 SUCCESS_KEY = "next.success"
 
 
-def event_rewards(ds: EpisodeDataset, episode: int, reach_radius: float, reach: float, goal: float) -> np.ndarray:
-    """(T - 1,) rewards of the sub-sampled transitions of `episode`, from the stored simulator state."""
+def check_reward_features(ds: EpisodeDataset) -> None:
+    """Refuses a dataset without the simulator state the reward events come from."""
     missing = [k for k in (STATE_KEY, SUCCESS_KEY) if k not in ds.reader.features]
     if missing:
         raise DatasetError(
             f"{ds.root / 'meta' / 'info.json'}: no {', '.join(missing)} feature, so the reward events (object "
             "reached, task solved) cannot be derived; IQL needs a dataset from `lmls collect`"
         )
+
+
+def event_rewards(ds: EpisodeDataset, episode: int, reach_radius: float, reach: float, goal: float) -> np.ndarray:
+    """(T - 1,) rewards of the sub-sampled transitions of `episode`, from the stored simulator state."""
+    check_reward_features(ds)
     state = ds.reader.episode_column(episode, STATE_KEY)
     if state.ndim != 2 or state.shape[1] < 7:
         raise DatasetError(
@@ -134,7 +139,7 @@ def train_iql(config: IQLConfig) -> TrainResult:
     weights as an uninterrupted run, and more `steps` continue a finished run."""
     d3rlpy = import_d3rlpy()
 
-    run = TrainingRun(config, epochs=config.epochs)
+    run = TrainingRun(config, epochs=config.epochs, check=check_reward_features)
     settings, ds, index = config.run, run.ds, run.train_index
     rewards = np.concatenate(
         [

@@ -31,6 +31,7 @@ from lmls.data.augment import augment
 from lmls.data.dataset import EpisodeDataset
 from lmls.errors import DatasetError
 from lmls.models.encoder import make_trunk
+from lmls.models.weights import load_trunk_state_dict
 from lmls.training.config import PretrainConfig
 from lmls.training.optim import adam
 
@@ -68,12 +69,7 @@ class _Frames:
     """Anchor/positive/negative triplets drawn from the episodes of several datasets."""
 
     def __init__(self, config: PretrainConfig) -> None:
-        self.datasets = [
-            EpisodeDataset(
-                p, stride=config.stride, frame_cache=True, cache_dir=config.cache_dir, progress=config.progress
-            )
-            for p in config.datasets
-        ]
+        self.datasets = [EpisodeDataset(p, stride=config.stride) for p in config.datasets]
         self.window = config.window
         self.episodes = [
             (d, e)
@@ -87,6 +83,14 @@ class _Frames:
             )
         self.tasks = sorted({ds.task(0) for ds in self.datasets})
         self.sources = [ds.reader.lmls_section().get("source", {}) for ds in self.datasets]
+        shapes = {ds.image_shape for ds in self.datasets}
+        if len(shapes) > 1:
+            raise DatasetError(f"datasets have different image shapes {sorted(shapes)}; collect them at one size")
+
+    def decode(self, config: PretrainConfig) -> None:
+        """Decodes every dataset's frames into the shared frame cache (once the datasets have passed the checks)."""
+        for ds in self.datasets:
+            ds.use_frame_cache(config.cache_dir, config.progress)
 
     def triplets(self, rng: np.random.Generator, count: int) -> np.ndarray:
         """(count, 3, H, W, 3) uint8: anchor, positive, hard negative."""
@@ -111,12 +115,11 @@ def pretrain(config: PretrainConfig) -> PretrainResult:
         if config.device == "auto" and torch.cuda.is_available()
         else ("cpu" if config.device == "auto" else config.device)
     )
+    initial = load_trunk_state_dict(config.init, config.init_path)  # a bad file is refused before any decoding
     torch.manual_seed(config.seed)
     frames = _Frames(config)
-    shapes = {ds.image_shape for ds in frames.datasets}
-    if len(shapes) > 1:
-        raise DatasetError(f"datasets have different image shapes {sorted(shapes)}; collect them at one size")
-    trunk = make_trunk(config.init, config.init_path).to(device).train()
+    frames.decode(config)
+    trunk = make_trunk(config.init, config.init_path, state=initial).to(device).train()
     optimizer = adam(trunk.parameters(), lr=config.lr)
     rng = np.random.default_rng([config.seed, 59])
     generator = torch.Generator().manual_seed(config.seed)

@@ -22,7 +22,7 @@ from __future__ import annotations
 import json
 import logging
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -38,6 +38,7 @@ from lmls.data.trunk_features import TrunkFeatures
 from lmls.errors import ConfigError
 from lmls.models.checkpoint import last_checkpoint, load_weights
 from lmls.models.encoder import Trunk, make_trunk
+from lmls.models.weights import load_trunk_state_dict
 from lmls.training import distributed
 from lmls.training.checkpoint import check_resumable, save_checkpoint, save_epoch
 from lmls.training.config import RunConfig, TrainMode
@@ -114,9 +115,12 @@ class TrainingRun:
         world: distributed.World | None = None,
         best_metric: str = "val/loss",
         epochs: int | None = None,
+        check: Callable[[EpisodeDataset], None] | None = None,
     ) -> None:
         """`config` is a method's config (it nests a RunConfig as `run`); `best_metric` is the validation metric
-        checkpoints/best minimises; `epochs` the run's length (default: config.optim.epochs)."""
+        checkpoints/best minimises; `epochs` the run's length (default: config.optim.epochs); `check` refuses a
+        dataset the method cannot train on. Every check (the run folder, the trunk's weights file, the dataset,
+        `check`) runs before any frame is decoded, so bad input is refused at once and leaves no cache behind."""
         self.config, self.method = config, config.method
         self.settings: RunConfig = config.run
         self.world = world or distributed.World(device=distributed.resolve_device(self.settings.device))
@@ -127,16 +131,18 @@ class TrainingRun:
         self.frozen = self.settings.mode is TrainMode.FROZEN
         # refuse a folder holding another run before any dataset is opened or cache built
         self.saved_state = check_resumable(self.dir, self.method, config_to_dict(config), self._defaults(), OPERATIONAL)
-        torch.manual_seed(self.settings.seed)
         run = self.settings
-        progress = run.progress and self.world.main
-        with distributed.main_first(self.world):  # rank 0 builds the frame cache, the others then read it
-            self.ds = EpisodeDataset(
-                run.dataset, stride=run.stride, frame_cache=run.frame_cache, cache_dir=run.cache_dir, progress=progress
-            )
+        self._trunk_state = load_trunk_state_dict(run.encoder.weights, run.encoder.weights_path)
+        torch.manual_seed(run.seed)
+        self.ds = EpisodeDataset(run.dataset, stride=run.stride)
+        if check is not None:
+            check(self.ds)
         self.train_episodes, self.val_episodes = split_episodes(self.ds.num_episodes, run.val_fraction, run.seed)
         self.train_index = TransitionIndex(self.ds, self.train_episodes, run.encoding)
         self.val_index = TransitionIndex(self.ds, self.val_episodes, run.encoding) if len(self.val_episodes) else None
+        if run.frame_cache:
+            with distributed.main_first(self.world):  # rank 0 builds the frame cache, the others then read it
+                self.ds.use_frame_cache(run.cache_dir, run.progress and self.world.main)
         rng = np.random.default_rng([run.seed, 47])
         rows = rng.choice(len(self.train_index), run.candidates, replace=len(self.train_index) < run.candidates)
         self.candidates = torch.from_numpy(self.train_index.actions[rows])
@@ -167,7 +173,7 @@ class TrainingRun:
     def make_trunk(self) -> Trunk:
         """The ResNet-18 trunk with the configured initial weights (random init draws from the run's seed)."""
         encoder = self.settings.encoder
-        return make_trunk(encoder.weights, encoder.weights_path, encoder.pool_grid)
+        return make_trunk(encoder.weights, encoder.weights_path, encoder.pool_grid, state=self._trunk_state)
 
     def features(self, trunk: Trunk) -> TrunkFeatures:
         """Trunk features of dataset frames: the shared feature cache (frozen) or the trunk itself (fine-tune)."""
