@@ -384,7 +384,7 @@ def _(w: Workspace) -> list:
     return ["import", "lerobot", w.root / "lerobot", "--out", w.missing("o")]
 
 
-@case("import lerobot: a truncated data parquet", r"file-000\.parquet: cannot read \(Parquet magic bytes")
+@case("import lerobot: a truncated data parquet", r"file-000\.parquet: cannot read \(ArrowInvalid: Parquet magic bytes")
 def _(w: Workspace) -> list:
     truncate(w.copy("lerobot") / "data" / "chunk-000" / "file-000.parquet")
     return ["import", "lerobot", w.root / "lerobot", "--out", w.missing("o")]

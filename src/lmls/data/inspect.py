@@ -14,7 +14,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import pyarrow.parquet as pq
 
 from lmls import geometry
 from lmls.data import lerobot_format as fmt
@@ -107,7 +106,7 @@ def digest(root: Path) -> dict[str, str]:
     features = fmt.read_info(root)["features"]
     data = hashlib.sha1()
     for path in sorted((root / "data").glob("*/*.parquet")):
-        table = pq.read_table(path)
+        table = fmt.read_parquet(path)
         for name in sorted(table.column_names):
             data.update(name.encode())
             if name not in features:

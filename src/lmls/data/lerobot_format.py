@@ -23,6 +23,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from lmls.config_io import read_json
 from lmls.errors import DatasetError
 
 __all__ = [
@@ -81,10 +82,7 @@ def read_info(root: Path) -> dict:
         raise DatasetError(f"{root}: {'not a folder' if Path(root).exists() else 'dataset folder does not exist'}")
     if not path.is_file():
         raise DatasetError(f"{path}: missing; is {root} a LeRobot v3 dataset?")
-    try:
-        info = json.loads(path.read_text())
-    except json.JSONDecodeError as err:
-        raise DatasetError(f"{path}: not valid JSON ({err})") from None
+    info = read_json(path, DatasetError)
     version = str(info.get("codebase_version", ""))
     if not version.startswith("v3"):
         raise DatasetError(
@@ -94,7 +92,40 @@ def read_info(root: Path) -> dict:
     for key in ("fps", "features", "total_episodes", "total_frames"):
         if key not in info:
             raise DatasetError(f"{path}: the field {key!r} is missing")
+    for key in ("fps", "total_episodes", "total_frames"):
+        value = info[key]
+        if isinstance(value, bool) or not isinstance(value, int | float) or value < 0 or value != int(value):
+            raise DatasetError(f"{path}: {key} must be a whole number >= 0, got {value!r}")
+    if info["fps"] <= 0:
+        raise DatasetError(f"{path}: fps must be > 0, got {info['fps']!r}")
+    features = info["features"]
+    bad = next((k for k, f in features.items() if not _valid_feature(f)), None) if isinstance(features, dict) else ""
+    if bad is not None:
+        where = f"features[{bad!r}]" if bad else "features"
+        raise DatasetError(f"{path}: {where} must be an object with a dtype string and a shape list of whole numbers")
     return info
+
+
+def _valid_feature(feature: object) -> bool:
+    if not isinstance(feature, dict) or not isinstance(feature.get("dtype"), str):
+        return False
+    shape = feature.get("shape")
+    return isinstance(shape, list) and all(isinstance(v, int) and not isinstance(v, bool) and v >= 0 for v in shape)
+
+
+PARQUET_ERRORS = (pa.ArrowException, OSError, UnicodeDecodeError, ValueError, KeyError, IndexError, TypeError)
+"""What pyarrow raises reading a damaged parquet file (its footer's strings and counts are read as they are)."""
+
+
+def read_parquet(path: Path, columns: list[str] | None = None) -> pa.Table:
+    """The table in the parquet file at `path` (only `columns` if given); DatasetError naming the file when it is
+    missing or not readable parquet."""
+    if not Path(path).is_file():
+        raise DatasetError(f"{path}: missing")
+    try:
+        return pq.read_table(path, columns=columns)
+    except PARQUET_ERRORS as err:
+        raise DatasetError(f"{path}: cannot read ({type(err).__name__}: {err})") from None
 
 
 # --- Arrow columns ---------------------------------------------------------------------------
@@ -177,10 +208,13 @@ def write_tasks(path: Path, tasks: list[str]) -> None:
 
 def read_tasks(path: Path) -> list[str]:
     """Task strings ordered by task_index, from a tasks.parquet written by lmls or LeRobot."""
-    if not path.is_file():
-        raise DatasetError(f"{path}: missing")
-    table = pq.read_table(path)
-    meta = json.loads((table.schema.metadata or {}).get(b"pandas", b"{}"))
+    table = read_parquet(path)
+    try:
+        meta = json.loads((table.schema.metadata or {}).get(b"pandas", b"{}"))
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        meta = {}  # pandas' index description, only a hint of which column holds the strings
+    if not isinstance(meta, dict):
+        meta = {}
     index_columns = [c for c in meta.get("index_columns", []) if isinstance(c, str)]
     candidates = [*index_columns, "task", "__index_level_0__"]
     name = next((c for c in candidates if c in table.column_names), None)

@@ -52,12 +52,12 @@ class LeRobotReader:
             raise DatasetError(f"{self.root / 'meta/episodes'}: no episode metadata files")
         tables = []
         for path in files:
-            try:
-                table = pq.read_table(path)
-            except (pa.ArrowInvalid, OSError) as err:
-                raise DatasetError(f"{path}: cannot read ({err})") from None
+            table = fmt.read_parquet(path)
             tables.append(table.select([c for c in table.column_names if not c.startswith("stats/")]))
-        table = pa.concat_tables(tables, promote_options="default")
+        try:
+            table = pa.concat_tables(tables, promote_options="default")
+        except fmt.PARQUET_ERRORS as err:
+            raise DatasetError(f"{files[0].parent}: episode tables that do not fit together ({err})") from None
         for required in ("episode_index", "length", "dataset_from_index", "dataset_to_index"):
             if required not in table.column_names:
                 raise DatasetError(f"{files[0]}: the column {required!r} is missing")
@@ -95,8 +95,8 @@ class LeRobotReader:
             for path in self._data_files:
                 try:
                     parts.append(fmt.column_to_numpy(pq.read_table(path, columns=[key]).column(key), feature["shape"]))
-                except (pa.ArrowInvalid, OSError, KeyError) as err:
-                    raise DatasetError(f"{path}: cannot read column {key!r} ({err})") from None
+                except fmt.PARQUET_ERRORS as err:
+                    raise DatasetError(f"{path}: cannot read column {key!r} ({type(err).__name__}: {err})") from None
             self._columns[key] = np.concatenate(parts)
         return self._columns[key]
 
@@ -146,7 +146,18 @@ class LeRobotReader:
             raise DatasetError(
                 f"{self.root}: frame {frame} is outside episode {episode} (length {int(self.lengths[episode])})"
             )
-        return self._reader(self.video_path(episode, key)).frame_at(self._frame_time(episode, key, frame))
+        path = self.video_path(episode, key)
+        return self._check_shape(self._reader(path).frame_at(self._frame_time(episode, key, frame))[None], key, path)[0]
+
+    def _check_shape(self, frames: np.ndarray, key: str, path: Path) -> np.ndarray:
+        """`frames` (T, H, W, 3), refused unless each has the size info.json gives the camera."""
+        expected = tuple(int(v) for v in self.features[key].get("shape", ())[:2])
+        if len(expected) == 2 and frames.shape[1:3] != expected:
+            raise DatasetError(
+                f"{path}: decodes to {frames.shape[2]} x {frames.shape[1]} frames, and {fmt.INFO_PATH} gives {key} "
+                f"{expected[1]} x {expected[0]} (a damaged or replaced video?)"
+            )
+        return frames
 
     def episode_frames(self, episode: int, key: str) -> np.ndarray:
         """All (T, H, W, 3) frames of `episode`, decoded sequentially."""
@@ -158,7 +169,9 @@ class LeRobotReader:
             raise DatasetError(
                 f"{path}: episode {episode} has {len(frames)} decodable frames, expected {length} (truncated video?)"
             )
-        return np.stack(frames)
+        if len({f.shape for f in frames}) > 1:
+            raise DatasetError(f"{path}: episode {episode}'s frames change size mid-video (a damaged video?)")
+        return self._check_shape(np.stack(frames), key, path)
 
     def lmls_section(self) -> dict:
         """info.json's "lmls" section ({} for datasets lmls did not write)."""
@@ -179,5 +192,5 @@ def _parquet_rows(path: Path) -> int:
     """The row count in a parquet file's footer; DatasetError naming the file when it is not readable parquet."""
     try:
         return pq.ParquetFile(path).metadata.num_rows
-    except (pa.ArrowInvalid, OSError) as err:
-        raise DatasetError(f"{path}: cannot read ({err})") from None
+    except fmt.PARQUET_ERRORS as err:
+        raise DatasetError(f"{path}: cannot read ({type(err).__name__}: {err})") from None

@@ -112,22 +112,37 @@ class VideoEncoder:
         self.close()
 
 
+def _decode_errors() -> tuple[type[BaseException], ...]:
+    """What PyAV raises on a damaged file: FFmpeg's errors, and Python's where a damaged header decodes to junk
+    (metadata that is not UTF-8, a frame without a timestamp, an impossible size)."""
+    import av
+
+    return (av.error.FFmpegError, UnicodeDecodeError, ValueError, TypeError, OverflowError, MemoryError)
+
+
 def _open(path: Path):
     import av
 
     if not Path(path).is_file():
         raise DatasetError(f"{path}: video file is missing")
     try:
-        return av.open(str(path))
-    except av.error.FFmpegError as err:
-        raise DatasetError(f"{path}: cannot open video, truncated or corrupt? ({err.strerror})") from None
+        container = av.open(str(path))
+    except _decode_errors() as err:
+        reason = getattr(err, "strerror", None) or f"{type(err).__name__}: {err}"
+        raise DatasetError(f"{path}: cannot open video, truncated or corrupt? ({reason})") from None
+    if not container.streams.video:
+        container.close()
+        raise DatasetError(f"{path}: has no video stream")
+    codec = container.streams.video[0].codec_context
+    if codec is None or not codec.width or not codec.height:  # PyAV would crash decoding such a stream
+        container.close()
+        raise DatasetError(f"{path}: its video stream names no decodable codec or frame size (a damaged header?)")
+    return container
 
 
 def probe_video(path: Path) -> dict[str, object]:
     """Codec, size, pixel format and frame rate of the first video stream."""
     with _open(path) as container:
-        if not container.streams.video:
-            raise DatasetError(f"{path}: has no video stream")
         stream = container.streams.video[0]
         return {
             "codec": stream.codec_context.name,
@@ -141,15 +156,13 @@ def probe_video(path: Path) -> dict[str, object]:
 
 def decode_frames(path: Path, start_s: float = 0.0, end_s: float = float("inf")) -> Iterator[tuple[float, np.ndarray]]:
     """Yields (timestamp in seconds, (H, W, 3) uint8 RGB) for frames with start_s <= t < end_s."""
-    import av
-
     with _open(path) as container:
         stream = container.streams.video[0]
         stream.thread_type = "AUTO"
-        tb = float(stream.time_base)
-        if start_s > 0:
-            container.seek(int(start_s / tb), stream=stream, backward=True, any_frame=False)
         try:
+            tb = float(stream.time_base)
+            if start_s > 0:
+                container.seek(int(start_s / tb), stream=stream, backward=True, any_frame=False)
             for frame in container.decode(stream):
                 t = frame.pts * tb
                 if t < start_s - 1e-6:
@@ -157,8 +170,8 @@ def decode_frames(path: Path, start_s: float = 0.0, end_s: float = float("inf"))
                 if t >= end_s - 1e-6:
                     break
                 yield t, frame.to_ndarray(format="rgb24")
-        except av.error.FFmpegError as err:
-            raise DatasetError(f"{path}: video is truncated or corrupt ({err})") from None
+        except _decode_errors() as err:
+            raise DatasetError(f"{path}: video is truncated or corrupt ({type(err).__name__}: {err})") from None
 
 
 class VideoReader:
@@ -169,26 +182,24 @@ class VideoReader:
     """
 
     def __init__(self, path: Path, tolerance_s: float = 1e-4) -> None:
-        import av
-
-        self._av = av
         self.path = Path(path)
         self._container = _open(self.path)
-        if not self._container.streams.video:
-            raise DatasetError(f"{path}: has no video stream")
         self._stream = self._container.streams.video[0]
-        self._tb = float(self._stream.time_base)
+        try:
+            self._tb = float(self._stream.time_base)
+        except _decode_errors() as err:
+            self._container.close()
+            raise DatasetError(f"{path}: video has no usable time base ({type(err).__name__}: {err})") from None
         self._tolerance = tolerance_s
         self._iter: Iterator | None = None
         self._last_t = float("inf")
 
     def frame_at(self, timestamp_s: float) -> np.ndarray:
         """The (H, W, 3) uint8 RGB frame shown at `timestamp_s`."""
-        av = self._av
-        if self._iter is None or timestamp_s <= self._last_t or timestamp_s - self._last_t > 1.0:
-            self._container.seek(int(max(timestamp_s - self._tolerance, 0) / self._tb), stream=self._stream)
-            self._iter = self._container.decode(self._stream)
         try:
+            if self._iter is None or timestamp_s <= self._last_t or timestamp_s - self._last_t > 1.0:
+                self._container.seek(int(max(timestamp_s - self._tolerance, 0) / self._tb), stream=self._stream)
+                self._iter = self._container.decode(self._stream)
             for frame in self._iter:
                 t = frame.pts * self._tb
                 self._last_t = t
@@ -196,8 +207,9 @@ class VideoReader:
                     if t > timestamp_s + self._tolerance:
                         break
                     return frame.to_ndarray(format="rgb24")
-        except av.error.FFmpegError as err:
-            raise DatasetError(f"{self.path}: video is truncated or corrupt ({err})") from None
+        except _decode_errors() as err:
+            self._iter = None
+            raise DatasetError(f"{self.path}: video is truncated or corrupt ({type(err).__name__}: {err})") from None
         self._iter = None
         raise DatasetError(f"{self.path}: no frame at t={timestamp_s:.4f} s (video truncated?)")
 

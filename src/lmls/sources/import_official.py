@@ -79,14 +79,17 @@ def _decode_image(record: dict, path: Path) -> np.ndarray:
     if key is None:
         raise SourceError(f"{path}: no image under any of {', '.join(IMAGE_KEYS)}")
     value = record[key]
-    if key == "bgr_enc":
-        buffer = np.frombuffer(bytes(value), np.uint8) if not isinstance(value, np.ndarray) else value.reshape(-1)
-        image = cv2.imdecode(buffer.astype(np.uint8), cv2.IMREAD_COLOR)
-        if image is None:
-            raise SourceError(f"{path}: 'bgr_enc' is not a decodable image")
-    else:
-        image = np.asarray(value)
-    if image.ndim != 3 or image.shape[2] != 3:
+    try:
+        if key == "bgr_enc":
+            buffer = np.frombuffer(bytes(value), np.uint8) if not isinstance(value, np.ndarray) else value.reshape(-1)
+            image = cv2.imdecode(buffer.astype(np.uint8), cv2.IMREAD_COLOR)
+        else:
+            image = np.asarray(value)
+    except (TypeError, ValueError, cv2.error) as err:
+        raise SourceError(f"{path}: {key!r} does not hold an image ({type(err).__name__}: {err})") from None
+    if image is None:
+        raise SourceError(f"{path}: 'bgr_enc' is not a decodable image")
+    if image.ndim != 3 or image.shape[2] != 3 or not np.issubdtype(image.dtype, np.number):
         raise SourceError(f"{path}: image under {key!r} has shape {image.shape}, expected (H, W, 3)")
     return np.ascontiguousarray(image[..., ::-1]).astype(np.uint8)  # BGR -> RGB
 
@@ -104,7 +107,7 @@ def read_demonstration(folder: Path, config: ImportOfficialConfig) -> Episode:
         try:
             with path.open("rb") as handle:
                 record = pickle.load(handle)
-        except (pickle.UnpicklingError, EOFError, AttributeError, ImportError, ValueError) as err:
+        except Exception as err:  # a damaged pickle can fail in whatever constructor its bytes now name
             raise SourceError(f"{path}: not a readable pickle ({type(err).__name__}: {err})") from None
         if not isinstance(record, dict) or "p" not in record or "r" not in record:
             raise SourceError(f"{path}: expected a dict with 'p' (position) and 'r' (quaternion xyzw)")
@@ -113,7 +116,7 @@ def read_demonstration(folder: Path, config: ImportOfficialConfig) -> Episode:
             pose = geometry.pose_from_position_quat(
                 np.asarray(record["p"], float).reshape(3), np.asarray(record["r"], float).reshape(4), "xyzw"
             )
-        except (GeometryError, ValueError) as err:
+        except (GeometryError, ValueError, TypeError) as err:
             raise SourceError(f"{path}: bad pose: {err}") from None
         poses.append(geometry.to_opencv_camera(pose, config.pose_convention))
         images.append(fit_frames(_decode_image(record, path)[None], config.output.image_size)[0])
