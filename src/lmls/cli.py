@@ -10,6 +10,7 @@ MuJoCo and pycolmap load only when a command runs.
 from __future__ import annotations
 
 import contextlib
+import errno
 import importlib
 import io
 import logging
@@ -405,6 +406,10 @@ def _print_overview(commands: dict[str, Command]) -> None:
         print(f"  {name:<{width}}  {command.summary}")
 
 
+_NO_ROOM = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
+"""A full disk, a full quota, a file over the size limit: said in one line, as bad input is."""
+
+
 class _ParseError(Exception):
     """tyro's message for a command line it refused, as one line."""
 
@@ -510,6 +515,16 @@ def main(argv: Sequence[str] | None = None) -> int:
         if debug:
             raise
         print(f"lmls: error: {err}", file=sys.stderr)
+        return 1
+    except OSError as err:
+        if debug or err.errno not in _NO_ROOM:
+            raise
+        where = f"{err.filename}: " if err.filename else ""
+        print(
+            f"lmls: error: {where}{os.strerror(err.errno).lower()}; what was there before is kept (a half-written "
+            "output is removed): free some space and run the command again",
+            file=sys.stderr,
+        )
         return 1
     except KeyboardInterrupt:
         print("lmls: interrupted", file=sys.stderr)

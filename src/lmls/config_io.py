@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Any, TypeVar
 
 from lmls import __version__
+from lmls.atomic import write_text
 from lmls.errors import LmlsError
 
 __all__ = [
@@ -69,7 +70,7 @@ def save_config(path: Path, command: str, config: object) -> Path:
     """Writes `config_record(command, config)` to `path` as indented JSON."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(config_record(command, config), indent=2) + "\n")
+    write_text(path, json.dumps(config_record(command, config), indent=2) + "\n")
     return path
 
 

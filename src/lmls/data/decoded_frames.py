@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lmls.atomic import built_array, write_text
 from lmls.data.lerobot_reader import LeRobotReader
 from lmls.file_lock import locked
 
@@ -49,8 +50,8 @@ class FrameCache:
         with locked(folder / ".lock", f"{folder}: another process is decoding {reader.root}; waiting"):
             if not done.is_file():
                 self._build(reader, folder, progress)
-                done.write_text(
-                    json.dumps({"dataset": str(reader.root), "camera": key, "frames": int(reader.lengths.sum())})
+                write_text(
+                    done, json.dumps({"dataset": str(reader.root), "camera": key, "frames": int(reader.lengths.sum())})
                 )
         self.frames = np.load(self.path, mmap_mode="r")
 
@@ -60,16 +61,16 @@ class FrameCache:
         folder.mkdir(parents=True, exist_ok=True)
         height, width = reader.features[self.key]["shape"][:2]
         total = int(reader.lengths.sum())
-        partial = folder / f"frames.partial-{os.getpid()}-{id(self)}.npy"  # renamed into place when complete
-        out = np.lib.format.open_memmap(partial, mode="w+", dtype=np.uint8, shape=(total, height, width, 3))
-        for episode in tqdm(
-            range(reader.num_episodes), desc=f"decoding {self.key}", unit="episode", disable=not progress, leave=False
-        ):
-            rows = reader.episode_slice(episode)
-            out[rows] = reader.episode_frames(episode, self.key)
-        out.flush()
-        del out
-        os.replace(partial, self.path)
+        with built_array(self.path, np.uint8, (total, height, width, 3)) as out:  # renamed into place when complete
+            for episode in tqdm(
+                range(reader.num_episodes),
+                desc=f"decoding {self.key}",
+                unit="episode",
+                disable=not progress,
+                leave=False,
+            ):
+                rows = reader.episode_slice(episode)
+                out[rows] = reader.episode_frames(episode, self.key)
 
     def __getitem__(self, index: int) -> np.ndarray:
         return np.asarray(self.frames[index])

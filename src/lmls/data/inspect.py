@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from lmls import geometry
+from lmls.atomic import replaced
 from lmls.data import lerobot_format as fmt
 from lmls.data import schema
 from lmls.data.dataset import EpisodeDataset
@@ -156,6 +157,7 @@ def plot_dataset(ds: EpisodeDataset, path: Path, episodes: int = 3, trajectories
     fig.tight_layout()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=80)
+    with replaced(path) as partial:
+        fig.savefig(partial, dpi=80)
     plt.close(fig)
     return path

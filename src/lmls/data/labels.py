@@ -7,9 +7,10 @@
 
 Labels live in the `gripper_label` column of the data files (1 closed, 0 open,
 -1 unlabelled); G trains on the labelled frames. `write_labels` rewrites that
-column of the files it touches (a temporary file beside each, then `os.replace`),
-recomputes the column's per-episode and aggregated statistics as the writer
-computes them, and appends who labelled what to meta/lmls_labels.json. Every
+column of the files it touches, recomputes the column's per-episode and aggregated
+statistics as the writer computes them, and appends who labelled what to
+meta/lmls_labels.json, all in a staged copy of the dataset (hard links to the files
+it leaves alone) that replaces the dataset in one swap (`lmls.atomic`). Every
 input is checked before the first file is written. Frame indices are stored
 frames (no stride), STOP exclusive.
 """
@@ -21,7 +22,8 @@ import getpass
 import itertools
 import logging
 import os
-from collections.abc import Iterable, Sequence
+import shutil
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated
@@ -32,6 +34,7 @@ import pyarrow.parquet as pq
 import tyro
 
 from lmls import __version__
+from lmls.atomic import link_tree, publish_folder, staging_folder
 from lmls.config_io import read_json
 from lmls.data import lerobot_format as fmt
 from lmls.data import schema
@@ -313,20 +316,31 @@ def write_labels(
     per_episode = [
         compute_stats(labels[reader.episode_slice(e)].astype(np.float64)) for e in range(reader.num_episodes)
     ]
-    pending: list[tuple[Path, Path]] = []  # (temporary, final): every temporary file, as soon as it exists
+    # The new version is staged as a sibling holding hard links to every unchanged file, then swapped in whole:
+    # a process killed at any point leaves the old dataset or the new one, never a mix of their files.
+    staged = staging_folder(root)
+    pending: list[tuple[Path, Path]] = []  # (temporary, final) in the staged copy
     try:
-        _rewrite_data_files(reader, labels, pending)
-        _rewrite_episode_stats(reader, per_episode, set(new), pending)
+        link_tree(root, staged)
+
+        def place(path: Path) -> Path:
+            final = staged / path.relative_to(root)
+            pending.append((final.with_name(f".{final.name}.new"), final))
+            return pending[-1][0]
+
+        _rewrite_data_files(reader, labels, place)
+        _rewrite_episode_stats(reader, per_episode, set(new), place)
         if stats is not None:
             stats[schema.GRIPPER_KEY] = {k: v.tolist() for k, v in aggregate_stats(per_episode).items()}
-            _write_temp_json(stats_path, stats, pending)
-        _write_temp_json(record_path, record, pending)
+            fmt.write_json(place(stats_path), stats)
+        fmt.write_json(place(record_path), record)
+        for temp, final in pending:  # a link is replaced, so the old dataset's file is left as it was
+            os.replace(temp, final)
+        reader.close()
+        publish_folder(staged, root)
     except BaseException:
-        for temp, _ in pending:
-            temp.unlink(missing_ok=True)
+        shutil.rmtree(staged, ignore_errors=True)
         raise
-    for temp, final in pending:
-        os.replace(temp, final)
     return record_path
 
 
@@ -344,15 +358,6 @@ def _checked_rows(reader: LeRobotReader, episode: int, values: np.ndarray) -> sl
     return rows
 
 
-def _temp_path(path: Path) -> Path:
-    return path.with_name(f".{path.name}.labels-{os.getpid()}.tmp")
-
-
-def _write_temp_json(path: Path, payload: object, pending: list[tuple[Path, Path]]) -> None:
-    pending.append((_temp_path(path), path))
-    fmt.write_json(pending[-1][0], payload)
-
-
 def _read_json(path: Path) -> dict:
     return read_json(path, DatasetError, fix="restore it or delete it")
 
@@ -361,8 +366,9 @@ def _compression(meta: pq.FileMetaData) -> str:
     return meta.row_group(0).column(0).compression.lower() if meta.num_row_groups else "snappy"
 
 
-def _rewrite_data_files(reader: LeRobotReader, labels: np.ndarray, pending: list[tuple[Path, Path]]) -> None:
-    """Temporary copies of the data files whose gripper_label column differs from `labels`, row groups kept."""
+def _rewrite_data_files(reader: LeRobotReader, labels: np.ndarray, place: Callable[[Path], Path]) -> None:
+    """New versions (at `place(path)`) of the data files whose gripper_label column differs from `labels`, row
+    groups kept."""
     offset = 0
     old = reader.column(schema.GRIPPER_KEY).reshape(-1)
     for path in sorted((reader.root / "data").glob("*/*.parquet")):
@@ -373,9 +379,7 @@ def _rewrite_data_files(reader: LeRobotReader, labels: np.ndarray, pending: list
             continue
         column = source.schema_arrow.get_field_index(schema.GRIPPER_KEY)
         field = source.schema_arrow.field(column)
-        temp = _temp_path(path)
-        pending.append((temp, path))
-        with pq.ParquetWriter(temp, source.schema_arrow, compression=_compression(source.metadata)) as writer:
+        with pq.ParquetWriter(place(path), source.schema_arrow, compression=_compression(source.metadata)) as writer:
             start = rows.start
             for group in range(source.num_row_groups):
                 table = source.read_row_group(group)
@@ -388,9 +392,10 @@ def _rewrite_episode_stats(
     reader: LeRobotReader,
     per_episode: list[dict[str, np.ndarray]],
     episodes: set[int],
-    pending: list[tuple[Path, Path]],
+    place: Callable[[Path], Path],
 ) -> None:
-    """Temporary copies of the episode metadata files that hold `episodes`, with their gripper_label stats."""
+    """New versions (at `place(path)`) of the episode metadata files that hold `episodes`, with their
+    gripper_label stats."""
     prefix = f"stats/{schema.GRIPPER_KEY}/"
     for path in sorted((reader.root / "meta" / "episodes").glob("*/*.parquet")):
         table = pq.read_table(path)
@@ -403,8 +408,7 @@ def _rewrite_episode_stats(
             values = [per_episode[e][stat].tolist() if stat in per_episode[e] else None for e in indices]
             field = table.schema.field(name)
             table = table.set_column(table.column_names.index(name), field, pa.array(values, type=field.type))
-        pending.append((_temp_path(path), path))
-        pq.write_table(table, pending[-1][0], compression=_compression(pq.ParquetFile(path).metadata))
+        pq.write_table(table, place(path), compression=_compression(pq.ParquetFile(path).metadata))
 
 
 def _updated_record(

@@ -22,12 +22,12 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from lmls.atomic import built_array, write_text
 from lmls.data.augment import apply_augment, augment, augment_params, center_view
 from lmls.data.config import AugmentConfig
 from lmls.data.dataset import EpisodeDataset
@@ -93,7 +93,7 @@ class TrunkFeatureCache:
         with locked(folder / ".lock", f"{folder}: another process is computing these trunk features; waiting"):
             if not (folder / "done.json").is_file():
                 self._build(ds, trunk, augment_config, seed, device, batch_size, folder, progress)
-                (folder / "done.json").write_text(key)
+                write_text(folder / "done.json", key)
         self.features = np.load(self.path, mmap_mode="r")
 
     def _build(
@@ -110,13 +110,10 @@ class TrunkFeatureCache:
         from tqdm import tqdm
 
         folder.mkdir(parents=True, exist_ok=True)
-        partial = folder / f"features.partial-{os.getpid()}-{id(self)}.npy"  # renamed into place when complete
-        out = np.lib.format.open_memmap(
-            partial, mode="w+", dtype=np.float32, shape=(len(self.frames), self.views + 1, trunk.feature_dim)
-        )
+        shape = (len(self.frames), self.views + 1, trunk.feature_dim)
         trunk = inference_trunk(trunk.to(device), config.input_size, device)
         chunks = range(0, len(self.frames), batch_size)
-        with torch.inference_mode():
+        with built_array(self.path, np.float32, shape) as out, torch.inference_mode():  # renamed in when complete
             for start in tqdm(chunks, desc="trunk features", unit="batch", disable=not progress, leave=False):
                 frames = self.frames[start : start + batch_size]
                 images = torch.from_numpy(np.stack([ds.image_at(int(f)) for f in frames]))
@@ -127,9 +124,6 @@ class TrunkFeatureCache:
                     )
                     x = augment(images, config, generator).to(device)
                     out[start : start + len(frames), view] = trunk(x).cpu().numpy()
-        out.flush()
-        del out
-        os.replace(partial, self.path)
 
     def rows(self, frames: np.ndarray) -> np.ndarray:
         rows = self._row[frames]

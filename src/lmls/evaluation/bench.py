@@ -40,6 +40,7 @@ from typing import Annotated, Any
 import numpy as np
 import tyro
 
+from lmls.atomic import write_text
 from lmls.config_io import config_to_dict
 from lmls.envs.starts import Split
 from lmls.errors import ConfigError
@@ -395,7 +396,7 @@ def run_bench(config: BenchConfig) -> Path:
                 "aggregates": _aggregate(runs),
                 "comparisons": _comparisons(runs),
             }
-            (out / "results.json").write_text(json.dumps(record, indent=2) + "\n")
+            write_text(out / "results.json", json.dumps(record, indent=2) + "\n")
             write_report(out, record)  # after every cell, so a long suite can be read while it runs
             for line in sorted(set(differing_inputs(runs)) - set(differing_inputs(latest.get("runs", [])))):
                 log.warning(

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from lmls.atomic import replaced, write_text
+
 __all__ = ["PAPER", "differing_inputs", "write_report"]
 
 TASK_NAMES = {
@@ -255,7 +257,8 @@ def _plots(out: Path, rows: list[dict]) -> list[str]:
             ax.set(title=TASK_NAMES.get(task, task), xlabel="demonstrations", ylabel="success (%)", ylim=(0, 100))
             ax.legend(fontsize=8)
         fig.tight_layout()
-        fig.savefig(out / "success_vs_demos.png", dpi=100)
+        with replaced(out / "success_vs_demos.png") as partial:
+            fig.savefig(partial, dpi=100)
         plt.close(fig)
         written.append("success_vs_demos.png")
     keys = sorted({(r["method"], r["representation"]) for r in rows})
@@ -280,7 +283,8 @@ def _plots(out: Path, rows: list[dict]) -> list[str]:
     ax.set(ylabel="success (%)", ylim=(0, 100))
     ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(out / "per_task.png", dpi=100)
+    with replaced(out / "per_task.png") as partial:
+        fig.savefig(partial, dpi=100)
     plt.close(fig)
     written.append("per_task.png")
     return written
@@ -336,5 +340,5 @@ def write_report(out: Path, record: dict) -> Path:
     for name in _plots(out, rows):
         lines += [f"![{name}]({name})", ""]
     path = out / "tables.md"
-    path.write_text("\n".join(lines))
+    write_text(path, "\n".join(lines))
     return path

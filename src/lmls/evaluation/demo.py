@@ -20,6 +20,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from lmls.atomic import replaced, write_text
 from lmls.control.config import PlannerConfig
 from lmls.data.config import AugmentConfig
 from lmls.envs.metaworld_tasks import TASKS
@@ -95,7 +96,8 @@ def _plot_losses(metrics: Path, out: Path) -> Path:
         ax.set_xlabel("epoch")
         ax.legend()
     fig.tight_layout()
-    fig.savefig(out, dpi=80)
+    with replaced(out) as partial:
+        fig.savefig(partial, dpi=80)
     plt.close(fig)
     return out
 
@@ -196,5 +198,5 @@ def run_demo(config: DemoConfig) -> Path:
         f"Wall time: {seconds:.0f} s on this machine.",
     ]
     report = out / "report.md"
-    report.write_text("\n".join(lines) + "\n")
+    write_text(report, "\n".join(lines) + "\n")
     return report

@@ -38,6 +38,7 @@ from lmls import geometry
 from lmls.arm.motion import plan_step, setpoints
 from lmls.arm.protocol import Camera, Robot, RobotError
 from lmls.arm.safety import EStop, SafetyFilter, SafetyLimits
+from lmls.atomic import write_text
 from lmls.config_io import config_to_dict, save_config
 from lmls.errors import ConfigError, LmlsError
 from lmls.registry import Registry
@@ -463,7 +464,7 @@ def _drive(config: RunConfig, controller: Any, setup: RobotSetup, goal: np.ndarr
         "hand_eye": hand_eye.tolist(),
         "outcome": outcome,
     }
-    (out / "run_info.json").write_text(json.dumps(info, indent=2) + "\n")
+    write_text(out / "run_info.json", json.dumps(info, indent=2) + "\n")
     if stopped_by == "error":
         raise RobotError(f"the set-point thread stopped the arm: {streamer.error}; see {out / 'run_info.json'}")
     return RunResult(len(records), stopped_by, len(safety.events), timing, out, outcome)

@@ -23,7 +23,7 @@ from pathlib import Path
 import torch
 from safetensors.torch import save_file
 
-from lmls.atomic import publish_folder, staging_folder
+from lmls.atomic import written_whole
 from lmls.config_io import differing_settings
 from lmls.errors import ConfigError
 from lmls.models.checkpoint import CANDIDATES_KEY, last_checkpoint, migrate_config
@@ -41,17 +41,16 @@ def save_checkpoint(
 ) -> Path:
     """Writes a checkpoint folder atomically (a temporary sibling, then a rename)."""
     folder = Path(folder)
-    tmp = staging_folder(folder)
-    tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
-    tensors[CANDIDATES_KEY] = candidates.detach().cpu().contiguous().float()
-    save_file(tensors, tmp / "model.safetensors")
-    (tmp / "config.json").write_text(json.dumps(config, indent=2) + "\n")
-    if training_state is not None:
-        torch.save(training_state, tmp / "training_state.pt")
-    mode = 0o666 & ~_umask()
-    for file in tmp.iterdir():  # safetensors writes its file owner-only; the others follow the umask
-        file.chmod(mode)
-    publish_folder(tmp, folder)
+    with written_whole(folder) as tmp:
+        tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
+        tensors[CANDIDATES_KEY] = candidates.detach().cpu().contiguous().float()
+        save_file(tensors, tmp / "model.safetensors")
+        (tmp / "config.json").write_text(json.dumps(config, indent=2) + "\n")
+        if training_state is not None:
+            torch.save(training_state, tmp / "training_state.pt")
+        mode = 0o666 & ~_umask()
+        for file in tmp.iterdir():  # safetensors writes its file owner-only; the others follow the umask
+            file.chmod(mode)
     return folder
 
 

@@ -26,6 +26,7 @@ import torch
 import torch.nn.functional as F
 from safetensors.torch import save_file
 
+from lmls.atomic import written_whole
 from lmls.config_io import config_record
 from lmls.data.augment import augment
 from lmls.data.dataset import EpisodeDataset
@@ -124,30 +125,30 @@ def pretrain(config: PretrainConfig) -> PretrainResult:
     rng = np.random.default_rng([config.seed, 59])
     generator = torch.Generator().manual_seed(config.seed)
     out = Path(config.out)
-    out.mkdir(parents=True, exist_ok=True)
     started, metrics = time.perf_counter(), {}
-    with (out / "metrics.jsonl").open("w") as log:
-        for step in tqdm(range(config.steps), desc="pretrain", unit="step", disable=not config.progress):
-            batch = torch.from_numpy(frames.triplets(rng, config.batch_size))  # (B, 3, H, W, 3)
-            images = augment(batch.reshape(-1, *batch.shape[2:]), config.augment, generator).to(device)
-            embeddings = trunk(images).reshape(config.batch_size, 3, -1)
-            loss, metrics = time_contrastive_loss(
-                embeddings[:, 0], embeddings[:, 1], embeddings[:, 2], config.l1_weight, config.l2_weight
-            )
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            if step % 10 == 0 or step == config.steps - 1:
-                log.write(json.dumps({"step": step + 1, **metrics}) + "\n")
-                log.flush()
-    seconds = time.perf_counter() - started
-    state = {
-        f"trunk.{k}": v.detach().cpu().contiguous()
-        for k, v in trunk.resnet.state_dict().items()
-        if not k.startswith("fc.")
-    }
-    save_file(state, out / "trunk.safetensors")
-    record = config_record("pretrain", config)
-    record.update({"tasks": frames.tasks, "sources": frames.sources, "seconds": seconds, "final": metrics})
-    (out / "config.json").write_text(json.dumps(record, indent=2) + "\n")
+    with written_whole(out) as staged:  # an interrupted run leaves no trunk (or the old one), never half of one
+        with (staged / "metrics.jsonl").open("w") as log:
+            for step in tqdm(range(config.steps), desc="pretrain", unit="step", disable=not config.progress):
+                batch = torch.from_numpy(frames.triplets(rng, config.batch_size))  # (B, 3, H, W, 3)
+                images = augment(batch.reshape(-1, *batch.shape[2:]), config.augment, generator).to(device)
+                embeddings = trunk(images).reshape(config.batch_size, 3, -1)
+                loss, metrics = time_contrastive_loss(
+                    embeddings[:, 0], embeddings[:, 1], embeddings[:, 2], config.l1_weight, config.l2_weight
+                )
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                optimizer.step()
+                if step % 10 == 0 or step == config.steps - 1:
+                    log.write(json.dumps({"step": step + 1, **metrics}) + "\n")
+                    log.flush()
+        seconds = time.perf_counter() - started
+        state = {
+            f"trunk.{k}": v.detach().cpu().contiguous()
+            for k, v in trunk.resnet.state_dict().items()
+            if not k.startswith("fc.")
+        }
+        save_file(state, staged / "trunk.safetensors")
+        record = config_record("pretrain", config)
+        record.update({"tasks": frames.tasks, "sources": frames.sources, "seconds": seconds, "final": metrics})
+        (staged / "config.json").write_text(json.dumps(record, indent=2) + "\n")
     return PretrainResult(out / "trunk.safetensors", config.steps, metrics["loss"], metrics["accuracy"], seconds)

@@ -31,6 +31,7 @@ import numpy as np
 import torch
 
 from lmls import geometry
+from lmls.atomic import write_text
 from lmls.config_io import config_record, config_to_dict
 from lmls.data.dataset import EpisodeDataset
 from lmls.data.transitions import TransitionIndex, labelled_frames, split_episodes
@@ -208,13 +209,30 @@ class TrainingRun:
             log.info("resuming %s from epoch %d", self.dir, self.start_epoch)
         distributed.check(self.world, self.start_epoch, "the epoch to resume from")
         self.write_record()
+        self._trim_metrics()
         return state
+
+    def _trim_metrics(self) -> None:
+        """Keeps the lines of metrics.jsonl up to the epoch the run goes on from: a run killed after logging an
+        epoch but before checkpointing it trains that epoch again, and one killed mid-line left half a line."""
+        path = self.dir / "metrics.jsonl"
+        if not self.world.main or not path.is_file():
+            return
+        kept = []
+        for line in path.read_text().splitlines():
+            try:
+                epoch = json.loads(line).get("epoch")
+            except json.JSONDecodeError:
+                continue
+            if isinstance(epoch, int) and epoch <= self.start_epoch:
+                kept.append(line + "\n")
+        write_text(path, "".join(kept))
 
     def write_record(self) -> None:
         """Writes the run's config.json (command, version, argv, the resolved config) into the run folder."""
         if self.world.main:
             self.dir.mkdir(parents=True, exist_ok=True)
-            (self.dir / "config.json").write_text(json.dumps(self.record, indent=2) + "\n")
+            write_text(self.dir / "config.json", json.dumps(self.record, indent=2) + "\n")
 
     # --- the loop ------------------------------------------------------------------------------------------------
 
@@ -225,7 +243,8 @@ class TrainingRun:
         if self.world.main:
             from torch.utils.tensorboard import SummaryWriter
 
-            self._writer = SummaryWriter(str(self.dir / "tensorboard"))
+            # a resumed run drops the events an interrupted invocation logged past its checkpoint
+            self._writer = SummaryWriter(str(self.dir / "tensorboard"), purge_step=self.start_epoch + 1)
         self._bar = tqdm(
             range(self.start_epoch, self.total_epochs),
             desc=f"train {self.method}",
