@@ -89,13 +89,15 @@ def check_kills(argv: list[str], watch: Path, check: Callable[[int | None], None
     what was left, and `reset()` puts the inputs back as they were before the run."""
     window = write_window(argv, watch)
     reset()
+    codes = []
     for point in kill_points(window):
-        code = killed_at(argv, point)
+        codes.append(killed_at(argv, point))
         try:
-            check(code)
+            check(codes[-1])
         except AssertionError as err:
             raise AssertionError(f"killed {point:.2f} s after the start ({window=}): {err}") from None
         reset()
+    assert None in codes, f"no kill landed before the command ended ({window=}, exit codes {codes})"
 
 
 def verified(root: Path) -> bool:
@@ -142,7 +144,8 @@ def test_collect_killed_while_overwriting_leaves_the_old_or_the_new_dataset(tmp_
 
 def test_import_killed_while_overwriting_leaves_the_old_or_the_new_dataset(tmp_path: Path, dataset: Path) -> None:
     out = tmp_path / "out"
-    argv = lmls("import", "lerobot", dataset, "--episodes", "0", "2", "--overwrite", "--out", out)
+    argv = lmls("import", "lerobot", dataset, "--pose-key", "observation.camera_pose", "--episodes", "0", "2")
+    argv += ["--overwrite", "--out", out]
 
     def reset() -> None:
         shutil.rmtree(out, ignore_errors=True)
@@ -198,7 +201,7 @@ def test_train_killed_anywhere_resumes_to_the_uninterrupted_weights(tmp_path: Pa
     final = load_file(straight / "checkpoints" / "last" / "model.safetensors")
     for k, point in enumerate(kill_points(window)):
         out = tmp_path / f"killed-{k}"
-        killed_at(train_argv(dataset, out, method), point)
+        assert killed_at(train_argv(dataset, out, method), point) is None, f"the run ended before {point:.2f} s"
         if (out / "checkpoints" / "last").exists() and method == "lmls":
             load_checkpoint(out)  # what was left loads
         assert killed_at(train_argv(dataset, out, method), 600) == 0, f"the run killed at {point:.2f} s did not resume"
@@ -277,10 +280,10 @@ def test_calibrate_killed_leaves_the_old_result_or_the_new_one(tmp_path: Path) -
 
 @pytest.fixture
 def small_disk(tmp_path: Path):
-    """A 64 MiB tmpfs (mounting needs root, as CI's machine has); its mount point."""
+    """A 256 MiB tmpfs (mounting needs root, as CI's machine has); its mount point."""
     folder = tmp_path / "disk"
     folder.mkdir()
-    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64m", "tmpfs", str(folder)], capture_output=True)
+    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=256m", "tmpfs", str(folder)], capture_output=True)
     if mounted.returncode != 0:
         pytest.skip(f"cannot mount a tmpfs here ({mounted.stderr.decode().strip()}); needs root")
     try:
@@ -300,8 +303,9 @@ def fill(disk: Path, leave: int = 0) -> None:
 
 
 def one_line_no_room(result: subprocess.CompletedProcess) -> None:
-    lines = [line for line in result.stderr.decode().splitlines() if line.strip() and "WARNING" not in line]
-    assert result.returncode == 1, result.stderr.decode()[-2000:]
+    stderr = result.stderr.decode()
+    lines = [line for line in stderr.splitlines() if line.startswith("lmls")]  # progress and log lines aside
+    assert result.returncode == 1 and "Traceback" not in stderr, stderr[-2000:]
     assert len(lines) == 1 and "no space left on device; what was there before is kept" in lines[0], lines
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import sys
+import time
 import types
 from pathlib import Path
 
@@ -16,7 +17,7 @@ from hypothesis import strategies as st
 from lmls import geometry
 from lmls.arm.kinematics import ArmKinematics
 from lmls.arm.panda_scene import ARM_JOINTS, FLANGE_SITE, HOME_JOINTS, build_panda
-from lmls.arm.protocol import Robot, SafetyViolation, UnreachablePoseError
+from lmls.arm.protocol import Robot, RobotError, SafetyViolation, UnreachablePoseError
 from lmls.arm.safety import OnViolation, SafetyFilter, SafetyLimits
 from lmls.config_io import flat_config
 from lmls.control.controller import Action
@@ -256,6 +257,121 @@ def test_estop_and_limits_stop_the_arm(arm, tmp_path: Path) -> None:
         )
     np.testing.assert_array_equal(arm.joint_positions(), before)
     assert loop.ROBOTS.names() == ["sim-panda", "franka"]
+
+
+class FaultyCamera:
+    """A USB-like camera (read from any thread) showing the arm's view, which from its `fail_at`-th read on stalls
+    (`mode` "stall") or raises ("raise")."""
+
+    def __init__(self, arm, fail_at: int, mode: str) -> None:
+        self.frame, self.fail_at, self.mode, self.reads = arm.read(), fail_at, mode, 0
+
+    def read(self) -> np.ndarray:
+        self.reads += 1
+        if self.reads >= self.fail_at:
+            if self.mode == "raise":
+                raise RuntimeError("USB disconnected")
+            time.sleep(5.0)
+        return self.frame.copy()
+
+
+def _stopped_here(arm) -> None:
+    """The arm was stopped where it is: its commanded joints are its measured ones."""
+    np.testing.assert_allclose(arm.data.ctrl[:7], arm.joint_positions())
+
+
+@pytest.mark.parametrize("mode", ["stall", "raise"])
+def test_a_camera_that_stops_delivering_frames_stops_the_arm(arm, tmp_path: Path, mode: str) -> None:
+    step = geometry.make_transform(np.eye(3), np.array([0.005, 0.0, 0.0]))
+    setup = RobotSetup(arm, FaultyCamera(arm, 4, mode), arm.model, arm.hand_eye())
+    config = _config(tmp_path, max_steps=20, camera_timeout_s=0.3)
+    started = time.perf_counter()
+    with pytest.raises(RobotError, match=r"the arm was stopped: camera: .*see .*run_info\.json"):
+        drive(config, Scripted(step), setup, np.zeros((48, 48, 3), np.uint8), tmp_path / "c")
+    if mode == "stall":
+        assert time.perf_counter() - started < 3 * 0.2 + 0.3 + 1.0  # three steps, then the timeout, not the stall
+    info = json.loads((tmp_path / "c" / "run_info.json").read_text())
+    assert info["stopped_by"] == "camera" and info["steps"] == 3
+    assert ("camera_timeout_s" in info["fault"]) == (mode == "stall") and info["estop_latency_ms"] < 15
+    _stopped_here(arm)
+
+
+def test_a_controller_that_raises_stops_the_arm_and_says_so(arm, tmp_path: Path) -> None:
+    def boom(step: int) -> None:
+        if step == 3:
+            raise ValueError("planner state lost")
+
+    step = geometry.make_transform(np.eye(3), np.array([0.005, 0.0, 0.0]))
+    setup = RobotSetup(arm, arm, arm.model, arm.hand_eye())
+    with pytest.raises(RobotError, match="controller: ValueError: planner state lost"):
+        drive(_config(tmp_path, max_steps=10), Scripted(step, hook=boom), setup, np.zeros((48, 48, 3), np.uint8),
+              tmp_path / "x")  # fmt: skip
+    info = json.loads((tmp_path / "x" / "run_info.json").read_text())
+    assert info["stopped_by"] == "controller" and info["steps"] == 2 and info["estop_latency_ms"] < 15
+    _stopped_here(arm)
+
+
+def test_a_stalled_controller_s_action_is_dropped_and_the_arm_holds(arm, tmp_path: Path) -> None:
+    def stall(step: int) -> None:
+        if step == 3:
+            time.sleep(0.8)
+
+    step = geometry.make_transform(np.eye(3), np.array([0.004, 0.0, 0.0]))
+    setup = RobotSetup(arm, arm, arm.model, arm.hand_eye())
+    result = drive(_config(tmp_path, max_steps=5, stale_s=0.4), Scripted(step, hook=stall), setup,
+                   np.zeros((48, 48, 3), np.uint8), tmp_path / "s")  # fmt: skip
+    info = json.loads((tmp_path / "s" / "run_info.json").read_text())
+    sent = [d["sent"] for d in info["steps_detail"]]
+    assert result.stopped_by == "max_steps" and sent == [True, True, False, True, True]
+    assert info["steps_detail"][2]["stale"] and info["steps_detail"][2]["action_latency_s"] >= 0.8
+    assert result.timing["holds"] > 0.4 * 100 * 0.5  # the arm held its last target through the stall
+
+
+def test_ik_that_fails_step_after_step_stops_the_run_with_the_arm_held(arm, tmp_path: Path) -> None:
+    far = geometry.make_transform(np.eye(3), np.array([0.0, 0.0, 3.0]))  # 3 m: no joint angles reach it
+    setup = RobotSetup(arm, arm, arm.model, arm.hand_eye())
+    before = arm.joint_positions()
+    result = drive(_config(tmp_path, max_steps=20, realtime=False, max_unreachable=4,
+                           limits=SafetyLimits(max_translation=5.0, min_height=-1.0, workspace_min=(-9, -9, -9),
+                                               workspace_max=(9, 9, 9))),
+                   Scripted(far), setup, np.zeros((48, 48, 3), np.uint8), tmp_path / "u")  # fmt: skip
+    info = json.loads((tmp_path / "u" / "run_info.json").read_text())
+    assert result.stopped_by == "unreachable" and result.steps == 4 and "4 steps in a row" in info["fault"]
+    assert not any(d["sent"] for d in info["steps_detail"])
+    np.testing.assert_allclose(arm.joint_positions(), before, atol=1e-3)  # it never moved
+
+
+def test_an_estop_during_a_setpoint_burst_stops_the_stream_at_once(arm, tmp_path: Path) -> None:
+    """The e-stop trips while a step's 20 set-points are streaming; nothing is sent after it (latency: the time
+    from the trip to the last set-point sent after it, 0 when none is)."""
+    holder: dict = {}
+
+    def trip(step: int) -> None:
+        if step == 4:
+            time.sleep(0.05)  # inside the previous step's burst of set-points
+            holder["estop"].trip("test")
+
+    import lmls.robot.loop as loop
+
+    real = loop.EStop
+
+    class Capturing(real):
+        def __enter__(self):
+            holder["estop"] = self
+            return super().__enter__()
+
+    step = geometry.make_transform(np.eye(3), np.array([0.01, 0.0, 0.0]))
+    setup = RobotSetup(arm, arm, arm.model, arm.hand_eye())
+    try:
+        loop.EStop = Capturing
+        result = drive(_config(tmp_path, max_steps=10), Scripted(step, hook=trip), setup,
+                       np.zeros((48, 48, 3), np.uint8), tmp_path / "b")  # fmt: skip
+    finally:
+        loop.EStop = real
+    info = json.loads((tmp_path / "b" / "run_info.json").read_text())
+    assert result.stopped_by == "e-stop" and info["estop_reason"] == "test"
+    assert info["estop_latency_ms"] < 1.0, info["estop_latency_ms"]  # only a set-point already being sent
+    _stopped_here(arm)
 
 
 def test_blocking_steps_hold_each_target_and_a_solved_task_stops_the_run(arm, tmp_path: Path) -> None:

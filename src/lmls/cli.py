@@ -410,6 +410,23 @@ _NO_ROOM = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
 """A full disk, a full quota, a file over the size limit: said in one line, as bad input is."""
 
 
+def _no_room(err: BaseException) -> str | None:
+    """ "FILE: no space left on device" (or the quota's, the size limit's) when `err` or what caused it is a write
+    that found no room; None for any other error. Libraries that wrap the OS error (safetensors, torch.save,
+    pyarrow, PyAV) keep its message, so the message is matched too."""
+    seen: set[int] = set()
+    while err is not None and id(err) not in seen:
+        seen.add(id(err))
+        if isinstance(err, OSError) and err.errno in _NO_ROOM:
+            where = f"{err.filename}: " if err.filename else ""
+            return f"{where}{os.strerror(err.errno).lower()}"
+        for code in _NO_ROOM:
+            if os.strerror(code).lower() in str(err).lower():
+                return os.strerror(code).lower()
+        err = err.__cause__ or err.__context__
+    return None
+
+
 class _ParseError(Exception):
     """tyro's message for a command line it refused, as one line."""
 
@@ -516,13 +533,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise
         print(f"lmls: error: {err}", file=sys.stderr)
         return 1
-    except OSError as err:
-        if debug or err.errno not in _NO_ROOM:
+    except Exception as err:
+        reason = _no_room(err)
+        if debug or reason is None:
             raise
-        where = f"{err.filename}: " if err.filename else ""
         print(
-            f"lmls: error: {where}{os.strerror(err.errno).lower()}; what was there before is kept (a half-written "
-            "output is removed): free some space and run the command again",
+            f"lmls: error: {reason}; what was there before is kept (a half-written output is removed): free some "
+            "space and run the command again",
             file=sys.stderr,
         )
         return 1

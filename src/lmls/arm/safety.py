@@ -28,6 +28,7 @@ import select
 import signal
 import sys
 import threading
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -264,6 +265,8 @@ class EStop:
     def __init__(self, keys: bool = True) -> None:
         self._event = threading.Event()
         self.reason = ""
+        self.tripped_at = float("inf")
+        """perf_counter() when it first tripped."""
         self._keys = keys
         self._previous_handler: object = None
         self._reader: threading.Thread | None = None
@@ -277,6 +280,7 @@ class EStop:
     def trip(self, reason: str) -> None:
         if not self._event.is_set():
             self.reason = reason
+            self.tripped_at = time.perf_counter()
             log.error("e-stop: %s", reason)
         self._event.set()
 

@@ -68,7 +68,14 @@ class VideoEncoder:
         self.frames_written = 0
         self.bytes_written = 0
         """Compressed bytes handed to the file so far (lags the frames by the encoder's lookahead)."""
-        self._container = av.open(str(self.path), mode="w")
+        # PyAV writes through a Python file: a write that fails (a full disk) raises OSError, where FFmpeg's own
+        # file writer can crash the process while closing the file after a failed write
+        self._file = open(self.path, "wb")  # noqa: SIM115 - closed in close()
+        try:
+            self._container = av.open(self._file, mode="w", format=self.path.suffix.lstrip(".") or "mp4")
+        except BaseException:
+            self._file.close()
+            raise
         self._stream = self._container.add_stream(settings.codec, rate=fps)
         self._stream.width, self._stream.height = width, height
         self._stream.pix_fmt = settings.pix_fmt
@@ -100,10 +107,15 @@ class VideoEncoder:
         """Flushes the encoder and closes the file."""
         if self._container is None:
             return
-        for packet in self._stream.encode():
-            self._container.mux(packet)
-        self._container.close()
-        self._container = None
+        container, self._container = self._container, None
+        try:
+            for packet in self._stream.encode():
+                container.mux(packet)
+        finally:
+            try:
+                container.close()
+            finally:
+                self._file.close()
 
     def __enter__(self) -> VideoEncoder:
         return self

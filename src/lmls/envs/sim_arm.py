@@ -34,6 +34,9 @@ __all__ = ["SimArm"]
 class SimArm:
     """A Panda on a table with a knob, rendered from its wrist camera."""
 
+    thread_bound = True
+    """Its camera renders with an OpenGL context of the thread that made it, so it is read in that thread."""
+
     def __init__(self, config: PandaSceneConfig | None = None, setpoint_hz: float = 100.0) -> None:
         os.environ.setdefault("MUJOCO_GL", "egl")
         import mujoco

@@ -146,6 +146,16 @@ class RunConfig:
     keys: bool = True
     """Trip the e-stop on space, q or Esc when run from a terminal (Ctrl-C always trips it)."""
 
+    # Faults: what stops the arm, and when
+    camera_timeout_s: float = 1.0
+    """Seconds to wait for a camera frame; a camera silent this long (or failing) stops the arm and the run."""
+    stale_s: float = 1.0
+    """Real time: an action that comes more than this many seconds after its image was taken answers an old view
+    and is dropped (the arm holds its last target) rather than sent."""
+    max_unreachable: int = 5
+    """Consecutive steps whose target the arm cannot reach (IK fails or the limits refuse it) before the run
+    stops; the arm holds meanwhile."""
+
     def __post_init__(self) -> None:
         ROBOTS.get(self.robot)
         if self.control_hz <= 0 or self.setpoint_hz < self.control_hz:
@@ -156,6 +166,11 @@ class RunConfig:
             raise ConfigError(f"max_steps must be >= 1, got {self.max_steps}")
         if self.settle_s < 0:
             raise ConfigError(f"settle_s must be >= 0 seconds, got {self.settle_s}")
+        if self.camera_timeout_s <= 0 or self.stale_s <= 0 or self.max_unreachable < 1:
+            raise ConfigError(
+                f"camera_timeout_s and stale_s must be > 0 seconds and max_unreachable >= 1, got "
+                f"{self.camera_timeout_s}, {self.stale_s} and {self.max_unreachable}"
+            )
 
     @property
     def setpoints_per_step(self) -> int:
@@ -176,7 +191,8 @@ class RunResult:
     steps: int
     """Control steps taken."""
     stopped_by: str
-    """done (the controller judged the goal reached), solved (a simulated task), max_steps, e-stop or error."""
+    """done (the controller judged the goal reached), solved (a simulated task), max_steps, e-stop, error (the
+    set-point thread), controller (it raised), camera (no frame) or unreachable (max_unreachable steps in a row)."""
     safety_events: int
     timing: dict[str, float]
     out: Path
@@ -218,6 +234,8 @@ class SetpointStreamer:
         self.overruns = 0
         """Wake-ups more than a period late, after which the clock was re-anchored."""
         self.error: BaseException | None = None
+        self.last_send_at = float("-inf")
+        """perf_counter() of the newest set-point sent."""
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
@@ -252,9 +270,12 @@ class SetpointStreamer:
             return start + (self._points[0] - start) * min(max(fraction, 0.0), 1.0)
 
     def _send(self, setpoint: np.ndarray, elapsed: float) -> None:
+        if self.estop.tripped:  # checked again just before sending: a trip while waiting sends nothing more
+            return
         self.safety.check_setpoint(self.last_sent, setpoint, elapsed)
         self.robot.send_joint_setpoint(setpoint)
         self.last_sent = setpoint
+        self.last_send_at = time.perf_counter()
 
     def drain(self) -> None:
         while self._points and not self.estop.tripped:
@@ -395,6 +416,8 @@ def _drive(config: RunConfig, controller: Any, setup: RobotSetup, goal: np.ndarr
     control_late: list[float] = []
     compute: list[float] = []
     stopped_by = "max_steps"
+    fault = ""
+    unreachable = 0
     gripper: bool | None = None
     finished = False
     controller.reset(0)
@@ -417,8 +440,20 @@ def _drive(config: RunConfig, controller: Any, setup: RobotSetup, goal: np.ndarr
                 if estop.tripped:
                     break
                 began = time.perf_counter()
-                record = _control_step(controller, setup, kinematics, safety, streamer, goal, hand_eye, config)
+                try:
+                    record = _control_step(controller, setup, kinematics, safety, streamer, goal, hand_eye, config)
+                except _Fault as err:  # the camera or the controller failed: stop the arm here
+                    stopped_by, fault = err.kind, str(err)
+                    estop.trip(f"{err.kind}: {err}")
+                    break
                 compute.append(time.perf_counter() - began)
+                unreachable = unreachable + 1 if record.get("unreachable") else 0
+                if unreachable >= config.max_unreachable:
+                    records.append({k: v for k, v in record.items() if k != "gripper_close"})
+                    stopped_by = "unreachable"
+                    fault = f"{unreachable} steps in a row had no reachable target"
+                    estop.trip(f"unreachable: {fault}")
+                    break
                 close = record.pop("gripper_close")
                 if close is not None and close != gripper:
                     robot.set_gripper(bool(close))
@@ -447,7 +482,7 @@ def _drive(config: RunConfig, controller: Any, setup: RobotSetup, goal: np.ndarr
             ):  # e-stop, a fault or an exception: stop where the arm is (else it holds its last set-point)
                 robot.stop()
             sys.setswitchinterval(switch_interval)
-    if estop.tripped:
+    if estop.tripped and not fault:
         stopped_by = "error" if streamer.error is not None else "e-stop"
     outcome = setup.outcome() if setup.outcome is not None else None
     timing = timing_summary(streamer.lateness, period, control_late, compute) if config.realtime else {}
@@ -457,6 +492,9 @@ def _drive(config: RunConfig, controller: Any, setup: RobotSetup, goal: np.ndarr
         "config": config_to_dict(config),
         "stopped_by": stopped_by,
         "estop_reason": estop.reason,
+        "fault": fault,
+        # from the e-stop (or a fault) tripping to the last set-point sent after it (0: none was sent after it)
+        "estop_latency_ms": 1000.0 * max(0.0, streamer.last_send_at - estop.tripped_at) if estop.tripped else None,
         "steps": len(records),
         "timing": timing,
         "safety_events": [e.as_dict() for e in safety.events],
@@ -467,7 +505,48 @@ def _drive(config: RunConfig, controller: Any, setup: RobotSetup, goal: np.ndarr
     write_text(out / "run_info.json", json.dumps(info, indent=2) + "\n")
     if stopped_by == "error":
         raise RobotError(f"the set-point thread stopped the arm: {streamer.error}; see {out / 'run_info.json'}")
+    if stopped_by in ("controller", "camera"):
+        raise RobotError(f"the arm was stopped: {stopped_by}: {fault}; see {out / 'run_info.json'}")
     return RunResult(len(records), stopped_by, len(safety.events), timing, out, outcome)
+
+
+class _Fault(Exception):
+    """The camera or the controller failed mid-run; `kind` names which."""
+
+    def __init__(self, kind: str, message: str) -> None:
+        super().__init__(message)
+        self.kind = kind
+
+
+def _read_frame(camera: Camera, timeout: float) -> np.ndarray:
+    """The camera's next frame, or _Fault when it raises, returns nothing or is silent for `timeout` seconds (the
+    read is left to finish in its thread; the arm is stopped meanwhile). A `thread_bound` camera is read here."""
+    result: dict[str, object] = {}
+    if getattr(camera, "thread_bound", False):  # a rendered camera (its GL context is this thread's): it cannot stall
+        try:
+            result["frame"] = camera.read()
+        except Exception as err:
+            raise _Fault("camera", f"{type(err).__name__}: {err}") from err
+
+    def read() -> None:
+        try:
+            result["frame"] = camera.read()
+        except Exception as err:  # a camera adapter's own failure
+            result["error"] = err
+
+    if "frame" not in result:
+        reader = threading.Thread(target=read, name="lmls-camera", daemon=True)
+        reader.start()
+        reader.join(timeout)
+        if reader.is_alive():
+            raise _Fault("camera", f"no frame within camera_timeout_s = {timeout} s")
+    if "error" in result:
+        error = result["error"]
+        raise _Fault("camera", f"{type(error).__name__}: {error}")
+    frame = result.get("frame")
+    if not isinstance(frame, np.ndarray) or frame.ndim != 3:
+        raise _Fault("camera", f"returned {type(frame).__name__}, not an H x W x 3 image")
+    return frame
 
 
 def _control_step(
@@ -480,14 +559,26 @@ def _control_step(
     hand_eye: np.ndarray,
     config: RunConfig,
 ) -> dict[str, object]:
-    """One control tick: image -> action -> safe target -> IK -> queued set-points. Returns its record."""
-    image = setup.camera.read()
+    """One control tick: image -> action -> safe target -> IK -> queued set-points. Returns its record; raises
+    _Fault when the camera gives no frame or the controller fails."""
+    image = _read_frame(setup.camera, config.camera_timeout_s)
+    seen = time.perf_counter()
     start = streamer.last_queued
     pose = kinematics.forward(start)  # the commanded flange pose: a position-controlled arm is heading there
-    action = controller.act(image, goal)
+    try:
+        action = controller.act(image, goal)
+    except Exception as err:
+        raise _Fault("controller", f"{type(err).__name__}: {err}") from err
+    latency = time.perf_counter() - seen
     record: dict[str, object] = {"done": bool(action.done), "gripper_close": action.gripper_close, "sent": False}
     record.update({k: float(v) for k, v in action.info.items() if isinstance(v, int | float)})
     if action.done:
+        return record
+    if config.realtime and latency > config.stale_s:
+        log.warning(
+            "an action came %.2f s after its image (stale_s %.2f): dropped, the arm holds", latency, config.stale_s
+        )
+        record.update(stale=True, gripper_close=None, action_latency_s=round(latency, 4))
         return record
     motion = geometry.camera_motion_to_robot_motion(action.motion, hand_eye)
     step = plan_step(safety, kinematics, start, pose, geometry.compose(pose, motion), 1.0 / config.control_hz)
