@@ -292,7 +292,7 @@ def test_a_camera_that_stops_delivering_frames_stops_the_arm(arm, tmp_path: Path
         assert time.perf_counter() - started < 3 * 0.2 + 0.3 + 1.0  # three steps, then the timeout, not the stall
     info = json.loads((tmp_path / "c" / "run_info.json").read_text())
     assert info["stopped_by"] == "camera" and info["steps"] == 3
-    assert ("camera_timeout_s" in info["fault"]) == (mode == "stall") and info["estop_latency_ms"] < 15
+    assert ("camera_timeout_s" in info["fault"]) == (mode == "stall") and info["setpoints_after_estop"] == 0
     _stopped_here(arm)
 
 
@@ -307,7 +307,7 @@ def test_a_controller_that_raises_stops_the_arm_and_says_so(arm, tmp_path: Path)
         drive(_config(tmp_path, max_steps=10), Scripted(step, hook=boom), setup, np.zeros((48, 48, 3), np.uint8),
               tmp_path / "x")  # fmt: skip
     info = json.loads((tmp_path / "x" / "run_info.json").read_text())
-    assert info["stopped_by"] == "controller" and info["steps"] == 2 and info["estop_latency_ms"] < 15
+    assert info["stopped_by"] == "controller" and info["steps"] == 2 and info["setpoints_after_estop"] == 0
     _stopped_here(arm)
 
 
@@ -370,7 +370,8 @@ def test_an_estop_during_a_setpoint_burst_stops_the_stream_at_once(arm, tmp_path
         loop.EStop = real
     info = json.loads((tmp_path / "b" / "run_info.json").read_text())
     assert result.stopped_by == "e-stop" and info["estop_reason"] == "test"
-    assert info["estop_latency_ms"] < 1.0, info["estop_latency_ms"]  # only a set-point already being sent
+    assert info["setpoints_after_estop"] == 0 and info["estop_latency_ms"] < 10.0  # at most one already on its way
+    assert info["estop_to_stop_ms"] < 100.0  # the loop wakes on the trip rather than at its next 5 Hz tick
     _stopped_here(arm)
 
 

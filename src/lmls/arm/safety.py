@@ -277,6 +277,10 @@ class EStop:
     def tripped(self) -> bool:
         return self._event.is_set()
 
+    def wait(self, seconds: float) -> bool:
+        """Sleeps up to `seconds`, waking at once if the e-stop trips; whether it has tripped."""
+        return self._event.wait(max(seconds, 0.0))
+
     def trip(self, reason: str) -> None:
         if not self._event.is_set():
             self.reason = reason

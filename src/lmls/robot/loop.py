@@ -236,6 +236,8 @@ class SetpointStreamer:
         self.error: BaseException | None = None
         self.last_send_at = float("-inf")
         """perf_counter() of the newest set-point sent."""
+        self.sent_after_trip = 0
+        """Set-points that went out with the e-stop already tripped."""
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
@@ -273,6 +275,8 @@ class SetpointStreamer:
         if self.estop.tripped:  # checked again just before sending: a trip while waiting sends nothing more
             return
         self.safety.check_setpoint(self.last_sent, setpoint, elapsed)
+        if self.estop.tripped:
+            self.sent_after_trip += 1  # only a trip in the instant between the check and here
         self.robot.send_joint_setpoint(setpoint)
         self.last_sent = setpoint
         self.last_send_at = time.perf_counter()
@@ -416,6 +420,7 @@ def _drive(config: RunConfig, controller: Any, setup: RobotSetup, goal: np.ndarr
     control_late: list[float] = []
     compute: list[float] = []
     stopped_by = "max_steps"
+    stopped_at = float("nan")
     fault = ""
     unreachable = 0
     gripper: bool | None = None
@@ -433,9 +438,7 @@ def _drive(config: RunConfig, controller: Any, setup: RobotSetup, goal: np.ndarr
             tick = started
             for _ in range(config.max_steps):
                 if config.realtime:
-                    wait = tick - time.perf_counter()
-                    if wait > 0:
-                        time.sleep(wait)
+                    estop.wait(tick - time.perf_counter())  # wakes at once on a trip
                     control_late.append(max(0.0, time.perf_counter() - tick))
                 if estop.tripped:
                     break
@@ -472,8 +475,8 @@ def _drive(config: RunConfig, controller: Any, setup: RobotSetup, goal: np.ndarr
                     while config.realtime and streamer.pending() and not estop.tripped:
                         time.sleep(period / 2)
                     tick = max(tick, time.perf_counter())
-            while config.realtime and streamer.pending() and not estop.tripped:
-                time.sleep(period)
+            while config.realtime and streamer.pending() and not estop.wait(period):
+                pass
             finished = not estop.tripped
         finally:
             streamer.close()
@@ -481,6 +484,7 @@ def _drive(config: RunConfig, controller: Any, setup: RobotSetup, goal: np.ndarr
                 not finished
             ):  # e-stop, a fault or an exception: stop where the arm is (else it holds its last set-point)
                 robot.stop()
+                stopped_at = time.perf_counter()
             sys.setswitchinterval(switch_interval)
     if estop.tripped and not fault:
         stopped_by = "error" if streamer.error is not None else "e-stop"
@@ -495,6 +499,9 @@ def _drive(config: RunConfig, controller: Any, setup: RobotSetup, goal: np.ndarr
         "fault": fault,
         # from the e-stop (or a fault) tripping to the last set-point sent after it (0: none was sent after it)
         "estop_latency_ms": 1000.0 * max(0.0, streamer.last_send_at - estop.tripped_at) if estop.tripped else None,
+        # from the trip to the arm's stop command (the loop notices a trip at once, or once a step's act() returns)
+        "setpoints_after_estop": streamer.sent_after_trip,
+        "estop_to_stop_ms": 1000.0 * (stopped_at - estop.tripped_at) if estop.tripped else None,
         "steps": len(records),
         "timing": timing,
         "safety_events": [e.as_dict() for e in safety.events],
