@@ -72,3 +72,18 @@ def dataset_root(tmp_path: Path, episodes: list[Episode]) -> Path:
 @pytest.fixture(autouse=True)
 def _isolated_cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("LMLS_CACHE_DIR", str(tmp_path / "cache"))
+
+
+def assert_same_weights(a: Path, b: Path) -> None:
+    """The runs (or checkpoints) `a` and `b` hold the same weights, bit for bit."""
+    import torch
+    from safetensors.torch import load_file
+
+    def last(path: Path) -> Path:
+        path = Path(path)
+        return path if (path / "model.safetensors").is_file() else path / "checkpoints" / "last"
+
+    wa, wb = load_file(last(a) / "model.safetensors"), load_file(last(b) / "model.safetensors")
+    assert wa.keys() == wb.keys()
+    for key in wa:
+        torch.testing.assert_close(wa[key], wb[key], rtol=0, atol=0, msg=key)

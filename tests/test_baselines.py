@@ -9,7 +9,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from safetensors.torch import load_file
 
 from lmls.config_io import flat_config
 from lmls.control.baseline_controllers import BCController, IBCController, IQLController
@@ -25,7 +24,7 @@ from lmls.models.config import EncoderConfig
 from lmls.training.config import BCConfig, IBCConfig, IQLConfig
 from lmls.training.iql import event_rewards, train_iql
 
-from conftest import frame_pattern, make_episode, random_trajectory, write_dataset
+from conftest import assert_same_weights, frame_pattern, make_episode, random_trajectory, write_dataset
 
 
 def train_policy(config):
@@ -106,11 +105,7 @@ def test_bc_resume_gives_the_same_weights_as_an_uninterrupted_run(dataset: Path,
     train_policy(bc_config(dataset, tmp_path / "straight", epochs=4))
     train_policy(bc_config(dataset, tmp_path / "resumed", epochs=2))
     train_policy(bc_config(dataset, tmp_path / "resumed", epochs=4))
-    a = load_file(tmp_path / "straight" / "checkpoints" / "last" / "model.safetensors")
-    b = load_file(tmp_path / "resumed" / "checkpoints" / "last" / "model.safetensors")
-    assert a.keys() == b.keys()
-    for key in a:
-        torch.testing.assert_close(a[key], b[key], rtol=0, atol=0, msg=key)
+    assert_same_weights(tmp_path / "straight", tmp_path / "resumed")
     state = torch.load(tmp_path / "resumed" / "checkpoints" / "last" / "training_state.pt", weights_only=False)
     assert state["optimizer"]["param_groups"][0]["fused"]  # lmls.training.optim.adam, through the resume
     with pytest.raises(ConfigError, match="different lr"):
@@ -239,21 +234,14 @@ def test_a_run_killed_mid_epoch_resumes_to_the_weights_of_an_uninterrupted_run(
     monkeypatch.setattr(TrainingRun, "end_epoch", real)
     assert json.loads((tmp_path / "killed/checkpoints/last/config.json").read_text())["epoch"] == 1
     train(make(tmp_path / "killed"))
-    a = load_file(tmp_path / "straight" / "checkpoints" / "last" / "model.safetensors")
-    b = load_file(tmp_path / "killed" / "checkpoints" / "last" / "model.safetensors")
-    assert a.keys() == b.keys()
-    for key in a:
-        torch.testing.assert_close(a[key], b[key], rtol=0, atol=0, msg=key)
+    assert_same_weights(tmp_path / "straight", tmp_path / "killed")
 
 
 def test_an_iql_run_given_more_steps_continues_a_finished_one(dataset: Path, tmp_path: Path) -> None:
     train_iql(iql_config(dataset, tmp_path / "straight", steps=30))
     train_iql(iql_config(dataset, tmp_path / "longer", steps=20))
     train_iql(iql_config(dataset, tmp_path / "longer", steps=30))
-    a = load_file(tmp_path / "straight" / "checkpoints" / "last" / "model.safetensors")
-    b = load_file(tmp_path / "longer" / "checkpoints" / "last" / "model.safetensors")
-    for key in a:
-        torch.testing.assert_close(a[key], b[key], rtol=0, atol=0, msg=key)
+    assert_same_weights(tmp_path / "straight", tmp_path / "longer")
     lines = (tmp_path / "longer" / "metrics.jsonl").read_text().splitlines()
     assert [json.loads(line)["epoch"] for line in lines] == [1, 2, 3]
 

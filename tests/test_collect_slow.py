@@ -15,6 +15,10 @@ from lmls.sources.collect import CollectConfig, collect
 pytestmark = pytest.mark.slow
 
 
+# Command noise of about 2 mm a step: Meta-World's action unit is 1 cm, the knob's (TRANSLATION_UNIT) 2 cm.
+NOISE = {"knob": 0.1}
+
+
 @pytest.mark.parametrize("task", TASKS.names())
 def test_ten_episodes_of_every_task(task: str, tmp_path: Path) -> None:
     result = collect(
@@ -23,7 +27,7 @@ def test_ten_episodes_of_every_task(task: str, tmp_path: Path) -> None:
             episodes=10,
             out=tmp_path / task,
             camera=SimCameraConfig(image_size=64),
-            action_noise=0.2,
+            action_noise=NOISE.get(task, 0.2),
             progress=False,
         )
     )

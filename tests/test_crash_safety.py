@@ -275,6 +275,53 @@ def test_calibrate_killed_leaves_the_old_result_or_the_new_one(tmp_path: Path) -
     check_kills(lmls("calibrate", pairs, "--out", out), tmp_path, check, lambda: out.write_text(old))
 
 
+def test_sfm_killed_while_overwriting_leaves_the_old_or_the_new_dataset(tmp_path: Path) -> None:
+    from test_sfm import render_orbit, write_video
+
+    frames, truth = render_orbit(tmp_path / "scene", 24)
+    video = write_video(tmp_path / "orbit.mp4", frames)
+    metres = float(np.linalg.norm(truth[0, :3, 3] - truth[23, :3, 3]))
+    out = tmp_path / "out"
+    argv = lmls("sfm", video, "--known-distance", 0, 23, metres, "--max-features", 1024, "--overlap", 5)
+    argv += ["--no-use-upsampled-octave", "--threads", 2, "--overwrite", "--out", out]
+
+    def reset() -> None:
+        shutil.rmtree(out, ignore_errors=True)
+        write_dataset(out, [make_episode(10, seed=9, size=(32, 32))])
+
+    def check(code: int | None) -> None:
+        assert verified(out)
+        assert EpisodeDataset(out).episode_length(0) in (10, 24)  # the old dataset or the new one
+
+    reset()
+    check_kills(argv, tmp_path, check, reset)
+
+
+def test_bench_killed_anywhere_resumes_to_the_uninterrupted_results(tmp_path: Path) -> None:
+    """The smoke suite's LMLS and BC push cells, killed at random points and rerun after each kill, end with the
+    results of a run never interrupted (the same counts on the same starts)."""
+
+    def argv(name: str) -> list[str]:
+        return lmls("bench", "smoke", "--tasks", "push", "--methods", "lmls", "bc", "--no-progress",
+                    "--out", tmp_path / name / "results", "--work", tmp_path / name / "work")  # fmt: skip
+
+    def outcomes(name: str) -> list[tuple]:
+        record = json.loads((tmp_path / name / "results" / "results.json").read_text())
+        return sorted((r["method"], r["seed"], tuple(r["outcomes_end"])) for r in record["runs"])
+
+    window = write_window(argv("straight"), tmp_path)
+    killed = 0
+    for point in kill_points(window):
+        killed += killed_at(argv("killed"), point) is None
+        results = tmp_path / "killed" / "results" / "results.json"
+        if results.exists():
+            json.loads(results.read_text())  # whatever is there is whole
+    assert killed, "no kill landed before the bench ended"
+    assert killed_at(argv("killed"), 900) == 0
+    assert outcomes("killed") == outcomes("straight")
+    no_leftovers(tmp_path / "killed" / "results" / "results.json")
+
+
 # --- a full disk --------------------------------------------------------------------------------------------------
 
 

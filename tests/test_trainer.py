@@ -19,7 +19,7 @@ from lmls.training import trainer as trainer_module
 from lmls.training.config import LMLSConfig, SamplerConfig, TrainMode
 from lmls.training.trainer import train
 
-from conftest import make_episode, write_dataset
+from conftest import assert_same_weights, make_episode, write_dataset
 
 
 @pytest.fixture(scope="module")
@@ -68,13 +68,6 @@ def test_frozen_training_writes_a_loadable_checkpoint(small_dataset: Path, tmp_p
 
 def weights(run: Path) -> dict[str, torch.Tensor]:
     return load_file(run / "checkpoints" / "last" / "model.safetensors")
-
-
-def assert_same_weights(a: Path, b: Path) -> None:
-    wa, wb = weights(a), weights(b)
-    assert wa.keys() == wb.keys()
-    for key in wa:
-        torch.testing.assert_close(wa[key], wb[key], rtol=0, atol=0, msg=key)
 
 
 def test_resume_gives_the_same_result_as_an_uninterrupted_run(small_dataset: Path, tmp_path: Path) -> None:

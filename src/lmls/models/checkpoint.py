@@ -15,12 +15,11 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors import SafetensorError
-from safetensors.torch import load_file
 
 from lmls.errors import LmlsError
 from lmls.models.encoder import Trunk
 from lmls.models.lmls_model import LMLSModel
+from lmls.models.weights import read_safetensors
 
 __all__ = [
     "CANDIDATES_KEY",
@@ -115,13 +114,7 @@ def load_candidates(folder: Path) -> torch.Tensor:
 
 def load_weights(folder: Path, model: torch.nn.Module) -> torch.Tensor:
     """Loads a checkpoint folder's model.safetensors into `model`; returns the stored candidate actions."""
-    file = Path(folder) / "model.safetensors"
-    if not file.is_file():
-        raise LmlsError(f"{file}: missing; a checkpoint holds its weights there (written by lmls train)")
-    try:
-        tensors = load_file(file)
-    except SafetensorError as err:
-        raise LmlsError(f"{file}: not a whole safetensors file ({err}); was it truncated?") from None
+    tensors = read_safetensors(Path(folder) / "model.safetensors", "the checkpoint's weights file")
     candidates = tensors.pop(CANDIDATES_KEY, None)
     if candidates is None:
         raise LmlsError(f"{folder / 'model.safetensors'}: has no stored candidate actions ({CANDIDATES_KEY})")

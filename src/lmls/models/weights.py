@@ -32,6 +32,20 @@ log = logging.getLogger(__name__)
 R3M_PREFIX = "module.convnet."
 
 
+def read_safetensors(path: Path, what: str) -> dict[str, torch.Tensor]:
+    """The tensors of the safetensors file at `path` (`what` names it in errors); LmlsError when it is missing or
+    not a whole safetensors file."""
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    if not Path(path).is_file():
+        raise LmlsError(f"{path}: {what} is missing")
+    try:
+        return load_file(path)
+    except SafetensorError as err:
+        raise LmlsError(f"{path}: not a whole safetensors file ({err}); was it truncated?") from None
+
+
 def _torch_load(path: Path) -> object:
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
@@ -71,16 +85,7 @@ def load_trunk_state_dict(kind: TrunkWeights | str, path: Path | None) -> dict[s
         )
     path = Path(path)
     if kind is TrunkWeights.LMLS:
-        from safetensors import SafetensorError
-        from safetensors.torch import load_file
-
-        if not path.is_file():
-            raise LmlsError(f"{path}: weights file is missing")
-        try:
-            state = load_file(path)
-        except SafetensorError as err:
-            raise LmlsError(f"{path}: not a safetensors file ({err})") from None
-        return {k.removeprefix("trunk."): v for k, v in state.items()}
+        return {k.removeprefix("trunk."): v for k, v in read_safetensors(path, "weights file").items()}
     obj = _torch_load(path)
     if kind is TrunkWeights.R3M:
         if not isinstance(obj, dict) or "r3m" not in obj:
