@@ -174,7 +174,8 @@ class TrainingRun:
     def make_trunk(self) -> Trunk:
         """The ResNet-18 trunk with the configured initial weights (random init draws from the run's seed)."""
         encoder = self.settings.encoder
-        return make_trunk(encoder.weights, encoder.weights_path, encoder.pool_grid, state=self._trunk_state)
+        state, self._trunk_state = self._trunk_state, None  # read when the run was checked; not kept past here
+        return make_trunk(encoder.weights, encoder.weights_path, encoder.pool_grid, state=state)
 
     def features(self, trunk: Trunk) -> TrunkFeatures:
         """Trunk features of dataset frames: the shared feature cache (frozen) or the trunk itself (fine-tune)."""
