@@ -38,4 +38,7 @@ def test_ten_episodes_of_every_task(task: str, tmp_path: Path) -> None:
         assert ds.success(episode)
         hand = ds.feature(episode, "observation.environment_state")[:, :3]
         positions = ds.camera_poses(episode)[:, :3, 3]
-        np.testing.assert_allclose(positions - positions[0], hand - hand[0], atol=3e-3)
+        if task == "knob":  # the Panda's hand turns, so its camera swings round it: their distance stays fixed
+            assert np.ptp(np.linalg.norm(positions - hand, axis=1)) < 3e-3
+        else:  # the Sawyer's hand only translates, and its camera with it
+            np.testing.assert_allclose(positions - positions[0], hand - hand[0], atol=3e-3)

@@ -49,7 +49,7 @@ def write_window(argv: list[str], watch: Path) -> tuple[float, float]:
     """Runs `argv` whole: (seconds from its start to its first change under `watch`, seconds to its end)."""
     before = _listing(watch)
     started = time.perf_counter()
-    process = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=_env())
+    process = subprocess.Popen(list(map(str, argv)), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=_env())
     first = None
     while process.poll() is None:
         if first is None and _listing(watch) != before:
@@ -62,7 +62,7 @@ def write_window(argv: list[str], watch: Path) -> tuple[float, float]:
 
 def killed_at(argv: list[str], seconds: float) -> int | None:
     """Runs `argv` and sends SIGKILL `seconds` after its start; its exit code if it ended first, else None."""
-    process = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=_env())
+    process = subprocess.Popen(list(map(str, argv)), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=_env())
     try:
         process.wait(timeout=seconds)
         return process.returncode
@@ -189,8 +189,11 @@ def test_label_killed_while_writing_leaves_the_old_or_the_new_labels(tmp_path: P
 
 
 def train_argv(dataset: Path, out: Path, method: str = "lmls") -> list[str]:
+    """A small training run; its caches beside `out`, so every run (and its resumption) decodes and encodes the
+    same work as the first."""
     argv = lmls("train", dataset, "--method", method, "--epochs", "8", "--input-size", "32", "--batch-size", "8")
     argv += ["--views", "1", "--candidates", "16", "--device", "cpu", "--no-progress", "--out", out]
+    argv += ["--cache-dir", out.parent / f"{out.name}-cache"]
     return [*argv, "--embedding-dim", "8", "--negatives", "8"] if method == "lmls" else argv
 
 
@@ -246,7 +249,11 @@ def test_eval_killed_leaves_no_evaluation_or_a_whole_one(tmp_path: Path, checkpo
 def test_pretrain_killed_leaves_no_trunk_or_a_whole_one(tmp_path: Path, dataset: Path) -> None:
     out = tmp_path / "trunk"
     argv = lmls("pretrain", dataset, "--steps", "30", "--batch-size", "4", "--input-size", "32", "--window", "2")
-    argv += ["--device", "cpu", "--no-progress", "--out", out]
+    argv += ["--device", "cpu", "--no-progress", "--cache-dir", tmp_path / "cache", "--out", out]
+
+    def reset() -> None:  # the frame cache too, so that every run does the same work as the first
+        shutil.rmtree(out, ignore_errors=True)
+        shutil.rmtree(tmp_path / "cache", ignore_errors=True)
 
     def check(code: int | None) -> None:
         if out.exists():
@@ -255,7 +262,7 @@ def test_pretrain_killed_leaves_no_trunk_or_a_whole_one(tmp_path: Path, dataset:
         else:
             assert code is None
 
-    check_kills(argv, tmp_path, check, lambda: shutil.rmtree(out, ignore_errors=True))
+    check_kills(argv, tmp_path, check, reset)
 
 
 def test_calibrate_killed_leaves_the_old_result_or_the_new_one(tmp_path: Path) -> None:
