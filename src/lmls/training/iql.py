@@ -201,6 +201,11 @@ def train_iql(config: IQLConfig) -> TrainResult:
         "observation_dim": int(observations.shape[1]),
         "d3rlpy_config": algo_config.serialize_to_dict(),
     }
+    summary = {
+        **gripper_metrics,
+        "train/reward_mean": float(rewards.mean()),
+        "train/reward_goal_share": float((rewards == config.goal_reward).mean()),
+    }
     saved = run.resume(policy, None)
     if saved is not None:
         _load_d3rlpy_state(algo, saved["d3rlpy"])
@@ -213,9 +218,8 @@ def train_iql(config: IQLConfig) -> TrainResult:
             for name, value in algo.update(dataset.sample_transition_batch(config.batch_size)).items():
                 losses.setdefault(name, []).append(float(value))
         metrics = {f"train/{name}": float(np.mean(values)) for name, values in losses.items()}
-        metrics |= gripper_metrics
-        metrics["train/reward_mean"] = float(rewards.mean())
-        metrics["train/reward_goal_share"] = float((rewards == config.goal_reward).mean())
         state = {"d3rlpy": _d3rlpy_state(algo), "rng": _rng_state(), "grad_step": int(algo.grad_step)}
-        run.end_epoch(epoch, metrics, steps * config.batch_size, policy, None, state)
-    return run.result()
+        run.end_epoch(epoch, metrics, steps * config.batch_size, policy, None, state, summary)
+    result = run.result()
+    result.metrics = {**result.metrics, **summary}
+    return result

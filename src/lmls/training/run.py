@@ -270,9 +270,12 @@ class TrainingRun:
         model: torch.nn.Module,
         optimizer: torch.optim.Optimizer | None,
         state: dict[str, Any] | None = None,
+        run_metrics: dict[str, float] | None = None,
     ) -> None:
         """Records epoch `epoch` (0-based): its `metrics` (train/... and val/...), the `samples` it trained on; writes
-        checkpoints/last with `state` (the method's own resumable state) beside the optimizer's."""
+        checkpoints/last with `state` (the method's own resumable state) beside the optimizer's. `run_metrics` are
+        the run's and not the epoch's (IQL's reward statistics, G fitted once): the checkpoint records them,
+        metrics.jsonl does not repeat them on every line."""
         epoch_seconds = time.perf_counter() - self._epoch_started
         self.seconds += epoch_seconds
         self.samples += samples
@@ -296,7 +299,7 @@ class TrainingRun:
             "model": self.model_info,
             "epoch": epoch + 1,
             "gripper_trained": bool(len(self.gripper_frames)),
-            "metrics": metrics,
+            "metrics": {**metrics, **(run_metrics or {})},
             "best": self.best,
             "dataset_frames": self.ds.num_frames,
             "samples_seen": int(self.samples),
