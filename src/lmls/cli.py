@@ -411,9 +411,9 @@ _NO_ROOM = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
 
 
 def _no_room(err: BaseException) -> str | None:
-    """ "FILE: no space left on device" (or the quota's, the size limit's) when `err` or what caused it is a write
-    that found no room; None for any other error. Libraries that wrap the OS error (safetensors, torch.save,
-    pyarrow, PyAV) keep its message, so the message is matched too."""
+    """What a write that found no room says (FILE: no space left on device, or the quota's, or the size limit's)
+    when `err` or what caused it is one; None for any other error. Libraries that wrap the OS error
+    (safetensors, torch.save, pyarrow, PyAV) keep its message, so the message is matched too."""
     seen: set[int] = set()
     while err is not None and id(err) not in seen:
         seen.add(id(err))
@@ -432,7 +432,7 @@ class _ParseError(Exception):
 
 
 @contextlib.contextmanager
-def _parse_errors_on_one_line(name: str, enabled: bool) -> Iterator[None]:
+def _parse_errors_on_one_line(enabled: bool) -> Iterator[None]:
     """Turns tyro's boxed error message (and its exit) into a _ParseError of one line; help is left alone."""
     if not enabled:
         yield
@@ -514,7 +514,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             if "-h" not in rest and "--help" not in rest:
                 print(f"lmls train: {chosen}")
         try:
-            with _parse_errors_on_one_line(name, enabled="-h" not in rest and "--help" not in rest):
+            with _parse_errors_on_one_line(enabled="-h" not in rest and "--help" not in rest):
                 config = tyro.cli(
                     kind, args=rest, default=defaults, prog=f"lmls {name}", description=description, config=_TYRO_CONFIG
                 )
