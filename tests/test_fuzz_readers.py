@@ -100,25 +100,16 @@ def read_dataset(root: Path) -> tuple:
     return poses, frames
 
 
+@pytest.mark.parametrize("damaged_file", ["data/*/*.parquet", "videos/*/*/*.mp4"], ids=["parquet", "mp4"])
 @FUZZ
 @given(how=damage())
-def test_a_damaged_data_parquet_is_read_or_refused(good: Path, how) -> None:
+def test_a_damaged_data_file_or_video_is_read_or_refused(good: Path, damaged_file: str, how) -> None:
     with tempfile.TemporaryDirectory() as where:
-        root = dataset_copy(good, Path(where), "data/*/*.parquet", how)
+        root = dataset_copy(good, Path(where), damaged_file, how)
         result = read_or_refuse(lambda: read_dataset(root))
         if result is not None:
             poses, frames = result
-            assert poses.shape == (20, 7) and all(f.shape == (10, 16, 16, 3) for f in frames)
-
-
-@FUZZ
-@given(how=damage())
-def test_a_damaged_video_is_read_or_refused(good: Path, how) -> None:
-    with tempfile.TemporaryDirectory() as where:
-        root = dataset_copy(good, Path(where), "videos/*/*/*.mp4", how)
-        result = read_or_refuse(lambda: read_dataset(root))
-        if result is not None:
-            _, frames = result
+            assert poses.shape == (20, 7)
             assert all(f.shape == (10, 16, 16, 3) and f.dtype == np.uint8 for f in frames)
 
 
