@@ -31,7 +31,10 @@ from lmls.sources.import_official import ImportOfficialConfig, read_demonstratio
 from conftest import make_episode, write_dataset
 
 FUZZ = settings(
-    max_examples=int(os.environ.get("LMLS_FUZZ_EXAMPLES", "40")),  # raise it for a deeper search
+    # The default run replays the same 40 damages every time, so the suite passes or fails on the code alone; set
+    # LMLS_FUZZ_EXAMPLES for a deeper, random search (what it finds becomes a fixed test like the video_path one).
+    max_examples=int(os.environ.get("LMLS_FUZZ_EXAMPLES", "40")),
+    derandomize="LMLS_FUZZ_EXAMPLES" not in os.environ,
     deadline=None,
     suppress_health_check=[HealthCheck.function_scoped_fixture],
 )
@@ -124,6 +127,29 @@ def test_a_damaged_info_json_is_read_or_refused(good: Path, how) -> None:
         if result is not None:
             poses, _ = result
             assert poses.ndim == 2
+
+
+@pytest.mark.parametrize(
+    "template",
+    [
+        "videos/{video_key}/chunk-{chunk_ind x:03d}/file-{file_index:03d}.mp4",
+        "videos/{video_key}/chunk-{chunk_index:03d/file.mp4",
+        7,
+        "/etc/{video_key}.mp4",
+        "../{video_key}/{chunk_index}/{file_index}.mp4",
+    ],
+)
+def test_an_info_json_video_path_that_does_not_format_is_refused_on_open(
+    good: Path, template: object, tmp_path: Path
+) -> None:
+    """Two of these came from the fuzzer: a flipped byte inside a {field} of the template."""
+    root = tmp_path / "ds"
+    shutil.copytree(good / "ds", root)
+    info = json.loads((root / "meta/info.json").read_text())
+    info["video_path"] = template
+    (root / "meta/info.json").write_text(json.dumps(info))
+    with pytest.raises(LmlsError, match="video_path must be a relative path template"):
+        LeRobotReader(root)
 
 
 @FUZZ

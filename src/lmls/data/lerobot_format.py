@@ -103,7 +103,27 @@ def read_info(root: Path) -> dict:
     if bad is not None:
         where = f"features[{bad!r}]" if bad else "features"
         raise DatasetError(f"{path}: {where} must be an object with a dtype string and a shape list of whole numbers")
+    templates = {"video_path": ("video_key", "chunk_index", "file_index"), "data_path": ("chunk_index", "file_index")}
+    for key, fields in templates.items():
+        if key in info:
+            _check_path_template(path, key, info[key], fields)
     return info
+
+
+def _check_path_template(path: Path, key: str, template: object, fields: tuple[str, ...]) -> None:
+    """Refuse info.json's `key` unless it is a relative-path template that formats with exactly `fields`."""
+    example = {"video_key": "observation.image", "chunk_index": 0, "file_index": 0}
+    try:
+        formatted = template.format(**{f: example[f] for f in fields}) if isinstance(template, str) else None
+    except (KeyError, ValueError, IndexError, AttributeError, TypeError) as err:
+        formatted, reason = None, f"{type(err).__name__}: {err}"
+    else:
+        reason = "not a string" if formatted is None else ""
+    if formatted is not None and (Path(formatted).is_absolute() or ".." in Path(formatted).parts):
+        formatted, reason = None, "it leaves the dataset folder"
+    if formatted is None:
+        names = ", ".join("{" + f + "}" for f in fields)
+        raise DatasetError(f"{path}: {key} must be a relative path template using {names} ({reason}), got {template!r}")
 
 
 def _valid_feature(feature: object) -> bool:
