@@ -208,6 +208,22 @@ def _run_eval(config: Any) -> None:
     )
 
 
+def _run_stop_rule(config: Any) -> None:
+    from lmls.evaluation.stop_rule import run_stop_rule, sweep_table
+
+    sweep = run_stop_rule(config)
+    runs = ", ".join(f"{n} episodes" for n in sweep.episodes)
+    print(f"stop distance on {sweep.task}, {len(sweep.episodes)} val evaluations ({runs}):")
+    for line in sweep_table(sweep):
+        print(line)
+    if sweep.chosen is None:
+        print(f"chosen: no stop ({sweep.reason})")
+    else:
+        print(f"chosen: --planner.stop-distance {sweep.chosen:.4f} ({sweep.reason}); report it on the test starts")
+    if config.out is not None:
+        print(f"-> {config.out}")
+
+
 # --- pretrain ------------------------------------------------------------------------------
 
 
@@ -353,6 +369,11 @@ def _commands() -> dict[str, Command]:
             "lmls.evaluation.config:EvalConfig",
             _run_eval,
             "run a controller closed-loop in the simulator; success rate + 95% CI",
+        ),
+        "stop-rule": Command(
+            "lmls.evaluation.stop_rule:StopRuleConfig",
+            _run_stop_rule,
+            "choose the planner's stop distance on val evaluations, exactly, from their recorded distances",
         ),
         "bench": Command(
             "lmls.evaluation.bench:BenchConfig",

@@ -16,7 +16,8 @@ class PlannerConfig:
     candidates: int | None = None
     """Use this many of the checkpoint's candidate actions (None: all, paper: 4096)."""
     stop_distance: float | None = None
-    """lambda: report done when d(i_t, i_g) = -cos < this (None: never; the authors' code has no stop)."""
+    """lambda: report done when d(i_t, i_g) = -cos < this, in [-1, 1] (None: never; the paper stops at a
+    threshold it does not give, the authors' code never stops). Choose it on val evaluations with `lmls stop-rule`."""
     gripper_threshold: float = 0.5
     """Close the gripper when G's probability exceeds this."""
     step_size: float | None = None

@@ -163,10 +163,16 @@ def run_episode(
     closed = False  # the gripper is open after a reset
     solved_at: int | None = None
     trace: list[dict[str, object]] = []
+    # per controller step: d(i_t, i_g) of the image it acted on, and whether that state solves the task; the
+    # episode a stop rule d < lambda would have run is this one cut at its first such step (lmls.evaluation.stop_rule)
+    distances: list[float | None] = []
+    solved: list[bool] = []
     started = time.perf_counter()
     for steps in range(1, max_steps + 1):  # steps is the episode length afterwards
         action = controller.act(step.image, goal)
         distance = float(action.info.get("distance", float("nan")))
+        distances.append(distance if np.isfinite(distance) else None)
+        solved.append(bool(step.success))
         if frames is not None:
             frames.append(np.concatenate([step.image, goal], axis=1))
         if action.done:
@@ -196,6 +202,8 @@ def run_episode(
         "sim_steps": sim_steps,
         "final_distance": distance,
         "stopped_by_controller": done,
+        "distance_trace": distances,
+        "solved_trace": solved,
         "expert_solved": made.solved,
         **made.record(),
         "expert": task.expert_name,
