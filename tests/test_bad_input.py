@@ -596,6 +596,23 @@ def _(w: Workspace) -> list:
     return ["bench", "smoke", "--tasks", "pusj", "--out", w.missing("results")]
 
 
+@case("bench: an unknown stop rule", r"invalid choice 'sometimes' for argument '--stop-rule'.*'none', 'val'")
+def _(w: Workspace) -> list:
+    return ["bench", "smoke", "--stop-rule", "sometimes", "--out", w.missing("results")]
+
+
+@case("stop-rule: a test-split evaluation", r"eval_info\.json: an evaluation on the 'test' starts.*val starts only")
+def _(w: Workspace) -> list:
+    info = {"task": "push", "split": "test", "records": [{"distance_trace": [-0.5], "solved_trace": [False]}]}
+    w.write("eval/eval_info.json", json.dumps(info))
+    return ["stop-rule", w.root / "eval"]
+
+
+@case("stop-rule: not an evaluation folder", r"nope: no eval_info\.json")
+def _(w: Workspace) -> list:
+    return ["stop-rule", w.missing("nope")]
+
+
 @case("bench: a goal offset out of range", r"goal.offset")
 def _(w: Workspace) -> list:
     return ["bench", "smoke", "--goal", "perturbed", "--goal-offset", "-2", "0", "--out", w.missing("results")]

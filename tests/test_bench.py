@@ -183,6 +183,62 @@ def test_other_evaluation_defaults_are_refused_by_the_folder_and_get_their_own_e
     assert len(evaluated) == 2 and evaluated[1] != evaluated[0]  # not the other protocol's evaluation
 
 
+def test_stop_rule_val_chooses_lambda_on_a_val_evaluation_and_reports_with_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    out = tmp_path / "results"
+    config = resolve(BenchConfig("smoke", out=out, work=tmp_path / "work", stop_rule="val"))
+    evaluated: list[rollout.EvalConfig] = []
+    # solved at step 2 and undone by the end: a lambda between -0.9 and -0.3 stops it solved
+    records = [{"distance_trace": [-0.1, -0.9, -0.3], "solved_trace": [False, True, False], "success_end": False}]
+    records = [r | {"steps": 3, "success_any": True, "seed": k} for k, r in enumerate(records * 2)]
+
+    def fake_evaluate(eval_config: rollout.EvalConfig, traces: bool = True) -> None:
+        evaluated.append(eval_config)
+        eval_config.out.mkdir(parents=True)
+        kept = records if traces else [{k: v for k, v in r.items() if "trace" not in k} for r in records]
+        info = {"config": config_to_dict(eval_config), "split": eval_config.split.value, "records": kept}
+        (eval_config.out / "eval_info.json").write_text(json.dumps(info))
+
+    monkeypatch.setattr(rollout, "evaluate", fake_evaluate)
+    checkpoint = tmp_path / "checkpoint"
+    checkpoint.mkdir()
+    (checkpoint / "config.json").write_text(json.dumps({"method": "lmls", "model": {}}))
+    (checkpoint / "model.safetensors").write_bytes(b"")
+    info = cell_stages.evaluate(config, Cell("lmls", "push", 1, "pretrain", 0), checkpoint)
+    val, test = evaluated
+    assert val.split.value == "val" and val.planner.stop_distance is None and test.split.value == "test"
+    chosen = info["stop_rule"]["stop_distance"]
+    assert -0.9 < chosen <= -0.3 and test.planner.stop_distance == chosen
+    assert (
+        info["stop_rule"]["val_success_end_without_stop"] == 0 and info["stop_rule"]["val_success_end_with_stop"] == 2
+    )
+    assert info["stop_rule"]["val_eval_dir"] == str(val.out) and info["eval_dir"] == str(test.out)
+    cell_stages.evaluate(config, Cell("lmls", "push", 1, "pretrain", 0), checkpoint)
+    assert len(evaluated) == 2  # both cached
+    # a cached val evaluation made before records held their traces is run again
+    shutil.rmtree(val.out)
+    fake_evaluate(val, traces=False)
+    cell_stages.evaluate(config, Cell("lmls", "push", 1, "pretrain", 0), checkpoint)
+    assert len(evaluated) == 4 and evaluated[3].out == val.out
+    # BC has no distance: one evaluation, no stop rule
+    (checkpoint / "config.json").write_text(json.dumps({"method": "bc", "model": {}}))
+    assert "stop_rule" not in cell_stages.evaluate(config, Cell("bc", "push", 1, "pretrain", 0), checkpoint)
+    assert len(evaluated) == 5 and evaluated[4].split.value == "test"
+
+
+def test_a_folder_made_before_stop_rule_existed_holds_runs_without_a_stop(tmp_path: Path) -> None:
+    out = tmp_path / "results"
+    out.mkdir()
+    config = resolve(BenchConfig("smoke", out=out, work=tmp_path / "work"))
+    old = {"protocol_version": PROTOCOL_VERSION} | {k: v for k, v in _identity(config).items() if k != "stop_rule"}
+    (out / "bench_config.json").write_text(json.dumps(old))
+    with pytest.raises(ConfigError, match=r"stop_rule='none' \(now 'val'\)"):
+        _check_folder(out, resolve(BenchConfig("smoke", out=out, work=tmp_path / "work", stop_rule="val")))
+    _check_folder(out, config)  # the runs it holds ran to the step limit: accepted
+    assert json.loads((out / "bench_config.json").read_text())["stop_rule"] == "none"
+
+
 def test_sides_count_the_way_round_and_whether_it_was_the_goal_experts() -> None:
     records = [
         {"object_x_range": [-0.15, 0.01], "expert": "left"},  # left, as the goal's expert went

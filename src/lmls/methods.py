@@ -47,6 +47,8 @@ class Method:
     """The controller (lmls.control.loading.CONTROLLERS) that runs its checkpoints; None: the checkpoint's own."""
     budget: dict[str, str] = field(default_factory=dict)
     """`lmls bench`: training config field (dotted) -> the BenchConfig field that sets it."""
+    plans_with_distance: bool = False
+    """Its controller computes d(i_t, i_g) at every step, so the planner's stop distance lambda applies."""
 
     def train(self, config: Any) -> Any:
         """Runs the method's training on `config`; returns its TrainResult."""
@@ -64,6 +66,7 @@ METHODS.add(
         LMLSConfig,
         "lmls.training.trainer:train",
         budget=_LMLS_BUDGET,
+        plans_with_distance=True,
     ),
 )
 METHODS.add(
@@ -74,6 +77,7 @@ METHODS.add(
         "lmls.training.trainer:train",
         overrides={"loss.dynamics_weight": 0.0},
         budget=_LMLS_BUDGET,
+        plans_with_distance=True,
     ),
 )
 METHODS.add(
@@ -82,6 +86,7 @@ METHODS.add(
         "lmls-nodyn's run planned without F: recorded next states scored by the distance",
         evaluates="lmls-nodyn",
         controller="neighbours",
+        plans_with_distance=True,
     ),
 )
 METHODS.add(

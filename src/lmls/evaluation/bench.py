@@ -35,7 +35,7 @@ import resource
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 import numpy as np
 import tyro
@@ -55,7 +55,20 @@ from lmls.models.config import TrunkWeights
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Bench", "BenchConfig", "migrate", "plan_bench", "resolve", "run_bench", "run_key", "select_cells"]
+STOP_RULES = ("none", "val")
+"""--stop-rule's values."""
+
+__all__ = [
+    "STOP_RULES",
+    "Bench",
+    "BenchConfig",
+    "migrate",
+    "plan_bench",
+    "resolve",
+    "run_bench",
+    "run_key",
+    "select_cells",
+]
 
 
 @dataclass
@@ -119,6 +132,10 @@ class BenchConfig:
     own, pixel-exact) or perturbed (the replica's scene from a displaced camera, --goal-offset)."""
     goal_offset: tuple[float, float] = (1.0, 2.0)
     """perturbed goals: the camera's displacement, centimetres and degrees."""
+    stop_rule: Literal["none", "val"] = "none"
+    """The planner's stop distance lambda for methods planned with d (LMLS and its ablations): none (run to the
+    step limit, as the authors' code does) or val (each run is first evaluated on the val starts without a stop,
+    `lmls stop-rule` picks its lambda there, and the reported evaluation stops at it)."""
     tasks: tuple[str, ...] = ()
     """Run only the suite's cells on these tasks (default: all); finished cells of the folder are kept."""
     methods: tuple[str, ...] = ()
@@ -145,6 +162,8 @@ class BenchConfig:
     def __post_init__(self) -> None:
         SUITES.get(self.suite)
         self.split, self.goal, self.goal_offset = check_protocol(self.split, self.goal, self.goal_offset)
+        if self.stop_rule not in STOP_RULES:
+            raise ConfigError(f"stop_rule must be one of {', '.join(STOP_RULES)}, got {self.stop_rule!r}")
         if self.representation not in ("pretrain", "random", "file"):
             raise ConfigError(f"representation must be pretrain, random or file, got {self.representation!r}")
         if self.representation == "file" and self.weights_path is None:
@@ -377,6 +396,7 @@ def run_bench(config: BenchConfig) -> Path:
                 "cell_seconds": time.perf_counter() - t0,
                 "resumed_from_epoch": reached,  # > 0: cell_seconds covers only what this invocation trained
                 **({"sides": _sides(info["records"])} if cell.task == "obstacle-push" else {}),
+                **({"stop_rule": info["stop_rule"]} if "stop_rule" in info else {}),
             }
         )
         # Two invocations may fill one folder at once: each adds its runs to the latest record.

@@ -290,6 +290,12 @@ def _plots(out: Path, rows: list[dict]) -> list[str]:
     return written
 
 
+_STOP_RULES = {
+    "none": "; LMLS runs to the step limit (no stop distance)",
+    "val": "; LMLS stops once d(i_t, i_g) < lambda, each run's lambda chosen on its own val-start evaluation",
+}
+
+
 def write_report(out: Path, record: dict) -> Path:
     """Writes tables.md and the PNGs for a results record; returns tables.md."""
     rows = record["aggregates"]
@@ -305,7 +311,8 @@ def write_report(out: Path, record: dict) -> Path:
         f"stride {config['stride']}; the paper's push runs on {config.get('push_task', 'push')}, the wrist camera "
         f"pitched {config.get('tilt', 0.0):g} degrees forward; each group's training seeds (the seeds column) "
         f"x {config['episodes']} evaluation episodes on the {config.get('split', 'val')} starts with "
-        f"{config.get('goal', 'replica')} goal images (the same for every method), max {config['max_steps']} steps. "
+        f"{config.get('goal', 'replica')} goal images (the same for every method), max {config['max_steps']} steps"
+        f"{_STOP_RULES[config.get('stop_rule', 'none')]}. "
         "Cells: success_end, the mean of the seeds' rates (95% interval of a hierarchical bootstrap over seeds and "
         "episodes); 'any' marks success_any where the runs predate success_end; in brackets the paper's "
         "real-robot rate.",

@@ -24,6 +24,8 @@ from lmls.config_io import config_to_dict, differing_settings
 from lmls.methods import METHODS
 
 if TYPE_CHECKING:
+    from collections.abc import Callable
+
     from lmls.evaluation.config import EvalConfig
     from lmls.sources.collect import CollectConfig
     from lmls.training.config import PretrainConfig
@@ -86,9 +88,9 @@ def train_stage(config: Any) -> tuple[Path, int]:
     return (best if (best / "config.json").is_file() else last_checkpoint(out)), reached
 
 
-def evaluate_stage(config: EvalConfig) -> dict:
+def evaluate_stage(config: EvalConfig, rerun_if: Callable[[dict], bool] | None = None) -> dict:
     """The evaluation `config` describes (its eval_info.json, with eval_dir added), run unless config.out holds
-    one made with the same settings (how it ran aside)."""
+    one made with the same settings (how it ran aside) for which `rerun_if` (given its eval_info) is not true."""
     from lmls.control.loading import checkpoint_method
     from lmls.evaluation.config import EvalConfig
     from lmls.evaluation.rollout import evaluate
@@ -101,7 +103,8 @@ def evaluate_stage(config: EvalConfig) -> dict:
     if saved.is_file():
         have = json.loads(saved.read_text()).get("config", {})
         defaults = config_to_dict(EvalConfig(checkpoint=config.checkpoint))
-        if differing_settings(have, config_to_dict(config), defaults, ("progress", "workers", "out")):
+        stale = rerun_if is not None and rerun_if(json.loads(saved.read_text()))
+        if stale or differing_settings(have, config_to_dict(config), defaults, ("progress", "workers", "out")):
             shutil.rmtree(config.out)
     if not saved.is_file():
         evaluate(config)
