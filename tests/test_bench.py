@@ -208,8 +208,8 @@ def test_stop_rule_val_chooses_lambda_on_a_val_evaluation_and_reports_with_it(
     info = cell_stages.evaluate(config, Cell("lmls", "push", 1, "pretrain", 0), checkpoint)
     val, test = evaluated
     assert val.split.value == "val" and val.planner.stop_distance is None and test.split.value == "test"
-    chosen = info["stop_rule"]["stop_distance"]
-    assert -0.9 < chosen <= -0.3 and test.planner.stop_distance == chosen
+    chosen = info["stop_rule"]["stop_distance"]  # a threshold alone does it: the first family tried
+    assert -0.9 < chosen <= -0.3 and test.planner.stop_distance == chosen and test.planner.stop_patience is None
     assert (
         info["stop_rule"]["val_success_end_without_stop"] == 0 and info["stop_rule"]["val_success_end_with_stop"] == 2
     )

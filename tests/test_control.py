@@ -463,3 +463,20 @@ def test_planner_falls_back_to_the_eager_trunk_when_tracing_cannot_pool(tmp_path
     image = np.zeros((224, 224, 3), np.uint8)
     action = controller.act(image, image)
     assert action.motion.shape == (4, 4) and controller.images.trunk is model.trunk
+
+
+def test_the_planners_stop_test_ends_each_episode_where_its_traces_say(checkpoint: Path, tmp_path: Path) -> None:
+    """The LMLS planner restarts its stop test every episode, so a stopped evaluation is the free one cut where
+    lmls stop-rule says it would be."""
+    from lmls.control.stop_test import StopTest
+    from lmls.evaluation.stop_rule import outcome_with_stop
+
+    config = EvalConfig(checkpoint=checkpoint, episodes=3, max_steps=10, videos=0, progress=False)
+    evaluate(dataclasses.replace(config, out=tmp_path / "free"))
+    free = json.loads((tmp_path / "free" / "eval_info.json").read_text())["records"]
+    test = StopTest(patience=2)
+    stopped_config = dataclasses.replace(config, out=tmp_path / "stopped", planner=PlannerConfig(stop_patience=2))
+    evaluate(stopped_config)
+    stopped = json.loads((tmp_path / "stopped" / "eval_info.json").read_text())["records"]
+    assert [outcome_with_stop(r, test) for r in free] == [(r["success_end"], r["steps"]) for r in stopped]
+    assert all(r["stopped_by_controller"] for r in stopped) and all(r["steps"] < 10 for r in stopped)

@@ -1,7 +1,7 @@
-"""The stop rule d(i_t, i_g) < lambda, chosen on val evaluations from their recorded traces.
+"""Stop tests (the paper's d(i_t, i_g) < lambda, patience, rise), chosen on val evaluations from their traces.
 
-The sweep's claim is exactness: an evaluation run without a stop says, for every lambda, how the evaluation run
-with that lambda would have ended. The test runs both and compares.
+The sweep's claim is exactness: an evaluation run without a stop says, for every stop test, how the evaluation
+run with that test would have ended. The tests run both and compare.
 """
 
 from __future__ import annotations
@@ -11,15 +11,20 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from lmls.cli import main
+from lmls.control.config import PlannerConfig
 from lmls.control.controller import Action
+from lmls.control.stop_test import StopTest
 from lmls.envs.metaworld_tasks import SimTask
 from lmls.envs.sim_camera import SimCameraConfig
 from lmls.envs.starts import episode_seed
 from lmls.errors import ConfigError
 from lmls.evaluation.rollout import Execution, run_episode
 from lmls.evaluation.stop_rule import (
+    FAMILIES,
     StopRuleConfig,
     choose_stop,
     outcome_with_stop,
@@ -32,41 +37,80 @@ from test_protocol import ReplaysTheExpert
 
 class ExpertReportingTheObjectsDistance(ReplaysTheExpert):
     """Pick-place's expert that lets go of the puck once it is on the goal (so the episode is solved at some step
-    and not at its end), reporting the puck's distance to the goal as its d(i_t, i_g) and stopping below `stop`."""
+    and not at its end), reporting the puck's distance to the goal as its d(i_t, i_g) and stopping by `stop`, as
+    the planners do."""
 
-    def __init__(self, task: SimTask, stop: float | None = None) -> None:
+    def __init__(self, task: SimTask, stop: StopTest) -> None:
         super().__init__(task, release_after_success=True)
-        self.stop = stop
+        self.test = stop
+
+    def reset(self, seed: int | None = None) -> None:
+        super().reset(seed)
+        self.stop = self.test.start()
 
     def act(self, image: np.ndarray, goal_image: np.ndarray) -> Action:
         action = super().act(image, goal_image)
         distance = float(np.linalg.norm(self.task._state[4:7] - self.task.env._target_pos))
-        done = action.done or (self.stop is not None and distance < self.stop)
+        done = self.stop.update(distance) or action.done
         return Action(action.motion, action.gripper_close, done, {"distance": distance})
 
 
-def pick_place_episode(stop: float | None) -> dict:
+def pick_place_episode(stop: StopTest) -> dict:
     with SimTask("pick-place", SimCameraConfig(image_size=32)) as task:
         controller = ExpertReportingTheObjectsDistance(task, stop)
         return run_episode(task, controller, episode_seed(1000, 0), 120, execution=Execution("command"))
 
 
 def test_the_sweep_says_exactly_how_a_stopped_episode_ends() -> None:
-    free = pick_place_episode(None)
+    free = pick_place_episode(StopTest())
     assert free["success_any"] and not free["success_end"]  # solved, then undone
     assert len(free["distance_trace"]) == len(free["solved_trace"]) == free["steps"]
     assert not free["solved_trace"][0] and any(free["solved_trace"])
-    # a lambda the puck's distance crosses while it is held on the goal, and one it crosses on the way there
-    for stop in (0.06, 0.15):
-        predicted = outcome_with_stop(free, stop)
-        stopped = pick_place_episode(stop)
-        assert stopped["stopped_by_controller"]
-        assert predicted == (stopped["success_end"], stopped["steps"]), stop
+    # thresholds the puck's distance crosses while it is held on the goal and on the way there; near the goal
+    # the distance stops falling once the puck is held there (patience) and rises once it is let go (rise);
+    # patience alone fires while the hand approaches a puck that has not moved yet
+    tests = [StopTest(0.06), StopTest(0.15), StopTest(0.1, patience=3), StopTest(patience=3), StopTest(0.1, rise=0.01)]
+    tests.append(StopTest(-1.0))
+    for test in tests:
+        predicted = outcome_with_stop(free, test)
+        stopped = pick_place_episode(test)
+        assert predicted == (stopped["success_end"], stopped["steps"]), test
         assert stopped["distance_trace"] == free["distance_trace"][: stopped["steps"]]  # the same episode, cut
-    assert outcome_with_stop(free, 0.06)[0]  # stopping on the goal keeps the task solved
-    assert not outcome_with_stop(free, 0.15)[0]  # stopping on the way does not
-    assert outcome_with_stop(free, None) == (False, free["steps"])
-    assert outcome_with_stop(free, -1.0) == (False, free["steps"])  # never crossed: runs to its own end
+        assert stopped["stopped_by_controller"] == (test.first_stop(free["distance_trace"]) is not None)
+    assert outcome_with_stop(free, StopTest(0.06))[0]  # stopping on the goal keeps the task solved
+    assert not outcome_with_stop(free, StopTest(0.15))[0]  # stopping on the way does not
+    assert (
+        outcome_with_stop(free, StopTest(0.1, patience=3))[0] and outcome_with_stop(free, StopTest(0.1, rise=0.01))[0]
+    )
+    assert outcome_with_stop(free, StopTest(patience=3)) == (False, 4)  # the puck's distance did not change
+    assert outcome_with_stop(free, StopTest()) == outcome_with_stop(free, StopTest(-1.0)) == (False, free["steps"])
+
+
+traces = st.lists(st.one_of(st.none(), st.floats(-1, 1)), max_size=40)
+tests = st.builds(
+    StopTest,
+    st.one_of(st.none(), st.floats(-1, 1)),
+    st.one_of(st.none(), st.integers(1, 6)),
+    st.one_of(st.none(), st.floats(0.001, 0.5)),
+)
+
+
+@settings(max_examples=300, derandomize=True, deadline=None)
+@given(trace=traces, test=tests)
+def test_the_planners_step_by_step_test_and_the_sweeps_replay_agree(trace: list, test: StopTest) -> None:
+    state = test.start()
+    fired = next((t for t, d in enumerate(trace) if state.update(d)), None)
+    assert fired == test.first_stop(trace)
+
+
+def test_the_planner_config_gives_the_test_and_refuses_nonsense() -> None:
+    assert StopTest.of(PlannerConfig(stop_distance=-0.9, stop_patience=8)) == StopTest(-0.9, 8, None)
+    assert StopTest.of(PlannerConfig()).never and StopTest.of(PlannerConfig()).options() == "(no stop)"
+    assert StopTest(-0.9, 8).options() == "--planner.stop-distance -0.9 --planner.stop-patience 8"
+    with pytest.raises(ConfigError, match="stop_patience must be >= 1"):
+        PlannerConfig(stop_patience=0)
+    with pytest.raises(ConfigError, match="stop_rise must be > 0"):
+        PlannerConfig(stop_rise=-0.1)
 
 
 def record(distances: list[float | None], solved: list[bool], end: bool) -> dict:
@@ -80,34 +124,37 @@ def write_eval(folder: Path, records: list[dict], split: str = "val", task: str 
         "split": split,
         "goal": "independent",
         "controller": "lmls",
-        "config": {"planner": {"stop_distance": stop}},
+        "config": {"planner": {"stop_distance": stop, "stop_patience": None, "stop_rise": None}},
         "records": records,
     }
     (folder / "eval_info.json").write_text(json.dumps(info))
     return folder
 
 
-def test_the_choice_is_the_best_mean_rate_and_no_stop_wins_ties(tmp_path: Path) -> None:
+def test_the_choice_is_the_best_mean_rate_and_simpler_tests_win_ties(tmp_path: Path) -> None:
     # seed A: solved at steps 2-3 then undone; seed B: solved from step 3 to its end
     a = [record([-0.1, -0.5, -0.9, -0.4], [False, False, True, False], False)] * 2
     b = [record([-0.2, -0.3, -0.8, -0.85], [False, False, True, True], True)] * 2
     evaluations = [read_evaluation(write_eval(tmp_path / n, r))[0] for n, r in (("a", a), ("b", b))]
-    sweep = choose_stop(sweep_stop(evaluations, "push", candidates=50))
-    assert sweep.stops[0] is None and sweep.successes[0] == [0, 2]
-    assert sweep.chosen is not None and -0.9 < sweep.chosen <= -0.5 + 1e-12  # stops at step 3 in both
-    best = sweep.stops.index(sweep.chosen)
-    assert sweep.successes[best] == [2, 2] and sweep.rate(best) == 1.0
-    assert sweep.chosen == min(s for j, s in enumerate(sweep.stops) if s is not None and sweep.rate(j) == 1.0)
+    sweep = choose_stop(sweep_stop(evaluations, "push", FAMILIES, thresholds=50))
+    assert sweep.tests[0].never and sweep.successes[0] == [0, 2]
+    chosen = sweep.chosen  # a threshold does it, and thresholds are tried before patience and rise
+    assert chosen.patience is None and chosen.rise is None and -0.9 < chosen.distance <= -0.5 + 1e-12
+    assert sweep.successes[sweep.best] == [2, 2] and sweep.rate(sweep.best) == 1.0
+    assert chosen.distance == min(t.distance for j, t in enumerate(sweep.tests) if t.distance and sweep.rate(j) == 1)
     flat = [read_evaluation(write_eval(tmp_path / "c", b))[0]]  # every stop ties or loses: no stop
-    assert choose_stop(sweep_stop(flat, "push")).chosen is None
+    assert choose_stop(sweep_stop(flat, "push", FAMILIES)).chosen.never
 
 
-def test_lambdas_below_the_evaluations_own_stop_are_not_tried(tmp_path: Path) -> None:
-    records = [record([-0.1, -0.3, -0.6], [False, False, True], True)]
-    evaluation = read_evaluation(write_eval(tmp_path / "e", records, stop=-0.5))[0]
-    assert evaluation.stop_distance == -0.5
-    stops = sweep_stop([evaluation], "push").stops
-    assert stops[0] is None and all(s >= -0.5 for s in stops[1:])
+def test_a_test_on_the_episodes_own_distances_beats_one_threshold(tmp_path: Path) -> None:
+    """Two goals whose solved views sit at different distances: no threshold stops both solved, patience does."""
+    near = record([-0.2, -0.6, -0.95, -0.95, -0.95, -0.7], [False, False, True, True, True, False], False)
+    far = record([-0.1, -0.3, -0.5, -0.5, -0.5, -0.2], [False, False, True, True, True, False], False)
+    evaluation = read_evaluation(write_eval(tmp_path / "e", [near, far]))[0]
+    thresholds = choose_stop(sweep_stop([evaluation], "push", ("threshold",)))
+    assert thresholds.successes[thresholds.best] == [1]
+    both = choose_stop(sweep_stop([evaluation], "push", FAMILIES))
+    assert both.successes[both.best] == [2] and both.chosen.patience is not None
 
 
 @pytest.mark.parametrize(
@@ -118,8 +165,9 @@ def test_lambdas_below_the_evaluations_own_stop_are_not_tried(tmp_path: Path) ->
         (lambda f: write_eval(f, [record([None, None], [False, True], True)]), "reports no distance"),
         (lambda f: write_eval(f, []), "no episode records"),
         (lambda f: f.mkdir(), "no eval_info.json"),
+        (lambda f: write_eval(f, [record([-0.1], [False], False)], stop=-0.5), "evaluated with a stop"),
     ],
-    ids=["test split", "old records", "no distance", "no records", "not an evaluation"],
+    ids=["test split", "old records", "no distance", "no records", "not an evaluation", "stopped"],
 )
 def test_evaluations_a_sweep_cannot_use_are_refused(tmp_path: Path, change, message: str) -> None:
     change(tmp_path / "e")
@@ -139,8 +187,8 @@ def test_the_command_prints_the_choice_and_writes_the_sweep(tmp_path: Path, caps
     out = tmp_path / "sweep.json"
     assert main(["stop-rule", str(a), "--out", str(out)]) in (0, None)
     printed = capsys.readouterr().out
-    assert "chosen: --planner.stop-distance" in printed and "<- chosen" in printed and "no stop" in printed
+    assert "chosen: --planner.stop-distance" in printed and "<- chosen" in printed and "(no stop)" in printed
     written = json.loads(out.read_text())
-    assert written["chosen_stop_distance"] is not None and written["sweep"][0]["stop_distance"] is None
+    assert written["chosen"]["stop_distance"] is not None and written["sweep"][0]["stop_distance"] is None
     assert written["sweep"][0]["successes"] == [0]
     assert max(row["successes"][0] for row in written["sweep"]) == 1

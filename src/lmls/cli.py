@@ -213,13 +213,13 @@ def _run_stop_rule(config: Any) -> None:
 
     sweep = run_stop_rule(config)
     runs = ", ".join(f"{n} episodes" for n in sweep.episodes)
-    print(f"stop distance on {sweep.task}, {len(sweep.episodes)} val evaluations ({runs}):")
+    print(f"stop tests on {sweep.task}, {len(sweep.episodes)} val evaluations ({runs}), {len(sweep.tests)} tried:")
     for line in sweep_table(sweep):
         print(line)
-    if sweep.chosen is None:
+    if sweep.chosen.never:
         print(f"chosen: no stop ({sweep.reason})")
     else:
-        print(f"chosen: --planner.stop-distance {sweep.chosen:.4f} ({sweep.reason}); report it on the test starts")
+        print(f"chosen: {sweep.chosen.options()} ({sweep.reason}); report it on the test starts")
     if config.out is not None:
         print(f"-> {config.out}")
 

@@ -16,8 +16,14 @@ class PlannerConfig:
     candidates: int | None = None
     """Use this many of the checkpoint's candidate actions (None: all, paper: 4096)."""
     stop_distance: float | None = None
-    """lambda: report done when d(i_t, i_g) = -cos < this, in [-1, 1] (None: never; the paper stops at a
-    threshold it does not give, the authors' code never stops). Choose it on val evaluations with `lmls stop-rule`."""
+    """lambda: report done when d(i_t, i_g) = -cos < this, in [-1, 1] (None: no threshold; the paper stops at a
+    threshold it does not give, the authors' code never stops). With stop_patience or stop_rise, the level
+    below which those may end the episode. Choose the stop on val evaluations with `lmls stop-rule`."""
+    stop_patience: int | None = None
+    """Report done once d(i_t, i_g) has not reached a new low of the episode for this many steps (None: off)."""
+    stop_rise: float | None = None
+    """Report done once d(i_t, i_g) is this far above its lowest value of the episode, in cosine units (None:
+    off)."""
     gripper_threshold: float = 0.5
     """Close the gripper when G's probability exceeds this."""
     step_size: float | None = None
@@ -48,6 +54,10 @@ class PlannerConfig:
             raise ConfigError(f"grid must be >= 2 points per axis, got {self.grid}")
         if self.neighbours < 1:
             raise ConfigError(f"neighbours must be >= 1, got {self.neighbours}")
+        if self.stop_patience is not None and self.stop_patience < 1:
+            raise ConfigError(f"stop_patience must be >= 1 steps, got {self.stop_patience}")
+        if self.stop_rise is not None and not self.stop_rise > 0:
+            raise ConfigError(f"stop_rise must be > 0, got {self.stop_rise}")
         if not 0.0 < self.gripper_threshold < 1.0:
             raise ConfigError(f"gripper_threshold must be in (0, 1), got {self.gripper_threshold}")
 

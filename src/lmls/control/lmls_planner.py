@@ -2,7 +2,8 @@
 
     C_g(i) = d(i, i_g) = -cos(i, i_g)
     a*_t = argmin over candidates a_1..a_N of C_g(F(i_t, a))
-    stop when C_g(i_t) < lambda;  close the gripper when G(i_t) > threshold
+    stop when C_g(i_t) < lambda (or by `lmls.control.stop_test`'s tests on the episode's own distances);
+    close the gripper when G(i_t) > threshold
 
 The candidates are N actions from the training data, stored with the checkpoint
 (or a user's grid). Their share of F's first layer is computed once, so a step
@@ -20,6 +21,7 @@ from lmls import geometry
 from lmls.control.config import PlannerConfig
 from lmls.control.controller import Action, check_images
 from lmls.control.image_features import ImageFeatures
+from lmls.control.stop_test import StopTest
 from lmls.errors import ConfigError
 from lmls.models.checkpoint import load_checkpoint
 from lmls.models.lmls_model import LMLSModel
@@ -48,6 +50,7 @@ class LMLSController:
     ) -> None:
         self.model = model.eval()
         self.config = config
+        self._stop = StopTest.of(config).start()  # reset() starts it again for each episode
         self.info = model_info
         self.encoding = geometry.ActionEncoding.parse(model_info["encoding"])
         self.device = next(model.parameters()).device
@@ -92,6 +95,7 @@ class LMLSController:
 
     def reset(self, seed: int | None = None) -> None:
         self.images.reset()
+        self._stop = StopTest.of(self.config).start()
         if seed is not None:  # multi-step sequences drawn per episode, independent of episode order
             self._rng.manual_seed(int(np.random.SeedSequence([self.config.candidate_seed, seed]).generate_state(1)[0]))
 
@@ -137,7 +141,7 @@ class LMLSController:
         best, predicted = self.plan(embedding, goal)
         chosen = self.candidates[best].cpu().numpy().astype(np.float64)
         motion = geometry.decode_action(chosen, self.encoding, step_size=self.step_size)
-        done = self.config.stop_distance is not None and distance < self.config.stop_distance
+        done = self._stop.update(distance)
         info = {"distance": distance, "predicted_distance": predicted, "candidate": best}
         gripper = gripper_command(self.model, features, self.config, info) if self.gripper_trained else None
         return Action(motion=motion, gripper_close=gripper, done=done, info=info)

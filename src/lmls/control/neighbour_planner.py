@@ -24,6 +24,7 @@ from lmls.control.config import PlannerConfig
 from lmls.control.controller import Action, check_images
 from lmls.control.image_features import ImageFeatures
 from lmls.control.lmls_planner import gripper_command
+from lmls.control.stop_test import StopTest
 from lmls.errors import ConfigError
 from lmls.models.checkpoint import load_checkpoint
 from lmls.models.lmls_model import LMLSModel
@@ -113,6 +114,7 @@ class NeighbourController:
         self.model = model.eval()
         self.memory = memory
         self.config = config
+        self._stop = StopTest.of(config).start()  # reset() starts it again for each episode
         self.encoding = geometry.ActionEncoding.parse(model_info["encoding"])
         self.device = next(model.parameters()).device
         self.step_size = config.step_size if config.step_size is not None else float(model_info["median_step_m"])
@@ -131,6 +133,7 @@ class NeighbourController:
 
     def reset(self, seed: int | None = None) -> None:
         self.images.reset()
+        self._stop = StopTest.of(self.config).start()
 
     @torch.no_grad()
     def plan(self, embedding: torch.Tensor, goal: torch.Tensor) -> tuple[int, float]:
@@ -151,7 +154,7 @@ class NeighbourController:
         row, predicted = self.plan(embedding, goal)
         chosen = self.memory.actions[row].cpu().numpy().astype(np.float64)
         motion = geometry.decode_action(chosen, self.encoding, step_size=self.step_size)
-        done = self.config.stop_distance is not None and distance < self.config.stop_distance
+        done = self._stop.update(distance)
         info = {"distance": distance, "predicted_distance": predicted, "candidate": row}
         gripper = gripper_command(self.model, features, self.config, info) if self.gripper_trained else None
         return Action(motion=motion, gripper_close=gripper, done=done, info=info)

@@ -133,9 +133,9 @@ class BenchConfig:
     goal_offset: tuple[float, float] = (1.0, 2.0)
     """perturbed goals: the camera's displacement, centimetres and degrees."""
     stop_rule: Literal["none", "val"] = "none"
-    """The planner's stop distance lambda for methods planned with d (LMLS and its ablations): none (run to the
-    step limit, as the authors' code does) or val (each run is first evaluated on the val starts without a stop,
-    `lmls stop-rule` picks its lambda there, and the reported evaluation stops at it)."""
+    """When methods planned with d (LMLS and its ablations) stop: none (they run to the step limit, as the
+    authors' code does) or val (each run is first evaluated on the val starts without a stop, `lmls stop-rule`
+    picks its stop test there, and the reported evaluation stops by it)."""
     tasks: tuple[str, ...] = ()
     """Run only the suite's cells on these tasks (default: all); finished cells of the folder are kept."""
     methods: tuple[str, ...] = ()

@@ -292,7 +292,7 @@ def _plots(out: Path, rows: list[dict]) -> list[str]:
 
 _STOP_RULES = {
     "none": "; LMLS runs to the step limit (no stop distance)",
-    "val": "; LMLS stops once d(i_t, i_g) < lambda, each run's lambda chosen on its own val-start evaluation",
+    "val": "; LMLS stops by a test of d(i_t, i_g) (lmls stop-rule) chosen on each run's own val-start evaluation",
 }
 
 

@@ -19,6 +19,7 @@ from lmls.training.config import AugmentConfig, PretrainConfig, RunConfig
 from lmls.training.presets import apply_preset, set_fields
 
 if TYPE_CHECKING:
+    from lmls.control.stop_test import StopTest
     from lmls.envs.starts import Split
     from lmls.evaluation.bench import Bench, BenchConfig
 
@@ -115,33 +116,31 @@ def train(bench: Bench, cell: Cell, dataset: Path) -> tuple[Path, int]:
 
 def evaluate(bench: Bench, cell: Cell, checkpoint: Path) -> dict:
     """The cell's evaluation (eval_info.json's contents). With --stop-rule val, a method planned with d is first
-    evaluated on the val starts without a stop, its lambda chosen there (`lmls.evaluation.stop_rule`), and the
-    reported evaluation stops at it; the result's `stop_rule` says what was chosen from what."""
+    evaluated on the val starts without a stop, its stop test chosen there (`lmls.evaluation.stop_rule`), and
+    the reported evaluation stops by it; the result's `stop_rule` says what was chosen from what."""
+    from lmls.control.stop_test import StopTest
     from lmls.envs.starts import Split
-    from lmls.evaluation.stop_rule import Evaluation, choose_stop, sweep_stop
+    from lmls.evaluation.stop_rule import FAMILIES, Evaluation, choose_stop, sweep_stop
 
     config = bench.config
     if config.stop_rule == "none" or not METHODS.get(cell.method).plans_with_distance:
-        return _evaluation(bench, cell, checkpoint, config.split, None)
-    val = _evaluation(bench, cell, checkpoint, Split.VAL, None, traces=True)
-    sweep = choose_stop(sweep_stop([Evaluation(Path(val["eval_dir"]), val["records"], None)], cell.task))
+        return _evaluation(bench, cell, checkpoint, config.split, StopTest())
+    val = _evaluation(bench, cell, checkpoint, Split.VAL, StopTest(), traces=True)
+    sweep = choose_stop(sweep_stop([Evaluation(Path(val["eval_dir"]), val["records"])], cell.task, FAMILIES))
     info = _evaluation(bench, cell, checkpoint, config.split, sweep.chosen)
-    no_stop = sweep.successes[0][0]
-    chosen = sweep.successes[sweep.stops.index(sweep.chosen)][0]
     info["stop_rule"] = {
         "rule": "val",
-        "stop_distance": sweep.chosen,
+        **sweep.chosen.as_dict(),
         "val_eval_dir": val["eval_dir"],
-        "val_success_end_without_stop": no_stop,
-        "val_success_end_with_stop": chosen,
+        "val_success_end_without_stop": sweep.successes[0][0],
+        "val_success_end_with_stop": sweep.successes[sweep.best][0],
         "val_episodes": len(val["records"]),
+        "tests_tried": len(sweep.tests),
     }
     return info
 
 
-def _evaluation(
-    bench: Bench, cell: Cell, checkpoint: Path, split: Split, stop: float | None, traces: bool = False
-) -> dict:
+def _evaluation(bench: Bench, cell: Cell, checkpoint: Path, split: Split, stop: StopTest, traces: bool = False) -> dict:
     """One evaluation of the cell's checkpoint (cached under --work/evals); `traces`: one whose records hold the
     per-step distances a stop sweep reads (a cached one made before lmls recorded them is run again)."""
     from lmls.control.config import PlannerConfig
@@ -152,8 +151,8 @@ def _evaluation(
     settings = {"episodes": budget.episodes, "max_steps": budget.max_steps, "checkpoint": str(checkpoint)}
     settings |= {"split": split.value, "goal": config.goal.value, "goal_offset": list(config.goal_offset)}
     settings |= {"protocol": evaluation_protocol()}  # evaluations under other lmls eval defaults are not reused
-    if stop is not None:
-        settings["stop_distance"] = stop  # without one, the cache key is the one evaluations always had
+    if not stop.never:
+        settings["stop"] = stop.as_dict()  # without one, the cache key is the one evaluations always had
     task = sim_task(config, cell.task)
     name = f"{task}-{cell.demos}-{cell.method}-{cell.representation}-s{cell.seed}-{digest(settings)}"
     return evaluate_stage(
@@ -171,6 +170,6 @@ def _evaluation(
             videos=1,
             workers=budget.workers,
             progress=config.progress,
-            planner=PlannerConfig(stop_distance=stop),
+            planner=PlannerConfig(stop_distance=stop.distance, stop_patience=stop.patience, stop_rise=stop.rise),
         ),
     )

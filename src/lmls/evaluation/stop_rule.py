@@ -1,52 +1,76 @@
-"""`lmls stop-rule`: choose the planner's stop distance lambda on val-split evaluations.
+"""`lmls stop-rule`: choose when the planner says it is done, on val-split evaluations.
 
-The paper's planner ends an episode once C_g(i_t) = d(i_t, i_g) < lambda. An evaluation records, for every
-controller step, the distance d(i_t, i_g) of the image the controller acted on and whether that state solves
-the task (`distance_trace`, `solved_trace` in each record). A controller that stops at lambda runs exactly the
-same episode up to its first step with d < lambda and ends there, so every lambda's success_end is read off
-one evaluation run without a stop, exactly, with no new rollout: the planner's choices do not depend on
-lambda, and the episode before the stop is the same one.
+The paper's planner ends an episode once d(i_t, i_g) < lambda; `lmls.control.stop_test` adds two tests on the
+episode's own distances (no new low for k steps; a rise of delta above the episode's low). An evaluation
+records, for every controller step, the distance d(i_t, i_g) of the image the controller acted on and whether
+that state solves the task (`distance_trace`, `solved_trace` in each record). A controller with a stop test
+runs exactly the same episode up to the step the test fires and ends there, so every test's success_end is
+read off one evaluation run without a stop, exactly, with no new rollout: the planner's choices do not depend
+on the stop, and the episode before it is the same one.
 
-The choice is made on the val starts only (test-split evaluations are refused); evaluate the chosen lambda
-once on the test starts (`lmls eval --split test --planner.stop-distance LAMBDA`) to report it.
+The choice is made on the val starts only (test-split evaluations are refused); evaluate the chosen test once
+on the test starts (`lmls eval --split test --planner.stop-...`) to report it.
 """
 
 from __future__ import annotations
 
 import json
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import numpy as np
 import tyro
 
 from lmls.atomic import write_text
 from lmls.config_io import read_json
+from lmls.control.stop_test import StopTest
 from lmls.errors import ConfigError
 
-__all__ = ["StopRuleConfig", "StopSweep", "choose_stop", "outcome_with_stop", "sweep_stop"]
+__all__ = [
+    "FAMILIES",
+    "StopRuleConfig",
+    "StopSweep",
+    "candidate_tests",
+    "choose_stop",
+    "outcome_with_stop",
+    "sweep_stop",
+]
+
+Family = Literal["threshold", "patience", "rise"]
+FAMILIES: tuple[Family, ...] = ("threshold", "patience", "rise")
+"""Every family of stop tests, in the order ties are broken."""
+
+PATIENCES = (2, 3, 5, 8, 12, 20, 30)
+"""Steps without a new low tried by the patience family."""
+RISES = (0.002, 0.005, 0.01, 0.02, 0.04)
+"""Rises above the episode's low tried by the rise family (cosine units)."""
 
 
 @dataclass
 class StopRuleConfig:
-    """Choose the stop distance lambda (stop once d(i_t, i_g) < lambda) from val-split evaluations."""
+    """Choose when the planner stops (--planner.stop-distance/-patience/-rise) from val-split evaluations."""
 
     evaluations: Annotated[list[Path], tyro.conf.Positional]
     """Evaluation folders (or their eval_info.json) of one task on the val starts, typically one per training
-    seed; each made by `lmls eval --split val` of an LMLS checkpoint without a stop distance (or a lower one)."""
-    candidates: int = 200
-    """Values of lambda tried: quantiles of the distances the evaluations recorded, plus no stop."""
+    seed; each made by `lmls eval --split val` of an LMLS checkpoint without a stop."""
+    families: tuple[Family, ...] = FAMILIES
+    """Stop tests tried: threshold (d < lambda, the paper's), patience (no new low of d for k steps, with or
+    without a lambda) and rise (d this far above the episode's low, with or without a lambda)."""
+    thresholds: int = 100
+    """Values of lambda tried alone: quantiles of the distances the evaluations recorded (a fifth as many
+    with patience and rise)."""
     out: Path | None = None
-    """Write the sweep (every lambda's success per evaluation, the choice) to this JSON file."""
+    """Write the sweep (every test's success per evaluation, the choice) to this JSON file."""
 
     def __post_init__(self) -> None:
         if not self.evaluations:
             raise ConfigError("give at least one evaluation folder")
-        if self.candidates < 1:
-            raise ConfigError(f"candidates must be >= 1, got {self.candidates}")
+        if self.thresholds < 1:
+            raise ConfigError(f"thresholds must be >= 1, got {self.thresholds}")
+        if not self.families:
+            raise ConfigError("give at least one family: threshold, patience or rise")
 
 
 @dataclass(frozen=True)
@@ -55,55 +79,55 @@ class Evaluation:
 
     path: Path
     records: list[dict]
-    stop_distance: float | None
-    """The lambda the evaluation itself ran with (None: no stop); smaller values cannot be read off it."""
 
 
 @dataclass
 class StopSweep:
-    """Every tried lambda's successes (success_end) per evaluation, and the chosen lambda."""
+    """Every tried stop test's successes (success_end) per evaluation, and the chosen test."""
 
     task: str
     paths: list[str]
     episodes: list[int]
-    stops: list[float | None]
-    """The lambdas tried, None (no stop) first, then increasing."""
+    tests: list[StopTest]
+    """The tests tried, no stop first."""
     successes: list[list[int]]
-    """successes[j][e]: episodes of evaluation e solved at their end under stops[j]."""
+    """successes[j][e]: episodes of evaluation e solved at their end under tests[j]."""
     mean_steps: list[float]
-    chosen: float | None = None
+    chosen: StopTest = field(default_factory=StopTest)
     reason: str = ""
-    extra: dict = field(default_factory=dict)
 
     def rate(self, j: int) -> float:
         return float(np.mean([k / n for k, n in zip(self.successes[j], self.episodes, strict=True)]))
+
+    @property
+    def best(self) -> int:
+        return self.tests.index(self.chosen)
 
     def as_record(self) -> dict:
         return {
             "task": self.task,
             "evaluations": self.paths,
             "episodes": self.episodes,
-            "rule": "success_end under 'stop once d(i_t, i_g) < lambda', read off each evaluation's traces",
-            "chosen_stop_distance": self.chosen,
+            "rule": "success_end under each stop test, read off each evaluation's per-step traces",
+            "chosen": self.chosen.as_dict(),
             "reason": self.reason,
             "sweep": [
-                {"stop_distance": s, "successes": k, "mean_rate": self.rate(j), "mean_steps": self.mean_steps[j]}
-                for j, (s, k) in enumerate(zip(self.stops, self.successes, strict=True))
+                {**t.as_dict(), "successes": k, "mean_rate": self.rate(j), "mean_steps": self.mean_steps[j]}
+                for j, (t, k) in enumerate(zip(self.tests, self.successes, strict=True))
             ],
         }
 
 
-def outcome_with_stop(record: dict, stop: float | None) -> tuple[bool, int]:
-    """(success_end, steps) of the episode `record` had its controller stopped once d(i_t, i_g) < `stop`."""
-    if stop is not None:
-        for step, (distance, solved) in enumerate(zip(record["distance_trace"], record["solved_trace"], strict=True)):
-            if distance is not None and distance < stop:
-                return bool(solved), step + 1
-    return bool(record["success_end"]), int(record["steps"])
+def outcome_with_stop(record: dict, test: StopTest) -> tuple[bool, int]:
+    """(success_end, steps) of the episode `record` had its controller stopped by `test`."""
+    stop = test.first_stop(record["distance_trace"])
+    if stop is None:
+        return bool(record["success_end"]), int(record["steps"])
+    return bool(record["solved_trace"][stop]), stop + 1
 
 
 def read_evaluation(path: Path) -> tuple[Evaluation, dict]:
-    """An evaluation folder's records and stop distance, refused unless a sweep can use it."""
+    """An evaluation folder's records, refused unless a sweep can use it."""
     file = path if path.name == "eval_info.json" else path / "eval_info.json"
     if not file.is_file():
         raise ConfigError(f"{path}: no eval_info.json (an `lmls eval` output folder?)")
@@ -113,7 +137,7 @@ def read_evaluation(path: Path) -> tuple[Evaluation, dict]:
         raise ConfigError(f"{file}: no episode records")
     if info.get("split") != "val":
         raise ConfigError(
-            f"{file}: an evaluation on the {info.get('split')!r} starts; lambda is chosen on the val starts only "
+            f"{file}: an evaluation on the {info.get('split')!r} starts; stops are chosen on the val starts only "
             "(lmls eval --split val), and the test starts report the choice"
         )
     if any("distance_trace" not in r or "solved_trace" not in r for r in records):
@@ -121,48 +145,65 @@ def read_evaluation(path: Path) -> tuple[Evaluation, dict]:
     if all(all(d is None for d in r["distance_trace"]) for r in records):
         raise ConfigError(f"{file}: the {info.get('controller')!r} controller reports no distance d(i_t, i_g)")
     planner = info.get("config", {}).get("planner", {})
-    stop = planner.get("stop_distance") if isinstance(planner, dict) else None
-    return Evaluation(file.parent, records, None if stop is None else float(stop)), info
+    ran_with = StopTest.of_record(planner) if isinstance(planner, dict) else StopTest()
+    if not ran_with.never:
+        raise ConfigError(
+            f"{file}: evaluated with a stop ({ran_with.options()}); a stopped episode does not say what came after, "
+            "so sweep an evaluation without one"
+        )
+    return Evaluation(file.parent, records), info
 
 
-def sweep_stop(evaluations: Sequence[Evaluation], task: str, candidates: int = 200) -> StopSweep:
-    """success_end of every evaluation under no stop and under `candidates` lambdas (quantiles of the recorded
-    distances, no lower than any evaluation's own stop distance)."""
+def candidate_tests(distances: np.ndarray, families: Sequence[str], thresholds: int = 100) -> list[StopTest]:
+    """No stop, then each family's tests: lambdas at quantiles of `distances`, patience and rise with no lambda
+    and with a coarser grid of lambdas."""
+    fine = [float(v) for v in np.unique(np.quantile(distances, np.linspace(0.0, 1.0, thresholds)))]
+    coarse: list[float | None] = [None]
+    coarse += [float(v) for v in np.unique(np.quantile(distances, np.linspace(0.0, 1.0, max(1, thresholds // 5))))]
+    tests = [StopTest()]
+    if "threshold" in families:
+        tests += [StopTest(distance=v) for v in fine]
+    if "patience" in families:
+        tests += [StopTest(distance=v, patience=k) for k in PATIENCES for v in coarse]
+    if "rise" in families:
+        tests += [StopTest(distance=v, rise=r) for r in RISES for v in coarse]
+    return tests
+
+
+def sweep_stop(
+    evaluations: Sequence[Evaluation], task: str, families: Sequence[str] = ("threshold",), thresholds: int = 100
+) -> StopSweep:
+    """success_end of every evaluation under no stop and under each candidate test."""
     distances = np.array(
         [d for e in evaluations for r in e.records for d in r["distance_trace"] if d is not None], dtype=np.float64
     )
-    floor = max((e.stop_distance for e in evaluations if e.stop_distance is not None), default=-math.inf)
-    grid = np.unique(np.quantile(distances, np.linspace(0.0, 1.0, candidates)))
-    stops: list[float | None] = [None] + [float(s) for s in grid if s >= floor]
+    tests = candidate_tests(distances, families, thresholds)
     successes, mean_steps = [], []
-    for stop in stops:
-        outcomes = [[outcome_with_stop(r, stop) for r in e.records] for e in evaluations]
+    for test in tests:
+        outcomes = [[outcome_with_stop(r, test) for r in e.records] for e in evaluations]
         successes.append([sum(solved for solved, _ in o) for o in outcomes])
         mean_steps.append(float(np.mean([steps for o in outcomes for _, steps in o])))
     return StopSweep(
-        task, [str(e.path) for e in evaluations], [len(e.records) for e in evaluations], stops, successes, mean_steps
+        task, [str(e.path) for e in evaluations], [len(e.records) for e in evaluations], tests, successes, mean_steps
     )
 
 
 def choose_stop(sweep: StopSweep) -> StopSweep:
-    """Picks the lambda with the highest mean success rate over the evaluations; of equals, no stop first, then
-    the smallest lambda (the rule that ends the fewest episodes early)."""
-    rates = [sweep.rate(j) for j in range(len(sweep.stops))]
-    best = int(np.argmax(rates))  # the first maximum: None, then increasing lambda
-    sweep.chosen = sweep.stops[best]
-    off = rates[0]
-    if sweep.chosen is None:
-        sweep.reason = f"no lambda beats running to the step limit ({100 * off:.1f}% solved at the end)"
+    """Picks the test with the highest mean success rate over the evaluations; of equals, the first tried: no
+    stop, then thresholds from the smallest lambda (the one that ends fewest episodes early), then patience,
+    then rise."""
+    rates = [sweep.rate(j) for j in range(len(sweep.tests))]
+    sweep.chosen = sweep.tests[int(np.argmax(rates))]
+    off, best = rates[0], max(rates)
+    if sweep.chosen.never:
+        sweep.reason = f"no stop test beats running to the step limit ({100 * off:.1f}% solved at the end)"
     else:
-        sweep.reason = (
-            f"lambda {sweep.chosen:.4f} ends {100 * rates[best]:.1f}% of val episodes solved, against "
-            f"{100 * off:.1f}% without a stop"
-        )
+        sweep.reason = f"{100 * best:.1f}% of val episodes end solved, against {100 * off:.1f}% without a stop"
     return sweep
 
 
 def run_stop_rule(config: StopRuleConfig) -> StopSweep:
-    """`lmls stop-rule`: reads the evaluations, sweeps lambda, chooses, optionally writes the sweep."""
+    """`lmls stop-rule`: reads the evaluations, sweeps the stop tests, chooses, optionally writes the sweep."""
     read = [read_evaluation(Path(p)) for p in config.evaluations]
     tasks = {info.get("task") for _, info in read}
     if len(tasks) > 1:
@@ -170,24 +211,37 @@ def run_stop_rule(config: StopRuleConfig) -> StopSweep:
     goals = {info.get("goal") for _, info in read}
     if len(goals) > 1:
         raise ConfigError(f"evaluations with different goal images ({', '.join(sorted(map(str, goals)))})")
-    sweep = choose_stop(sweep_stop([e for e, _ in read], str(tasks.pop()), config.candidates))
+    evaluations = [e for e, _ in read]
+    sweep = choose_stop(sweep_stop(evaluations, str(tasks.pop()), config.families, config.thresholds))
     if config.out is not None:
         write_text(config.out, json.dumps(sweep.as_record(), indent=2) + "\n")
     return sweep
 
 
-def sweep_table(sweep: StopSweep, rows: int = 12) -> list[str]:
-    """A few lines of the sweep for the terminal: no stop, evenly spaced lambdas, and the chosen one."""
-    picks = {0, int(np.argmax([sweep.rate(j) for j in range(len(sweep.stops))]))}
-    picks |= (
-        {int(j) for j in np.linspace(1, len(sweep.stops) - 1, min(rows, len(sweep.stops) - 1))}
-        if len(sweep.stops) > 1
-        else set()
-    )
-    lines = ["  lambda     solved at the end (per evaluation)   mean rate   mean steps"]
+def sweep_table(sweep: StopSweep, rows: int = 8) -> list[str]:
+    """Lines for the terminal: no stop, evenly spaced thresholds, the best test of each family, the choice."""
+    rates = [sweep.rate(j) for j in range(len(sweep.tests))]
+    thresholds = [j for j, t in enumerate(sweep.tests) if t.distance is not None and t.patience is t.rise is None]
+    picks = {0, sweep.best}
+    if thresholds:
+        picks |= {thresholds[int(i)] for i in np.linspace(0, len(thresholds) - 1, min(rows, len(thresholds)))}
+    for family in ("distance", "patience", "rise"):
+        members = [j for j, t in enumerate(sweep.tests) if _family(t) == family]
+        if members:
+            picks.add(max(members, key=lambda j: (rates[j], -j)))
+    lines = [
+        "  stop test                                                   solved at the end    mean rate   mean steps"
+    ]
     for j in sorted(picks):
-        stop = "no stop" if sweep.stops[j] is None else f"{sweep.stops[j]:.4f}"
         counts = ", ".join(f"{k}/{n}" for k, n in zip(sweep.successes[j], sweep.episodes, strict=True))
-        mark = "  <- chosen" if sweep.stops[j] == sweep.chosen else ""
-        lines.append(f"  {stop:<9}  {counts:<36} {100 * sweep.rate(j):6.1f}%   {sweep.mean_steps[j]:8.1f}{mark}")
+        mark = "  <- chosen" if j == sweep.best else ""
+        lines.append(
+            f"  {sweep.tests[j].options():<58}  {counts:<20} {100 * rates[j]:6.1f}%   {sweep.mean_steps[j]:8.1f}{mark}"
+        )
     return lines
+
+
+def _family(test: StopTest) -> str:
+    if test.never:
+        return "none"
+    return "rise" if test.rise is not None else "patience" if test.patience is not None else "distance"
