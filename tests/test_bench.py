@@ -227,6 +227,14 @@ def test_stop_rule_val_chooses_lambda_on_a_val_evaluation_and_reports_with_it(
     assert len(evaluated) == 5 and evaluated[4].split.value == "test"
 
 
+def test_settings_added_later_at_their_old_behaviour_leave_the_protocol_as_it_was() -> None:
+    """The stop tests came after evaluations and folders were made: at their defaults (no patience, no rise) they
+    are not part of the protocol, so those evaluations stay cached and those folders are not refused."""
+    protocol = evaluation_protocol()
+    assert "planner.stop_distance" in protocol and protocol["planner.stop_distance"] is None
+    assert "planner.stop_patience" not in protocol and "planner.stop_rise" not in protocol
+
+
 def test_a_folder_made_before_stop_rule_existed_holds_runs_without_a_stop(tmp_path: Path) -> None:
     out = tmp_path / "results"
     out.mkdir()

@@ -30,9 +30,14 @@ PROTOCOL_VERSION = 3
 _PER_CELL = (
     *("checkpoint", "task", "episodes", "max_steps", "controller"),  # the cell's
     *("split", "goal", "goal_offset"),  # the bench's own options (its identity holds them)
-    *("out", "videos", "video_fps", "progress", "workers", "trace"),  # where and how it reports
+    *("out", "videos", "video_fps", "progress", "workers", "trace", "agreement"),  # where and how it reports
 )
 """EvalConfig fields a cell sets itself or that only change what is reported; the rest are the protocol."""
+
+
+_ADDED_SETTINGS = {"planner.stop_patience": None, "planner.stop_rise": None}
+"""lmls eval settings added within this protocol version -> the value that does what evaluations did before
+them. At that value they are left out of the protocol, so earlier evaluations and folders stay valid."""
 
 
 def evaluation_protocol() -> dict[str, Any]:
@@ -43,7 +48,8 @@ def evaluation_protocol() -> dict[str, Any]:
     from lmls.evaluation.config import EvalConfig
 
     defaults = config_to_dict(EvalConfig(checkpoint=Path(".")))
-    return flatten({k: v for k, v in defaults.items() if k not in _PER_CELL})
+    protocol = flatten({k: v for k, v in defaults.items() if k not in _PER_CELL})
+    return {k: v for k, v in protocol.items() if k not in _ADDED_SETTINGS or v != _ADDED_SETTINGS[k]}
 
 
 # Version 1 (no protocol_version field) left out settings whose values its runs all shared: the paper's push on
