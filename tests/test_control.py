@@ -480,3 +480,13 @@ def test_the_planners_stop_test_ends_each_episode_where_its_traces_say(checkpoin
     stopped = json.loads((tmp_path / "stopped" / "eval_info.json").read_text())["records"]
     assert [outcome_with_stop(r, test) for r in free] == [(r["success_end"], r["steps"]) for r in stopped]
     assert all(r["stopped_by_controller"] for r in stopped) and all(r["steps"] < 10 for r in stopped)
+
+
+def test_eval_agreement_compares_every_step_with_the_expert(checkpoint: Path, tmp_path: Path) -> None:
+    config = EvalConfig(checkpoint=checkpoint, episodes=2, max_steps=5, videos=0, progress=False, agreement=True)
+    evaluate(dataclasses.replace(config, out=tmp_path / "eval"))
+    info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
+    assert all(len(r["agreement"]) == r["steps"] for r in info["records"])  # the planner never stops here
+    summary = info["agreement"]
+    assert sum(s["steps"] for s in summary.values()) == sum(r["steps"] for r in info["records"])
+    assert all(0.0 <= s["mean_angle_deg"] <= 180.0 for s in summary.values() if s["steps_with_angle"])

@@ -290,6 +290,11 @@ class SimTask:
         """The scripted expert's action [dx, dy, dz, grip] for the current state."""
         return np.clip(self.expert.get_action(self._state), -1.0, 1.0)
 
+    @property
+    def expert_unit_m(self) -> float:
+        """Metres of world-frame hand translation per unit of an expert action's first three entries."""
+        return float(self.env.action_scale)
+
     def camera_pose(self) -> np.ndarray:
         """(4, 4) world pose of the wrist camera, OpenCV convention."""
         data = self.env.data

@@ -165,6 +165,11 @@ class KnobTask:
     def expert_action(self) -> np.ndarray:
         return self.expert.action(self)
 
+    @property
+    def expert_unit_m(self) -> float:
+        """Metres of world-frame flange translation per unit of an expert action's first three entries."""
+        return TRANSLATION_UNIT
+
     def expert_goal(
         self,
         seed: int,

@@ -77,6 +77,10 @@ class EvalConfig:
     """Record every step in each episode's record (the controller's numbers, the commanded motion, the hand
     and object positions), to diagnose where episodes fail."""
 
+    agreement: bool = False
+    """Diagnostic: at every visited state, the angle (degrees) between the chosen motion and the task's scripted
+    expert's and whether their gripper decisions match, per phase (approach, grasp, carry or turn, solved)."""
+
     def __post_init__(self) -> None:
         TASKS.get(self.task)
         self.split, self.goal, self.goal_offset = check_protocol(self.split, self.goal, self.goal_offset)

@@ -43,6 +43,7 @@ from lmls.envs.metaworld_tasks import TASKS, SimTask, make_sim_task
 from lmls.envs.sim_camera import SimCameraConfig
 from lmls.envs.starts import episode_seed
 from lmls.errors import LmlsError
+from lmls.evaluation.agreement import StepAgreement, phase_of, step_agreement, summarise
 from lmls.evaluation.config import EvalConfig
 from lmls.evaluation.executors import EXECUTORS
 from lmls.evaluation.goal_images import GoalImage, make_goal
@@ -139,6 +140,8 @@ class Execution:
     """Diagnostic: the scripted expert decides the gripper."""
     trace: bool = False
     """Record every step (the controller's numbers, the motion, the hand and object positions)."""
+    agreement: bool = False
+    """Diagnostic: compare every step's choice with the task's scripted expert's (lmls.evaluation.agreement)."""
 
 
 def run_episode(
@@ -168,7 +171,9 @@ def run_episode(
     distances: list[float | None] = []
     solved: list[bool] = []
     started = time.perf_counter()
+    agreement: list[StepAgreement] = []
     for steps in range(1, max_steps + 1):  # steps is the episode length afterwards
+        expert = task.expert_action() if execution.oracle_gripper or execution.agreement else None
         action = controller.act(step.image, goal)
         distance = float(action.info.get("distance", float("nan")))
         distances.append(distance if np.isfinite(distance) else None)
@@ -178,7 +183,14 @@ def run_episode(
         if action.done:
             done = True
             break
-        close = bool(task.expert_action()[3] > 0) if execution.oracle_gripper else action.gripper_close
+        if execution.agreement and not action.done:
+            phase = phase_of(step.info, bool(step.success))
+            agreement.append(
+                step_agreement(
+                    task.camera_pose(), action.motion, action.gripper_close, expert, task.expert_unit_m, phase
+                )
+            )
+        close = bool(expert[3] > 0) if execution.oracle_gripper else action.gripper_close
         if execution.gripper_steps and bool(close) != closed:  # a blocking grasp or release, hand held still
             step, simulated = task.actuate_gripper(bool(close), execution.gripper_steps)
             sim_steps += simulated
@@ -211,6 +223,7 @@ def run_episode(
         "final_info": {k: float(v) for k, v in step.info.items() if isinstance(v, int | float | np.floating)},
         "seconds": time.perf_counter() - started,
         **({"trace": trace} if execution.trace else {}),
+        **({"agreement": [list(a) for a in agreement]} if execution.agreement else {}),
     }
 
 
@@ -266,7 +279,13 @@ def _run_job(k: int) -> dict[str, object]:
     seed = episode_seed(config.base_seed, k)
     _WORKER["task"].select_expert(k)  # type: ignore[union-attr]  # the goal's expert, in turn as in collect
     execution = Execution(
-        config.executor, config.substeps, config.tolerance, config.gripper_steps, config.oracle_gripper, config.trace
+        config.executor,
+        config.substeps,
+        config.tolerance,
+        config.gripper_steps,
+        config.oracle_gripper,
+        config.trace,
+        config.agreement,
     )
     record = run_episode(
         _WORKER["task"],
@@ -384,6 +403,7 @@ def _run_episodes(config: EvalConfig, camera: SimCameraConfig, out: Path, mismat
         "goal_camera_offset_cm": _mean(records, "goal_camera_offset_cm"),
         "goal_camera_offset_deg": _mean(records, "goal_camera_offset_deg"),
         "oracle_gripper": config.oracle_gripper,
+        **({"agreement": summarise([r["agreement"] for r in records])} if config.agreement else {}),
         "executor": config.executor,
         "gripper_steps": config.gripper_steps,
         "episodes": len(records),
