@@ -490,3 +490,12 @@ def test_eval_agreement_compares_every_step_with_the_expert(checkpoint: Path, tm
     summary = info["agreement"]
     assert sum(s["steps"] for s in summary.values()) == sum(r["steps"] for r in info["records"])
     assert all(0.0 <= s["mean_angle_deg"] <= 180.0 for s in summary.values() if s["steps_with_angle"])
+
+
+def test_eval_oracle_distance_runs_and_is_recorded(checkpoint: Path, tmp_path: Path) -> None:
+    config = EvalConfig(checkpoint=checkpoint, episodes=1, max_steps=3, videos=0, progress=False, oracle_distance=4)
+    evaluate(dataclasses.replace(config, out=tmp_path / "oracle", trace=True))
+    info = json.loads((tmp_path / "oracle" / "eval_info.json").read_text())
+    assert info["oracle_distance"] == 4 and info["records"][0]["steps"] == 3
+    with pytest.raises(ConfigError, match="oracle_distance must be >= 0"):
+        EvalConfig(checkpoint=checkpoint, oracle_distance=-1)

@@ -132,6 +132,11 @@ class LMLSController:
         best = int(torch.argmin(scores))
         return int(choices[best, 0]), float(scores[best])
 
+    def candidate_motion(self, index: int) -> np.ndarray:
+        """(4, 4) camera-frame motion of candidate `index`."""
+        chosen = self.candidates[index].cpu().numpy().astype(np.float64)
+        return geometry.decode_action(chosen, self.encoding, step_size=self.step_size)
+
     @torch.no_grad()
     def act(self, image: np.ndarray, goal_image: np.ndarray) -> Action:
         check_images(image, goal_image, self.image_shape)
@@ -139,8 +144,7 @@ class LMLSController:
         embedding, features = self.encode(image)
         distance = float(-(embedding[0] @ goal[0]))
         best, predicted = self.plan(embedding, goal)
-        chosen = self.candidates[best].cpu().numpy().astype(np.float64)
-        motion = geometry.decode_action(chosen, self.encoding, step_size=self.step_size)
+        motion = self.candidate_motion(best)
         done = self._stop.update(distance)
         info = {"distance": distance, "predicted_distance": predicted, "candidate": best}
         gripper = gripper_command(self.model, features, self.config, info) if self.gripper_trained else None

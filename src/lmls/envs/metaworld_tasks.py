@@ -226,8 +226,36 @@ class SimTask:
         xyz = np.clip(displacement / self.env.action_scale, -1.0, 1.0)
         return np.concatenate([xyz, [1.0 if gripper_close else -1.0]])
 
+    def snapshot(self) -> tuple:
+        """Everything a step changes (MuJoCo's integration state and Meta-World's own), for `restore`."""
+        mujoco, model, data = self._mujoco, self.env.model, self.env.data
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        physics = np.empty(mujoco.mj_stateSize(model, spec))
+        mujoco.mj_getState(model, data, physics, spec)
+        env = self.env
+        last = None if env._last_stable_obs is None else env._last_stable_obs.copy()
+        python = (env.curr_path_length, env._prev_obs.copy(), last, env._did_see_sim_exception)
+        return physics, python, self._state.copy()
+
+    def restore(self, snapshot: tuple) -> None:
+        """Puts the simulation back where `snapshot` was taken: the steps that follow are the ones that would have
+        followed it, to within floating-point rounding (MuJoCo recomputes the derived quantities)."""
+        mujoco, model, data = self._mujoco, self.env.model, self.env.data
+        physics, python, state = snapshot
+        mujoco.mj_setState(model, data, physics, mujoco.mjtState.mjSTATE_INTEGRATION)
+        mujoco.mj_forward(model, data)
+        env = self.env
+        env.curr_path_length, prev, last, env._did_see_sim_exception = python
+        env._prev_obs, env._last_stable_obs = prev.copy(), None if last is None else last.copy()
+        self._state = state.copy()
+
     def move_camera(
-        self, motion_camera: np.ndarray, gripper_close: bool | None, substeps: int = 5, tolerance: float = 0.002
+        self,
+        motion_camera: np.ndarray,
+        gripper_close: bool | None,
+        substeps: int = 5,
+        tolerance: float = 0.002,
+        render: bool = True,
     ) -> tuple[SimStep, int]:
         """Drives the wrist camera to `pose @ motion_camera`, as a robot's position controller would.
 
@@ -236,8 +264,8 @@ class SimTask:
         action executes only part of it. Here the mocap target is set to where the hand
         must be for the camera to reach its target, and the simulation runs until the
         camera is within `tolerance` metres of it or `substeps` steps pass; the image
-        is rendered once, at the end. Returns (the last step, the steps simulated).
-        Rotation is dropped, as in `command_for_motion`.
+        is rendered once, at the end (not at all with `render=False`). Returns (the last step, the steps
+        simulated). Rotation is dropped, as in `command_for_motion`.
         """
         pose = self.camera_pose()
         target = geometry.compose(pose, motion_camera)[:3, 3]
@@ -252,7 +280,7 @@ class SimTask:
             if np.linalg.norm(target - step.camera_pose[:3, 3]) < tolerance:
                 break
         assert step is not None
-        return replace(step, image=self.render(), success_any=solved), count
+        return replace(step, image=self.render() if render else step.image, success_any=solved), count
 
     def actuate_gripper(self, close: bool, steps: int) -> tuple[SimStep, int]:
         """Opens or closes the gripper over `steps` simulator steps, the hand's target held where it is."""

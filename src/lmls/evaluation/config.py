@@ -81,6 +81,10 @@ class EvalConfig:
     """Diagnostic: at every visited state, the angle (degrees) between the chosen motion and the task's scripted
     expert's and whether their gripper decisions match, per phase (approach, grasp, carry or turn, solved)."""
 
+    oracle_distance: int = 0
+    """Diagnostic: at every step, score this many of the checkpoint's candidates by executing each in the
+    simulator and reading Meta-World's shaped reward, instead of by d and F (0: off; LMLS checkpoints)."""
+
     def __post_init__(self) -> None:
         TASKS.get(self.task)
         self.split, self.goal, self.goal_offset = check_protocol(self.split, self.goal, self.goal_offset)
@@ -92,6 +96,8 @@ class EvalConfig:
                 "substeps must be >= 1, tolerance > 0 and gripper_steps >= 0, got "
                 f"{self.substeps}, {self.tolerance} and {self.gripper_steps}"
             )
+        if self.oracle_distance < 0:
+            raise ConfigError(f"oracle_distance must be >= 0 candidates, got {self.oracle_distance}")
         if self.episodes < 1 or self.max_steps < 1 or self.workers < 1:
             raise ConfigError(
                 "episodes, max_steps and workers must be >= 1, got "

@@ -5,8 +5,8 @@ servo    drive the camera to its target pose over up to `substeps` simulator ste
 command  one Meta-World step of displacement / 1 cm (`SimTask.command_for_motion`), which the hand's lag
          cuts to about half
 
-Each takes (task, motion, close, substeps, tolerance) and returns what the task's step returns and the
-simulator steps it took.
+Each takes (task, motion, close, substeps, tolerance, render=True) and returns what the task's step returns
+and the simulator steps it took; `render=False` leaves the step without an image.
 """
 
 from __future__ import annotations
@@ -24,12 +24,16 @@ if TYPE_CHECKING:
 __all__ = ["EXECUTORS"]
 
 
-def _servo(task: SimTask, motion: np.ndarray, close: bool | None, substeps: int, tolerance: float) -> tuple:
-    return task.move_camera(motion, close, substeps, tolerance)
+def _servo(
+    task: SimTask, motion: np.ndarray, close: bool | None, substeps: int, tolerance: float, render: bool = True
+) -> tuple:
+    return task.move_camera(motion, close, substeps, tolerance, render=render)
 
 
-def _command(task: SimTask, motion: np.ndarray, close: bool | None, substeps: int, tolerance: float) -> tuple:
-    return task.step(task.command_for_motion(motion, close)), 1
+def _command(
+    task: SimTask, motion: np.ndarray, close: bool | None, substeps: int, tolerance: float, render: bool = True
+) -> tuple:
+    return task.step(task.command_for_motion(motion, close), render=render), 1
 
 
 EXECUTORS: Registry[Callable[..., tuple]] = Registry("executor")

@@ -47,6 +47,7 @@ from lmls.evaluation.agreement import StepAgreement, phase_of, step_agreement, s
 from lmls.evaluation.config import EvalConfig
 from lmls.evaluation.executors import EXECUTORS
 from lmls.evaluation.goal_images import GoalImage, make_goal
+from lmls.evaluation.oracle import oracle_motion
 from lmls.evaluation.statistics import wilson_interval
 
 __all__ = [
@@ -142,6 +143,13 @@ class Execution:
     """Record every step (the controller's numbers, the motion, the hand and object positions)."""
     agreement: bool = False
     """Diagnostic: compare every step's choice with the task's scripted expert's (lmls.evaluation.agreement)."""
+    oracle_distance: int = 0
+    """Diagnostic: score this many candidates a step in the simulator instead of by d and F (lmls.evaluation.oracle;
+    0: off)."""
+
+
+_ORACLE_STREAM = 91
+"""Seeds the oracle's candidate draws apart from every other stream of an episode."""
 
 
 def run_episode(
@@ -172,6 +180,7 @@ def run_episode(
     solved: list[bool] = []
     started = time.perf_counter()
     agreement: list[StepAgreement] = []
+    oracle_rng = np.random.default_rng([seed % 2**32, _ORACLE_STREAM])
     for steps in range(1, max_steps + 1):  # steps is the episode length afterwards
         expert = task.expert_action() if execution.oracle_gripper or execution.agreement else None
         action = controller.act(step.image, goal)
@@ -183,18 +192,24 @@ def run_episode(
         if action.done:
             done = True
             break
-        if execution.agreement and not action.done:
-            phase = phase_of(step.info, bool(step.success))
-            agreement.append(
-                step_agreement(
-                    task.camera_pose(), action.motion, action.gripper_close, expert, task.expert_unit_m, phase
-                )
-            )
+        phase = phase_of(step.info, bool(step.success)) if execution.agreement else ""
         close = bool(expert[3] > 0) if execution.oracle_gripper else action.gripper_close
         if execution.gripper_steps and bool(close) != closed:  # a blocking grasp or release, hand held still
             step, simulated = task.actuate_gripper(bool(close), execution.gripper_steps)
             sim_steps += simulated
         closed = bool(close)
+        if execution.oracle_distance:  # the candidates scored by the simulator's reward instead of d and F
+
+            def candidate(motion: np.ndarray, close: bool | None = close) -> tuple:
+                return execute(task, motion, close, execution.substeps, execution.tolerance, render=False)
+
+            motion, _ = oracle_motion(task, controller, close, execution.oracle_distance, oracle_rng, candidate)
+            action = dataclasses.replace(action, motion=motion)
+        if execution.agreement:
+            camera = task.camera_pose()
+            agreement.append(
+                step_agreement(camera, action.motion, action.gripper_close, expert, task.expert_unit_m, phase)
+            )
         before = step.state
         step, simulated = execute(task, action.motion, close, execution.substeps, execution.tolerance)
         sim_steps += simulated
@@ -286,6 +301,7 @@ def _run_job(k: int) -> dict[str, object]:
         config.oracle_gripper,
         config.trace,
         config.agreement,
+        config.oracle_distance,
     )
     record = run_episode(
         _WORKER["task"],
@@ -403,6 +419,7 @@ def _run_episodes(config: EvalConfig, camera: SimCameraConfig, out: Path, mismat
         "goal_camera_offset_cm": _mean(records, "goal_camera_offset_cm"),
         "goal_camera_offset_deg": _mean(records, "goal_camera_offset_deg"),
         "oracle_gripper": config.oracle_gripper,
+        "oracle_distance": config.oracle_distance,
         **({"agreement": summarise([r["agreement"] for r in records])} if config.agreement else {}),
         "executor": config.executor,
         "gripper_steps": config.gripper_steps,

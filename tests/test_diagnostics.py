@@ -1,0 +1,120 @@
+"""Diagnostics of lmls eval: --agreement (the scripted expert's motion and gripper, by phase) and --oracle-distance."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from lmls import geometry
+from lmls.control.controller import Action
+from lmls.envs.metaworld_tasks import SimTask
+from lmls.envs.sim_camera import SimCameraConfig
+from lmls.envs.starts import episode_seed
+from lmls.evaluation.agreement import phase_of, step_agreement, summarise
+from lmls.evaluation.rollout import Execution, run_episode
+from test_protocol import ReplaysTheExpert
+
+
+class Contrary(ReplaysTheExpert):
+    """The expert's motion reversed, with the opposite gripper decision."""
+
+    def act(self, image: np.ndarray, goal_image: np.ndarray) -> Action:
+        action = super().act(image, goal_image)
+        flipped = geometry.make_transform(np.eye(3), -action.motion[:3, 3])
+        return Action(flipped, not action.gripper_close, False, {})
+
+
+def episode(controller_type: type, steps: int = 90) -> dict:
+    with SimTask("pick-place", SimCameraConfig(image_size=32)) as task:
+        execution = Execution("command", agreement=True)
+        return run_episode(task, controller_type(task), episode_seed(1000, 0), steps, execution=execution)
+
+
+def test_the_expert_agrees_with_itself_in_every_phase_and_its_reverse_does_not() -> None:
+    record = episode(ReplaysTheExpert)
+    summary = summarise([record["agreement"]])
+    assert {"approach", "grasp", "carry or turn", "solved"} <= set(summary)  # pick-place passes through each
+    for phase, stats in summary.items():
+        if stats["steps_with_angle"]:
+            assert stats["median_angle_deg"] < 1.0 and stats["within_45_deg"] == 1.0, (phase, stats)
+        assert stats["gripper_agreement"] == 1.0, (phase, stats)
+    assert sum(s["steps"] for s in summary.values()) == record["steps"] - record["stopped_by_controller"]
+    contrary = summarise([episode(Contrary, 20)["agreement"]])
+    assert contrary["approach"]["median_angle_deg"] > 179.0 and contrary["approach"]["gripper_agreement"] == 0.0
+
+
+def test_phases_come_from_meta_worlds_flags() -> None:
+    assert phase_of({"near_object": 0.0, "grasp_success": 0.0}, False) == "approach"
+    assert phase_of({"near_object": 1.0, "grasp_success": 0.0}, False) == "grasp"
+    assert phase_of({"near_object": 1.0, "grasp_success": 1.0}, False) == "carry or turn"
+    assert phase_of({"near_object": 1.0, "grasp_success": 1.0}, True) == "solved"
+    assert phase_of({}, False) == "all"
+
+
+def test_a_motion_without_direction_has_no_angle() -> None:
+    pose = np.eye(4)
+    still = step_agreement(pose, np.eye(4), True, np.array([0.5, 0, 0, 1.0]), 0.01, "approach")
+    assert still == ("approach", None, True)
+    right_angle = step_agreement(
+        pose, geometry.make_transform(np.eye(3), np.array([0, 0.01, 0])), None, np.array([1.0, 0, 0, -1]), 0.01, "x"
+    )
+    assert right_angle == ("x", 90.0, None)
+
+
+def test_a_snapshot_puts_the_simulation_back() -> None:
+    with SimTask("pick-place", SimCameraConfig(image_size=32)) as task:
+        task.reset(episode_seed(1000, 3))
+        for _ in range(5):
+            task.step(task.expert_action(), render=False)
+        saved = task.snapshot()
+        commands = [np.array([0.3, -0.2, -0.5, 1.0]), np.array([-0.1, 0.4, 0.2, 1.0]), np.array([0, 0, 0.6, -1.0])]
+        first = [task.step(c, render=False) for c in commands]
+        task.restore(saved)
+        again = [task.step(c, render=False) for c in commands]
+    for a, b in zip(first, again, strict=True):  # MuJoCo recomputes derived quantities: rounding apart
+        np.testing.assert_allclose(a.state, b.state, rtol=0, atol=1e-12)
+        assert a.reward == pytest.approx(b.reward, abs=1e-12) and a.success == b.success
+    assert not np.allclose(first[-1].state, saved[2], atol=1e-4)  # the steps moved the scene
+
+
+class Candidates:
+    """What the oracle needs of a controller: candidate motions (here translations along x and y)."""
+
+    def __init__(self) -> None:
+        self.candidates = [np.array(v) for v in ([0.01, 0, 0], [-0.01, 0, 0], [0, 0.01, 0], [0, -0.01, 0])]
+
+    def candidate_motion(self, index: int) -> np.ndarray:
+        return geometry.make_transform(np.eye(3), self.candidates[index])
+
+
+def test_the_oracle_executes_the_candidate_that_reaches_the_highest_reward() -> None:
+    from lmls.evaluation.executors import EXECUTORS
+    from lmls.evaluation.oracle import oracle_motion
+
+    servo = EXECUTORS.get("servo")
+    with SimTask("pick-place", SimCameraConfig(image_size=32)) as task:
+        task.reset(episode_seed(1000, 3))
+        controller = Candidates()
+        before = task.snapshot()
+
+        def run(motion: np.ndarray) -> tuple:
+            return servo(task, motion, False, 8, 0.002, render=False)
+
+        motion, reward = oracle_motion(task, controller, False, 4, np.random.default_rng(0), run)
+        rewards = []
+        for k in range(4):
+            task.restore(before)
+            rewards.append(run(controller.candidate_motion(k))[0].reward)
+        task.restore(before)
+    assert reward == max(rewards) and len(set(rewards)) > 1  # the candidates differ, and the best one won
+    assert np.array_equal(motion, controller.candidate_motion(int(np.argmax(rewards))))
+
+
+def test_the_oracle_needs_an_lmls_checkpoints_candidates() -> None:
+    from lmls.errors import ConfigError
+    from lmls.evaluation.oracle import oracle_motion
+
+    with SimTask("pick-place", SimCameraConfig(image_size=32)) as task:
+        task.reset(0)
+        with pytest.raises(ConfigError, match="needs a Meta-World task and an LMLS checkpoint"):
+            oracle_motion(task, object(), False, 4, np.random.default_rng(0), lambda m: None)
