@@ -177,12 +177,14 @@ def test_offline_planner_benchmark_scores_the_held_out_episode(checkpoint: Path)
 
     from lmls.data.dataset import EpisodeDataset
     from lmls.data.transitions import split_episodes
+    from lmls.evaluation.held_out import held_out_report
 
     path = Path(__file__).parents[1] / "benchmarks" / "bench_planner_offline.py"
     spec = importlib.util.spec_from_file_location("bench_planner_offline", path)
     bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
-    row = bench.measure(checkpoint)
+    spec.loader.exec_module(bench)  # the benchmark imports and names what it reports
+    assert bench.held_out_report is held_out_report
+    row = held_out_report(checkpoint)
     controller = LMLSController.from_pretrained(checkpoint)
     with EpisodeDataset(checkpoint.parent / "push", stride=2) as ds:
         _, (episode,) = split_episodes(ds.num_episodes, 0.1, 0)  # the run's one held-out episode
@@ -197,6 +199,9 @@ def test_offline_planner_benchmark_scores_the_held_out_episode(checkpoint: Path)
     assert row["next_cos"] == pytest.approx(float(cos(embedded[:-1], embedded[1:], dim=1).mean()), abs=1e-4)
     assert row["predicted_next_cos"] == pytest.approx(float(cos(predicted, embedded[1:], dim=1).mean()), abs=1e-4)
     assert 0 <= row["demo_rank_mean"] < 1 and row["cos_to_goal"][-1] == 1.0
+    curve = np.append((embedded[:-1] @ embedded[-1]).numpy(), 1.0)  # cos(i_t, i_g) with the last frame the goal
+    assert row["bumps"] == [pytest.approx(float(np.max(np.maximum.accumulate(curve) - curve)), abs=1e-3)]
+    assert row["cos_rises"] == pytest.approx(float(np.mean(np.diff(curve) > 0)))
     counts = {"open": int((labels == 0).sum()), "closed": int((labels == 1).sum())}
     phases = row["translation_agreement_by_phase"]
     assert {name: group["transitions"] for name, group in phases.items()} == {k: n for k, n in counts.items() if n}
@@ -499,3 +504,14 @@ def test_eval_oracle_distance_runs_and_is_recorded(checkpoint: Path, tmp_path: P
     assert info["oracle_distance"] == 4 and info["records"][0]["steps"] == 3
     with pytest.raises(ConfigError, match="oracle_distance must be >= 0"):
         EvalConfig(checkpoint=checkpoint, oracle_distance=-1)
+
+
+def test_eval_held_out_reports_the_runs_held_out_demonstrations(checkpoint: Path, tmp_path: Path, capsys) -> None:
+    from lmls.cli import main
+
+    out = tmp_path / "eval"
+    argv = ["eval", str(checkpoint), "--episodes", "1", "--max-steps", "2", "--videos", "0", "--held-out"]
+    assert main([*argv, "--out", str(out), "--no-progress"]) in (0, None)
+    row = json.loads((out / "eval_info.json").read_text())["held_out"]
+    assert row["held_out_episodes"] == 1 and len(row["bumps"]) == 1 and row["bump_mean"] >= 0
+    assert "held-out demonstrations (1): cos(i_t, i_g) rises at" in capsys.readouterr().out

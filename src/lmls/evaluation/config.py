@@ -81,6 +81,9 @@ class EvalConfig:
     """Diagnostic: at every visited state, the angle (degrees) between the chosen motion and the task's scripted
     expert's and whether their gripper decisions match, per phase (approach, grasp, carry or turn, solved)."""
 
+    held_out: bool = False
+    """Diagnostic: also score the run's held-out demonstrations offline (the learned distance along each, whether
+    it dips on the way, the planner's pick against the demonstrated action; lmls.evaluation.held_out)."""
     oracle_distance: int = 0
     """Diagnostic: at every step, score this many of the checkpoint's candidates by executing each in the
     simulator and reading Meta-World's shaped reward, instead of by d and F (0: off; LMLS checkpoints)."""

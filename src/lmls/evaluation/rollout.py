@@ -334,6 +334,10 @@ def evaluate(config: EvalConfig) -> EvalResult:
     out.parent.mkdir(parents=True, exist_ok=True)
     with written_whole(out) as staged:  # a failed or interrupted evaluation leaves no folder (or the old one)
         summary = _run_episodes(config, camera, staged, mismatch)
+        if config.held_out:
+            from lmls.evaluation.held_out import held_out_report
+
+            summary["held_out"] = held_out_report(checkpoint)
         (staged / "eval_info.json").write_text(json.dumps(summary, indent=2) + "\n")
     return EvalResult(
         out,
