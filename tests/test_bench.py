@@ -454,6 +454,23 @@ def test_runs_of_one_group_on_different_files_are_listed(tmp_path: Path) -> None
     assert "Inputs that differ" not in (tmp_path / "tables.md").read_text()
 
 
+def test_the_report_lists_each_runs_stop_test_and_its_val_counts(tmp_path: Path) -> None:
+    stop = {"rule": "val", "stop_distance": -0.93, "stop_patience": 5, "stop_rise": None}
+    stop |= {"val_success_end_without_stop": 25, "val_success_end_with_stop": 35, "val_episodes": 50}
+    runs = [
+        {"method": "lmls", "task": "push", "demos": 100, "representation": "pretrain", "seed": 0, "stop_rule": stop}
+    ]
+    runs.append({"method": "bc", "task": "push", "demos": 100, "representation": "pretrain", "seed": 0})
+    write_report(tmp_path, REPORT_BASE | {"suite": "table1", "finished_cells": 2, "runs": runs, "aggregates": []})
+    tables = (tmp_path / "tables.md").read_text()
+    assert "## Stop tests chosen on the val starts" in tables
+    test = "`--planner.stop-distance -0.93 --planner.stop-patience 5`"
+    row = f"| LMLS | push | 100 | pretrain | 0 | {test} | 25 / 35 of 50 |"
+    assert row in tables and "| BC | push | 100 | pretrain | 0 |" not in tables
+    write_report(tmp_path, REPORT_BASE | {"suite": "table1", "finished_cells": 1, "runs": runs[1:], "aggregates": []})
+    assert "Stop tests" not in (tmp_path / "tables.md").read_text()
+
+
 def test_two_invocations_filling_one_folder_keep_each_others_runs(tmp_path: Path, monkeypatch) -> None:
 
     monkeypatch.setattr(cell_stages, "dataset", lambda config, task, demos: tmp_path / task)

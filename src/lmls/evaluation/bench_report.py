@@ -296,6 +296,22 @@ _STOP_RULES = {
 }
 
 
+def _stop_tests(runs: list[dict]) -> list[str]:
+    """A table row per run whose stop test was chosen on val (bench --stop-rule val)."""
+    from lmls.control.stop_test import StopTest
+
+    rows = []
+    for run in sorted((r for r in runs if "stop_rule" in r), key=lambda r: (r["task"], r["method"], r["seed"])):
+        stop = run["stop_rule"]
+        test = StopTest.of_record(stop).options()
+        counts = (
+            f"{stop['val_success_end_without_stop']} / {stop['val_success_end_with_stop']} of {stop['val_episodes']}"
+        )
+        cell = f"{METHOD_NAMES.get(run['method'], run['method'])} | {run['task']} | {run['demos']}"
+        rows.append(f"| {cell} | {run['representation']} | {run['seed']} | `{test}` | {counts} |")
+    return rows
+
+
 def write_report(out: Path, record: dict) -> Path:
     """Writes tables.md and the PNGs for a results record; returns tables.md."""
     rows = record["aggregates"]
@@ -330,6 +346,19 @@ def write_report(out: Path, record: dict) -> Path:
             "method's seeds and, for both at once, the starts. 'better' or 'worse' only where it excludes zero.",
             "",
             *_comparisons(record["comparisons"]),
+            "",
+        ]
+    stops = _stop_tests(record.get("runs", []))
+    if stops:
+        lines += [
+            "## Stop tests chosen on the val starts",
+            "",
+            "Each run's stop test, chosen by `lmls stop-rule` on its own val-start evaluation without a stop, and "
+            "that evaluation's success_end without it and with it (optimistic: chosen there).",
+            "",
+            "| method | task | demos | trunk | seed | stop test | val success_end without / with |",
+            "|---|---|---|---|---|---|---|",
+            *stops,
             "",
         ]
     differing = differing_inputs(record.get("runs", []))
