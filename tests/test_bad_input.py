@@ -794,7 +794,7 @@ def test_the_corpus_covers_every_command() -> None:
     commands = {name.split(":")[0] for name in CASES}
     assert commands == {
         "collect", "import frames", "import official", "import lerobot", "inspect", "train", "eval", "bench",
-        "label", "sfm", "calibrate", "run", "pretrain",
+        "label", "sfm", "calibrate", "run", "pretrain", "stop-rule",
     }  # fmt: skip
     assert len(CASES) >= 60
 
