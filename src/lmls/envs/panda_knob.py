@@ -204,14 +204,20 @@ class KnobTask:
         return np.clip(np.r_[shift, 1.0 if gripper_close else -1.0, yaw], -1.0, 1.0)
 
     def move_camera(
-        self, motion_camera: np.ndarray, gripper_close: bool | None, substeps: int = 5, tolerance: float = 0.002
+        self,
+        motion_camera: np.ndarray,
+        gripper_close: bool | None,
+        substeps: int = 5,
+        tolerance: float = 0.002,
+        render: bool = True,
     ):
-        """Drives the wrist camera by `motion_camera` (rotation included) through IK; returns (step, set-points)."""
+        """Drives the wrist camera by `motion_camera` (rotation included) through IK; returns (step, set-points).
+        `render=False` leaves the step without an image."""
         flange = self.arm.flange_pose()
         target = geometry.compose(flange, geometry.camera_motion_to_robot_motion(motion_camera, self._hand_eye))
         self.arm.set_gripper(bool(gripper_close))
         sent = self._drive_flange(target)
-        return self._observe(), sent
+        return self._observe(render), sent
 
     def actuate_gripper(self, close: bool, steps: int):
         self.arm.set_gripper(close)
