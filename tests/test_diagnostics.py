@@ -34,6 +34,7 @@ def test_the_expert_agrees_with_itself_in_every_phase_and_its_reverse_does_not()
     record = episode(ReplaysTheExpert)
     summary = summarise([record["agreement"]])
     assert {"approach", "grasp", "carry or turn", "solved"} <= set(summary)  # pick-place passes through each
+    assert summary["start"]["steps"] == 1 and "all" not in summary
     for phase, stats in summary.items():
         if stats["steps_with_angle"]:
             assert stats["median_angle_deg"] < 1.0 and stats["within_45_deg"] == 1.0, (phase, stats)
@@ -48,7 +49,8 @@ def test_phases_come_from_meta_worlds_flags() -> None:
     assert phase_of({"near_object": 1.0, "grasp_success": 0.0}, False) == "grasp"
     assert phase_of({"near_object": 1.0, "grasp_success": 1.0}, False) == "carry or turn"
     assert phase_of({"near_object": 1.0, "grasp_success": 1.0}, True) == "solved"
-    assert phase_of({}, False) == "all"
+    assert phase_of({}, False) == "start"  # a reset's state: Meta-World reports no flags there
+    assert phase_of({"knob_error_deg": 30.0, "success": 0.0}, False) == "all"  # a task without them
 
 
 def test_a_motion_without_direction_has_no_angle() -> None:

@@ -10,7 +10,8 @@ read from Meta-World's flags:
 - carry or turn: holding or working it (grasp_success 1), the task not yet solved;
 - solved: the task is solved at this state (what follows is hold, release or undo).
 
-Tasks without those flags (the simulated Panda's knob) put every step in one phase, "all". The evaluation's
+The first step of an episode, whose state comes from a reset that reports no flags, is "start"; tasks
+without those flags (the simulated Panda's knob) put every other step in one phase, "all". The evaluation's
 `agreement` aggregates the steps of every episode per phase; a low angle with failed episodes says the
 motion is right and something else (the gripper, the stop) is not, and the reverse names the planner.
 """
@@ -21,7 +22,7 @@ import numpy as np
 
 __all__ = ["PHASES", "StepAgreement", "phase_of", "step_agreement", "summarise"]
 
-PHASES = ("approach", "grasp", "carry or turn", "solved", "all")
+PHASES = ("start", "approach", "grasp", "carry or turn", "solved", "all")
 
 _STILL_M = 1e-4
 """A translation shorter than this (metres, or expert units times the action scale) has no direction."""
@@ -34,6 +35,8 @@ def phase_of(info: dict, solved: bool) -> str:
     """The task's phase at a state with Meta-World's `info` flags."""
     if solved:
         return "solved"
+    if not info:
+        return "start"
     if "near_object" not in info or "grasp_success" not in info:
         return "all"
     if not info["near_object"] and not info["grasp_success"]:
