@@ -175,7 +175,7 @@ def run_episode(
     solved_at: int | None = None
     trace: list[dict[str, object]] = []
     # per controller step: d(i_t, i_g) of the image it acted on, and whether that state solves the task; the
-    # episode a stop rule d < lambda would have run is this one cut at its first such step (lmls.evaluation.stop_rule)
+    # episode any stop test would have run is this one cut where the test fires (lmls.evaluation.stop_rule)
     distances: list[float | None] = []
     solved: list[bool] = []
     started = time.perf_counter()
