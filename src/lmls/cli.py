@@ -13,7 +13,6 @@ import contextlib
 import errno
 import importlib
 import io
-import json
 import logging
 import os
 import sys
@@ -207,8 +206,8 @@ def _run_eval(config: Any) -> None:
         f"{100 * low:.0f}-{100 * high:.0f}%), {result.successes_any}/{result.episodes} at any step, "
         f"{result.seconds:.0f} s -> {result.out / 'eval_info.json'}"
     )
-    if config.held_out:
-        row = json.loads((result.out / "eval_info.json").read_text())["held_out"]
+    if result.held_out is not None:
+        row = result.held_out
         print(
             f"held-out demonstrations ({row['held_out_episodes']}): cos(i_t, i_g) rises at {row['cos_rises']:.0%} "
             f"of steps, dips by {row['bump_mean']:.3f} on the way (mean), curve {row['cos_to_goal']}; the "

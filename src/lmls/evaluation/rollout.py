@@ -75,6 +75,8 @@ class EvalResult:
     ci95: tuple[float, float]
     seconds: float
     controller: str
+    held_out: dict | None = None
+    """--held-out: the report on the run's held-out demonstrations (lmls.evaluation.held_out)."""
 
 
 def _camera_for(saved: dict) -> SimCameraConfig:
@@ -348,6 +350,7 @@ def evaluate(config: EvalConfig) -> EvalResult:
         tuple(summary["ci95"]),
         summary["seconds"],
         config.controller,
+        summary.get("held_out"),
     )
 
 

@@ -171,7 +171,7 @@ def candidate_tests(distances: np.ndarray, families: Sequence[str], thresholds: 
 
 
 def sweep_stop(
-    evaluations: Sequence[Evaluation], task: str, families: Sequence[str] = ("threshold",), thresholds: int = 100
+    evaluations: Sequence[Evaluation], task: str, families: Sequence[str] = FAMILIES, thresholds: int = 100
 ) -> StopSweep:
     """success_end of every evaluation under no stop and under each candidate test."""
     distances = np.array(
@@ -221,7 +221,7 @@ def run_stop_rule(config: StopRuleConfig) -> StopSweep:
 def sweep_table(sweep: StopSweep, rows: int = 8) -> list[str]:
     """Lines for the terminal: no stop, evenly spaced thresholds, the best test of each family, the choice."""
     rates = [sweep.rate(j) for j in range(len(sweep.tests))]
-    thresholds = [j for j, t in enumerate(sweep.tests) if t.distance is not None and t.patience is t.rise is None]
+    thresholds = [j for j, t in enumerate(sweep.tests) if _family(t) == "distance"]
     picks = {0, sweep.best}
     if thresholds:
         picks |= {thresholds[int(i)] for i in np.linspace(0, len(thresholds) - 1, min(rows, len(thresholds)))}
