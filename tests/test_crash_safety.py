@@ -4,7 +4,9 @@ old state and says so in one line.
 
 Each command is first run whole, watching its output folder, to find when it starts writing and when it ends; it
 is then run again and killed at points drawn at random (a fixed seed, so a failure can be repeated) inside that
-window. These are real processes (`python -m lmls ...`), so the tests are slow.
+window. A kill point is counted from the moment the killed run itself first writes, not from its start, so a run
+whose work before writing goes faster than the measured one is still killed while it writes. These are real
+processes (`python -m lmls ...`), so the tests are slow.
 """
 
 from __future__ import annotations
@@ -60,10 +62,15 @@ def write_window(argv: list[str], watch: Path) -> tuple[float, float]:
     return (first if first is not None else 0.0), end
 
 
-def killed_at(argv: list[str], seconds: float) -> int | None:
-    """Runs `argv` and sends SIGKILL `seconds` after its start; its exit code if it ended first, else None."""
+def killed_at(argv: list[str], seconds: float, watch: Path | None = None) -> int | None:
+    """Runs `argv` and sends SIGKILL `seconds` after its start, or, with `watch`, `seconds` after its first change
+    under `watch`; its exit code if it ended first, else None."""
+    before = _listing(watch) if watch is not None else None
     process = subprocess.Popen(list(map(str, argv)), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=_env())
     try:
+        if watch is not None:
+            while process.poll() is None and _listing(watch) == before:
+                time.sleep(0.005)
         process.wait(timeout=seconds)
         return process.returncode
     except subprocess.TimeoutExpired:
@@ -80,8 +87,9 @@ def _env() -> dict[str, str]:
 
 
 def kill_points(window: tuple[float, float]) -> list[float]:
+    """KILLS delays after the first write, drawn inside the measured write window."""
     first, end = window
-    return sorted(first + (end - first) * float(f) for f in RNG.uniform(0.05, 0.95, KILLS))
+    return sorted((end - first) * float(f) for f in RNG.uniform(0.05, 0.95, KILLS))
 
 
 def check_kills(argv: list[str], watch: Path, check: Callable[[int | None], None], reset: Callable[[], None]) -> None:
@@ -91,11 +99,11 @@ def check_kills(argv: list[str], watch: Path, check: Callable[[int | None], None
     reset()
     codes = []
     for point in kill_points(window):
-        codes.append(killed_at(argv, point))
+        codes.append(killed_at(argv, point, watch))
         try:
             check(codes[-1])
         except AssertionError as err:
-            raise AssertionError(f"killed {point:.2f} s after the start ({window=}): {err}") from None
+            raise AssertionError(f"killed {point:.2f} s after its first write ({window=}): {err}") from None
         reset()
     assert None in codes, f"no kill landed before the command ended ({window=}, exit codes {codes})"
 
@@ -205,10 +213,12 @@ def test_train_killed_anywhere_resumes_to_the_uninterrupted_weights(tmp_path: Pa
     landed = 0
     for k, point in enumerate(kill_points(window)):
         out = tmp_path / f"killed-{k}"
-        landed += killed_at(train_argv(dataset, out, method), point) is None  # a faster run may end before
+        landed += killed_at(train_argv(dataset, out, method), point, tmp_path) is None  # a faster run may end before
         if (out / "checkpoints" / "last").exists() and method == "lmls":
             load_checkpoint(out)  # what was left loads
-        assert killed_at(train_argv(dataset, out, method), 600) == 0, f"the run killed at {point:.2f} s did not resume"
+        assert killed_at(train_argv(dataset, out, method), 600) == 0, (
+            f"the run killed {point:.2f} s into its writes did not resume"
+        )
         resumed = load_file(out / "checkpoints" / "last" / "model.safetensors")
         assert resumed.keys() == final.keys()
         for key in final:
@@ -321,7 +331,7 @@ def test_bench_killed_anywhere_resumes_to_the_uninterrupted_results(tmp_path: Pa
     window = write_window(argv("straight"), tmp_path)
     killed = 0
     for point in kill_points(window):
-        killed += killed_at(argv("killed"), point) is None
+        killed += killed_at(argv("killed"), point, tmp_path) is None
         results = tmp_path / "killed" / "results" / "results.json"
         if results.exists():
             json.loads(results.read_text())  # whatever is there is whole
