@@ -208,6 +208,22 @@ def test_offline_planner_benchmark_scores_the_held_out_episode(checkpoint: Path)
     unit = torch.nn.functional.normalize
     chance = float((unit(actions[:, :3], dim=1) @ unit(controller.candidates[:, :3], dim=1).T).mean())
     assert row["translation_agreement_chance"] == pytest.approx(chance, abs=1e-5)
+    rollout = row["rollout"]  # F composed along the demonstrated actions, recomputed here by plain loops
+    assert rollout["1"]["predicted_cos"] == pytest.approx(row["predicted_next_cos"], abs=1e-4)
+    with torch.no_grad():
+        for k in (2, 3):
+            windows = len(frames) - k
+            twice = []
+            for t in range(windows):
+                state = embedded[t : t + 1]
+                for step in range(k):
+                    state = controller.model.dynamics(state, actions[t + step : t + step + 1])
+                twice.append(float(state[0] @ embedded[t + k]))
+            assert rollout[str(k)]["windows"] == windows
+            assert rollout[str(k)]["predicted_cos"] == pytest.approx(float(np.mean(twice)), abs=1e-4)
+            current = float(np.mean([float(embedded[t] @ embedded[t + k]) for t in range(windows)]))
+            assert rollout[str(k)]["current_cos"] == pytest.approx(current, abs=1e-4)
+            assert 0 <= rollout[str(k)]["sequence_rank"] <= 1
 
 
 def test_distance_only_planner_names_a_missing_dataset(checkpoint: Path, tmp_path: Path) -> None:
@@ -514,4 +530,6 @@ def test_eval_held_out_reports_the_runs_held_out_demonstrations(checkpoint: Path
     assert main([*argv, "--out", str(out), "--no-progress"]) in (0, None)
     row = json.loads((out / "eval_info.json").read_text())["held_out"]
     assert row["held_out_episodes"] == 1 and len(row["bumps"]) == 1 and row["bump_mean"] >= 0
-    assert "held-out demonstrations (1): cos(i_t, i_g) rises at" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "held-out demonstrations (1): cos(i_t, i_g) rises at" in printed
+    assert f"1 steps {row['rollout']['1']['predicted_cos']:.2f} (i_t's" in printed

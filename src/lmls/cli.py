@@ -214,6 +214,11 @@ def _run_eval(config: Any) -> None:
             f"planner's pick agrees with the demonstrated translation at cosine {row['translation_agreement_mean']:.2f}"
             f" (a random candidate {row['translation_agreement_chance']:.2f})"
         )
+        rollout = "; ".join(
+            f"{k} steps {v['predicted_cos']:.2f} (i_t's {v['current_cos']:.2f}, sequence rank {v['sequence_rank']:.2f})"
+            for k, v in row["rollout"].items()
+        )
+        print(f"F rolled out along the demonstrated actions, cosine to the real embedding: {rollout}")
 
 
 def _run_stop_rule(config: Any) -> None:

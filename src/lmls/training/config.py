@@ -181,7 +181,9 @@ class LossConfig:
     distance_weight: float = 1.0
     """lambda_d, weight of the InfoNCE distance loss (paper: 1)."""
     dynamics_weight: float = 1.0
-    """lambda_F, weight of the dynamics MSE (paper: 1; 0 is the no-dynamics ablation's training)."""
+    """lambda_F, weight of the dynamics MSE (paper: 1; 0 is the no-dynamics ablation's training). The MSE is
+    torch's MSELoss, as in the authors' code: the mean over the batch and over the embedding's D dimensions, so
+    lambda_F = D (128) weights the per-sample squared distance ||F(i_t, a_t) - i_{t+1}||^2."""
     temperature: float = 1.0
     """tau dividing the cosine logits (paper and the authors' code: 1, raw cosines)."""
     chunk: int | None = None
