@@ -83,24 +83,34 @@ def test_planner_picks_the_candidate_whose_prediction_is_closest(checkpoint: Pat
     assert stopping.act(image, goal).done and len(stopping.candidates) == 8
 
 
-def test_multi_step_planner_rolls_sequences_through_dynamics(checkpoint: Path) -> None:
-    controller = LMLSController.from_pretrained(checkpoint, PlannerConfig(horizon=3, sequences=64))
+@pytest.mark.parametrize("cost", ["sum", "final"])
+def test_multi_step_planner_rolls_sequences_through_dynamics(checkpoint: Path, cost: str) -> None:
+    controller = LMLSController.from_pretrained(checkpoint, PlannerConfig(horizon=3, sequences=64, horizon_cost=cost))
     image, goal_image = (np.random.default_rng(k).integers(0, 255, (32, 32, 3), dtype=np.uint8) for k in (1, 2))
     embedding, _ = controller.encode(image)
     goal = controller.goal_embedding(goal_image)
     state = controller._rng.get_state()
     first, predicted = controller.plan(embedding, goal)
-    # Redo the rollout by hand with the same sequences: pairwise F, three steps, distance at the end.
+    # Redo the rollout by hand with the same sequences: pairwise F, three steps, the distance of every state.
     controller._rng.set_state(state)
     choices = torch.randint(0, len(controller.candidates), (64, 3), generator=controller._rng)
     z = embedding.expand(64, -1)
+    distances = []
     with torch.no_grad():
         for step in range(3):
             z = controller.model.dynamics(z, controller.candidates[choices[:, step]])
-    distances = -(z @ goal[0])
-    best = int(torch.argmin(distances))
+            distances.append(-(z @ goal[0]))
+    scores = torch.stack(distances).sum(0) if cost == "sum" else distances[-1]
+    best = int(torch.argmin(scores))
     assert first == int(choices[best, 0])
-    assert predicted == pytest.approx(float(distances[best]), abs=1e-5)
+    assert predicted == pytest.approx(float(distances[-1][best]), abs=1e-5)  # at the plan's end
+    if cost == "sum":  # the two costs pick different sequences here, so the test tells them apart
+        assert best != int(torch.argmin(distances[-1]))
+
+
+def test_horizon_cost_is_sum_or_final() -> None:
+    with pytest.raises(ConfigError, match="horizon_cost must be sum or final"):
+        PlannerConfig(horizon=3, horizon_cost="mean")
 
 
 def test_planner_can_search_a_user_grid(checkpoint: Path) -> None:

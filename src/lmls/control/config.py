@@ -35,6 +35,10 @@ class PlannerConfig:
     through F and executes the first action of the sequence whose final prediction is nearest the goal."""
     sequences: int = 1024
     """Random candidate sequences scored per step when horizon > 1."""
+    horizon_cost: str = "sum"
+    """How a sequence is scored when horizon > 1: sum (the distance to the goal of every state it predicts, as
+    shooting MPC does, so its first action must itself approach the goal) or final (its last predicted state
+    only: a sequence's order barely matters, so the executed first action is barely chosen)."""
     optimize_encoder: bool = True
     """Trace and freeze the trunk for inference on CPU (folds batch norm into the convolutions)."""
     grid: int | None = None
@@ -48,6 +52,8 @@ class PlannerConfig:
     def __post_init__(self) -> None:
         if self.candidates is not None and self.candidates < 1:
             raise ConfigError(f"candidates must be >= 1, got {self.candidates}")
+        if self.horizon_cost not in ("sum", "final"):
+            raise ConfigError(f"horizon_cost must be sum or final, got {self.horizon_cost!r}")
         if self.horizon < 1 or self.sequences < 1:
             raise ConfigError(f"horizon and sequences must be >= 1, got {self.horizon} and {self.sequences}")
         if self.grid is not None and self.grid < 2:

@@ -2,6 +2,7 @@
 
     C_g(i) = d(i, i_g) = -cos(i, i_g)
     a*_t = argmin over candidates a_1..a_N of C_g(F(i_t, a))
+    (horizon H > 1: the first action of the random sequence a_1..a_H minimising sum_k C_g(F^k(i_t, a_1..a_k)))
     stop when C_g(i_t) < lambda (or by `lmls.control.stop_test`'s tests on the episode's own distances);
     close the gripper when G(i_t) > threshold
 
@@ -118,7 +119,7 @@ class LMLSController:
 
     @torch.no_grad()
     def plan(self, embedding: torch.Tensor, goal: torch.Tensor) -> tuple[int, float]:
-        """(index of the candidate to execute, its predicted distance to the goal)."""
+        """(index of the candidate to execute, the distance to the goal its plan predicts at the plan's end)."""
         if self.config.horizon == 1:
             scores = self.scores(embedding, goal)
             best = int(torch.argmin(scores))
@@ -126,11 +127,13 @@ class LMLSController:
         count, steps = self.config.sequences, self.config.horizon
         choices = torch.randint(0, len(self.candidates), (count, steps), generator=self._rng).to(self.device)
         state = embedding.expand(count, -1)
+        total = torch.zeros(count, device=self.device)
         for step in range(steps):  # z_{k+1} = F(z_k, a_k), all sequences at once
             state = self.model.dynamics.forward_features(state, self._candidate_features[choices[:, step]])
-        scores = -(state @ goal[0])  # (S,)
-        best = int(torch.argmin(scores))
-        return int(choices[best, 0]), float(scores[best])
+            final = -(state @ goal[0])  # (S,)
+            total += final
+        best = int(torch.argmin(total if self.config.horizon_cost == "sum" else final))
+        return int(choices[best, 0]), float(final[best])
 
     def candidate_motion(self, index: int) -> np.ndarray:
         """(4, 4) camera-frame motion of candidate `index`."""

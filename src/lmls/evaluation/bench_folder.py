@@ -35,7 +35,12 @@ _PER_CELL = (
 """EvalConfig fields a cell sets itself or that only change what is reported; the rest are the protocol."""
 
 
-_ADDED_SETTINGS = {"planner.stop_patience": None, "planner.stop_rise": None, "oracle_distance": 0}
+_ADDED_SETTINGS = {
+    "planner.stop_patience": None,
+    "planner.stop_rise": None,
+    "oracle_distance": 0,
+    "planner.horizon_cost": "sum",  # the protocol's horizon is 1, where sum and final are the same plan
+}
 """lmls eval settings added within this protocol version -> the value that does what evaluations did before
 them. At that value they are left out of the protocol, so earlier evaluations and folders stay valid."""
 
