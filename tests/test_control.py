@@ -234,6 +234,9 @@ def test_offline_planner_benchmark_scores_the_held_out_episode(checkpoint: Path)
             current = float(np.mean([float(embedded[t] @ embedded[t + k]) for t in range(windows)]))
             assert rollout[str(k)]["current_cos"] == pytest.approx(current, abs=1e-4)
             assert 0 <= rollout[str(k)]["sequence_rank"] <= 1
+            assert all(-1 <= v <= 1 for v in rollout[str(k)]["plan_agreement"].values())
+    one = rollout["1"]["plan_agreement"]
+    assert one["sum"] == one["final"]  # one step: the two costs are the same
 
 
 def test_distance_only_planner_names_a_missing_dataset(checkpoint: Path, tmp_path: Path) -> None:

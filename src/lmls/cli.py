@@ -215,7 +215,8 @@ def _run_eval(config: Any) -> None:
             f" (a random candidate {row['translation_agreement_chance']:.2f})"
         )
         rollout = "; ".join(
-            f"{k} steps {v['predicted_cos']:.2f} (i_t's {v['current_cos']:.2f}, sequence rank {v['sequence_rank']:.2f})"
+            f"{k} steps {v['predicted_cos']:.2f} (i_t's {v['current_cos']:.2f}, sequence rank {v['sequence_rank']:.2f}"
+            f", planned first action against the demonstrated one {v['plan_agreement']['sum']:.2f})"
             for k, v in row["rollout"].items()
         )
         print(f"F rolled out along the demonstrated actions, cosine to the real embedding: {rollout}")

@@ -17,7 +17,10 @@ held out for validation, with each episode's last frame as the goal image (as in
 - rollout, per horizon k (1, 2, 3, 5): F applied k times along the demonstrated actions, its mean cosine to the
   real i_{t+k} (predicted_cos) beside i_t's (current_cos), and sequence_rank: the share of random k-step
   candidate sequences, rolled out the same way, that F places nearer the real i_{t+k} than the demonstrated
-  sequence (0: F picks the sequence that happened; 0.5: chance). This is what the horizon > 1 planner relies on.
+  sequence (0: F picks the sequence that happened; 0.5: chance), and plan_agreement: the cosine between the
+  demonstrated translation and the first action of the random sequence the horizon-k planner would execute
+  (the episode's last frame the goal), by its sum and by its final cost (`--horizon-cost`). This is what the
+  horizon > 1 planner relies on.
 
 High agreement on the demonstrations with low closed-loop success says the failure is off the demonstrated
 states; a distance that dips on the way says a greedy planner must first move away from the goal.
@@ -69,7 +72,7 @@ def held_out_report(checkpoint: Path) -> dict[str, object]:
             rises.append(float(np.mean(np.diff(curve) > 0)))
             bumps.append(float(np.max(np.maximum.accumulate(curve) - curve)))
             curves.append(np.interp(np.linspace(0, 1, 6), np.linspace(0, 1, len(curve)), curve))
-        rollout = _rollout(model.dynamics, index.episode, now, after, actions, candidate_features)
+        rollout = _rollout(model.dynamics, index.episode, now, after, actions, candidates, candidate_features)
     return {
         "checkpoint": str(checkpoint),
         "dataset": str(run["dataset"]),
@@ -88,42 +91,6 @@ def held_out_report(checkpoint: Path) -> dict[str, object]:
         "next_cos": next_cos,
         "rollout": rollout,
     }
-
-
-def _rollout(dynamics, episodes, now, after, actions, candidate_features, horizons=(1, 2, 3, 5), sequences=256):
-    """The `rollout` entry: F composed k times along each demonstrated k-step window (module docstring)."""
-    import torch
-
-    generator = torch.Generator().manual_seed(0)
-    action_features = dynamics.action_features(actions)
-    report = {}
-    for k in horizons:
-        predicted_cos, current_cos, ranks = [], [], []
-        for episode in np.unique(episodes):
-            rows = np.flatnonzero(episodes == episode)
-            window = np.arange(max(len(rows) - k + 1, 0))
-            if not len(window):
-                continue
-            starts = rows[window]
-            state = now[starts]
-            drawn = torch.randint(0, len(candidate_features), (len(starts), sequences, k), generator=generator)
-            rolled = now[starts][:, None, :].expand(-1, sequences, -1)
-            for step in range(k):
-                state = dynamics.forward_features(state, action_features[rows[window + step]])
-                rolled = dynamics.forward_features(rolled, candidate_features[drawn[:, :, step]])
-            real = after[rows[window + k - 1]]
-            truth = (state * real).sum(1)
-            predicted_cos += truth.tolist()
-            current_cos += (now[starts] * real).sum(1).tolist()
-            ranks += (torch.einsum("bsd,bd->bs", rolled, real) > truth[:, None]).float().mean(1).tolist()
-        if predicted_cos:
-            report[str(k)] = {
-                "windows": len(predicted_cos),
-                "predicted_cos": float(np.mean(predicted_cos)),
-                "current_cos": float(np.mean(current_cos)),
-                "sequence_rank": float(np.mean(ranks)),
-            }
-    return report
 
 
 def _by_phase(agreement: np.ndarray, phases: np.ndarray) -> dict[str, dict[str, float]]:
@@ -156,3 +123,49 @@ def end_states(records: list[dict]) -> dict[str, dict[str, float]]:
         }
         for name, group in sorted(groups.items())
     }
+
+
+def _rollout(dynamics, episodes, now, after, actions, candidates, candidate_features, horizons=(1, 2, 3, 5),
+             sequences=256):  # fmt: skip
+    """The `rollout` entry: F composed k times along each demonstrated k-step window (module docstring)."""
+    import torch
+
+    generator = torch.Generator().manual_seed(0)
+    action_features = dynamics.action_features(actions)
+    unit = torch.nn.functional.normalize
+    report = {}
+    for k in horizons:
+        predicted_cos, current_cos, ranks, agree = [], [], [], {"sum": [], "final": []}
+        for episode in np.unique(episodes):
+            rows = np.flatnonzero(episodes == episode)
+            window = np.arange(max(len(rows) - k + 1, 0))
+            if not len(window):
+                continue
+            starts = rows[window]
+            goal = after[rows[-1]]  # the episode's last frame
+            state = now[starts]
+            drawn = torch.randint(0, len(candidate_features), (len(starts), sequences, k), generator=generator)
+            rolled = now[starts][:, None, :].expand(-1, sequences, -1)
+            total = torch.zeros(len(starts), sequences)
+            for step in range(k):
+                state = dynamics.forward_features(state, action_features[rows[window + step]])
+                rolled = dynamics.forward_features(rolled, candidate_features[drawn[:, :, step]])
+                total -= rolled @ goal
+            real = after[rows[window + k - 1]]
+            truth = (state * real).sum(1)
+            predicted_cos += truth.tolist()
+            current_cos += (now[starts] * real).sum(1).tolist()
+            ranks += (torch.einsum("bsd,bd->bs", rolled, real) > truth[:, None]).float().mean(1).tolist()
+            demonstrated = unit(actions[starts, :3], dim=1)
+            for cost, scores in (("sum", total), ("final", -(rolled @ goal))):
+                first = drawn[torch.arange(len(starts)), scores.argmin(1), 0]
+                agree[cost] += (unit(candidates[first, :3], dim=1) * demonstrated).sum(1).tolist()
+        if predicted_cos:
+            report[str(k)] = {
+                "windows": len(predicted_cos),
+                "predicted_cos": float(np.mean(predicted_cos)),
+                "current_cos": float(np.mean(current_cos)),
+                "sequence_rank": float(np.mean(ranks)),
+                "plan_agreement": {cost: float(np.mean(values)) for cost, values in agree.items()},
+            }
+    return report
