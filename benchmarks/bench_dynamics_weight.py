@@ -1,0 +1,137 @@
+"""LMLS's dynamics-loss weight and the planner's horizon, on the val starts.
+
+    python benchmarks/bench_dynamics_weight.py runs/bench/runs/pick-place-100-128px-tilt15-lmls-s{0,1,2}-* \
+        --task pick-place --weights 1 128 --horizons 1 3 --out results/dynamics_weight.json
+
+Each RUN is an LMLS training run (a bench run folder). For every lambda_F in --weights other than the run's own,
+the run is trained again from its own config.json with only `loss.dynamics_weight` changed (same data, trunk,
+seed and epochs) into --work. Every run at every weight is then evaluated with `lmls eval` at every horizon in
+--horizons (horizon > 1 with each --horizon-costs), on the val starts with independent goals, without a stop.
+Per cell the JSON holds each run's success_end and success_any, the success_end of the stop test `lmls stop-rule`
+chooses on that same evaluation (optimistic: chosen and counted on the same episodes), each run's held-out
+diagnostics (`lmls eval --held-out`: F rolled out along held-out demonstrations), the commands and the machine.
+Folders already in --work are reused, so an interrupted run resumes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shlex
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+
+def lmls(args: list[str], log: Path) -> None:
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with log.open("a") as handle:
+        handle.write(f"$ lmls {shlex.join(args)}\n")
+        handle.flush()
+        done = subprocess.run([sys.executable, "-m", "lmls", *args], stdout=handle, stderr=subprocess.STDOUT)
+    if done.returncode != 0:
+        raise SystemExit(f"lmls {shlex.join(args)} failed with exit {done.returncode}; see {log}")
+
+
+def retrained(run: Path, weight: float, work: Path) -> Path:
+    """`run` trained again with lambda_F = `weight` (the run itself where that is its own weight)."""
+    from lmls.config_io import flat_config
+    from lmls.evaluation.stages import train_stage
+    from lmls.training.config import LMLSConfig
+
+    saved = json.loads((run / "config.json").read_text())["config"]
+    if float(saved["loss"]["dynamics_weight"]) == weight:
+        return run
+    values: dict = {}
+
+    def leaves(tree: dict) -> None:
+        for key, value in tree.items():
+            leaves(value) if isinstance(value, dict) else values.__setitem__(key, value)
+
+    leaves(saved)
+    out = work / f"{run.name}-dyn{weight:g}"
+    config = flat_config(LMLSConfig, **(values | {"dynamics_weight": weight, "out": str(out)}))
+    train_stage(config)
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("runs", nargs="+", type=Path, help="LMLS run folders (one per training seed)")
+    parser.add_argument("--weights", nargs="+", type=float, default=[1.0, 128.0], help="lambda_F values")
+    parser.add_argument("--horizons", nargs="+", type=int, default=[1, 3], help="planner horizons, steps")
+    parser.add_argument("--horizon-costs", nargs="+", default=["sum"], help="sum and/or final, for horizon > 1")
+    parser.add_argument("--task", required=True, help="the simulated task the runs are evaluated on (lmls eval --task)")
+    parser.add_argument("--episodes", type=int, default=50)
+    parser.add_argument("--max-steps", type=int, default=150)
+    parser.add_argument("--workers", type=int, default=2, help="evaluation processes")
+    parser.add_argument("--work", type=Path, default=Path("runs/dynamics_weight"), help="runs and evaluations")
+    parser.add_argument("--out", type=Path, default=Path("results/dynamics_weight.json"))
+    args = parser.parse_args()
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    from lmls.evaluation.held_out import held_out_report
+    from lmls.evaluation.statistics import seed_interval
+    from lmls.evaluation.stop_rule import StopRuleConfig, run_stop_rule
+
+    started = time.perf_counter()
+    cells: dict[tuple, dict] = {}
+    diagnostics = []
+    for run in args.runs:
+        task = args.task
+        for weight in args.weights:
+            trained = retrained(run, weight, args.work)
+            checkpoint = trained / "checkpoints" / "best"
+            row = held_out_report(checkpoint)
+            diagnostics.append({"run": str(run), "dynamics_weight": weight, "rollout": row["rollout"],
+                                "demo_rank_mean": row["demo_rank_mean"]})  # fmt: skip
+            for horizon in args.horizons:
+                for cost in args.horizon_costs if horizon > 1 else ["sum"]:
+                    name = f"{run.name}-dyn{weight:g}-h{horizon}" + (f"-{cost}" if horizon > 1 else "")
+                    out = args.work / "evals" / name
+                    evaluate = [str(checkpoint), "--task", task, "--split", "val", "--goal", "independent"]
+                    evaluate += ["--episodes", str(args.episodes), "--max-steps", str(args.max_steps)]
+                    evaluate += ["--horizon", str(horizon), "--horizon-cost", cost, "--workers", str(args.workers)]
+                    evaluate += ["--videos", "0", "--out", str(out), "--no-progress"]
+                    if not (out / "eval_info.json").is_file():
+                        lmls(["eval", *evaluate], args.work / "logs" / f"{run.name}.log")
+                    info = json.loads((out / "eval_info.json").read_text())
+                    sweep = run_stop_rule(StopRuleConfig(evaluations=[out]))
+                    cell = cells.setdefault((weight, horizon, cost), {"runs": []})
+                    cell["runs"].append({
+                        "run": str(trained), "eval_dir": str(out), "command": "lmls " + shlex.join(info["argv"]),
+                        "success_end": info["successes"], "success_any": info["successes_any"],
+                        "stop_chosen": sweep.chosen.options(),
+                        "success_end_with_stop": int(sweep.successes[sweep.best][0]),
+                    })  # fmt: skip
+                    print(
+                        f"{name}: {info['successes']}/{info['episodes']} end, {info['successes_any']} any", flush=True
+                    )
+    rows = []
+    for (weight, horizon, cost), cell in cells.items():
+        row = {"dynamics_weight": weight, "horizon": horizon, "horizon_cost": cost, "episodes": args.episodes}
+        for key in ("success_end", "success_any", "success_end_with_stop"):
+            counts = [r[key] for r in cell["runs"]]
+            interval = seed_interval(counts, [args.episodes] * len(counts))
+            row[key] = {"per_seed": counts, "rate": interval.estimate, "ci95": interval.as_list()}
+        rows.append(row | {"runs": cell["runs"]})
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    result = {
+        "benchmark": "dynamics_weight",
+        "split": "val",
+        "goal": "independent",
+        "success_rule": "success_end",
+        "max_steps": args.max_steps,
+        "machine": {"platform": platform.platform(), "cpus": os.cpu_count()},
+        "wall_seconds": time.perf_counter() - started,
+        "rows": rows,
+        "held_out": diagnostics,
+    }
+    args.out.write_text(json.dumps(result, indent=2) + "\n")
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
