@@ -25,6 +25,8 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 
 def lmls(args: list[str], log: Path) -> None:
     log.parent.mkdir(parents=True, exist_ok=True)
@@ -73,7 +75,7 @@ def main() -> None:
     args = parser.parse_args()
     os.environ.setdefault("MUJOCO_GL", "egl")
     from lmls.evaluation.held_out import held_out_report
-    from lmls.evaluation.statistics import seed_interval
+    from lmls.evaluation.statistics import paired_difference, seed_interval
     from lmls.evaluation.stop_rule import StopRuleConfig, run_stop_rule
 
     started = time.perf_counter()
@@ -100,6 +102,10 @@ def main() -> None:
                     info = json.loads((out / "eval_info.json").read_text())
                     sweep = run_stop_rule(StopRuleConfig(evaluations=[out]))
                     cell = cells.setdefault((weight, horizon, cost), {"runs": []})
+                    records = info["records"]
+                    cell.setdefault("outcomes", {"success_end": [], "success_any": []})
+                    for key in ("success_end", "success_any"):
+                        cell["outcomes"][key].append([int(r[key]) for r in records])
                     cell["runs"].append({
                         "run": str(trained), "eval_dir": str(out), "command": "lmls " + shlex.join(info["argv"]),
                         "success_end": info["successes"], "success_any": info["successes_any"],
@@ -116,6 +122,13 @@ def main() -> None:
             counts = [r[key] for r in cell["runs"]]
             interval = seed_interval(counts, [args.episodes] * len(counts))
             row[key] = {"per_seed": counts, "rate": interval.estimate, "ci95": interval.as_list()}
+        reference = cells.get((args.weights[0], horizon, cost))
+        if reference is not None and weight != args.weights[0]:  # paired: the same val starts and goals
+            row["paired_against_dynamics_weight"] = args.weights[0]
+            for key in ("success_end", "success_any"):
+                a, b = np.array(cell["outcomes"][key]), np.array(reference["outcomes"][key])
+                difference = paired_difference(a, b)
+                row[f"paired_{key}"] = {"difference": difference.estimate, "ci95": difference.as_list()}
         rows.append(row | {"runs": cell["runs"]})
     args.out.parent.mkdir(parents=True, exist_ok=True)
     result = {
