@@ -20,22 +20,12 @@ import json
 import os
 import platform
 import shlex
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-
-def lmls(args: list[str], log: Path) -> None:
-    log.parent.mkdir(parents=True, exist_ok=True)
-    with log.open("a") as handle:
-        handle.write(f"$ lmls {shlex.join(args)}\n")
-        handle.flush()
-        done = subprocess.run([sys.executable, "-m", "lmls", *args], stdout=handle, stderr=subprocess.STDOUT)
-    if done.returncode != 0:
-        raise SystemExit(f"lmls {shlex.join(args)} failed with exit {done.returncode}; see {log}")
+from bench_levers import lmls  # a sibling script: python puts its folder on the path
 
 
 def retrained(run: Path, weight: float, work: Path) -> Path:
