@@ -32,7 +32,7 @@ class PlannerConfig:
     """Seed of the candidate subsample."""
     horizon: int = 1
     """Steps planned ahead: 1 is the paper's greedy planner; > 1 rolls random candidate sequences out
-    through F and executes the first action of the sequence whose final prediction is nearest the goal."""
+    through F and executes the first action of the sequence that horizon_cost scores best."""
     sequences: int = 1024
     """Random candidate sequences scored per step when horizon > 1."""
     horizon_cost: str = "sum"
