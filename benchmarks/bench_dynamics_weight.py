@@ -39,9 +39,12 @@ def retrained(run: Path, weight: float, work: Path) -> Path:
         return run
     values: dict = {}
 
-    def leaves(tree: dict) -> None:
+    def leaves(tree: dict) -> None:  # flat_config takes the leaf names the CLI's flags use
         for key, value in tree.items():
-            leaves(value) if isinstance(value, dict) else values.__setitem__(key, value)
+            if isinstance(value, dict):
+                leaves(value)
+            else:
+                values[key] = value
 
     leaves(saved)
     out = work / f"{run.name}-dyn{weight:g}"
@@ -72,7 +75,6 @@ def main() -> None:
     cells: dict[tuple, dict] = {}
     diagnostics = []
     for run in args.runs:
-        task = args.task
         for weight in args.weights:
             trained = retrained(run, weight, args.work)
             checkpoint = trained / "checkpoints" / "best"
@@ -83,7 +85,7 @@ def main() -> None:
                 for cost in args.horizon_costs if horizon > 1 else ["sum"]:
                     name = f"{run.name}-dyn{weight:g}-h{horizon}" + (f"-{cost}" if horizon > 1 else "")
                     out = args.work / "evals" / name
-                    evaluate = [str(checkpoint), "--task", task, "--split", "val", "--goal", "independent"]
+                    evaluate = [str(checkpoint), "--task", args.task, "--split", "val", "--goal", "independent"]
                     evaluate += ["--episodes", str(args.episodes), "--max-steps", str(args.max_steps)]
                     evaluate += ["--horizon", str(horizon), "--horizon-cost", cost, "--workers", str(args.workers)]
                     evaluate += ["--videos", "0", "--out", str(out), "--no-progress"]
