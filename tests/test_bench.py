@@ -247,6 +247,29 @@ def test_a_folder_made_before_stop_rule_existed_holds_runs_without_a_stop(tmp_pa
     assert json.loads((out / "bench_config.json").read_text())["stop_rule"] == "none"
 
 
+def test_an_approach_offset_corrects_the_cells_own_demonstrations_not_the_trunks(tmp_path: Path, monkeypatch) -> None:
+    collected = []
+    monkeypatch.setattr("lmls.evaluation.stages.collect_stage", lambda c: collected.append(c) or c.out)
+    monkeypatch.setattr("lmls.evaluation.stages.pretrain_stage", lambda c: None)
+    config = resolve(BenchConfig("table1", out=tmp_path / "results", work=tmp_path / "work", approach_offset=1.5))
+    own = cell_stages.dataset(config, "pick-place", 100)
+    cell_stages.trunk(config, Cell("lmls", "pick-place", 100, "pretrain", 0))
+    assert own.name == "pick-place-100-128px-tilt15-offset1.5cm" and collected[0].approach_offset == 1.5
+    assert {c.approach_offset for c in collected[1:]} == {0.0} and len(collected) == 1 + 3  # the other tasks
+    assert all("offset" not in c.out.name for c in collected[1:])
+    plain = resolve(BenchConfig("table1", out=tmp_path / "results", work=tmp_path / "work"))
+    assert cell_stages.dataset(plain, "pick-place", 100).name == "pick-place-100-128px-tilt15"
+    out = tmp_path / "old"
+    out.mkdir()
+    old = {"protocol_version": PROTOCOL_VERSION} | {k: v for k, v in _identity(plain).items() if k != "approach_offset"}
+    (out / "bench_config.json").write_text(json.dumps(old))
+    _check_folder(out, plain)  # a folder that predates the option holds the experts' own demonstrations
+    with pytest.raises(ConfigError, match=r"approach_offset=0.0 \(now 1.5\)"):
+        _check_folder(out, config)
+    with pytest.raises(ConfigError, match=r"approach_offset must be in \[0, 10\] cm"):
+        BenchConfig("table1", approach_offset=-1.0)
+
+
 def test_sides_count_the_way_round_and_whether_it_was_the_goal_experts() -> None:
     records = [
         {"object_x_range": [-0.15, 0.01], "expert": "left"},  # left, as the goal's expert went

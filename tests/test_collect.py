@@ -16,7 +16,7 @@ from lmls.data.inspect import digest
 from lmls.envs.metaworld_tasks import TASKS, SimTask, make_sim_task
 from lmls.envs.sim_camera import SimCameraConfig, TableTexture
 from lmls.envs.starts import episode_seed
-from lmls.errors import SourceError, UnknownNameError
+from lmls.errors import ConfigError, SourceError, UnknownNameError
 from lmls.sources.collect import CollectConfig, collect, record_episode
 
 
@@ -190,3 +190,64 @@ def test_a_run_ends_settle_steps_after_it_is_solved_with_the_expert_finished() -
     assert [end.over(solved) for _ in range(3)] == [False, False, True] and end.solved_at == 3
     plain = SettleAfterSolved(SimpleNamespace(expert=object()), settle_steps=0)  # no finished(): done once solved
     assert plain.over(solved) and plain.solved_at == 1
+
+
+def _expert_run(task: SimTask, seed: int, steps: int) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """(observations, commands) of the task's expert from `seed` for `steps` steps, without rendering."""
+    task.reset(seed)
+    observations, commands = [], []
+    for _ in range(steps):
+        observations.append(task._state.copy())
+        commands.append(task.expert_action())
+        task.step(commands[-1], render=False)
+    return observations, commands
+
+
+def test_an_approach_offset_of_zero_is_the_expert_itself() -> None:
+    with SimTask("pick-place", SimCameraConfig(image_size=32)) as task:
+        _, plain = _expert_run(task, 5, 60)
+        task.offset_approach(0.0)
+        _, wrapped = _expert_run(task, 5, 60)
+        assert task.expert.dropped_at is not None  # the approach ended (and changed nothing)
+    np.testing.assert_array_equal(np.stack(wrapped), np.stack(plain))
+
+
+def test_an_approach_offset_aims_beside_the_object_then_recovers_onto_it() -> None:
+    radius = 0.03
+    with SimTask("pick-place", SimCameraConfig(image_size=32)) as task:
+        task.offset_approach(radius)
+        wrapper, policy = task.expert, task.expert.expert
+        observations, commands = _expert_run(task, 7, 150)
+        offset, dropped = wrapper.offset.copy(), wrapper.dropped_at
+        assert dropped is not None and 0 < dropped < 150
+        assert 0.005 < np.linalg.norm(offset) <= radius and offset[2] == 0.0
+        for k, (obs, command) in enumerate(zip(observations, commands, strict=True)):
+            seen = obs.copy()
+            if k < dropped:
+                seen[4:7] += offset  # during the approach the expert is shown the displaced puck
+            np.testing.assert_array_equal(command, np.clip(policy.get_action(seen), -1, 1), err_msg=f"step {k}")
+        # The approach really ended beside the puck: the hand is nearer the displaced puck than the true one.
+        hand, puck = observations[dropped][:3], observations[dropped][4:7]
+        assert np.linalg.norm(hand[:2] - (puck[:2] + offset[:2])) < np.linalg.norm(hand[:2] - puck[:2])
+        task.reset(7)
+        assert np.array_equal(task.expert.offset, offset)  # drawn from the reset's seed
+        task.reset(8)
+        assert not np.array_equal(task.expert.offset, offset)
+
+
+def test_collect_with_an_approach_offset_records_each_correction(tmp_path: Path) -> None:
+    config = dataclasses.replace(push_config(tmp_path / "pp"), task="pick-place", approach_offset=2.0)
+    result = collect(config)
+    ds = EpisodeDataset(result.root)
+    for episode in range(ds.num_episodes):
+        info = ds.episode_info(episode)
+        assert np.linalg.norm(info["approach_offset_m"]) <= 0.02 and info["approach_dropped_at_step"] > 0
+        assert ds.success(episode)
+    record = json.loads((result.root / "meta" / "lmls_config.json").read_text())
+    assert record["config"]["approach_offset"] == 2.0
+
+
+@pytest.mark.parametrize(("task", "offset", "message"), [("knob", 1.0, "Meta-World task"), ("push", 11.0, "[0, 10]")])
+def test_an_approach_offset_outside_meta_world_or_its_range_is_refused(task: str, offset: float, message: str) -> None:
+    with pytest.raises(ConfigError, match=message.replace("[", r"\[").replace("]", r"\]")):
+        CollectConfig(task=task, approach_offset=offset)

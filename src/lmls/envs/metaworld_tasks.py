@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from lmls import geometry
+from lmls.envs.approach_offset import ApproachOffset
 from lmls.envs.carry_expert import CarryExpert, CorrectingExpert
 from lmls.envs.expert_run import run_expert
 from lmls.envs.obstacle_push import ObstacleExpert, centre_the_wall
@@ -313,6 +314,12 @@ class SimTask:
         if self.spec.expert_names:
             self.expert_name = self.spec.expert_names[k % len(self.experts)]
         return self.expert_name
+
+    def offset_approach(self, radius: float) -> None:
+        """Makes every expert of the task demonstrate a correction (`ApproachOffset`): its approach aimed up to
+        `radius` metres beside the object, then its recovery onto it."""
+        self.experts = [ApproachOffset(expert, radius) for expert in self.experts]
+        self.expert = self.experts[0]
 
     def expert_action(self) -> np.ndarray:
         """The scripted expert's action [dx, dy, dz, grip] for the current state."""

@@ -95,6 +95,10 @@ class BenchConfig:
     tilt: float = 15.0
     """Wrist camera pitched forward, degrees, in every cell's demonstrations and evaluation (0: Meta-World's
     almost straight-down view)."""
+    approach_offset: float = 0.0
+    """Corrective demonstrations in every cell's own data, cm (lmls collect --approach-offset; the trunks'
+    pre-training data keeps the experts' own): the expert aims up to this far beside the object, then recovers
+    onto it. 0: the experts' own demonstrations."""
     stride: int = 2
     """Frame sub-sampling for every method."""
     pool_grid: int = 4
@@ -162,6 +166,8 @@ class BenchConfig:
     def __post_init__(self) -> None:
         SUITES.get(self.suite)
         self.split, self.goal, self.goal_offset = check_protocol(self.split, self.goal, self.goal_offset)
+        if not 0.0 <= self.approach_offset <= 10.0:
+            raise ConfigError(f"approach_offset must be in [0, 10] cm, got {self.approach_offset}")
         if self.stop_rule not in STOP_RULES:
             raise ConfigError(f"stop_rule must be one of {', '.join(STOP_RULES)}, got {self.stop_rule!r}")
         if self.representation not in ("pretrain", "random", "file"):

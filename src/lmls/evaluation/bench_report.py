@@ -325,7 +325,13 @@ def write_report(out: Path, record: dict) -> Path:
         f"{record['wall_seconds'] / 60:.1f} min wall, peak memory {record['peak_rss_mb']:.0f} MiB. "
         f"Trunk: {config['representation']}, frozen, {config['image_size']} px demos, pool grid {config['pool_grid']}, "
         f"stride {config['stride']}; the paper's push runs on {config.get('push_task', 'push')}, the wrist camera "
-        f"pitched {config.get('tilt', 0.0):g} degrees forward; each group's training seeds (the seeds column) "
+        f"pitched {config.get('tilt', 0.0):g} degrees forward"
+        + (
+            f", demonstrations aimed up to {config['approach_offset']:g} cm beside the object, then corrected"
+            if config.get("approach_offset")
+            else ""
+        )
+        + f"; each group's training seeds (the seeds column) "
         f"x {config['episodes']} evaluation episodes on the {config.get('split', 'val')} starts with "
         f"{config.get('goal', 'replica')} goal images (the same for every method), max {config['max_steps']} steps"
         f"{_STOP_RULES[config.get('stop_rule', 'none')]}. "

@@ -44,7 +44,9 @@ def sim_task(config: BenchConfig, task: str) -> str:
     return config.push_task if task == "push" else task
 
 
-def dataset(bench: Bench, task: str, demos: int) -> Path:
+def dataset(bench: Bench, task: str, demos: int, corrective: bool = True) -> Path:
+    """The demonstrations of `task` (collected, or reused when complete); `corrective`: with the bench's
+    --approach-offset (a cell's own data), else the experts' own (a trunk's pre-training data)."""
     from lmls.envs.metaworld_tasks import TASKS
     from lmls.envs.sim_camera import SimCameraConfig
     from lmls.evaluation.stages import collect_stage
@@ -53,12 +55,21 @@ def dataset(bench: Bench, task: str, demos: int) -> Path:
     config, size = bench.config, bench.budget.image_size
     task = sim_task(config, task)
     revision = TASKS.get(task).revision
+    offset = config.approach_offset if corrective else 0.0
     tag = _tilt_tag(config) + (f"-r{revision}" if revision else "")  # a new revision of the experts: new data
+    tag += f"-offset{offset:g}cm" if offset else ""
     out = config.work / "data" / f"{task}-{demos}-{size}px{tag}"
     camera = SimCameraConfig(image_size=size, tilt=config.tilt)
-    return collect_stage(
-        CollectConfig(task=task, episodes=demos, out=out, camera=camera, overwrite=True, progress=config.progress)
+    collect = CollectConfig(
+        task=task,
+        episodes=demos,
+        out=out,
+        camera=camera,
+        approach_offset=offset,
+        overwrite=True,
+        progress=config.progress,
     )
+    return collect_stage(collect)
 
 
 def trunk(bench: Bench, cell: Cell) -> tuple[TrunkWeights, Path | None]:
@@ -75,7 +86,7 @@ def trunk(bench: Bench, cell: Cell) -> tuple[TrunkWeights, Path | None]:
     name = "+".join(others) + f"-{budget.pretrain_demos}demos-{budget.pretrain_steps}steps-{budget.image_size}px"
     out = config.work / "trunks" / (name + _tilt_tag(config))
     if not (out / "trunk.safetensors").is_file():
-        datasets = [dataset(bench, task, budget.pretrain_demos) for task in others]
+        datasets = [dataset(bench, task, budget.pretrain_demos, corrective=False) for task in others]
         pretrain_stage(
             PretrainConfig(
                 datasets=datasets,

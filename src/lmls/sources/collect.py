@@ -5,7 +5,9 @@ the expert until the task is solved (and the expert says it is finished, for exp
 that end with a move of their own), then `settle_steps` more, so the last frame (the
 goal image) shows the finished task. With `action_noise`, Gaussian noise is
 added to the expert's motion command and the camera poses record the motion that
-was actually executed; the gripper label stays the expert's command.
+was actually executed; the gripper label stays the expert's command. With
+`approach_offset`, any Meta-World expert demonstrates a correction: its approach aims
+beside the object and it then recovers onto it (`lmls.envs.approach_offset`).
 """
 
 from __future__ import annotations
@@ -52,6 +54,10 @@ class CollectConfig:
     # Demonstrations
     action_noise: float = 0.0
     """Std of Gaussian noise added to the expert's xyz command, Meta-World units (1 = 1 cm per step)."""
+    approach_offset: float = 0.0
+    """Corrective demonstrations, cm (0: off): the expert aims its approach at a point up to this far from the
+    object in the plane (drawn per episode), and once it has descended, or would close the gripper, it sees the
+    true object and recovers onto it. Any Meta-World task; push-correct is push's own form (1.5 cm)."""
     max_steps: int | None = None
     """Steps before an attempt is cut off and counted as failed (None: the task's default)."""
     settle_steps: int = 5
@@ -76,6 +82,13 @@ class CollectConfig:
             raise ConfigError(f"episodes must be >= 1, got {self.episodes}")
         if self.action_noise < 0:
             raise ConfigError(f"action_noise must be >= 0, got {self.action_noise}")
+        if not 0.0 <= self.approach_offset <= 10.0:
+            raise ConfigError(f"approach_offset must be in [0, 10] cm, got {self.approach_offset}")
+        if self.approach_offset > 0 and TASKS.get(self.task).kind != "metaworld":
+            raise ConfigError(
+                f"approach_offset needs a Meta-World task (its observation holds the object's position); "
+                f"{self.task} is a {TASKS.get(self.task).kind} task"
+            )
         evaluation = {seed: split.value for split, seed in SPLIT_SEEDS.items()}
         if self.seed in evaluation:
             raise ConfigError(
@@ -168,6 +181,8 @@ def collect(config: CollectConfig) -> CollectResult:
 
     start = time.perf_counter()
     with make_sim_task(config.task, config.camera) as task:
+        if config.approach_offset > 0:
+            task.offset_approach(config.approach_offset / 100.0)
         max_steps = config.max_steps or task.spec.max_steps
         source = {
             "kind": task.spec.kind,
@@ -198,6 +213,9 @@ def collect(config: CollectConfig) -> CollectResult:
                 episode = record_episode(task, seed, max_steps, config.settle_steps, config.action_noise, noise_rng)
                 episode.info["attempt"] = attempt
                 episode.info["expert"] = expert
+                if config.approach_offset > 0:  # this episode's correction: how far off it aimed, when it recovered
+                    episode.info["approach_offset_m"] = task.expert.offset[:2].round(5).tolist()
+                    episode.info["approach_dropped_at_step"] = task.expert.dropped_at
                 if episode.success or config.keep_failures:
                     writer.add_episode(episode)
                     kept += 1
