@@ -251,3 +251,20 @@ def test_collect_with_an_approach_offset_records_each_correction(tmp_path: Path)
 def test_an_approach_offset_outside_meta_world_or_its_range_is_refused(task: str, offset: float, message: str) -> None:
     with pytest.raises(ConfigError, match=message.replace("[", r"\[").replace("]", r"\]")):
         CollectConfig(task=task, approach_offset=offset)
+
+
+def test_a_collection_whose_encoder_stalls_starts_over_and_gives_the_same_dataset(
+    push_dataset: tuple[Path, object], tmp_path: Path, monkeypatch: pytest.MonkeyPatch, caplog
+) -> None:
+    from test_dataset import _stall_at
+
+    out, _ = push_dataset
+    release = _stall_at(monkeypatch, frame=20)  # the first collection's encoder deadlocks mid-episode
+    try:
+        with caplog.at_level("WARNING", logger="lmls.sources.collect"):
+            again = collect(push_config(tmp_path / "again"))
+    finally:
+        release.set()
+    assert any("collecting again from the first episode (try 2 of 3)" in r.getMessage() for r in caplog.records)
+    assert digest(again.root) == digest(out)  # the same frames, poses and states, byte for byte
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["again"]  # nothing of the abandoned try is left

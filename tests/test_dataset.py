@@ -5,6 +5,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import shutil
+import threading
+import time
 from collections.abc import Callable
 from pathlib import Path
 
@@ -299,3 +301,41 @@ def test_a_lerobot_dataset_without_poses_is_pointed_at_import(dataset_root: Path
     fmt.write_json(copy / fmt.INFO_PATH, info)
     with pytest.raises(DatasetError, match="lmls import lerobot"):
         EpisodeDataset(copy)
+
+
+def _stall_at(monkeypatch: pytest.MonkeyPatch, frame: int, times: int = 1) -> threading.Event:
+    """Makes the next `times` encoders block forever (a deadlocked encoder) on their `frame`-th frame; returns
+    the event that releases them (set it when the test ends)."""
+    from lmls.data import video
+
+    release, stalled, real = threading.Event(), [], video.VideoEncoder._encode
+
+    def encode(self: video.VideoEncoder, image: np.ndarray | None) -> None:
+        if image is not None and self.frames_written == frame and len(stalled) < times and self not in stalled:
+            stalled.append(self)
+            release.wait()
+            return
+        real(self, image)
+
+    monkeypatch.setattr(video.VideoEncoder, "_encode", encode)
+    monkeypatch.setattr(video, "ENCODER_STALL_S", 0.5)
+    return release
+
+
+def test_a_stalled_encoder_raises_instead_of_hanging_and_nothing_is_left(
+    tmp_path: Path, episodes: list[Episode], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from lmls.data.video import EncoderStalled
+
+    release = _stall_at(monkeypatch, frame=3)
+    out = tmp_path / "ds"
+    started = time.perf_counter()
+    try:
+        with pytest.raises(EncoderStalled, match="made no progress for 0.5 s"):
+            write_dataset(out, episodes)
+    finally:
+        release.set()
+    assert time.perf_counter() - started < 10  # given up on after the limit, not waited for
+    assert not out.exists() and list(tmp_path.iterdir()) == []  # the partial dataset is gone
+    write_dataset(out, episodes)  # a new encoder after an abandoned one works
+    assert EpisodeDataset(out).num_episodes == len(episodes)

@@ -9,7 +9,9 @@ Several episodes share one file; each episode is a [from, to) timestamp range.
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator
+import queue
+import threading
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path
@@ -18,7 +20,15 @@ import numpy as np
 
 from lmls.errors import ConfigError, DatasetError
 
-__all__ = ["VideoEncoder", "VideoReader", "VideoSettings", "decode_frames", "probe_video"]
+__all__ = [
+    "ENCODER_STALL_S",
+    "EncoderStalled",
+    "VideoEncoder",
+    "VideoReader",
+    "VideoSettings",
+    "decode_frames",
+    "probe_video",
+]
 
 os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1 prints its banner to stderr unless told not to
 
@@ -54,8 +64,59 @@ class VideoSettings:
         return {"libsvtav1": "av1", "libaom-av1": "av1", "libx264": "h264"}.get(self.codec, self.codec)
 
 
+ENCODER_STALL_S = 120.0
+"""Seconds one frame's encoding (or the final flush) may take before the encoder is given up on. SVT-AV1 can
+deadlock, every one of its threads waiting and no CPU used; without a limit the command would hang forever.
+A frame takes milliseconds, so the limit is only ever reached by a stalled encoder."""
+
+
+class EncoderStalled(DatasetError):
+    """A video encoder made no progress for ENCODER_STALL_S; it was abandoned (its file is incomplete)."""
+
+
+class _Done(threading.Event):
+    result: object = None
+    error: BaseException | None = None
+
+
+class _EncoderThread:
+    """Runs one encoder's calls on a thread of its own, so that a call that never returns (a deadlocked
+    encoder) can be given up on while the caller goes on; the abandoned thread is a daemon and dies with the
+    process."""
+
+    def __init__(self, name: str) -> None:
+        self._jobs: queue.SimpleQueue = queue.SimpleQueue()
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while (job := self._jobs.get()) is not None:
+            work, done = job
+            try:
+                done.result = work()
+            except BaseException as err:  # handed to the caller, who raises it
+                done.error = err
+            done.set()
+
+    def call(self, work: Callable[[], object], timeout: float) -> object:
+        """`work()`'s result (or its exception); TimeoutError when it has not returned within `timeout` s."""
+        done = _Done()
+        self._jobs.put((work, done))
+        if not done.wait(timeout):
+            raise TimeoutError
+        if done.error is not None:
+            raise done.error
+        return done.result
+
+    def stop(self) -> None:
+        self._jobs.put(None)
+
+
 class VideoEncoder:
-    """Appends RGB uint8 frames of one size to an MP4 file at a constant frame rate."""
+    """Appends RGB uint8 frames of one size to an MP4 file at a constant frame rate.
+
+    The encoder runs on a thread of its own: a frame (or the final flush) that takes longer than
+    ENCODER_STALL_S raises EncoderStalled and the encoder is abandoned, rather than the command hanging."""
 
     def __init__(self, path: Path, fps: int, width: int, height: int, settings: VideoSettings) -> None:
         import av
@@ -87,35 +148,65 @@ class VideoEncoder:
         elif settings.codec == "libx264":
             options["preset"] = "veryfast"
         self._stream.options = options
+        self._codec = settings.codec
+        self._thread = _EncoderThread(f"encode {self.path.name}")
+
+    def _call(self, work: Callable[[], object]) -> object:
+        try:
+            return self._thread.call(work, ENCODER_STALL_S)
+        except TimeoutError:
+            self._container = None  # abandoned with its thread: never flushed or closed
+            self._file.close()
+            raise EncoderStalled(
+                f"{self.path}: the {self._codec} encoder made no progress for {ENCODER_STALL_S:g} s (SVT-AV1 can "
+                "deadlock with all its threads waiting); it was abandoned and its file is incomplete"
+            ) from None
 
     def write(self, frame: np.ndarray) -> None:
         """Encodes one (H, W, 3) uint8 RGB frame."""
-        import av
-
         if frame.shape != (self.height, self.width, 3) or frame.dtype != np.uint8:
             raise DatasetError(
                 f"{self.path}: frames must be ({self.height}, {self.width}, 3) uint8, got {frame.shape} {frame.dtype}"
             )
-        video_frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(frame), format="rgb24")
-        video_frame.pts = self.frames_written
-        for packet in self._stream.encode(video_frame):
-            self.bytes_written += packet.size
-            self._container.mux(packet)
+        if self._container is None:
+            raise DatasetError(f"{self.path}: the encoder is closed")
+        frame = np.ascontiguousarray(frame)
+        self._call(lambda: self._encode(frame))
         self.frames_written += 1
 
-    def close(self) -> None:
-        """Flushes the encoder and closes the file."""
-        if self._container is None:
-            return
-        container, self._container = self._container, None
+    def _encode(self, frame: np.ndarray | None) -> None:
+        """Runs on the encoder's thread: encodes `frame` (None: flushes) and muxes what the encoder gives back."""
+        import av
+
+        if frame is None:
+            packets = self._stream.encode()
+        else:
+            video_frame = av.VideoFrame.from_ndarray(frame, format="rgb24")
+            video_frame.pts = self.frames_written
+            packets = self._stream.encode(video_frame)
+        for packet in packets:
+            self.bytes_written += packet.size
+            self._container.mux(packet)
+
+    def _finish(self) -> None:
         try:
-            for packet in self._stream.encode():
-                container.mux(packet)
+            self._encode(None)
         finally:
             try:
-                container.close()
+                self._container.close()
             finally:
                 self._file.close()
+
+    def close(self) -> None:
+        """Flushes the encoder and closes the file (an abandoned encoder's file is left as it is)."""
+        if self._container is None:
+            self._thread.stop()
+            return
+        try:
+            self._call(self._finish)
+        finally:
+            self._container = None
+            self._thread.stop()
 
     def __enter__(self) -> VideoEncoder:
         return self

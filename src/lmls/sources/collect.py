@@ -21,7 +21,7 @@ import numpy as np
 
 from lmls.config_io import config_record, config_to_dict
 from lmls.data.episode import Episode
-from lmls.data.video import VideoSettings
+from lmls.data.video import EncoderStalled, VideoSettings
 from lmls.data.writer import DatasetWriter
 from lmls.envs.expert_run import SettleAfterSolved, noisy_command
 from lmls.envs.metaworld_tasks import TASKS, SimTask, make_sim_task
@@ -175,11 +175,28 @@ def record_episode(
     )
 
 
+ENCODER_TRIES = 3
+"""Collections started over when the video encoder stalls (`EncoderStalled`): the episodes are drawn from their
+seeds, so a new collection is the same dataset."""
+
+
 def collect(config: CollectConfig) -> CollectResult:
-    """Records `config.episodes` episodes and writes them as one dataset."""
+    """Records `config.episodes` episodes and writes them as one dataset (started over from the first episode,
+    up to ENCODER_TRIES times in all, if the video encoder stalls)."""
+    start = time.perf_counter()
+    for attempt in range(1, ENCODER_TRIES + 1):
+        try:
+            return _collect(config, start)
+        except EncoderStalled as err:
+            if attempt == ENCODER_TRIES:
+                raise
+            log.warning("%s; collecting again from the first episode (try %d of %d)", err, attempt + 1, ENCODER_TRIES)
+    raise AssertionError("unreachable")
+
+
+def _collect(config: CollectConfig, start: float) -> CollectResult:
     from tqdm import tqdm
 
-    start = time.perf_counter()
     with make_sim_task(config.task, config.camera) as task:
         if config.approach_offset > 0:
             task.offset_approach(config.approach_offset / 100.0)
