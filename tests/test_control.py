@@ -309,6 +309,33 @@ def test_eval_trace_records_every_step(checkpoint: Path, tmp_path: Path) -> None
     assert "trace" not in json.loads((tmp_path / "plain" / "eval_info.json").read_text())["records"][0]
 
 
+def test_eval_info_carries_lerobots_keys_read_as_lerobot_reads_them(checkpoint: Path, tmp_path: Path) -> None:
+    config = EvalConfig(checkpoint=checkpoint, episodes=3, max_steps=4, videos=2, progress=False, trace=True)
+    evaluate(dataclasses.replace(config, out=tmp_path / "eval"))
+    info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
+    records = info["records"]
+    for record, episode in zip(records, info["per_episode"], strict=True):  # lerobot-eval's per-episode keys
+        rewards = [t["reward"] for t in record["trace"]]  # each controller step's Meta-World reward
+        assert episode == {
+            "episode_ix": record["episode"],
+            "sum_reward": pytest.approx(sum(rewards)),
+            "max_reward": max(rewards),
+            "success": record["success_any"],  # LeRobot's success: solved at some step
+            "seed": record["seed"],
+        }
+        assert record["sum_reward"] == episode["sum_reward"] and len(rewards) == record["steps"]
+    aggregated = info["aggregated"]
+    assert aggregated["pc_success"] == pytest.approx(100 * info["successes_any"] / 3)
+    assert aggregated["n_episodes"] == 3 and aggregated["n_success"] == info["successes_any"]
+    low, high = wilson_interval(info["successes_any"], 3)
+    assert aggregated["pc_success_ci95"] == pytest.approx([100 * low, 100 * high])
+    assert aggregated["avg_sum_reward"] == pytest.approx(np.mean([e["sum_reward"] for e in info["per_episode"]]))
+    assert aggregated["avg_max_reward"] == pytest.approx(np.mean([e["max_reward"] for e in info["per_episode"]]))
+    assert 0 < aggregated["eval_ep_s"] == pytest.approx(aggregated["eval_s"] / 3)
+    assert info["video_paths"] == [str(tmp_path / "eval" / f"rollout-00{k}.mp4") for k in range(2)]
+    assert all(Path(p).stat().st_size > 0 for p in info["video_paths"])  # the paths hold the videos, once moved
+
+
 def test_camera_motion_becomes_the_hand_command() -> None:
     from lmls.envs.metaworld_tasks import SimTask
 

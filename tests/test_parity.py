@@ -342,19 +342,30 @@ def run_record(run: Path) -> dict[str, Any]:
     return {"checkpoints": checkpoints, "metrics": metrics}
 
 
-EVAL_DROPPED = ("command", "lmls_version", "created", "argv", "config_type", "config", "seconds")
-"""eval_info.json's entries left out: the config record (time, argv, paths, the echoed settings) and wall time."""
+EVAL_DROPPED = ("command", "lmls_version", "created", "argv", "config_type", "config", "seconds", "video_paths")
+"""eval_info.json's entries left out: the config record (time, argv, paths, the echoed settings), wall time and
+the videos' paths."""
+EVAL_TIMES = ("eval_s", "eval_ep_s")
+"""The wall times in eval_info.json's LeRobot-shaped `aggregated`, left out too."""
 
 
 def eval_record(out: Path) -> dict[str, Any]:
     """The deterministic part of eval_info.json: the summary and every episode's record and per-step trace."""
     info = json.loads((out / "eval_info.json").read_text())
     summary = {k: v for k, v in info.items() if k not in EVAL_DROPPED and k != "records"}
+    summary["aggregated"] = {k: v for k, v in summary["aggregated"].items() if k not in EVAL_TIMES}
     records = [{k: v for k, v in r.items() if k != "seconds"} for r in info["records"]]
     return _plain({**summary, "records": records})
 
 
 # --- comparison ------------------------------------------------------------------------------------------------
+
+
+NEWER_THAN_FIXTURE = frozenset({"sum_reward", "max_reward", "reward", "per_episode", "aggregated"})
+"""Keys lmls writes that the fixture's machine has not recorded yet (the episodes' Meta-World rewards and the
+LeRobot-shaped summary of them): where the fixture lacks them they are not compared, and regenerating the fixture
+on its machine records them. Values computed on another machine cannot be added by hand: they would differ from
+that machine's in the last bits, which its bit-exact check compares."""
 
 
 def _close(actual: float, expected: float, rtol: float, atol: float) -> bool:
@@ -369,7 +380,7 @@ def differences(actual: Any, expected: Any, exact: bool, where: str = "") -> lis
         out = []
         for key in sorted(expected.keys() - actual.keys()):
             out.append(f"{where}/{key}: missing (expected {expected[key]!r:.80})")
-        for key in sorted(actual.keys() - expected.keys()):
+        for key in sorted(actual.keys() - expected.keys() - NEWER_THAN_FIXTURE):
             out.append(f"{where}/{key}: not in the fixture (got {actual[key]!r:.80})")
         for key in sorted(expected.keys() & actual.keys()):
             out += differences(actual[key], expected[key], exact, f"{where}/{key}")

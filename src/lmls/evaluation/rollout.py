@@ -183,6 +183,7 @@ def run_episode(
     started = time.perf_counter()
     agreement: list[StepAgreement] = []
     oracle_rng = np.random.default_rng([seed % 2**32, _ORACLE_STREAM])
+    rewards: list[float] = []  # Meta-World's dense reward of the state each controller step ends in
     for steps in range(1, max_steps + 1):  # steps is the episode length afterwards
         expert = task.expert_action() if execution.oracle_gripper or execution.agreement else None
         action = controller.act(step.image, goal)
@@ -215,8 +216,9 @@ def run_episode(
         before = step.state
         step, simulated = execute(task, action.motion, close, execution.substeps, execution.tolerance)
         sim_steps += simulated
+        rewards.append(float(step.reward))
         if execution.trace:
-            trace.append(_trace_step(steps, action, bool(close), before, step.state))
+            trace.append(_trace_step(steps, action, bool(close), before, step.state, rewards[-1]))
         object_x.append(float(step.state[4]))
         success = success or step.success_any
         solved_at = solved_at or (steps if step.success_any else None)
@@ -230,6 +232,8 @@ def run_episode(
         "steps": steps,
         "sim_steps": sim_steps,
         "final_distance": distance,
+        "sum_reward": float(sum(rewards)),
+        "max_reward": max(rewards, default=0.0),
         "stopped_by_controller": done,
         "distance_trace": distances,
         "solved_trace": solved,
@@ -244,7 +248,9 @@ def run_episode(
     }
 
 
-def _trace_step(index: int, action: Action, close: bool, before: np.ndarray, after: np.ndarray) -> dict[str, object]:
+def _trace_step(
+    index: int, action: Action, close: bool, before: np.ndarray, after: np.ndarray, reward: float
+) -> dict[str, object]:
     """One step of an episode's trace: what the controller reported and did, and where hand and object went."""
     numbers = {k: float(v) for k, v in action.info.items() if isinstance(v, int | float | np.floating)}
     return {
@@ -255,6 +261,7 @@ def _trace_step(index: int, action: Action, close: bool, before: np.ndarray, aft
         "hand_before": [round(float(v), 4) for v in before[:3]],  # Meta-World's state: hand xyz first,
         "hand_after": [round(float(v), 4) for v in after[:3]],
         "object_after": [round(float(v), 4) for v in after[4:7]],  # then the gripper opening, then the object
+        "reward": reward,  # Meta-World's dense reward of the state the step ended in
     }
 
 
@@ -335,7 +342,7 @@ def evaluate(config: EvalConfig) -> EvalResult:
         log.warning("%s", mismatch)
     out.parent.mkdir(parents=True, exist_ok=True)
     with written_whole(out) as staged:  # a failed or interrupted evaluation leaves no folder (or the old one)
-        summary = _run_episodes(config, camera, staged, mismatch)
+        summary = _run_episodes(config, camera, staged, mismatch, out)
         if config.held_out:
             from lmls.evaluation.held_out import held_out_report
 
@@ -354,8 +361,9 @@ def evaluate(config: EvalConfig) -> EvalResult:
     )
 
 
-def _run_episodes(config: EvalConfig, camera: SimCameraConfig, out: Path, mismatch: str | None) -> dict:
-    """Runs the evaluation's episodes (videos into `out`) and returns eval_info.json's contents."""
+def _run_episodes(config: EvalConfig, camera: SimCameraConfig, out: Path, mismatch: str | None, final: Path) -> dict:
+    """Runs the evaluation's episodes (videos into `out`, the folder that becomes `final`) and returns
+    eval_info.json's contents."""
     import multiprocessing
     import os
 
@@ -448,9 +456,43 @@ def _run_episodes(config: EvalConfig, camera: SimCameraConfig, out: Path, mismat
         "mean_sim_steps": float(np.mean([r["sim_steps"] for r in records])),
         "expert_solved": int(sum(r["expert_solved"] for r in records)),
         "seconds": time.perf_counter() - started,
+        **lerobot_keys(records, time.perf_counter() - started, sorted(out.glob("rollout-*.mp4")), final),
         "records": records,
     }
     return summary
+
+
+def lerobot_keys(records: list[dict], seconds: float, videos: list[Path], out: Path) -> dict[str, object]:
+    """eval_info.json's keys in LeRobot's shape (`lerobot-eval`'s per_episode, aggregated and video_paths), so
+    scripts written for LeRobot read an lmls evaluation unchanged. Their `success` is LeRobot's: solved at some
+    step of the episode (lmls's success_any); lmls's headline, success_end, is `successes`. `videos` are the
+    rollout videos, listed under the evaluation's folder `out`."""
+    n = len(records)
+    solved = [bool(r["success_any"]) for r in records]
+    low, high = wilson_interval(sum(solved), n)
+    return {
+        "per_episode": [
+            {
+                "episode_ix": int(r["episode"]),
+                "sum_reward": r["sum_reward"],
+                "max_reward": r["max_reward"],
+                "success": bool(r["success_any"]),
+                "seed": int(r["seed"]),
+            }
+            for r in records
+        ],
+        "aggregated": {
+            "avg_sum_reward": float(np.mean([r["sum_reward"] for r in records])),
+            "avg_max_reward": float(np.mean([r["max_reward"] for r in records])),
+            "pc_success": 100.0 * sum(solved) / n,
+            "n_episodes": n,
+            "n_success": sum(solved),
+            "pc_success_ci95": [100.0 * low, 100.0 * high],
+            "eval_s": seconds,
+            "eval_ep_s": seconds / n,
+        },
+        "video_paths": [str(out / video.name) for video in videos],
+    }
 
 
 def _mean(records: list[dict[str, object]], key: str) -> float:
