@@ -13,7 +13,7 @@ from lmls import geometry
 from lmls.config_io import config_to_dict
 from lmls.data.dataset import EpisodeDataset
 from lmls.data.inspect import digest
-from lmls.envs.metaworld_tasks import TASKS, SimTask, make_sim_task
+from lmls.envs.metaworld_tasks import METAWORLD_V3, TASKS, SimTask, make_sim_task
 from lmls.envs.sim_camera import SimCameraConfig, TableTexture
 from lmls.envs.starts import episode_seed
 from lmls.errors import ConfigError, SourceError, UnknownNameError
@@ -130,7 +130,11 @@ def test_a_tilted_camera_still_executes_camera_frame_motions() -> None:
     assert np.linalg.norm(reached[30.0] - world_step) < 0.007
 
 
-@pytest.mark.parametrize("name", TASKS.names())
+NAMED_TASKS = [name for name in TASKS.names() if not name.startswith("metaworld:")]
+"""lmls's own tasks; the 50 metaworld:NAME tasks are checked in one slow test below."""
+
+
+@pytest.mark.parametrize("name", NAMED_TASKS)
 def test_every_registered_task_resets_and_steps(name: str) -> None:
     with make_sim_task(name, SimCameraConfig(image_size=32)) as task:
         step = task.reset(0)
@@ -144,6 +148,43 @@ def test_every_registered_task_resets_and_steps(name: str) -> None:
 def test_unknown_task_lists_the_tasks() -> None:
     with pytest.raises(UnknownNameError, match="unknown task 'pusj'; available: .*push"):
         CollectConfig(task="pusj")
+    with pytest.raises(UnknownNameError, match=r"did you mean metaworld:drawer-open-v3( or [^ ]+)*\?$"):
+        CollectConfig(task="drawer-open-v3")
+
+
+def test_every_meta_world_environment_is_a_task_with_its_own_expert() -> None:
+    import metaworld
+    import metaworld.policies
+
+    assert list(METAWORLD_V3) == sorted(metaworld.ALL_V3_ENVIRONMENTS)  # the pinned Meta-World's, all of them
+    for env in METAWORLD_V3:
+        spec = TASKS.get(f"metaworld:{env}")
+        assert spec.env_name == env and spec.kind == "metaworld" and spec.max_steps == 500
+        assert isinstance(getattr(metaworld.policies, spec.policy)(), metaworld.policies.policy.Policy)
+
+
+def test_a_meta_world_task_collects_from_the_command_line(tmp_path: Path) -> None:
+    from lmls.cli import main
+
+    out = tmp_path / "drawer"
+    args = ["collect", "--task", "metaworld:drawer-open-v3", "--episodes", "2", "--image-size", "32"]
+    assert main([*args, "--tilt", "15", "--out", str(out), "--no-progress"]) == 0
+    ds = EpisodeDataset(out)
+    assert ds.num_episodes == 2 and all(ds.success(k) for k in range(2)) and ds.image_shape == (32, 32, 3)
+    assert ds.episode_info(0)["env"] == "drawer-open-v3"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("env", METAWORLD_V3)
+def test_every_meta_world_expert_solves_from_the_wrist_camera(env: str) -> None:
+    """Each of the 50 environments renders its wrist camera on lmls's camera options, and its scripted expert
+    solves at least one of five starts within Meta-World's 500 steps (collect discards the others)."""
+    from lmls.envs.expert_run import run_expert
+
+    with make_sim_task(f"metaworld:{env}", SimCameraConfig(image_size=32, tilt=15.0)) as task:
+        assert task.camera_id >= 0 and task.render().shape == (32, 32, 3)
+        assert geometry.is_se3(task.camera_pose())
+        assert any(run_expert(task, episode_seed(0, k), 500, 5) for k in range(5))
 
 
 def test_too_few_successes_is_an_error_and_writes_nothing(tmp_path: Path) -> None:

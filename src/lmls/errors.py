@@ -6,6 +6,7 @@ available or how to fix it. The CLI prints them as one line and exits non-zero.
 
 from __future__ import annotations
 
+import difflib
 from collections.abc import Iterable
 
 __all__ = [
@@ -45,7 +46,9 @@ class UnknownNameError(LmlsError, KeyError):
         self.kind = kind
         self.name = name
         self.available = list(available)
-        super().__init__(f"unknown {kind} {name!r}; available: {', '.join(self.available)}")
+        close = difflib.get_close_matches(str(name), self.available, n=3, cutoff=0.6)
+        hint = f"; did you mean {' or '.join(close)}?" if close else ""
+        super().__init__(f"unknown {kind} {name!r}; available: {', '.join(self.available)}{hint}")
 
     def __str__(self) -> str:  # KeyError would quote the message
         return str(self.args[0])

@@ -34,7 +34,16 @@ from lmls.envs.sim_camera import (
 from lmls.errors import SourceError
 from lmls.registry import Registry
 
-__all__ = ["CAMERA_NAME", "TASKS", "SimStep", "SimTask", "SimTaskSpec", "make_sim_task"]
+__all__ = [
+    "CAMERA_NAME",
+    "METAWORLD_V3",
+    "TASKS",
+    "SimStep",
+    "SimTask",
+    "SimTaskSpec",
+    "make_sim_task",
+    "metaworld_policy",
+]
 
 CAMERA_NAME = "gripperPOV"
 """Meta-World's wrist camera: upright, tracking the hand with a fixed orientation."""
@@ -131,6 +140,90 @@ TASKS.add(
         kind="panda",
     ),
 )
+
+
+METAWORLD_V3 = (
+    "assembly-v3",
+    "basketball-v3",
+    "bin-picking-v3",
+    "box-close-v3",
+    "button-press-topdown-v3",
+    "button-press-topdown-wall-v3",
+    "button-press-v3",
+    "button-press-wall-v3",
+    "coffee-button-v3",
+    "coffee-pull-v3",
+    "coffee-push-v3",
+    "dial-turn-v3",
+    "disassemble-v3",
+    "door-close-v3",
+    "door-lock-v3",
+    "door-open-v3",
+    "door-unlock-v3",
+    "drawer-close-v3",
+    "drawer-open-v3",
+    "faucet-close-v3",
+    "faucet-open-v3",
+    "hammer-v3",
+    "hand-insert-v3",
+    "handle-press-side-v3",
+    "handle-press-v3",
+    "handle-pull-side-v3",
+    "handle-pull-v3",
+    "lever-pull-v3",
+    "peg-insert-side-v3",
+    "peg-unplug-side-v3",
+    "pick-out-of-hole-v3",
+    "pick-place-v3",
+    "pick-place-wall-v3",
+    "plate-slide-back-side-v3",
+    "plate-slide-back-v3",
+    "plate-slide-side-v3",
+    "plate-slide-v3",
+    "push-back-v3",
+    "push-v3",
+    "push-wall-v3",
+    "reach-v3",
+    "reach-wall-v3",
+    "shelf-place-v3",
+    "soccer-v3",
+    "stick-pull-v3",
+    "stick-push-v3",
+    "sweep-into-v3",
+    "sweep-v3",
+    "window-close-v3",
+    "window-open-v3",
+)
+"""Every environment Meta-World 3.1.1 registers (its `ALL_V3_ENVIRONMENTS`; a test holds the two equal). Each
+is an lmls task as metaworld:NAME with Meta-World's own scripted expert, e.g. `lmls collect --task
+metaworld:drawer-open-v3`.
+
+lmls builds these environments from `metaworld.MT1` rather than through Meta-World's gymnasium registration
+(`gym.make("Meta-World/MT1", env_name=...)`): the registered environment's wrappers set one of MT1's 50
+pre-drawn configurations at every reset, where lmls draws each start from its own seed (so that collection, val
+and test starts never coincide), and lmls needs the MuJoCo model itself to aim, tilt and render the wrist camera
+and to snapshot and restore states."""
+
+_POLICIES = {"peg-insert-side-v3": "SawyerPegInsertionSideV3Policy"}
+"""Environments whose expert's class name does not follow Meta-World's Sawyer<Name>V3Policy pattern."""
+
+
+def metaworld_policy(env_name: str) -> str:
+    """The class in `metaworld.policies` of the scripted expert of Meta-World environment `env_name`."""
+    words = env_name.removesuffix("-v3").split("-")
+    return _POLICIES.get(env_name, "Sawyer" + "".join(w.capitalize() for w in words) + "V3Policy")
+
+
+for _env in METAWORLD_V3:
+    TASKS.add(
+        f"metaworld:{_env}",
+        SimTaskSpec(
+            _env,
+            metaworld_policy(_env),
+            f"{_env.removesuffix('-v3').replace('-', ' ')} (Meta-World's {_env})",
+            max_steps=500,  # Meta-World's own episode limit
+        ),
+    )
 
 
 @dataclass

@@ -16,15 +16,17 @@ import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Annotated
 
 import numpy as np
+import tyro
 
 from lmls.config_io import config_record, config_to_dict
 from lmls.data.episode import Episode
 from lmls.data.video import EncoderStalled, VideoSettings
 from lmls.data.writer import DatasetWriter
 from lmls.envs.expert_run import SettleAfterSolved, noisy_command
-from lmls.envs.metaworld_tasks import TASKS, SimTask, make_sim_task
+from lmls.envs.metaworld_tasks import METAWORLD_V3, TASKS, SimTask, make_sim_task
 from lmls.envs.sim_camera import SimCameraConfig
 from lmls.envs.starts import SPLIT_SEEDS, episode_seed
 from lmls.errors import ConfigError, SourceError
@@ -32,6 +34,14 @@ from lmls.errors import ConfigError, SourceError
 __all__ = ["CollectConfig", "CollectResult", "collect", "record_episode"]
 
 log = logging.getLogger(__name__)
+
+_TASK_HELP = (
+    "Simulated task: "
+    + ", ".join(name for name in TASKS.names() if not name.startswith("metaworld:"))
+    + "; or any Meta-World v3 environment with its own scripted expert, as metaworld:NAME: "
+    + ", ".join(METAWORLD_V3)
+    + "."
+)
 
 CAMERA = "wrist"
 """Camera name in the dataset (feature observation.images.wrist)."""
@@ -42,8 +52,7 @@ class CollectConfig:
     """Record scripted-expert episodes of a simulated task from the wrist camera."""
 
     # What to record
-    task: str = "push"
-    """Simulated task (push, pick-place, door-open, dial-turn, ...)."""
+    task: Annotated[str, tyro.conf.arg(help=_TASK_HELP)] = "push"
     episodes: int = 100
     """Number of episodes to keep."""
     out: Path = Path("runs/push")
