@@ -347,6 +347,33 @@ def _(w: Workspace) -> list:
     return ["import", "official", w.missing("nope"), "--trust-pickle", "--out", w.missing("out")]
 
 
+# --- import umi ---------------------------------------------------------------------------------------------------
+
+
+def _umi(w: Workspace, drop: str | None = None) -> Path:
+    from test_importers import write_umi_buffer
+
+    path = w.root / "umi.zarr.zip"
+    write_umi_buffer(path, [3, 3], drop=drop)
+    return path
+
+
+@case("import umi: a buffer without the gripper widths", r"umi\.zarr\.zip: no data/robot0_gripper_width")
+def _(w: Workspace) -> list:
+    return ["import", "umi", _umi(w, drop="robot0_gripper_width"), "--out", w.missing("o")]
+
+
+@case("import umi: a camera the buffer lacks", r"no data/camera2_rgb in the replay buffer; data/ holds camera0_rgb")
+def _(w: Workspace) -> list:
+    return ["import", "umi", _umi(w), "--camera", "camera2", "--out", w.missing("o")]
+
+
+@case("import umi: a file that is not a zarr store", r"not\.zarr\.zip: not a zarr v2 replay buffer")
+def _(w: Workspace) -> list:
+    (w.root / "not.zarr.zip").write_bytes(b"PK not really a zip")
+    return ["import", "umi", w.root / "not.zarr.zip", "--out", w.missing("o")]
+
+
 # --- import lerobot -----------------------------------------------------------------------------------------------
 
 

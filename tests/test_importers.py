@@ -263,3 +263,116 @@ def test_import_lerobot_errors_list_what_exists(tmp_path: Path) -> None:
 
 def test_every_import_format_is_registered() -> None:
     assert IMPORTERS.names() == ["official", "frames", "lerobot"]
+
+
+# --- UMI replay buffers ---------------------------------------------------------------------------------------
+
+
+def write_umi_buffer(path: Path, lengths: list[int], zipped: bool = True, drop: str | None = None) -> dict:
+    """A UMI replay buffer in UMI's exact layout (zarr v2; data/camera0_rgb chunked one JPEG-XL frame per chunk
+    through imagecodecs' numcodecs codec, as UMI's 07_generate_replay_buffer.py writes it; tip poses, gripper
+    widths and demo start/end poses as float32; meta/episode_ends). Returns the camera poses, frames and widths
+    it encodes. `drop` leaves one array out."""
+    import zarr
+    from imagecodecs.numcodecs import Jpegxl
+
+    from lmls.sources.import_umi import UMI_TIP_TO_CAMERA
+
+    frames_total = sum(lengths)
+    times = np.arange(frames_total, dtype=np.float64) * 0.1
+    cameras = trajectory(times)
+    tip_from_camera = np.linalg.inv(geometry.make_transform(np.eye(3), np.asarray(UMI_TIP_TO_CAMERA)))
+    tips = geometry.compose(cameras, tip_from_camera)  # UMI: tip = camera @ T_camera_tip
+    images = np.stack([cv2.cvtColor(bgr_frame(t, 32, 32), cv2.COLOR_BGR2RGB) for t in range(frames_total)])
+    widths = (0.08 * (0.5 + 0.5 * np.cos(times))).astype(np.float32)  # opens and closes
+    store = zarr.storage.ZipStore(path, mode="w") if zipped else zarr.storage.LocalStore(path)
+    root = zarr.open_group(store, mode="w", zarr_format=2)
+    data, meta = root.create_group("data"), root.create_group("meta")
+    arrays = {
+        "robot0_eef_pos": tips[:, :3, 3].astype(np.float32),
+        "robot0_eef_rot_axis_angle": geometry.rotation_vector(tips).astype(np.float32),
+        "robot0_gripper_width": widths[:, None],
+        "robot0_demo_start_pose": np.zeros((frames_total, 6)),
+        "robot0_demo_end_pose": np.zeros((frames_total, 6)),
+    }
+    for name, values in arrays.items():
+        if name != drop:
+            data.create_array(name, data=values, chunks=values.shape)
+    if drop != "camera0_rgb":
+        rgb = data.create_array(
+            "camera0_rgb",
+            shape=images.shape,
+            chunks=(1, *images.shape[1:]),
+            dtype="uint8",
+            compressors=Jpegxl(level=99, numthreads=1),
+        )
+        rgb[:] = images
+    meta.create_array("episode_ends", data=np.cumsum(lengths).astype(np.int64))
+    store.close()
+    return {"cameras": cameras, "images": images, "widths": widths}
+
+
+def test_a_umi_buffer_imports_with_camera_poses_actions_and_labels(tmp_path: Path) -> None:
+    from lmls.sources.import_umi import ImportUmiConfig
+    from lmls.sources.import_umi import run as run_umi
+
+    made = write_umi_buffer(tmp_path / "cups.zarr.zip", [7, 9])
+    out = OutputConfig(out=tmp_path / "out")
+    run_umi(ImportUmiConfig(source=tmp_path / "cups.zarr.zip", closed_below=0.03, output=out))
+    ds = EpisodeDataset(tmp_path / "out")
+    assert ds.num_episodes == 2 and ds.fps == 60 and [ds.episode_length(k) for k in range(2)] == [7, 9]
+    cameras = made["cameras"]
+    for k, span in enumerate([slice(0, 7), slice(7, 16)]):
+        # the camera, not the tip: tip @ T_tip_camera is the pose the buffer's tip poses were made from
+        np.testing.assert_allclose(ds.camera_poses(k), cameras[span], atol=2e-6)
+        expected = geometry.compose(geometry.inverse(cameras[span][:-1]), cameras[span][1:])
+        np.testing.assert_allclose(ds.motions(k), expected, atol=2e-5)
+        np.testing.assert_array_equal(ds.gripper_labels(k), (made["widths"][span] < 0.03).astype(np.int64))
+        decoded = ds.images(k)  # JPEG-XL level 99 is lossless; the dataset's AV1 is not
+        assert np.abs(decoded.astype(float) - made["images"][span]).mean() < 6
+    default = OutputConfig(out=tmp_path / "midpoint")
+    run_umi(ImportUmiConfig(source=tmp_path / "cups.zarr.zip", output=default))
+    middle = (made["widths"].min() + made["widths"].max()) / 2
+    labels = np.concatenate([EpisodeDataset(tmp_path / "midpoint").gripper_labels(k) for k in range(2)])
+    np.testing.assert_array_equal(labels, (made["widths"] < middle).astype(np.int64))
+    assert 0 < labels.sum() < len(labels)
+
+
+def test_a_umi_zarr_folder_imports_as_its_zip_does(tmp_path: Path) -> None:
+    from lmls.data.inspect import digest
+    from lmls.sources.import_umi import ImportUmiConfig
+    from lmls.sources.import_umi import run as run_umi
+
+    write_umi_buffer(tmp_path / "a.zarr.zip", [5, 6])
+    write_umi_buffer(tmp_path / "a.zarr", [5, 6], zipped=False)
+    for name in ("a.zarr.zip", "a.zarr"):
+        run_umi(ImportUmiConfig(source=tmp_path / name, output=OutputConfig(out=tmp_path / f"out-{name}")))
+    assert digest(tmp_path / "out-a.zarr.zip") == digest(tmp_path / "out-a.zarr")
+
+
+@pytest.mark.parametrize(
+    ("drop", "camera", "message"),
+    [
+        ("robot0_gripper_width", "camera0", r"no data/robot0_gripper_width in the replay buffer; data/ holds"),
+        ("camera0_rgb", "camera0", r"no data/camera0_rgb in the replay buffer"),
+        (None, "camera1", r"no data/camera1_rgb in the replay buffer; data/ holds camera0_rgb, robot0_demo_end"),
+    ],
+)
+def test_a_umi_buffer_missing_a_key_is_refused_naming_it(tmp_path: Path, drop, camera: str, message: str) -> None:
+    from lmls.sources.import_umi import ImportUmiConfig
+    from lmls.sources.import_umi import run as run_umi
+
+    write_umi_buffer(tmp_path / "b.zarr.zip", [4], drop=drop)
+    with pytest.raises(SourceError, match=message):
+        run_umi(ImportUmiConfig(source=tmp_path / "b.zarr.zip", camera=camera, output=OutputConfig(out=tmp_path / "o")))
+    assert not (tmp_path / "o").exists()
+
+
+def test_lmls_import_umi_runs_from_the_command_line(tmp_path: Path, capsys) -> None:
+    from lmls.cli import main
+
+    write_umi_buffer(tmp_path / "c.zarr.zip", [4, 4])
+    assert main(["import", "umi", str(tmp_path / "c.zarr.zip"), "--out", str(tmp_path / "o")]) == 0
+    assert "imported 2 episodes (8 frames" in capsys.readouterr().out
+    assert main(["import", "umi", str(tmp_path / "nothing.zarr.zip"), "--out", str(tmp_path / "p")]) == 1
+    assert "no such UMI replay buffer" in capsys.readouterr().err

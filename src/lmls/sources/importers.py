@@ -4,6 +4,7 @@ Formats (one registry, so the CLI lists exactly what exists):
   official  the authors' released recordings: per-frame pickles + a gripper CSV
   frames    a folder of image frames + a CSV of timestamped poses (T265, phone VIO)
   lerobot   an existing LeRobot v3 dataset with a camera and pose columns
+  umi       a Universal Manipulation Interface replay buffer (zarr, JPEG-XL frames, SLAM tip poses)
 
 Each entry names its module, which is imported only when the format is used.
 """
@@ -53,4 +54,11 @@ IMPORTERS.add(
 IMPORTERS.add(
     "lerobot",
     Importer("lmls.sources.import_lerobot", "an existing LeRobot v3 dataset, naming its camera and pose columns"),
+)
+IMPORTERS.add(
+    "umi",
+    Importer(
+        "lmls.sources.import_umi",
+        "a UMI replay buffer (DATASET.zarr.zip or a zarr folder): a wrist camera with SLAM poses and gripper widths",
+    ),
 )
