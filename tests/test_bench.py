@@ -628,3 +628,99 @@ def test_plan_lists_the_cells_left_with_estimates_from_the_folders_runs_and_runs
     ]
     with pytest.raises(ConfigError, match="these results were made with episodes=50 \\(now 5\\)"):
         plan_bench(replace(config, episodes=5))
+
+
+@pytest.mark.slow  # two smoke cells as real job processes: about a minute
+def test_bench_cells_run_as_submitit_jobs_into_one_folder(tmp_path: Path) -> None:
+    import os
+
+    from lmls.evaluation.bench_launcher import SubmititConfig, launch
+
+    jobs = tmp_path / "jobs"
+    config = BenchConfig(
+        "smoke",
+        out=tmp_path / "results",
+        work=tmp_path / "work",
+        tasks=("push",),
+        methods=("lmls", "bc"),
+        representations=("pretrain",),
+        progress=False,
+        launcher="submitit",
+        submitit=SubmititConfig(submitit_folder=jobs, cluster="local", cpus_per_task=1),
+    )
+    out = launch(config)
+    record = json.loads((out / "results.json").read_text())
+    assert sorted(r["method"] for r in record["runs"]) == ["bc", "lmls"] and record["finished_cells"] == 2
+    for run in record["runs"]:
+        assert run["episodes"] == 2 and Path(run["eval_dir"], "eval_info.json").is_file()
+    assert "| BC | push | 4 | pretrain | 1 | " in (out / "tables.md").read_text()
+    # each cell ran in a process of its own, which submitit logged
+    results = sorted(jobs.glob("*_result.pkl"))
+    assert len(results) == 2 and all(p.name.split("_")[0] != str(os.getpid()) for p in results)
+    # the stages both cells share were made once, under their locks: one dataset, one trunk, nothing half-made
+    made = sorted(p.name for p in (tmp_path / "work" / "data").iterdir() if not p.name.startswith("."))
+    tasks = ["dial-turn-1", "door-open-1", "pick-place-1", "push-correct-4"]  # the cells' data and the trunk's
+    assert made == [f"{task}-32px-tilt15" for task in tasks]
+    assert not list((tmp_path / "work").rglob("*.partial-*"))
+    # a second launch finds every cell recorded and submits nothing
+    before = sorted(jobs.iterdir())
+    assert json.loads((launch(config) / "results.json").read_text())["runs"] == record["runs"]
+    assert sorted(jobs.iterdir()) == before
+
+
+def test_a_cell_whose_job_fails_is_named_and_the_others_kept(tmp_path: Path, monkeypatch) -> None:
+    from lmls.errors import LmlsError
+    from lmls.evaluation.bench_launcher import SubmititConfig, launch
+
+    def run_cell(cell_config: BenchConfig) -> str:
+        if cell_config.methods == ("bc",):
+            raise ConfigError("the cluster lost this one")
+        return str(run_bench(cell_config))
+
+    monkeypatch.setattr("lmls.evaluation.bench_launcher.run_cell", run_cell)
+    monkeypatch.setattr(cell_stages, "dataset", lambda config, task, demos: tmp_path / task)
+    monkeypatch.setattr(cell_stages, "train", lambda config, cell, dataset: (tmp_path / f"{cell.method}", 0))
+    monkeypatch.setattr(cell_stages, "trunk", lambda config, cell: (TrunkWeights.RANDOM, None))
+    monkeypatch.setattr("lmls.data.inspect.digest", lambda root: {"data": "stub", "videos": "stub"})
+    monkeypatch.setattr(cell_stages, "evaluate", lambda config, cell, checkpoint: fake_evaluation(1, 4, tmp_path / "e"))
+    config = BenchConfig(
+        "table1",
+        out=tmp_path / "results",
+        tasks=("push",),
+        methods=("lmls", "bc"),
+        seeds=1,
+        progress=False,
+        launcher="submitit",
+        submitit=SubmititConfig(submitit_folder=tmp_path / "jobs", cluster="debug"),  # in this process
+    )
+    with pytest.raises(LmlsError, match=r"1 of 2 cells failed, their logs in .*jobs: bc push 100 pretrain s0 \(job "):
+        launch(config)
+    runs = json.loads((tmp_path / "results" / "results.json").read_text())["runs"]
+    assert [r["method"] for r in runs] == ["lmls"]  # the cell that ran is recorded
+
+
+def test_processes_sharing_a_stage_make_it_once(tmp_path: Path, monkeypatch) -> None:
+    import threading
+    import time
+
+    from lmls.evaluation import stages
+    from lmls.sources.collect import CollectConfig
+
+    calls = []
+
+    def collect(config: CollectConfig) -> None:  # a slow collection, long enough for the other to arrive
+        calls.append(threading.get_ident())
+        time.sleep(0.3)
+        (config.out / "meta").mkdir(parents=True)
+        (config.out / "meta" / "info.json").write_text("{}")
+        record = {"config": config_to_dict(config)}
+        (config.out / "meta" / "lmls_config.json").write_text(json.dumps(record, default=str))
+
+    monkeypatch.setattr("lmls.sources.collect.collect", collect)
+    config = CollectConfig(task="push", episodes=2, out=tmp_path / "data", progress=False)
+    threads = [threading.Thread(target=stages.collect_stage, args=(config,)) for _ in range(3)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert len(calls) == 1  # the first made it; the others waited on its lock, then found it made

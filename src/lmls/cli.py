@@ -264,7 +264,12 @@ def _run_bench(config: Any) -> None:
     if config.plan:
         print(plan_bench(config))
         return
-    out = run_bench(config)
+    if config.launcher == "submitit":
+        from lmls.evaluation.bench_launcher import launch
+
+        out = launch(config)
+    else:
+        out = run_bench(config)
     print((out / "tables.md").read_text())
     print(f"wrote {out / 'results.json'}, {out / 'tables.md'}")
 

@@ -33,7 +33,7 @@ import os
 import platform
 import resource
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -46,6 +46,7 @@ from lmls.envs.starts import Split
 from lmls.errors import ConfigError
 from lmls.evaluation import cell_stages
 from lmls.evaluation.bench_folder import check_folder, evaluation_protocol
+from lmls.evaluation.bench_launcher import SubmititConfig
 from lmls.evaluation.config import check_protocol
 from lmls.evaluation.goal_images import GoalImage
 from lmls.evaluation.statistics import paired_difference, seed_interval
@@ -162,6 +163,11 @@ class BenchConfig:
     recorded runs of its method, and exit without running anything."""
     migrate: bool = False
     """Convert the results folder's bench_config.json of an earlier protocol version to this one, and exit."""
+    launcher: Literal["local", "submitit"] = "local"
+    """local: the cells run one after another in this process; submitit: each cell is a job through submitit
+    (SLURM on a cluster, local processes elsewhere), all adding to one results folder under its lock."""
+    submitit: SubmititConfig = field(default_factory=SubmititConfig)
+    """--launcher submitit: where and how the jobs run."""
 
     def __post_init__(self) -> None:
         SUITES.get(self.suite)
@@ -221,7 +227,7 @@ _FILTERS = {
     "train_seeds": "seed",
 }
 """Option -> the Cell field it filters: these choose which cells run, not what a cell measures."""
-_HOW = ("out", "work", "seeds", "redo", "workers", "progress", "plan", "migrate")
+_HOW = ("out", "work", "seeds", "redo", "workers", "progress", "plan", "migrate", "launcher", "submitit")
 """Options that say how the suite runs, not what it measures (runs are keyed by seed)."""
 
 

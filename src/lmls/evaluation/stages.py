@@ -8,7 +8,9 @@ given and skips its work when the folder already holds it:
 - train: a run whose newest checkpoint reached the config's epochs is kept, an unfinished one resumes;
 - evaluate: a folder whose eval_info.json was made with the same settings is kept.
 
-So an interrupted experiment repeats only what is missing.
+So an interrupted experiment repeats only what is missing. Each stage holds a lock beside its folder
+(`.NAME.lock`) while it checks and makes it, so processes sharing a stage (the jobs of `lmls bench --launcher
+submitit`, or two invocations at once) make it once: the others wait, then find it made.
 """
 
 from __future__ import annotations
@@ -17,10 +19,12 @@ import dataclasses
 import json
 import logging
 import shutil
+from contextlib import AbstractContextManager
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from lmls.config_io import config_to_dict, differing_settings
+from lmls.file_lock import locked
 from lmls.methods import METHODS
 
 if TYPE_CHECKING:
@@ -30,7 +34,7 @@ if TYPE_CHECKING:
     from lmls.sources.collect import CollectConfig
     from lmls.training.config import PretrainConfig
 
-__all__ = ["collect_stage", "collected_as", "evaluate_stage", "pretrain_stage", "train_stage"]
+__all__ = ["collect_stage", "collected_as", "evaluate_stage", "pretrain_stage", "stage_lock", "train_stage"]
 
 log = logging.getLogger(__name__)
 
@@ -49,14 +53,21 @@ def collected_as(dataset: Path, wanted: CollectConfig) -> bool:
     return not differing_settings(have, config_to_dict(wanted), config_to_dict(CollectConfig()), _HOW)
 
 
+def stage_lock(folder: Path) -> AbstractContextManager[None]:
+    """The lock a stage holds while it checks and makes `folder` (a hidden file beside it)."""
+    folder = Path(folder)
+    return locked(folder.parent / f".{folder.name}.lock", waiting=f"{folder}: another process is making it; waiting")
+
+
 def collect_stage(config: CollectConfig) -> Path:
     """The dataset `config` describes, collected into config.out unless it is there already."""
     from lmls.sources.collect import collect
 
-    if not collected_as(config.out, config):
-        if (config.out / "meta" / "info.json").is_file():
-            log.warning("%s: collected with other settings; collecting again", config.out)
-        collect(config)
+    with stage_lock(config.out):
+        if not collected_as(config.out, config):
+            if (config.out / "meta" / "info.json").is_file():
+                log.warning("%s: collected with other settings; collecting again", config.out)
+            collect(config)
     return config.out
 
 
@@ -65,8 +76,9 @@ def pretrain_stage(config: PretrainConfig) -> Path:
     from lmls.training.pretrain import pretrain
 
     trunk = config.out / "trunk.safetensors"
-    if not trunk.is_file():
-        pretrain(config)
+    with stage_lock(config.out):
+        if not trunk.is_file():
+            pretrain(config)
     return trunk
 
 
@@ -79,11 +91,12 @@ def train_stage(config: Any) -> tuple[Path, int]:
     from lmls.models.checkpoint import last_checkpoint
 
     out = config.run.folder(config.method)
-    last = last_checkpoint(out) / "config.json"
-    reached = int(json.loads(last.read_text())["epoch"]) if last.is_file() else 0
-    epochs = config.optim.epochs if hasattr(config, "optim") else config.epochs  # IQL: epochs of steps_per_epoch
-    if reached < epochs:
-        METHODS.get(config.method).train(config)
+    with stage_lock(out):
+        last = last_checkpoint(out) / "config.json"
+        reached = int(json.loads(last.read_text())["epoch"]) if last.is_file() else 0
+        epochs = config.optim.epochs if hasattr(config, "optim") else config.epochs  # IQL: epochs of steps_per_epoch
+        if reached < epochs:
+            METHODS.get(config.method).train(config)
     best = out / "checkpoints" / "best"
     return (best if (best / "config.json").is_file() else last_checkpoint(out)), reached
 
