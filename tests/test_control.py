@@ -336,6 +336,39 @@ def test_eval_info_carries_lerobots_keys_read_as_lerobot_reads_them(checkpoint: 
     assert all(Path(p).stat().st_size > 0 for p in info["video_paths"])  # the paths hold the videos, once moved
 
 
+def test_eval_rerun_logs_each_rollouts_choice_and_its_outcome(checkpoint: Path, tmp_path: Path) -> None:
+    from test_rerun_views import read_rrd
+
+    rrd = tmp_path / "rollouts.rrd"
+    config = EvalConfig(checkpoint=checkpoint, episodes=3, max_steps=4, videos=0, progress=False, trace=True)
+    evaluate(dataclasses.replace(config, out=tmp_path / "eval", rerun=rrd, rerun_episodes=2, workers=2))
+    info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
+    assert info["rerun"] == str(rrd) and not (tmp_path / "eval" / ".rerun-episodes").exists()
+    entities = read_rrd(rrd)
+    assert {p.split("/")[1] for p in entities if p.startswith("/episode_")} == {"episode_000", "episode_001"}
+    for record in info["records"][:2]:
+        name, trace = f"episode_{record['episode']:03d}", record["trace"]
+        scalars = {
+            key: np.array(entities[f"/{name}/{key}"]["Scalars:scalars"])[:, 0]
+            for key in ("distance", "gripper_probability", "gripper_close", "sim/reward", "sim/obj_to_target")
+        }
+        np.testing.assert_allclose(scalars["distance"], [t["distance"] for t in trace], rtol=1e-6)
+        np.testing.assert_allclose(scalars["gripper_probability"], [t["gripper_probability"] for t in trace], rtol=1e-6)
+        np.testing.assert_array_equal(scalars["gripper_close"], [float(t["gripper_close"]) for t in trace])
+        np.testing.assert_allclose(scalars["sim/reward"], [t["reward"] for t in trace], rtol=1e-6)
+        assert scalars["sim/obj_to_target"][-1] == pytest.approx(record["final_info"]["obj_to_target"], rel=1e-6)
+        candidates = entities[f"/world/{name}/camera/candidates"]
+        distances = [np.asarray(v) for v in candidates["distances"]]
+        assert all(len(d) == 64 for d in distances) and len(distances) == record["steps"]
+        assert [int(np.argmin(d)) for d in distances] == [t["candidate"] for t in trace]  # the planner's pick
+        camera = entities[f"/world/{name}/camera"]
+        rotations = np.array(camera["Transform3D:mat3x3"])[:, 0].reshape(-1, 3, 3).transpose(0, 2, 1)
+        arrows = np.array(entities[f"/world/{name}/action"]["Arrows3D:vectors"])[:, 0]
+        motions = np.array([t["motion_m"] for t in trace])
+        np.testing.assert_allclose(arrows, np.einsum("kij,kj->ki", rotations, motions), atol=2e-5)
+        assert len(entities[f"/{name}/goal"]["EncodedImage:blob"]) == 1
+
+
 def test_camera_motion_becomes_the_hand_command() -> None:
     from lmls.envs.metaworld_tasks import SimTask
 

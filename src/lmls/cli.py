@@ -81,6 +81,9 @@ class InspectConfig:
     """Print the summary as JSON instead of a table."""
     verify: bool = False
     """Decode every frame of every episode, so a truncated or corrupt video is reported now."""
+    rerun: Path | None = None
+    """Also write a Rerun recording (.rrd) of every episode: camera poses with frustums and their images, the
+    trajectories, action arrows and gripper labels (open it with `rerun FILE.rrd`)."""
 
 
 def _run_inspect(config: InspectConfig) -> None:
@@ -99,6 +102,10 @@ def _run_inspect(config: InspectConfig) -> None:
         summary = summarize(ds)
         out = config.out or config.dataset.parent / f"{config.dataset.name}-inspect.png"
         plot_dataset(ds, out, episodes=config.episodes)
+        if config.rerun is not None:
+            from lmls.data.rerun_views import log_dataset
+
+            print(f"wrote {log_dataset(ds, config.rerun)}")
     save_config(out.with_suffix(".config.json"), "inspect", config)
     if config.json:
         print(json.dumps(summary.as_dict(), indent=2))

@@ -52,6 +52,8 @@ class LMLSController:
         self.model = model.eval()
         self.config = config
         self._stop = StopTest.of(config).start()  # reset() starts it again for each episode
+        self.report_candidates = False
+        """Whether act() adds every candidate's predicted distance to its info (`candidate_distances`)."""
         self.info = model_info
         self.encoding = geometry.ActionEncoding.parse(model_info["encoding"])
         self.device = next(model.parameters()).device
@@ -150,5 +152,7 @@ class LMLSController:
         motion = self.candidate_motion(best)
         done = self._stop.update(distance)
         info = {"distance": distance, "predicted_distance": predicted, "candidate": best}
+        if self.report_candidates:  # every candidate's one-step predicted distance, for a view of the choice
+            info["candidate_distances"] = self.scores(embedding, goal).cpu().numpy()
         gripper = gripper_command(self.model, features, self.config, info) if self.gripper_trained else None
         return Action(motion=motion, gripper_close=gripper, done=done, info=info)

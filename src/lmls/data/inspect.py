@@ -22,7 +22,7 @@ from lmls.data import schema
 from lmls.data.dataset import EpisodeDataset
 from lmls.errors import DatasetError
 
-__all__ = ["DatasetSummary", "digest", "plot_dataset", "summarize"]
+__all__ = ["DatasetSummary", "digest", "plot_dataset", "sample_episodes", "summarize"]
 
 
 @dataclass
@@ -120,39 +120,61 @@ def digest(root: Path) -> dict[str, str]:
     return {"data": data.hexdigest()[:16], "videos": videos.hexdigest()[:16]}
 
 
-def plot_dataset(ds: EpisodeDataset, path: Path, episodes: int = 3, trajectories: int = 50) -> Path:
-    """Writes a PNG: frames of a few episodes on top, camera trajectories and step lengths below."""
+GRIPPER_COLOURS = {1: ("closed", "tab:red"), 0: ("open", "tab:green")}
+"""How a frame's gripper label is marked in the PNG (a border and its title); unlabelled frames get neither."""
+
+
+def sample_episodes(count: int, wanted: int) -> list[int]:
+    """Up to `wanted` episode indices spread evenly over `count` episodes (all of them when there are fewer)."""
+    if count <= wanted:
+        return list(range(count))
+    return sorted(set(np.rint(np.linspace(0, count - 1, wanted)).astype(int).tolist()))
+
+
+def plot_dataset(ds: EpisodeDataset, path: Path, episodes: int = 3, trajectories: int = 12) -> Path:
+    """Writes a PNG: frames of a few episodes on top (each marked with its gripper label), a sample of the camera
+    trajectories with a legend, and the step lengths of every episode below."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    shown = list(range(min(episodes, ds.num_episodes)))
+    shown = sample_episodes(ds.num_episodes, episodes)
     fig = plt.figure(figsize=(12, 3.0 * len(shown) + 4.5))
     grid = fig.add_gridspec(len(shown) + 1, 3, height_ratios=[1.0] * len(shown) + [1.5])
     for row, episode in enumerate(shown):
-        length = ds.episode_length(episode)
-        for col, (frame, label) in enumerate([(0, "first"), (length // 2, "middle"), (None, "goal")]):
+        length, labels = ds.episode_length(episode), ds.gripper_labels(episode)
+        for col, (frame, label) in enumerate([(0, "first"), (length // 2, "middle"), (length - 1, "goal")]):
             ax = fig.add_subplot(grid[row, col])
-            image = ds.goal_image(episode) if frame is None else ds.image(episode, frame)
-            ax.imshow(image)
-            ax.set_title(f"episode {episode}: {label}" + ("" if frame is None else f" (frame {frame})"), fontsize=9)
-            ax.axis("off")
+            ax.imshow(ds.goal_image(episode) if label == "goal" else ds.image(episode, frame))
+            state, colour = GRIPPER_COLOURS.get(int(labels[frame]), ("unlabelled", None))
+            where = "" if label == "goal" else f" (frame {frame})"
+            ax.set_title(f"episode {episode}: {label}{where}, gripper {state}", fontsize=9)
+            ax.set_xticks([])
+            ax.set_yticks([])
+            for spine in ax.spines.values():
+                spine.set_visible(colour is not None)
+                if colour is not None:
+                    spine.set_edgecolor(colour)
+                    spine.set_linewidth(3)
     ax3d = fig.add_subplot(grid[-1, :2], projection="3d")
-    colours = plt.cm.viridis(np.linspace(0, 1, max(min(trajectories, ds.num_episodes), 1)))
-    for episode, colour in zip(range(min(trajectories, ds.num_episodes)), colours, strict=False):
+    sample = sample_episodes(ds.num_episodes, trajectories)
+    colours = plt.cm.viridis(np.linspace(0, 1, max(len(sample), 1)))
+    for episode, colour in zip(sample, colours, strict=True):
         positions = ds.camera_poses(episode)[:, :3, 3]
-        ax3d.plot(*positions.T, color=colour, linewidth=0.8)
-        ax3d.scatter(*positions[0], color=colour, s=6, marker="o")
-        ax3d.scatter(*positions[-1], color=colour, s=12, marker="x")
-    ax3d.set_title("camera trajectories (o start, x end), metres", fontsize=9)
+        ax3d.plot(*positions.T, color=colour, linewidth=0.9, label=f"episode {episode}")
+        ax3d.scatter(*positions[0], color=colour, s=8, marker="o")
+        ax3d.scatter(*positions[-1], color=colour, s=16, marker="x")
+    ax3d.legend(fontsize=6, ncol=2, loc="upper left", title="o start, x end", title_fontsize=7)
+    every = "" if len(sample) == ds.num_episodes else f"{len(sample)} of {ds.num_episodes} episodes, evenly spaced; "
+    ax3d.set_title(f"camera trajectories ({every}metres)", fontsize=9)
     ax3d.set_xlabel("x")
     ax3d.set_ylabel("y")
     ax3d.set_zlabel("z")
     ax_hist = fig.add_subplot(grid[-1, 2])
     steps = np.concatenate([ds.step_sizes(e) for e in range(ds.num_episodes)]) * 1000.0
     ax_hist.hist(steps, bins=40, color="tab:blue")
-    ax_hist.set_title(f"step length per action (stride {ds.stride}), mm", fontsize=9)
+    ax_hist.set_title(f"step length per action (stride {ds.stride}), all episodes, mm", fontsize=9)
     fig.suptitle(f"{ds.root.name}: {ds.num_episodes} episodes, {ds.num_frames} frames", fontsize=11)
     fig.tight_layout()
     path = Path(path)

@@ -30,7 +30,8 @@ PROTOCOL_VERSION = 3
 _PER_CELL = (
     *("checkpoint", "task", "episodes", "max_steps", "controller"),  # the cell's
     *("split", "goal", "goal_offset"),  # the bench's own options (its identity holds them)
-    *("out", "videos", "video_fps", "progress", "workers", "trace", "agreement", "held_out"),  # what it reports
+    *("out", "videos", "video_fps", "progress", "workers", "trace", "agreement", "held_out", "rerun"),  # reports
+    "rerun_episodes",
 )
 """EvalConfig fields a cell sets itself or that only change what is reported; the rest are the protocol."""
 

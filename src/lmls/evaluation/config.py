@@ -84,6 +84,12 @@ class EvalConfig:
     held_out: bool = False
     """Diagnostic: also score the run's held-out demonstrations offline (the learned distance along each, whether
     it dips on the way, the planner's pick against the demonstrated action; lmls.evaluation.held_out)."""
+    rerun: Path | None = None
+    """Also write the rollouts as a Rerun recording (.rrd): each step's observation and camera, the goal, the
+    chosen action, every candidate's predicted distance, G's gripper probability and the simulator's true
+    distance to success (open it with `rerun FILE.rrd`)."""
+    rerun_episodes: int = 5
+    """--rerun: how many episodes to log, from the first (-1: all)."""
     oracle_distance: int = 0
     """Diagnostic: at every step, score this many of the checkpoint's candidates by executing each in the
     simulator and reading Meta-World's shaped reward, instead of by d and F (0: off; LMLS checkpoints)."""

@@ -27,6 +27,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -163,12 +164,17 @@ def run_episode(
     execution: Execution | None = None,
     goal_kind: GoalImage = GoalImage.REPLICA,
     goal_offset: tuple[float, float] = (1.0, 2.0),
+    view: dict | None = None,
 ) -> dict[str, object]:
-    """One closed-loop episode from the start drawn from `seed`; returns its record."""
+    """One closed-loop episode from the start drawn from `seed`; returns its record. With `view` (a dict), also
+    fills view["goal"] and view["steps"] (each step's image, camera pose, motion, gripper command, the
+    controller's info and the simulator's numbers after it) for `lmls.evaluation.rerun_rollouts`."""
     execution = execution or Execution()
     execute = EXECUTORS.get(execution.executor)
     made = make_goal(task, seed, goal_kind, goal_offset)
     goal = made.image
+    if view is not None:
+        view["goal"], view["steps"] = goal, []
     step = task.reset(seed)
     controller.reset(seed)
     success, steps, distance, done, sim_steps = False, 0, float("nan"), False, 0
@@ -213,10 +219,22 @@ def run_episode(
             agreement.append(
                 step_agreement(camera, action.motion, action.gripper_close, expert, task.expert_unit_m, phase)
             )
-        before = step.state
+        before, seen, pose = step.state, step.image, task.camera_pose()
         step, simulated = execute(task, action.motion, close, execution.substeps, execution.tolerance)
         sim_steps += simulated
         rewards.append(float(step.reward))
+        if view is not None:
+            numbers = {k: float(v) for k, v in step.info.items() if isinstance(v, int | float | np.floating)}
+            view["steps"].append(
+                {
+                    "image": seen,
+                    "pose": pose,
+                    "motion": action.motion,
+                    "gripper_close": close,
+                    "info": action.info,
+                    "sim": {**numbers, "reward": float(step.reward), "success": float(step.success)},
+                }
+            )
         if execution.trace:
             trace.append(_trace_step(steps, action, bool(close), before, step.state, rewards[-1]))
         object_x.append(float(step.state[4]))
@@ -266,6 +284,10 @@ def _trace_step(
 
 
 _WORKER: dict[str, object] = {}
+RERUN_PARTS = ".rerun-episodes"
+"""Where the evaluation's workers write their episodes' Rerun views before they are joined into --rerun."""
+RERUN_ID = "lmls-eval"
+"""The recording id of an evaluation's Rerun view (every episode's file carries it, so they join into one)."""
 
 
 def _start_worker(config: EvalConfig, camera: SimCameraConfig, out: Path, threads: int | None) -> None:
@@ -275,7 +297,7 @@ def _start_worker(config: EvalConfig, camera: SimCameraConfig, out: Path, thread
         import torch
 
         torch.set_num_threads(threads)
-    _WORKER["config"], _WORKER["out"] = config, out
+    _WORKER["config"], _WORKER["out"], _WORKER["camera"] = config, out, camera
     try:
         _WORKER["controller"] = load_controller(
             Path(config.checkpoint), config.controller, config.planner, config.policy, config.base_seed
@@ -312,19 +334,42 @@ def _run_job(k: int) -> dict[str, object]:
         config.agreement,
         config.oracle_distance,
     )
+    controller = _WORKER["controller"]
+    view = {} if config.rerun is not None and (config.rerun_episodes < 0 or k < config.rerun_episodes) else None
+    if hasattr(controller, "report_candidates"):
+        controller.report_candidates = view is not None
     record = run_episode(
         _WORKER["task"],
-        _WORKER["controller"],
+        controller,
         seed,
         config.max_steps,
         frames,
         execution,
         config.goal,
         config.goal_offset,
+        view,
     )
     record["episode"] = k
     if frames:
         _write_video(out / f"rollout-{k:03d}.mp4", frames, config.video_fps)
+    if view is not None:
+        from lmls.evaluation.rerun_rollouts import candidate_points, log_rollout
+
+        camera = _WORKER["camera"]
+        assert isinstance(camera, SimCameraConfig)
+        parts = out / RERUN_PARTS
+        parts.mkdir(exist_ok=True)
+        points = candidate_points(controller)
+        log_rollout(
+            parts / f"episode-{k:03d}.rrd",
+            RERUN_ID,
+            k,
+            config.episodes,
+            view["steps"],
+            view["goal"],
+            camera.fov,
+            points,
+        )
     return record
 
 
@@ -347,6 +392,12 @@ def evaluate(config: EvalConfig) -> EvalResult:
             from lmls.evaluation.held_out import held_out_report
 
             summary["held_out"] = held_out_report(checkpoint)
+        if config.rerun is not None:  # the episodes' views, one file each, joined into one recording
+            from lmls.evaluation.rerun_rollouts import merge
+
+            merge(sorted((staged / RERUN_PARTS).glob("episode-*.rrd")), config.rerun, RERUN_ID)
+            shutil.rmtree(staged / RERUN_PARTS)
+            summary["rerun"] = str(config.rerun)
         (staged / "eval_info.json").write_text(json.dumps(summary, indent=2) + "\n")
     return EvalResult(
         out,
