@@ -350,11 +350,11 @@ def _(w: Workspace) -> list:
 # --- import umi ---------------------------------------------------------------------------------------------------
 
 
-def _umi(w: Workspace, drop: str | None = None) -> Path:
+def _umi(w: Workspace, zipped: bool = True, **damage: object) -> Path:
     from test_importers import write_umi_buffer
 
-    path = w.root / "umi.zarr.zip"
-    write_umi_buffer(path, [3, 3], drop=drop)
+    path = w.root / ("umi.zarr.zip" if zipped else "umi.zarr")
+    write_umi_buffer(path, [3, 3], zipped=zipped, **damage)
     return path
 
 
@@ -366,6 +366,30 @@ def _(w: Workspace) -> list:
 @case("import umi: a camera the buffer lacks", r"no data/camera2_rgb in the replay buffer; data/ holds camera0_rgb")
 def _(w: Workspace) -> list:
     return ["import", "umi", _umi(w), "--camera", "camera2", "--out", w.missing("o")]
+
+
+@case("import umi: a truncated zip", r"umi\.zarr\.zip: not a zarr v2 replay buffer \(BadZipFile")
+def _(w: Workspace) -> list:
+    path = _umi(w)
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    return ["import", "umi", path, "--out", w.missing("o")]
+
+
+@case("import umi: a JPEG-XL frame that does not decode", r"data/camera0_rgb frame 4 does not decode")
+def _(w: Workspace) -> list:
+    path = _umi(w, zipped=False)
+    (path / "data" / "camera0_rgb" / "4.0.0.0").write_bytes(b"\xff\x0a not a JPEG-XL codestream")
+    return ["import", "umi", path, "--out", w.missing("o")]
+
+
+@case("import umi: episode ends out of range", r"meta/episode_ends\[1\] is 9: each episode must end after")
+def _(w: Workspace) -> list:
+    return ["import", "umi", _umi(w, ends=[3, 9]), "--out", w.missing("o")]
+
+
+@case("import umi: a NaN tip position", r"data/robot0_eef_pos frame 4 is not finite")
+def _(w: Workspace) -> list:
+    return ["import", "umi", _umi(w, nan_at=4), "--out", w.missing("o")]
 
 
 @case("import umi: a file that is not a zarr store", r"not\.zarr\.zip: not a zarr v2 replay buffer")

@@ -724,3 +724,15 @@ def test_processes_sharing_a_stage_make_it_once(tmp_path: Path, monkeypatch) -> 
     for thread in threads:
         thread.join()
     assert len(calls) == 1  # the first made it; the others waited on its lock, then found it made
+
+
+def test_the_submitit_launcher_without_its_extra_names_it(tmp_path: Path, monkeypatch) -> None:
+    import sys
+
+    from lmls.evaluation.bench_launcher import launch
+
+    monkeypatch.setitem(sys.modules, "submitit", None)  # as if submitit were not installed
+    config = BenchConfig("smoke", out=tmp_path / "results", work=tmp_path / "work", launcher="submitit")
+    with pytest.raises(ConfigError, match=r"--launcher submitit needs submitit .*lmls\[cluster\]"):
+        launch(config)
+    assert not (tmp_path / "work").exists() and not (tmp_path / "results").exists()

@@ -268,11 +268,19 @@ def test_every_import_format_is_registered() -> None:
 # --- UMI replay buffers ---------------------------------------------------------------------------------------
 
 
-def write_umi_buffer(path: Path, lengths: list[int], zipped: bool = True, drop: str | None = None) -> dict:
+def write_umi_buffer(
+    path: Path,
+    lengths: list[int],
+    zipped: bool = True,
+    drop: str | None = None,
+    ends: list[int] | None = None,
+    nan_at: int | None = None,
+) -> dict:
     """A UMI replay buffer in UMI's exact layout (zarr v2; data/camera0_rgb chunked one JPEG-XL frame per chunk
     through imagecodecs' numcodecs codec, as UMI's 07_generate_replay_buffer.py writes it; tip poses, gripper
     widths and demo start/end poses as float32; meta/episode_ends). Returns the camera poses, frames and widths
-    it encodes. `drop` leaves one array out."""
+    it encodes. `drop` leaves one array out; `ends` replaces meta/episode_ends; `nan_at` puts a NaN in the tip
+    position of that frame."""
     import zarr
     from imagecodecs.numcodecs import Jpegxl
 
@@ -289,12 +297,14 @@ def write_umi_buffer(path: Path, lengths: list[int], zipped: bool = True, drop: 
     root = zarr.open_group(store, mode="w", zarr_format=2)
     data, meta = root.create_group("data"), root.create_group("meta")
     arrays = {
-        "robot0_eef_pos": tips[:, :3, 3].astype(np.float32),
+        "robot0_eef_pos": tips[:, :3, 3].astype(np.float32).copy(),
         "robot0_eef_rot_axis_angle": geometry.rotation_vector(tips).astype(np.float32),
         "robot0_gripper_width": widths[:, None],
         "robot0_demo_start_pose": np.zeros((frames_total, 6)),
         "robot0_demo_end_pose": np.zeros((frames_total, 6)),
     }
+    if nan_at is not None:
+        arrays["robot0_eef_pos"][nan_at, 1] = np.nan
     for name, values in arrays.items():
         if name != drop:
             data.create_array(name, data=values, chunks=values.shape)
@@ -307,7 +317,7 @@ def write_umi_buffer(path: Path, lengths: list[int], zipped: bool = True, drop: 
             compressors=Jpegxl(level=99, numthreads=1),
         )
         rgb[:] = images
-    meta.create_array("episode_ends", data=np.cumsum(lengths).astype(np.int64))
+    meta.create_array("episode_ends", data=np.asarray(ends or np.cumsum(lengths), np.int64))
     store.close()
     return {"cameras": cameras, "images": images, "widths": widths}
 
@@ -376,3 +386,16 @@ def test_lmls_import_umi_runs_from_the_command_line(tmp_path: Path, capsys) -> N
     assert "imported 2 episodes (8 frames" in capsys.readouterr().out
     assert main(["import", "umi", str(tmp_path / "nothing.zarr.zip"), "--out", str(tmp_path / "p")]) == 1
     assert "no such UMI replay buffer" in capsys.readouterr().err
+
+
+def test_lmls_import_umi_without_its_extra_names_it(tmp_path: Path, monkeypatch, capsys) -> None:
+    import sys
+
+    from lmls.cli import main
+
+    write_umi_buffer(tmp_path / "d.zarr.zip", [3])
+    monkeypatch.setitem(sys.modules, "zarr", None)  # as if zarr were not installed
+    assert main(["import", "umi", str(tmp_path / "d.zarr.zip"), "--out", str(tmp_path / "o")]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "lmls import umi needs zarr and imagecodecs" in err[0] and "lmls[umi]" in err[0]
+    assert not (tmp_path / "o").exists()

@@ -61,3 +61,18 @@ def test_the_inspect_png_samples_trajectories_evenly_at_a_hundred_episodes() -> 
 
     assert sample_episodes(100, 12) == [0, 9, 18, 27, 36, 45, 54, 63, 72, 81, 90, 99]
     assert sample_episodes(5, 12) == [0, 1, 2, 3, 4] and sample_episodes(100, 3) == [0, 50, 99]
+
+
+def test_rerun_without_its_extra_is_refused_in_one_line_before_any_work(
+    dataset_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import sys
+
+    from lmls.cli import main
+
+    monkeypatch.setitem(sys.modules, "rerun", None)  # as if rerun-sdk were not installed
+    png = tmp_path / "i.png"
+    assert main(["inspect", str(dataset_root), "--out", str(png), "--rerun", str(tmp_path / "d.rrd")]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--rerun needs rerun-sdk" in err[0] and "lmls[rerun]" in err[0]
+    assert not png.exists() and not (tmp_path / "d.rrd").exists()

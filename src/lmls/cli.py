@@ -95,6 +95,10 @@ def _run_inspect(config: InspectConfig) -> None:
     from lmls.data.dataset import EpisodeDataset
     from lmls.data.inspect import plot_dataset, summarize
 
+    if config.rerun is not None:
+        from lmls.data.rerun_views import check_rerun
+
+        check_rerun()
     with EpisodeDataset(config.dataset, stride=config.stride) as ds:
         if config.verify:
             for episode in range(ds.num_episodes):

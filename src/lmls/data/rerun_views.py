@@ -21,11 +21,21 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from lmls.atomic import replaced
+from lmls.errors import LmlsError
 
 if TYPE_CHECKING:
     from lmls.data.dataset import EpisodeDataset
 
-__all__ = ["DEFAULT_FOV_DEG", "JPEG_QUALITY", "episode_colour", "log_camera", "log_dataset", "recording"]
+__all__ = [
+    "DEFAULT_FOV_DEG",
+    "JPEG_QUALITY",
+    "check_rerun",
+    "episode_colour",
+    "log_camera",
+    "log_dataset",
+    "recording",
+    "rerun_sdk",
+]
 
 APPLICATION = "lmls"
 DEFAULT_FOV_DEG = 90.0
@@ -33,10 +43,24 @@ DEFAULT_FOV_DEG = 90.0
 JPEG_QUALITY = 90
 
 
+def rerun_sdk() -> Any:
+    """The rerun module; an LmlsError naming the extra that installs it when it is missing."""
+    try:
+        import rerun
+    except ImportError as err:
+        raise LmlsError(f"--rerun needs rerun-sdk ({err}): pip install 'lmls[rerun]'") from None
+    return rerun
+
+
+def check_rerun() -> None:
+    """Refuses --rerun at once, before any work, where rerun-sdk is not installed."""
+    rerun_sdk()
+
+
 @contextmanager
 def recording(path: Path, recording_id: str) -> Iterator[Any]:
     """A Rerun recording stream that writes `path` whole when the block ends (nothing on an error)."""
-    import rerun as rr
+    rr = rerun_sdk()
 
     with replaced(Path(path)) as partial:
         stream = rr.RecordingStream(APPLICATION, recording_id=recording_id)
@@ -59,7 +83,7 @@ def episode_colour(episode: int, count: int) -> list[int]:
 
 def log_camera(stream: Any, entity: str, pose: np.ndarray, image: np.ndarray, fov_deg: float) -> None:
     """The camera at `pose` ((4, 4) camera-to-world, OpenCV axes) with its frustum and the image it saw."""
-    import rerun as rr
+    rr = rerun_sdk()
 
     height, width = image.shape[:2]
     focal = 0.5 * height / np.tan(np.radians(fov_deg) / 2)
@@ -78,7 +102,7 @@ def _fov(ds: EpisodeDataset) -> float:
 
 def log_dataset(ds: EpisodeDataset, path: Path) -> Path:
     """Writes every episode of `ds` (at its stride) to the .rrd file `path`; returns it."""
-    import rerun as rr
+    rr = rerun_sdk()
 
     fov = _fov(ds)
     with recording(path, recording_id=f"dataset-{ds.root.name}") as stream:

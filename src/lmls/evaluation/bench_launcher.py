@@ -74,9 +74,16 @@ def run_cell(config: BenchConfig) -> str:
     return str(run_bench(config))
 
 
-def _executor(config: BenchConfig, folder: Path) -> Any:
-    import submitit
+def _submitit() -> Any:
+    try:
+        import submitit
+    except ImportError as err:
+        raise ConfigError(f"--launcher submitit needs submitit ({err}): pip install 'lmls[cluster]'") from None
+    return submitit
 
+
+def _executor(config: BenchConfig, folder: Path) -> Any:
+    submitit = _submitit()
     options = config.submitit
     cluster = None if options.cluster == "auto" else options.cluster
     if cluster is None and shutil.which("sbatch") is None:
@@ -105,6 +112,7 @@ def launch(config: BenchConfig) -> Path:
 
     if config.launcher != "submitit":
         raise ConfigError(f"launch runs --launcher submitit, got {config.launcher!r}")
+    _submitit()  # refused before the folder is touched where it is missing
     bench = resolve(config)
     out = results_folder(config)
     check_folder(out, _identity(bench))

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from lmls.atomic import replaced
-from lmls.data.rerun_views import JPEG_QUALITY, episode_colour, log_camera, recording
+from lmls.data.rerun_views import JPEG_QUALITY, episode_colour, log_camera, recording, rerun_sdk
 
 __all__ = ["candidate_points", "log_rollout", "merge"]
 
@@ -60,7 +60,7 @@ def log_rollout(
     points: np.ndarray | None,
 ) -> None:
     """Writes episode `episode`'s steps (what `run_episode` gathered for the view) to the .rrd file `path`."""
-    import rerun as rr
+    rr = rerun_sdk()
 
     name = f"episode_{episode:03d}"
     with recording(path, recording_id) as stream:
@@ -98,6 +98,7 @@ def log_rollout(
 
 def merge(parts: list[Path], path: Path, recording_id: str) -> Path:
     """Joins the episodes' .rrd files into one recording at `path` (written whole); returns it."""
+    rerun_sdk()
     from rerun.chunk import LazyChunkStream, RrdReader
 
     from lmls.data.rerun_views import APPLICATION

@@ -378,6 +378,10 @@ def evaluate(config: EvalConfig) -> EvalResult:
     from lmls.models.checkpoint import load_checkpoint_config
 
     checkpoint = Path(config.checkpoint)
+    if config.rerun is not None:
+        from lmls.data.rerun_views import check_rerun
+
+        check_rerun()
     config = dataclasses.replace(config, controller=config.controller or checkpoint_method(checkpoint))
     out = config.out or _default_out(checkpoint, config)
     saved = load_checkpoint_config(checkpoint)  # the controller has the weights; only the config is needed

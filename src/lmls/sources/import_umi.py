@@ -62,8 +62,7 @@ class ImportUmiConfig:
 
 def open_buffer(path: Path) -> Any:
     """The replay buffer's root zarr group (read only), from a .zip or a folder; JPEG-XL decoding registered."""
-    import zarr
-    from imagecodecs.numcodecs import register_codecs
+    zarr, register_codecs = _modules()
 
     register_codecs()  # imagecodecs_jpegxl (and UMI's other image codecs) for numcodecs, which zarr uses
     path = Path(path)
@@ -76,6 +75,33 @@ def open_buffer(path: Path) -> Any:
         return zarr.open_group(store, mode="r", zarr_format=2)
     except Exception as err:  # zarr, zipfile and JSON errors alike: name the file
         raise SourceError(f"{path}: not a zarr v2 replay buffer ({type(err).__name__}: {err})") from None
+
+
+def _modules() -> tuple[Any, Any]:
+    try:
+        import zarr
+        from imagecodecs.numcodecs import register_codecs
+    except ImportError as err:
+        raise SourceError(f"lmls import umi needs zarr and imagecodecs ({err}): pip install 'lmls[umi]'") from None
+    return zarr, register_codecs
+
+
+def _frames(images: Any, span: slice, key: str, path: Path) -> np.ndarray:
+    """The frames of `span`, decoded one chunk (frame) at a time so that one that does not decode is named."""
+    frames = []
+    for index in range(span.start, span.stop):
+        try:
+            frames.append(np.asarray(images[index]))
+        except Exception as err:  # imagecodecs' codec errors, or a chunk missing from a damaged store
+            raise SourceError(f"{path}: {key} frame {index} does not decode ({type(err).__name__}: {err})") from None
+    return np.stack(frames)
+
+
+def _finite(values: np.ndarray, key: str, start: int, path: Path) -> np.ndarray:
+    bad = np.flatnonzero(~np.isfinite(values).all(axis=-1))
+    if len(bad):
+        raise SourceError(f"{path}: {key} frame {start + int(bad[0])} is not finite ({values[bad[0]].tolist()})")
+    return values
 
 
 def _array(root: Any, key: str, path: Path) -> Any:
@@ -111,15 +137,22 @@ def run(config: ImportUmiConfig) -> None:
             raise SourceError(f"{path}: data/{robot}_{name} is {array.shape}, expected ({frames}, {width})")
     if widths.shape not in ((frames,), (frames, 1)):
         raise SourceError(f"{path}: data/{robot}_gripper_width is {widths.shape}, expected ({frames}, 1)")
-    if len(ends) == 0 or np.any(np.diff(ends) <= 0) or ends[0] <= 0 or ends[-1] != frames:
+    if len(ends) == 0:
+        raise SourceError(f"{path}: meta/episode_ends is empty")
+    previous = np.concatenate([[0], ends[:-1]])
+    if bad := np.flatnonzero((ends <= previous) | (ends > frames)).tolist():
         raise SourceError(
-            f"{path}: meta/episode_ends must increase from above 0 to the {frames} frames, got {ends.tolist()[:8]}"
+            f"{path}: meta/episode_ends[{bad[0]}] is {int(ends[bad[0]])}: each episode must end after the one before "
+            f"it and within the {frames} frames"
         )
+    if ends[-1] != frames:
+        raise SourceError(f"{path}: meta/episode_ends ends at {int(ends[-1])}, but the buffer holds {frames} frames")
     starts = np.concatenate([[0], ends[:-1]])
     selected = config.episodes if config.episodes is not None else list(range(len(ends)))
     if bad := [k for k in selected if not 0 <= k < len(ends)]:
         raise SourceError(f"{path}: episodes {bad} do not exist (the buffer has {len(ends)})")
-    width_values = np.asarray(widths[:], np.float64).reshape(frames)
+    width_values = _finite(np.asarray(widths[:], np.float64).reshape(frames, 1), f"data/{robot}_gripper_width", 0, path)
+    width_values = width_values[:, 0]
     threshold = config.closed_below
     if threshold is None:
         threshold = float((width_values.min() + width_values.max()) / 2)
@@ -127,11 +160,13 @@ def run(config: ImportUmiConfig) -> None:
     def episodes() -> Iterator[Episode]:
         for k in selected:
             span = slice(int(starts[k]), int(ends[k]))
-            poses = camera_poses(positions[span], rotations[span], config.tip_to_camera)
-            if not np.all(np.isfinite(poses)):
-                raise SourceError(f"{path}: episode {k} has a pose that is not finite")
+            position = _finite(np.asarray(positions[span], np.float64), f"data/{robot}_eef_pos", span.start, path)
+            rotvec = _finite(
+                np.asarray(rotations[span], np.float64), f"data/{robot}_eef_rot_axis_angle", span.start, path
+            )
+            poses = camera_poses(position, rotvec, config.tip_to_camera)
             yield Episode(
-                images={"wrist": np.asarray(images[span])},
+                images={"wrist": _frames(images, span, f"data/{config.camera}_rgb", path)},
                 camera_poses=poses,
                 task=config.output.task or path.name.removesuffix(".zip").removesuffix(".zarr"),
                 gripper_labels=(width_values[span] < threshold).astype(np.int64),
