@@ -844,8 +844,8 @@ def _(w: Workspace) -> list:
 def test_the_corpus_covers_every_command() -> None:
     commands = {name.split(":")[0] for name in CASES}
     assert commands == {
-        "collect", "import frames", "import official", "import lerobot", "inspect", "train", "eval", "bench",
-        "label", "sfm", "calibrate", "run", "pretrain", "stop-rule",
+        "collect", "import frames", "import official", "import lerobot", "import umi", "inspect", "train", "eval",
+        "bench", "label", "sfm", "calibrate", "run", "pretrain", "stop-rule",
     }  # fmt: skip
     assert len(CASES) >= 60
 

@@ -72,7 +72,7 @@ def test_smoke_suite_runs_every_method_on_the_same_starts_then_resumes(tmp_path:
     assert len(digests) == len({r["task"] for r in runs}) == 2
     assert record["wall_seconds"] > 0 and record["peak_rss_mb"] > 100
     # the pre-trained trunks never saw the cell's task: push's and obstacle-push's share one without push
-    trunks = sorted(p.name for p in (tmp_path / "work" / "trunks").iterdir())
+    trunks = sorted(p.name for p in (tmp_path / "work" / "trunks").iterdir() if not p.name.startswith("."))
     assert trunks == ["pick-place+door-open+dial-turn-1demos-2steps-32px-tilt15"]
     # every run on it names the trunk file's contents; the random-init trunk has no file to name
     trunk = tmp_path / "work" / "trunks" / trunks[0] / "trunk.safetensors"
@@ -80,7 +80,7 @@ def test_smoke_suite_runs_every_method_on_the_same_starts_then_resumes(tmp_path:
     assert {r.get("trunk_digest") for r in runs if r["representation"] == "pretrain"} == {expected}
     assert [r.get("trunk_digest") for r in runs if r["representation"] == "random"] == [None]
     # the paper's push runs on push-correct, every dataset with the camera pitched 15 degrees (and evaluation too)
-    data = sorted(p.name for p in (tmp_path / "work" / "data").iterdir())
+    data = sorted(p.name for p in (tmp_path / "work" / "data").iterdir() if not p.name.startswith("."))
     assert "push-correct-4-32px-tilt15" in data and not any(n.startswith("push-4") for n in data)
     for run in runs:
         info = json.loads((Path(run["eval_dir"]) / "eval_info.json").read_text())
@@ -296,7 +296,9 @@ def test_the_folder_check_waits_for_another_invocation_holding_the_folder(tmp_pa
 
 
 def test_push_task_must_be_a_push_and_maps_only_the_papers_push() -> None:
-    with pytest.raises(ConfigError, match=r"push-v3 task \(push, push-carry, push-correct\), got 'door-open'"):
+    with pytest.raises(
+        ConfigError, match=r"push-v3 task \(push, push-carry, push-correct, metaworld:push-v3\), got 'door-open'"
+    ):
         BenchConfig("table1", push_task="door-open")
     config = BenchConfig("table1", push_task="push-carry")
     assert [sim_task(config, t) for t in ("push", "pick-place", "obstacle-push")] == [

@@ -19,7 +19,9 @@ pytestmark = pytest.mark.slow
 NOISE = {"knob": 0.1}
 
 
-@pytest.mark.parametrize("task", TASKS.names())
+@pytest.mark.parametrize(
+    "task", [n for n in TASKS.names() if not n.startswith("metaworld:")]
+)  # metaworld:NAME: test_collect
 def test_ten_episodes_of_every_task(task: str, tmp_path: Path) -> None:
     result = collect(
         CollectConfig(

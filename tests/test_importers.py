@@ -262,7 +262,7 @@ def test_import_lerobot_errors_list_what_exists(tmp_path: Path) -> None:
 
 
 def test_every_import_format_is_registered() -> None:
-    assert IMPORTERS.names() == ["official", "frames", "lerobot"]
+    assert IMPORTERS.names() == ["official", "frames", "lerobot", "umi"]
 
 
 # --- UMI replay buffers ---------------------------------------------------------------------------------------

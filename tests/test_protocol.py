@@ -174,7 +174,7 @@ def _camera_motion(task, command: np.ndarray) -> np.ndarray:
     return geometry.robot_motion_to_camera_motion(robot, task._hand_eye)
 
 
-@pytest.mark.parametrize("name", sorted(TASKS.names()))
+@pytest.mark.parametrize("name", sorted(n for n in TASKS.names() if not n.startswith("metaworld:")))
 def test_the_scripted_expert_replayed_through_the_rollout_succeeds_at_the_end(name: str) -> None:
     """The success path of `lmls eval` works on every task: the expert, acting through the same rollout code
     (executor, gripper, stop, success flags), ends with the task solved."""
