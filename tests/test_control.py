@@ -309,10 +309,18 @@ def test_eval_trace_records_every_step(checkpoint: Path, tmp_path: Path) -> None
     assert "trace" not in json.loads((tmp_path / "plain" / "eval_info.json").read_text())["records"][0]
 
 
-def test_eval_info_carries_lerobots_keys_read_as_lerobot_reads_them(checkpoint: Path, tmp_path: Path) -> None:
+@pytest.fixture(scope="module")
+def traced_eval(checkpoint: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One evaluation (3 episodes over 2 workers, traced, 2 videos, the first 2 episodes in a Rerun view) that the
+    LeRobot-keys and Rerun tests both read: eval_info.json and rollouts.rrd in the returned folder's parent."""
+    root = tmp_path_factory.mktemp("traced")
     config = EvalConfig(checkpoint=checkpoint, episodes=3, max_steps=4, videos=2, progress=False, trace=True)
-    evaluate(dataclasses.replace(config, out=tmp_path / "eval"))
-    info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
+    evaluate(dataclasses.replace(config, out=root / "eval", rerun=root / "rollouts.rrd", rerun_episodes=2, workers=2))
+    return root / "eval"
+
+
+def test_eval_info_carries_lerobots_keys_read_as_lerobot_reads_them(traced_eval: Path) -> None:
+    info = json.loads((traced_eval / "eval_info.json").read_text())
     records = info["records"]
     for record, episode in zip(records, info["per_episode"], strict=True):  # lerobot-eval's per-episode keys
         rewards = [t["reward"] for t in record["trace"]]  # each controller step's Meta-World reward
@@ -332,18 +340,16 @@ def test_eval_info_carries_lerobots_keys_read_as_lerobot_reads_them(checkpoint: 
     assert aggregated["avg_sum_reward"] == pytest.approx(np.mean([e["sum_reward"] for e in info["per_episode"]]))
     assert aggregated["avg_max_reward"] == pytest.approx(np.mean([e["max_reward"] for e in info["per_episode"]]))
     assert 0 < aggregated["eval_ep_s"] == pytest.approx(aggregated["eval_s"] / 3)
-    assert info["video_paths"] == [str(tmp_path / "eval" / f"rollout-00{k}.mp4") for k in range(2)]
+    assert info["video_paths"] == [str(traced_eval / f"rollout-00{k}.mp4") for k in range(2)]
     assert all(Path(p).stat().st_size > 0 for p in info["video_paths"])  # the paths hold the videos, once moved
 
 
-def test_eval_rerun_logs_each_rollouts_choice_and_its_outcome(checkpoint: Path, tmp_path: Path) -> None:
+def test_eval_rerun_logs_each_rollouts_choice_and_its_outcome(traced_eval: Path) -> None:
     from test_rerun_views import read_rrd
 
-    rrd = tmp_path / "rollouts.rrd"
-    config = EvalConfig(checkpoint=checkpoint, episodes=3, max_steps=4, videos=0, progress=False, trace=True)
-    evaluate(dataclasses.replace(config, out=tmp_path / "eval", rerun=rrd, rerun_episodes=2, workers=2))
-    info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
-    assert info["rerun"] == str(rrd) and not (tmp_path / "eval" / ".rerun-episodes").exists()
+    rrd = traced_eval.parent / "rollouts.rrd"
+    info = json.loads((traced_eval / "eval_info.json").read_text())
+    assert info["rerun"] == str(rrd) and not (traced_eval / ".rerun-episodes").exists()
     entities = read_rrd(rrd)
     assert {p.split("/")[1] for p in entities if p.startswith("/episode_")} == {"episode_000", "episode_001"}
     for record in info["records"][:2]:

@@ -26,7 +26,7 @@ import tyro
 
 from lmls import geometry
 from lmls.data.episode import Episode
-from lmls.errors import SourceError
+from lmls.errors import ConfigError, SourceError
 from lmls.sources.import_common import OutputConfig, write_episodes
 
 __all__ = ["CONFIG", "UMI_TIP_TO_CAMERA", "ImportUmiConfig", "camera_poses", "open_buffer", "run"]
@@ -58,6 +58,12 @@ class ImportUmiConfig:
     """Episode indices to import (None: all)."""
     output: OutputConfig = field(default_factory=lambda: OutputConfig(out=Path("runs/from-umi")))
     """Output dataset."""
+
+    def __post_init__(self) -> None:
+        if self.fps < 1:
+            raise ConfigError(f"fps must be >= 1, got {self.fps}")
+        if self.closed_below is not None and self.closed_below < 0:
+            raise ConfigError(f"closed_below must be >= 0 metres, got {self.closed_below}")
 
 
 def open_buffer(path: Path) -> Any:
@@ -147,7 +153,7 @@ def run(config: ImportUmiConfig) -> None:
         )
     if ends[-1] != frames:
         raise SourceError(f"{path}: meta/episode_ends ends at {int(ends[-1])}, but the buffer holds {frames} frames")
-    starts = np.concatenate([[0], ends[:-1]])
+    starts = previous
     selected = config.episodes if config.episodes is not None else list(range(len(ends)))
     if bad := [k for k in selected if not 0 <= k < len(ends)]:
         raise SourceError(f"{path}: episodes {bad} do not exist (the buffer has {len(ends)})")
