@@ -14,7 +14,7 @@ GL_STAMP := $(VENV)/.gl-packages
 DEMO_DIR ?= runs/demo
 DEMO_TASK ?= push-correct
 
-.PHONY: all venv gl test test-slow test-lerobot lint format demo bench clean
+.PHONY: all venv gl test test-slow test-lerobot test-browser lint format demo bench clean
 
 all: test
 
@@ -42,7 +42,7 @@ venv: $(STAMP) $(GL_STAMP)
 gl: $(GL_STAMP)
 
 test: venv
-	$(PY) -m pytest -m "not slow and not lerobot" -q; rc=$$?; [ $$rc -eq 5 ] && { echo "no tests ran"; exit 1; }; exit $$rc
+	$(PY) -m pytest -m "not slow and not lerobot and not browser" -q; rc=$$?; [ $$rc -eq 5 ] && { echo "no tests ran"; exit 1; }; exit $$rc
 
 test-slow: venv
 	$(PY) -m pytest -m "slow" -q
@@ -60,6 +60,24 @@ $(LEROBOT_VENV)/.installed:
 
 test-lerobot: venv $(LEROBOT_VENV)/.installed
 	LMLS_LEROBOT_PYTHON=$(abspath $(LEROBOT_VENV))/bin/python $(PY) -m pytest -m lerobot -q
+
+# The labelling page driven in headless Chromium: Debian's chromium and chromium-driver, and selenium.
+BROWSER_PACKAGES := chromium chromium-driver
+BROWSER_STAMP := $(VENV)/.browser
+$(BROWSER_STAMP): $(STAMP)
+	@missing=""; for p in $(BROWSER_PACKAGES); do \
+	  dpkg-query -W -f='$${Status}' $$p 2>/dev/null | grep -q "install ok installed" || missing="$$missing $$p"; \
+	done; \
+	if [ -n "$$missing" ]; then \
+	  echo "installing Debian packages:$$missing"; \
+	  if [ "$$(id -u)" = 0 ]; then apt-get update -q && DEBIAN_FRONTEND=noninteractive apt-get install -y -q $$missing; \
+	  else sudo apt-get update -q && sudo DEBIAN_FRONTEND=noninteractive apt-get install -y -q $$missing; fi; \
+	fi
+	$(PY) -m pip install -q -e ".[browser]"
+	touch $@
+
+test-browser: venv $(BROWSER_STAMP)
+	$(PY) -m pytest -m browser -q
 
 lint: venv
 	$(VENV)/bin/ruff check src tests benchmarks

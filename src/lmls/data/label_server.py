@@ -1,4 +1,5 @@
-"""The labelling web page of `lmls label`: one frame at a time, keyboard shortcuts, a label timeline.
+"""The labelling web page of `lmls label`: one frame at a time, buttons and their keyboard shortcuts, playback
+at the dataset's frame rate, a label timeline.
 
 Served by the standard library's http.server on 127.0.0.1; saving goes through
 `lmls.data.labels.write_labels`, the same path as the non-interactive form.
@@ -68,7 +69,7 @@ class _Labeller:
             summaries = summarize_labels(self.labels)
             tasks = [self.ds.task(e) for e in range(self.ds.num_episodes)]
         rows = [{**s.as_dict(), "task": t} for s, t in zip(summaries, tasks, strict=True)]
-        return {"dataset": self.root.name, "start": self.start, "episodes": rows}
+        return {"dataset": self.root.name, "start": self.start, "fps": self.ds.fps, "episodes": rows}
 
     def episode_labels(self, episode: int) -> dict[str, object]:
         episode_length(self.root, self.labels, episode, "/api/labels")
@@ -212,21 +213,41 @@ _PAGE = """<!doctype html>
 body { font: 14px sans-serif; background: #1e1e1e; color: #ddd; margin: 16px; }
 #frame { image-rendering: pixelated; display: block; }
 #strip { width: 100%; height: 28px; cursor: pointer; display: block; margin: 8px 0; }
-.dirty { color: #fb4; }  kbd { color: #9cf; }
+.bar { margin: 6px 0; display: flex; flex-wrap: wrap; gap: 6px; align-items: center; }
+button { font: inherit; background: #333; color: #ddd; border: 1px solid #555; border-radius: 4px;
+         padding: 4px 10px; cursor: pointer; }
+button:hover { background: #444; }  kbd { color: #9cf; font-size: 12px; }
+#closed { border-color: #e0573f; }  #open { border-color: #4caf50; }  #save { border-color: #9cf; }
+.dirty { color: #fb4; }
 </style></head><body>
 <div id="head">loading</div>
 <img id="frame" alt="frame">
 <canvas id="strip" height="28"></canvas>
+<div class="bar">
+  <button id="prev-episode">&laquo; episode <kbd>p</kbd></button>
+  <button id="back-10">-10 <kbd>shift &larr;</kbd></button>
+  <button id="back">&lsaquo; frame <kbd>&larr;</kbd></button>
+  <button id="play">play <kbd>space</kbd></button>
+  <button id="forward">frame &rsaquo; <kbd>&rarr;</kbd></button>
+  <button id="forward-10">+10 <kbd>shift &rarr;</kbd></button>
+  <button id="next-episode">episode &raquo; <kbd>n</kbd></button>
+</div>
+<div class="bar">
+  <button id="closed">closed <kbd>c</kbd></button>
+  <button id="open">open <kbd>o</kbd></button>
+  <button id="unlabel">unlabel <kbd>u</kbd></button>
+  <label><input type="checkbox" id="only"> this frame only (<kbd>shift</kbd> with the key),
+    else from here to the end</label>
+  <button id="save">save <kbd>s</kbd></button>
+</div>
 <div id="status"></div>
-<p><kbd>&larr;</kbd> <kbd>&rarr;</kbd> frame (<kbd>shift</kbd>: 10) &middot; <kbd>c</kbd> closed, <kbd>o</kbd> open,
-<kbd>u</kbd> unlabelled from here to the end (<kbd>shift</kbd>: this frame only) &middot; <kbd>n</kbd> <kbd>p</kbd>
-next, previous episode &middot; <kbd>s</kbd> save &middot; click the strip to jump. Strip:
-<span style="color:#e0573f">closed</span>, <span style="color:#4caf50">open</span>, grey unlabelled.</p>
+<p>Click the strip to jump. Strip: <span style="color:#e0573f">closed</span>,
+<span style="color:#4caf50">open</span>, grey unlabelled; white, the frame shown.</p>
 <script>
 const COLOUR = {"1": "#e0573f", "0": "#4caf50", "-1": "#555"};
 const NAME = {"1": "closed", "0": "open", "-1": "unlabelled"};
 const edits = {}, saved = {}, $ = (id) => document.getElementById(id);
-let episodes = [], ep = 0, i = 0, labels = [];
+let episodes = [], ep = 0, i = 0, labels = [], fps = 10, timer = null;
 
 const TOKEN = new URLSearchParams(location.search).get("token") || "";
 async function api(url, options = {}) {
@@ -238,6 +259,7 @@ async function api(url, options = {}) {
 const dirty = (e) => edits[e].some((v, k) => v !== saved[e][k]);
 
 async function load(e) {
+  stop();
   if (!(e in edits)) {
     const body = await api(`/api/labels/${e}`);
     edits[e] = body.labels;
@@ -264,9 +286,21 @@ function draw() {
   $("status").textContent = unsaved.length ? `unsaved: episode ${unsaved.join(", ")} (press s)` : "all saved";
   $("status").className = unsaved.length ? "dirty" : "";
 }
+function go(frames) { i = Math.max(0, Math.min(i + frames, labels.length - 1)); show(); }
 function mark(value, thisFrameOnly) {
   for (let k = i; k < (thisFrameOnly ? i + 1 : labels.length); k++) labels[k] = value;
   draw();
+}
+function stop() {
+  if (timer !== null) clearInterval(timer);
+  timer = null;
+  $("play").firstChild.textContent = "play ";
+}
+function play() {  // plays the episode at the dataset's frame rate, from the start once at its end
+  if (timer !== null) return stop();
+  if (i >= labels.length - 1) i = 0;
+  timer = setInterval(() => (i >= labels.length - 1 ? stop() : go(1)), 1000 / fps);
+  $("play").firstChild.textContent = "pause ";
 }
 async function save() {
   for (const e of Object.keys(edits).filter(dirty)) {
@@ -277,14 +311,22 @@ async function save() {
   }
   draw();
 }
+const episode = (step) => { const e = ep + step; if (e >= 0 && e < episodes.length) { i = 0; load(e); } };
 const KEYS = {
-  arrowright: (ev) => { i = Math.min(i + (ev.shiftKey ? 10 : 1), labels.length - 1); show(); },
-  arrowleft: (ev) => { i = Math.max(i - (ev.shiftKey ? 10 : 1), 0); show(); },
+  arrowright: (ev) => go(ev.shiftKey ? 10 : 1), arrowleft: (ev) => go(ev.shiftKey ? -10 : -1),
   c: (ev) => mark(1, ev.shiftKey), o: (ev) => mark(0, ev.shiftKey), u: (ev) => mark(-1, ev.shiftKey),
-  n: () => { if (ep + 1 < episodes.length) { i = 0; load(ep + 1); } },
-  p: () => { if (ep > 0) { i = 0; load(ep - 1); } },
-  s: () => save(),
+  n: () => episode(1), p: () => episode(-1), s: () => save(), " ": () => play(),
 };
+const BUTTONS = {
+  "prev-episode": () => episode(-1), "back-10": () => go(-10), back: () => go(-1), play: () => play(),
+  forward: () => go(1), "forward-10": () => go(10), "next-episode": () => episode(1),
+  closed: () => mark(1, $("only").checked), open: () => mark(0, $("only").checked),
+  unlabel: () => mark(-1, $("only").checked), save: () => save(),
+};
+for (const [id, action] of Object.entries(BUTTONS)) {
+  $(id).addEventListener("click", (ev) => { ev.currentTarget.blur(); action(); });  // keys stay the page's
+}
+$("only").addEventListener("change", (ev) => ev.currentTarget.blur());
 document.addEventListener("keydown", (ev) => {
   const action = KEYS[ev.key.toLowerCase()];
   if (!action || ev.ctrlKey || ev.metaKey || ev.altKey) return;
@@ -298,6 +340,7 @@ $("strip").addEventListener("click", (ev) => {
 addEventListener("beforeunload", (ev) => { if (Object.keys(edits).some(dirty)) ev.preventDefault(); });
 api("/api/episodes").then((body) => {
   episodes = body.episodes;
+  fps = body.fps || fps;
   document.title = `lmls label ${body.dataset}`;
   load(body.start);
 });
