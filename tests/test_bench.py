@@ -270,6 +270,28 @@ def test_an_approach_offset_corrects_the_cells_own_demonstrations_not_the_trunks
         BenchConfig("table1", approach_offset=-1.0)
 
 
+def test_mixed_demonstrators_make_the_cells_own_data_and_a_folder_keeps_one_regime(tmp_path: Path, monkeypatch) -> None:
+    collected = []
+    monkeypatch.setattr("lmls.evaluation.stages.collect_stage", lambda c: collected.append(c) or c.out)
+    monkeypatch.setattr("lmls.evaluation.stages.pretrain_stage", lambda c: None)
+    config = resolve(BenchConfig("table1", out=tmp_path / "results", work=tmp_path / "work", demonstrators="mixed"))
+    own = cell_stages.dataset(config, "door-open", 100)
+    cell_stages.trunk(config, Cell("lmls", "door-open", 100, "pretrain", 0))
+    assert own.name == "door-open-100-128px-tilt15-mixed" and collected[0].demonstrators == "mixed"
+    assert {c.demonstrators for c in collected[1:]} == {"expert"} and len(collected) == 1 + 3
+    assert all("mixed" not in c.out.name for c in collected[1:])
+    plain = resolve(BenchConfig("table1", out=tmp_path / "results", work=tmp_path / "work"))
+    out = tmp_path / "old"
+    out.mkdir()
+    old = {"protocol_version": PROTOCOL_VERSION} | {k: v for k, v in _identity(plain).items() if k != "demonstrators"}
+    (out / "bench_config.json").write_text(json.dumps(old))
+    _check_folder(out, plain)  # a folder that predates the option holds the experts' own demonstrations
+    with pytest.raises(ConfigError, match=r"demonstrators='expert' \(now 'mixed'\)"):
+        _check_folder(out, config)
+    with pytest.raises(ConfigError, match="draws each episode's approach offset"):
+        BenchConfig("table1", demonstrators="mixed", approach_offset=1.0)
+
+
 def test_sides_count_the_way_round_and_whether_it_was_the_goal_experts() -> None:
     records = [
         {"object_x_range": [-0.15, 0.01], "expert": "left"},  # left, as the goal's expert went

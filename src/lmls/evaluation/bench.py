@@ -100,6 +100,10 @@ class BenchConfig:
     """Corrective demonstrations in every cell's own data, cm (lmls collect --approach-offset; the trunks'
     pre-training data keeps the experts' own): the expert aims up to this far beside the object, then recovers
     onto it. 0: the experts' own demonstrations."""
+    demonstrators: Literal["expert", "mixed"] = "expert"
+    """Every cell's own demonstrations (lmls collect --demonstrators; the trunks' pre-training data keeps the
+    experts' own): expert, the scripted experts as they are, or mixed, human-like demonstrators of several styles
+    (pace, pauses, hesitations, tremor, approach side)."""
     stride: int = 2
     """Frame sub-sampling for every method."""
     pool_grid: int = 4
@@ -174,6 +178,10 @@ class BenchConfig:
         self.split, self.goal, self.goal_offset = check_protocol(self.split, self.goal, self.goal_offset)
         if not 0.0 <= self.approach_offset <= 10.0:
             raise ConfigError(f"approach_offset must be in [0, 10] cm, got {self.approach_offset}")
+        if self.demonstrators == "mixed" and self.approach_offset > 0:
+            raise ConfigError(
+                "demonstrators mixed draws each episode's approach offset from its style; leave approach_offset at 0"
+            )
         if self.stop_rule not in STOP_RULES:
             raise ConfigError(f"stop_rule must be one of {', '.join(STOP_RULES)}, got {self.stop_rule!r}")
         if self.representation not in ("pretrain", "random", "file"):

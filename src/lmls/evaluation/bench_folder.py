@@ -140,7 +140,7 @@ def check_folder(out: Path, identity: dict[str, Any], write: bool = True) -> Non
         write_text(saved_file, json.dumps(identity, indent=2) + "\n")
 
 
-_ADDED = {"stop_rule": "none", "approach_offset": 0.0}
+_ADDED = {"stop_rule": "none", "approach_offset": 0.0, "demonstrators": "expert"}
 """Options added within this protocol version -> the value every run before them had (a folder that predates
 one holds runs made with that value)."""
 

@@ -331,6 +331,11 @@ def write_report(out: Path, record: dict) -> Path:
             if config.get("approach_offset")
             else ""
         )
+        + (
+            ", human-like demonstrations (lmls collect --demonstrators mixed)"
+            if config.get("demonstrators") == "mixed"
+            else ", the scripted experts' demonstrations"
+        )
         + f"; each group's training seeds (the seeds column) "
         f"x {config['episodes']} evaluation episodes on the {config.get('split', 'val')} starts with "
         f"{config.get('goal', 'replica')} goal images (the same for every method), max {config['max_steps']} steps"

@@ -46,7 +46,8 @@ def sim_task(config: BenchConfig, task: str) -> str:
 
 def dataset(bench: Bench, task: str, demos: int, corrective: bool = True) -> Path:
     """The demonstrations of `task` (collected, or reused when complete); `corrective`: with the bench's
-    --approach-offset (a cell's own data), else the experts' own (a trunk's pre-training data)."""
+    --approach-offset and --demonstrators (a cell's own data), else the experts' own (a trunk's pre-training
+    data)."""
     from lmls.envs.metaworld_tasks import TASKS
     from lmls.envs.sim_camera import SimCameraConfig
     from lmls.evaluation.stages import collect_stage
@@ -58,6 +59,8 @@ def dataset(bench: Bench, task: str, demos: int, corrective: bool = True) -> Pat
     offset = config.approach_offset if corrective else 0.0
     tag = _tilt_tag(config) + (f"-r{revision}" if revision else "")  # a new revision of the experts: new data
     tag += f"-offset{offset:g}cm" if offset else ""
+    demonstrators = config.demonstrators if corrective else "expert"
+    tag += "-mixed" if demonstrators == "mixed" else ""
     out = config.work / "data" / f"{task}-{demos}-{size}px{tag}"
     camera = SimCameraConfig(image_size=size, tilt=config.tilt)
     collect = CollectConfig(
@@ -66,6 +69,7 @@ def dataset(bench: Bench, task: str, demos: int, corrective: bool = True) -> Pat
         out=out,
         camera=camera,
         approach_offset=offset,
+        demonstrators=demonstrators,
         overwrite=True,
         progress=config.progress,
     )

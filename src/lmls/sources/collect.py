@@ -7,7 +7,11 @@ goal image) shows the finished task. With `action_noise`, Gaussian noise is
 added to the expert's motion command and the camera poses record the motion that
 was actually executed; the gripper label stays the expert's command. With
 `approach_offset`, any Meta-World expert demonstrates a correction: its approach aims
-beside the object and it then recovers onto it (`lmls.envs.approach_offset`).
+beside the object and it then recovers onto it (`lmls.envs.approach_offset`). With
+`demonstrators="mixed"`, every episode is a human-like demonstrator's, drawn per episode
+(`lmls.envs.human_like`): a style's pace, pauses, hesitations and tremor on the expert's
+commands, and on Meta-World tasks an approach aimed beside the object; the expert's own
+command is kept beside the executed one.
 """
 
 from __future__ import annotations
@@ -16,7 +20,7 @@ import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import numpy as np
 import tyro
@@ -26,6 +30,7 @@ from lmls.data.episode import Episode
 from lmls.data.video import EncoderStalled, VideoSettings
 from lmls.data.writer import DatasetWriter
 from lmls.envs.expert_run import SettleAfterSolved, noisy_command
+from lmls.envs.human_like import DemoStyle, HumanLike
 from lmls.envs.metaworld_tasks import METAWORLD_V3, TASKS, SimTask, make_sim_task
 from lmls.envs.sim_camera import SimCameraConfig
 from lmls.envs.starts import SPLIT_SEEDS, episode_seed
@@ -61,6 +66,12 @@ class CollectConfig:
     """Base seed: attempt k uses the configuration and noise drawn from (seed, k); never 1000 or 2000, the base
     seeds of lmls eval's val and test starts."""
     # Demonstrations
+    demonstrators: Literal["expert", "mixed"] = "expert"
+    """expert: the task's scripted experts as they are (one pace, no pauses, the same path from the same start).
+    mixed: human-like demonstrators, one drawn per episode from three styles (brisk, careful, loose): the
+    expert's commands paced at 45-100% with a slow sway, pauses (also to grasp), brief hesitations, tremor up to
+    0.35 cm a step, and on Meta-World tasks an approach aimed up to 2.5 cm beside the object; the camera poses
+    record what was executed. Step limits are doubled."""
     action_noise: float = 0.0
     """Std of Gaussian noise added to the expert's xyz command, Meta-World units (1 = 1 cm per step)."""
     approach_offset: float = 0.0
@@ -98,6 +109,10 @@ class CollectConfig:
                 f"approach_offset needs a Meta-World task (its observation holds the object's position); "
                 f"{self.task} is a {TASKS.get(self.task).kind} task"
             )
+        if self.demonstrators == "mixed" and self.approach_offset > 0:
+            raise ConfigError(
+                "demonstrators mixed draws each episode's approach offset from its style; leave approach_offset at 0"
+            )
         evaluation = {seed: split.value for split, seed in SPLIT_SEEDS.items()}
         if self.seed in evaluation:
             raise ConfigError(
@@ -130,16 +145,24 @@ class CollectResult:
 
 
 def record_episode(
-    task: SimTask, seed: int, max_steps: int, settle_steps: int, action_noise: float, noise_rng: np.random.Generator
+    task: SimTask,
+    seed: int,
+    max_steps: int,
+    settle_steps: int,
+    action_noise: float,
+    noise_rng: np.random.Generator,
+    demonstrator: HumanLike | None = None,
 ) -> Episode:
-    """Runs the expert once from the configuration drawn from `seed`; returns the episode."""
+    """Runs the expert once from the configuration drawn from `seed`, its commands executed by `demonstrator`
+    where one is given (else as they are); returns the episode."""
     step = task.reset(seed)
     images, poses, states = [step.image], [step.camera_pose], [step.state]
     rewards, successes, expert, executed = [], [], [], []
     end = SettleAfterSolved(task, settle_steps)
     for _ in range(max_steps):
         command = task.expert_action()
-        action = noisy_command(command, action_noise, noise_rng)
+        action = command if demonstrator is None else demonstrator.command(command)
+        action = noisy_command(action, action_noise, noise_rng)
         step = task.step(action)
         expert.append(command)
         executed.append(action)
@@ -207,9 +230,11 @@ def _collect(config: CollectConfig, start: float) -> CollectResult:
     from tqdm import tqdm
 
     with make_sim_task(config.task, config.camera) as task:
-        if config.approach_offset > 0:
-            task.offset_approach(config.approach_offset / 100.0)
-        max_steps = config.max_steps or task.spec.max_steps
+        mixed = config.demonstrators == "mixed"
+        offsets = config.approach_offset > 0 or (mixed and task.spec.kind == "metaworld")
+        if offsets:
+            task.offset_approach(config.approach_offset / 100.0)  # mixed: each episode's radius is its style's
+        max_steps = config.max_steps or task.spec.max_steps * (2 if mixed else 1)
         source = {
             "kind": task.spec.kind,
             "task": config.task,
@@ -218,6 +243,8 @@ def _collect(config: CollectConfig, start: float) -> CollectResult:
             "expert": task.spec.policy,
             "expert_revision": task.spec.revision,  # which version of the experts made the demonstrations
         }
+        if mixed:  # only where it differs, so the experts' own datasets stay byte-identical
+            source["demonstrators"] = config.demonstrators
         writer = DatasetWriter(
             config.out,
             fps=task.fps,
@@ -236,10 +263,20 @@ def _collect(config: CollectConfig, start: float) -> CollectResult:
                 seed = episode_seed(config.seed, attempt)
                 noise_rng = np.random.default_rng([config.seed, attempt, 1])
                 expert = task.select_expert(kept)  # tasks with several experts alternate them by episode
-                episode = record_episode(task, seed, max_steps, config.settle_steps, config.action_noise, noise_rng)
+                demonstrator = None
+                if mixed:
+                    style_rng = np.random.default_rng([config.seed, attempt, 2])
+                    demonstrator = HumanLike(DemoStyle.draw(style_rng), style_rng)
+                    if offsets:
+                        task.expert.radius = demonstrator.style.approach_cm / 100.0
+                episode = record_episode(
+                    task, seed, max_steps, config.settle_steps, config.action_noise, noise_rng, demonstrator
+                )
                 episode.info["attempt"] = attempt
                 episode.info["expert"] = expert
-                if config.approach_offset > 0:  # this episode's correction: how far off it aimed, when it recovered
+                if demonstrator is not None:
+                    episode.info["demonstrator"] = demonstrator.summary()
+                if offsets:  # this episode's correction: how far off it aimed, when it recovered
                     episode.info["approach_offset_m"] = task.expert.offset[:2].round(5).tolist()
                     episode.info["approach_dropped_at_step"] = task.expert.dropped_at
                 if episode.success or config.keep_failures:
