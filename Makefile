@@ -7,6 +7,18 @@ STAMP := $(VENV)/.installed
 export MUJOCO_GL ?= egl
 export PYOPENGL_PLATFORM ?= $(MUJOCO_GL)
 
+# Installs the Debian packages of $(1) that are missing (apt-get as root, else through sudo).
+define debian_install
+missing=""; for p in $(1); do \
+  dpkg-query -W -f='$${Status}' $$p 2>/dev/null | grep -q "install ok installed" || missing="$$missing $$p"; \
+done; \
+if [ -n "$$missing" ]; then \
+  echo "installing Debian packages:$$missing"; \
+  if [ "$$(id -u)" = 0 ]; then apt-get update -q && DEBIAN_FRONTEND=noninteractive apt-get install -y -q $$missing; \
+  else sudo apt-get update -q && sudo DEBIAN_FRONTEND=noninteractive apt-get install -y -q $$missing; fi; \
+fi
+endef
+
 # Debian packages MuJoCo's off-screen rendering needs (EGL, with OSMesa as a fallback).
 GL_PACKAGES := libegl1 libegl-mesa0 libgl1-mesa-dri libgbm1 libosmesa6
 GL_STAMP := $(VENV)/.gl-packages
@@ -27,14 +39,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 $(GL_STAMP): | $(STAMP)
-	@missing=""; for p in $(GL_PACKAGES); do \
-	  dpkg-query -W -f='$${Status}' $$p 2>/dev/null | grep -q "install ok installed" || missing="$$missing $$p"; \
-	done; \
-	if [ -n "$$missing" ]; then \
-	  echo "installing Debian GL packages:$$missing"; \
-	  if [ "$$(id -u)" = 0 ]; then apt-get update -q && DEBIAN_FRONTEND=noninteractive apt-get install -y -q $$missing; \
-	  else sudo apt-get update -q && sudo DEBIAN_FRONTEND=noninteractive apt-get install -y -q $$missing; fi; \
-	fi
+	@$(call debian_install,$(GL_PACKAGES))
 	touch $(GL_STAMP)
 
 venv: $(STAMP) $(GL_STAMP)
@@ -65,14 +70,7 @@ test-lerobot: venv $(LEROBOT_VENV)/.installed
 BROWSER_PACKAGES := chromium chromium-driver
 BROWSER_STAMP := $(VENV)/.browser
 $(BROWSER_STAMP): $(STAMP)
-	@missing=""; for p in $(BROWSER_PACKAGES); do \
-	  dpkg-query -W -f='$${Status}' $$p 2>/dev/null | grep -q "install ok installed" || missing="$$missing $$p"; \
-	done; \
-	if [ -n "$$missing" ]; then \
-	  echo "installing Debian packages:$$missing"; \
-	  if [ "$$(id -u)" = 0 ]; then apt-get update -q && DEBIAN_FRONTEND=noninteractive apt-get install -y -q $$missing; \
-	  else sudo apt-get update -q && sudo DEBIAN_FRONTEND=noninteractive apt-get install -y -q $$missing; fi; \
-	fi
+	@$(call debian_install,$(BROWSER_PACKAGES))
 	$(PY) -m pip install -q -e ".[browser]"
 	touch $@
 

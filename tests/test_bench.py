@@ -247,6 +247,14 @@ def test_a_folder_made_before_stop_rule_existed_holds_runs_without_a_stop(tmp_pa
     assert json.loads((out / "bench_config.json").read_text())["stop_rule"] == "none"
 
 
+def _folder_before(out: Path, config, option: str) -> Path:
+    """A results folder made before `option` existed: its bench_config.json leaves the option out."""
+    out.mkdir()
+    old = {"protocol_version": PROTOCOL_VERSION} | {k: v for k, v in _identity(config).items() if k != option}
+    (out / "bench_config.json").write_text(json.dumps(old))
+    return out
+
+
 def test_an_approach_offset_corrects_the_cells_own_demonstrations_not_the_trunks(tmp_path: Path, monkeypatch) -> None:
     collected = []
     monkeypatch.setattr("lmls.evaluation.stages.collect_stage", lambda c: collected.append(c) or c.out)
@@ -259,10 +267,7 @@ def test_an_approach_offset_corrects_the_cells_own_demonstrations_not_the_trunks
     assert all("offset" not in c.out.name for c in collected[1:])
     plain = resolve(BenchConfig("table1", out=tmp_path / "results", work=tmp_path / "work"))
     assert cell_stages.dataset(plain, "pick-place", 100).name == "pick-place-100-128px-tilt15"
-    out = tmp_path / "old"
-    out.mkdir()
-    old = {"protocol_version": PROTOCOL_VERSION} | {k: v for k, v in _identity(plain).items() if k != "approach_offset"}
-    (out / "bench_config.json").write_text(json.dumps(old))
+    out = _folder_before(tmp_path / "old", plain, "approach_offset")
     _check_folder(out, plain)  # a folder that predates the option holds the experts' own demonstrations
     with pytest.raises(ConfigError, match=r"approach_offset=0.0 \(now 1.5\)"):
         _check_folder(out, config)
@@ -281,10 +286,7 @@ def test_mixed_demonstrators_make_the_cells_own_data_and_a_folder_keeps_one_regi
     assert {c.demonstrators for c in collected[1:]} == {"expert"} and len(collected) == 1 + 3
     assert all("mixed" not in c.out.name for c in collected[1:])
     plain = resolve(BenchConfig("table1", out=tmp_path / "results", work=tmp_path / "work"))
-    out = tmp_path / "old"
-    out.mkdir()
-    old = {"protocol_version": PROTOCOL_VERSION} | {k: v for k, v in _identity(plain).items() if k != "demonstrators"}
-    (out / "bench_config.json").write_text(json.dumps(old))
+    out = _folder_before(tmp_path / "old", plain, "demonstrators")
     _check_folder(out, plain)  # a folder that predates the option holds the experts' own demonstrations
     with pytest.raises(ConfigError, match=r"demonstrators='expert' \(now 'mixed'\)"):
         _check_folder(out, config)

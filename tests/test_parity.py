@@ -8,11 +8,15 @@ line of metrics.jsonl (wall-clock times dropped, 6 significant digits); and for 
 deterministic part of eval_info.json (every per-episode record with its per-step trace; wall-clock times,
 paths, argv and the echoed config dropped).
 
+The fixture holds one record per machine it was made on (`machines`), each the same code's results there.
 The guarantee depends on the machine:
-- same fingerprint as the fixture's (CPU model and vector flags, torch, numpy and MuJoCo versions, torch's
+- a fingerprint the fixture holds (CPU model and vector flags, torch, numpy and MuJoCo versions, torch's
   thread count): every tensor is bit-identical (sha256), every recorded value is equal, and so is the input
   dataset's digest;
-- another fingerprint: floating-point kernels differ between CPUs and thread counts, so each tensor's sum
+- another fingerprint: it is compared with the record of the nearest machine (the same vector capability,
+  torch's AVX2 or AVX512 kernels, where one is held: a training run's weights drift apart between the two
+  over a few hundred steps, far beyond any tolerance). Floating-point kernels differ between CPUs and thread
+  counts, so each tensor's sum
   and sum of squares must agree to rtol 1e-4 (the sum also to 1e-4 of the tensor's L2 norm, as a sum may
   cancel to about zero), and every other number to rtol 1e-3 / atol 1e-4, leaving out the dataset digest and
   the argmax/threshold metrics (top1, accuracy), which near-ties flip; the assertion messages say which check
@@ -27,8 +31,10 @@ Regenerate the fixture only when a change is meant to change results:
 
     LMLS_UPDATE_PARITY=1 python -m pytest tests/test_parity.py -q
 
-(the whole module, on the machine whose fingerprint it should record). Cases recorded on another fingerprint
-and not rerun are dropped from the file, so that it never mixes two machines.
+(the whole module, on the machine whose fingerprint it should record). The file then holds this machine
+alone: the other machines' records describe the old code. To add a machine's record for the same code (its
+results are meant to be the others', only its kernels differ), run the module there with
+LMLS_UPDATE_PARITY=add: the other machines' records are kept.
 """
 
 from __future__ import annotations
@@ -63,7 +69,9 @@ from test_baselines import sim_like_episode
 from conftest import write_dataset
 
 FIXTURE = Path(__file__).parent / "fixtures" / "parity.json"
-UPDATE = os.environ.get("LMLS_UPDATE_PARITY") == "1"
+UPDATE = os.environ.get("LMLS_UPDATE_PARITY", "") in ("1", "add")
+ADD_MACHINE = os.environ.get("LMLS_UPDATE_PARITY", "") == "add"
+"""LMLS_UPDATE_PARITY=1 rewrites the fixture for this machine alone; =add keeps the other machines' records."""
 
 TENSOR_RTOL = 1e-4
 VALUE_RTOL, VALUE_ATOL = 1e-3, 1e-4
@@ -460,12 +468,32 @@ def _tolerant_view(record: dict[str, Any]) -> dict[str, Any]:
     return view
 
 
+def nearest_machine(machines: list[dict[str, Any]], fingerprint: dict[str, Any]) -> dict[str, Any] | None:
+    """The fixture's record for this fingerprint, else the first with the same vector capability, else the first."""
+    for wanted in (
+        lambda m: m["fingerprint"] == fingerprint,
+        lambda m: m["fingerprint"].get("torch_cpu_capability") == fingerprint.get("torch_cpu_capability"),
+        lambda m: True,
+    ):
+        for machine in machines:
+            if wanted(machine):
+                return machine
+    return None
+
+
+def stored_machines(stored: dict[str, Any]) -> list[dict[str, Any]]:
+    """The fixture's per-machine records (a file of one machine, {"fingerprint", "cases"}, is one record)."""
+    return stored["machines"] if "machines" in stored else [stored] if stored.get("fingerprint") else []
+
+
 class Golden:
-    """The fixture: compares a case with its record, or (LMLS_UPDATE_PARITY=1) collects it to rewrite the file."""
+    """The fixture: compares a case with its record, or (LMLS_UPDATE_PARITY=1 or add) collects it to rewrite the
+    file."""
 
     def __init__(self) -> None:
         self.fingerprint = machine_fingerprint()
-        self.stored = json.loads(FIXTURE.read_text()) if FIXTURE.is_file() else {"fingerprint": None, "cases": {}}
+        self.machines = stored_machines(json.loads(FIXTURE.read_text()) if FIXTURE.is_file() else {})
+        self.stored = nearest_machine(self.machines, self.fingerprint) or {"fingerprint": {}, "cases": {}}
         self.exact = self.stored["fingerprint"] == self.fingerprint
         self.new: dict[str, Any] = {}
 
@@ -493,9 +521,9 @@ class Golden:
                 if self.fingerprint.get(k) != self.stored["fingerprint"].get(k)
             }
             how = (
-                f"another machine than the fixture's ({changed}; this machine's value first), so only tensor "
-                f"sums and sums of squares to rtol {TENSOR_RTOL} and other numbers to rtol {VALUE_RTOL} / atol "
-                f"{VALUE_ATOL} are checked"
+                f"another machine than the nearest of the fixture's ({changed}; this machine's value first), so "
+                f"only tensor sums and sums of squares to rtol {TENSOR_RTOL} and other numbers to rtol "
+                f"{VALUE_RTOL} / atol {VALUE_ATOL} are checked"
             )
         assert not found, (
             f"{name} differs from {FIXTURE.name} ({how}):\n"
@@ -504,10 +532,13 @@ class Golden:
         )
 
     def write(self) -> None:
-        kept = self.stored["cases"] if self.stored["fingerprint"] == self.fingerprint else {}
-        cases = {**kept, **self.new}
+        """This machine's record (its cases not rerun kept), after the others' with `add`, else alone."""
+        mine = next((m for m in self.machines if m["fingerprint"] == self.fingerprint), None)
+        cases = {**(mine["cases"] if mine else {}), **self.new}
+        others = [m for m in self.machines if m is not mine] if ADD_MACHINE else []
+        machines = [*others, {"fingerprint": self.fingerprint, "cases": dict(sorted(cases.items()))}]
         FIXTURE.parent.mkdir(parents=True, exist_ok=True)
-        FIXTURE.write_text(_dumps({"fingerprint": self.fingerprint, "cases": dict(sorted(cases.items()))}) + "\n")
+        FIXTURE.write_text(_dumps({"machines": machines}) + "\n")
 
 
 @pytest.fixture(scope="module")
@@ -555,3 +586,17 @@ def test_lmls_eval_reproduces_the_golden_records(name: str, push_dataset: Path, 
     evaluate(build_eval(run_dir, tmp_path / "eval", EVAL))
     record = {"dataset": digest(push_dataset), **run_record(run_dir), "eval": eval_record(tmp_path / "eval")}
     golden.check(name, {"collect": PUSH_COLLECT, "train": settings, "eval": EVAL}, record)
+
+
+def test_each_machine_is_compared_with_its_own_record_or_the_nearest() -> None:
+    avx512 = {"cpu": "A", "torch_cpu_capability": "AVX512", "torch_threads": 2}
+    avx2 = {"cpu": "A", "torch_cpu_capability": "AVX2", "torch_threads": 2}
+    machines = [{"fingerprint": avx512, "cases": {"x": 1}}, {"fingerprint": avx2, "cases": {"x": 2}}]
+    assert nearest_machine(machines, avx2)["cases"] == {"x": 2}
+    assert nearest_machine(machines, avx512 | {"torch_threads": 1})["cases"] == {"x": 1}  # not exact: tolerant
+    assert nearest_machine(machines, avx2 | {"cpu": "B"})["cases"] == {"x": 2}  # the same kernels
+    assert nearest_machine(machines, {"torch_cpu_capability": "DEFAULT"})["cases"] == {"x": 1}  # the first
+    assert nearest_machine([], avx2) is None
+    one = {"fingerprint": avx2, "cases": {"x": 3}}  # a file of one machine
+    assert stored_machines(one) == [one] and stored_machines({"machines": machines}) == machines
+    assert stored_machines({}) == []
