@@ -13,7 +13,7 @@ import pytest
 
 from lmls.cli import main
 from lmls.data.dataset import EpisodeDataset
-from lmls.envs.human_like import HESITATION_GAIN, STYLES, DemoStyle, HumanLike
+from lmls.envs.human_like import HESITATION_GAIN, STYLES, TREMOR_STILL, DemoStyle, HumanLike
 from lmls.envs.sim_camera import SimCameraConfig
 from lmls.errors import ConfigError
 from lmls.sources.collect import CollectConfig, collect
@@ -76,11 +76,16 @@ def test_a_hesitation_backs_off_then_the_expert_goes_on() -> None:
     np.testing.assert_allclose(commands[~backing, :3], np.stack([EXPERT[:3]] * int((~backing).sum())))
 
 
-def test_tremor_is_correlated_noise_of_the_styles_size() -> None:
-    noise = _commands(_style(tremor=0.3), [np.zeros(4, np.float32)] * 4000)[:, :3]
-    assert 0.25 < noise.std() < 0.35
-    lag_one = np.corrcoef(noise[:-1, 0], noise[1:, 0])[0, 1]
+def test_tremor_is_correlated_noise_that_grows_with_the_motion() -> None:
+    moving = _commands(_style(tremor=0.3), [np.array([1.0, 0.0, 0.0, -1.0])] * 4000)[:, :3] - [1.0, 0.0, 0.0]
+    assert 0.25 < moving.std() < 0.35  # 0.3 cm a step, in Meta-World's 1 cm units
+    lag_one = np.corrcoef(moving[:-1, 1], moving[1:, 1])[0, 1]
     assert 0.7 < lag_one < 0.9  # the hand drifts: one step's tremor carries into the next
+    still = _commands(_style(tremor=0.3), [np.zeros(4)] * 4000)[:, :3]
+    assert 0.8 * TREMOR_STILL * 0.3 < still.std() < 1.2 * TREMOR_STILL * 0.3
+    knob = HumanLike(_style(tremor=0.3), np.random.default_rng(0), unit_m=0.02)  # 2 cm a unit: half the units
+    on_knob = np.stack([knob.command(np.array([1.0, 0, 0, -1.0, 0])) for _ in range(4000)])[:, 1:3]
+    assert 0.12 < on_knob.std() < 0.18
 
 
 def test_styles_are_drawn_evenly_within_their_ranges_and_reproducibly() -> None:

@@ -7,11 +7,13 @@ correct themselves. `HumanLike` turns a scripted expert's commands into such a
 person's, one episode at a time: each episode draws a style (`STYLES`: brisk, careful or
 loose, with its parameters drawn within the style's ranges), and every command is then
 
-    xyz = speed(t) * expert_xyz + tremor(t)    (a pause: tremor(t) alone; a hesitation: -0.3 * expert_xyz)
+    xyz = speed(t) * expert_xyz + tremor(t)    (a pause: a still hand's tremor; a hesitation: -0.3 * expert_xyz)
 
 with the gripper command the expert's (a rotation command, as the knob's wrist yaw, is paced,
 paused and hesitated like the motion). The speed varies slowly around the style's pace,
-the tremor is correlated noise (the hand drifts rather than jitters), pauses start at
+the tremor is correlated noise (the hand drifts rather than jitters) that grows with the
+commanded motion, as human motor noise does (a hand slowing onto a target steadies; a still
+one trembles at TREMOR_STILL of its moving size), pauses start at
 random and, for some styles, whenever the gripper command changes (stopping to grasp),
 and a hesitation backs off for a step or two. Meta-World tasks also vary the approach:
 the expert aims up to the style's radius beside the object, then recovers onto it
@@ -26,7 +28,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-__all__ = ["DEMONSTRATORS", "HESITATION_GAIN", "STYLES", "DemoStyle", "HumanLike", "StyleRanges"]
+__all__ = ["DEMONSTRATORS", "HESITATION_GAIN", "STYLES", "TREMOR_STILL", "DemoStyle", "HumanLike", "StyleRanges"]
 
 DEMONSTRATORS = ("expert", "mixed")
 """`lmls collect --demonstrators`: the task's scripted experts as they are, or human-like variants of them."""
@@ -54,7 +56,7 @@ class StyleRanges:
     hesitation_rate: tuple[float, float]
     """Probability per step of starting a hesitation (1-2 steps backing off)."""
     tremor: tuple[float, float]
-    """Std of the hand's tremor, Meta-World units (1 = 1 cm a step)."""
+    """Std of the hand's tremor while it moves at the expert's full command, cm a step."""
     approach_cm: tuple[float, float]
     """Radius the approach may aim beside the object, cm (Meta-World tasks)."""
 
@@ -143,14 +145,19 @@ class DemoStyle:
 
 TREMOR_CORRELATION = 0.8
 """The tremor's correlation from one step to the next (an AR(1) process: the hand drifts)."""
+TREMOR_STILL = 0.1
+"""A still hand's tremor, a fraction of its tremor at the expert's full command (a norm of 1 or more)."""
 
 
 class HumanLike:
     """One episode of a person demonstrating with the expert's intent: `command` turns each of the expert's
     commands into the one the person's hand executes."""
 
-    def __init__(self, style: DemoStyle, rng: np.random.Generator) -> None:
+    def __init__(self, style: DemoStyle, rng: np.random.Generator, unit_m: float = 0.01) -> None:
+        """`unit_m`: metres of hand motion per unit of the expert's xyz command (Meta-World's 1 cm; the
+        task's `expert_unit_m`), which turns the style's tremor into command units."""
         self.style, self.rng = style, rng
+        self.tremor_units = style.tremor / 100.0 / unit_m
         self.step = 0
         self.pauses = self.hesitations = 0
         """Pauses and hesitations started so far."""
@@ -170,7 +177,8 @@ class HumanLike:
         expert = np.asarray(expert_command, dtype=np.float64)
         grip = float(expert[3])
         rho = TREMOR_CORRELATION
-        self._tremor = rho * self._tremor + np.sqrt(1 - rho**2) * s.tremor * rng.normal(size=3)
+        self._tremor = rho * self._tremor + np.sqrt(1 - rho**2) * self.tremor_units * rng.normal(size=3)
+        moving = min(1.0, float(np.linalg.norm(expert[:3])))
         if self._pause_left == 0 and self._hesitate_left == 0:
             gripper_changed = self._last_grip is not None and grip != self._last_grip
             if (gripper_changed and rng.uniform() < s.grasp_pause) or rng.uniform() < s.pause_rate:
@@ -185,13 +193,13 @@ class HumanLike:
         if self._pause_left > 0:
             self._pause_left -= 1
             executed[motion] = 0.0
-            executed[:3] += self._tremor
+            executed[:3] += TREMOR_STILL * self._tremor
         elif self._hesitate_left > 0:
             self._hesitate_left -= 1
             executed[motion] = HESITATION_GAIN * expert[motion]
         else:
             executed[motion] = self.speed(self.step) * expert[motion]
-            executed[:3] += self._tremor
+            executed[:3] += (TREMOR_STILL + (1 - TREMOR_STILL) * moving) * self._tremor
         self.step += 1
         return np.clip(executed, -1.0, 1.0).astype(np.asarray(expert_command).dtype)
 
