@@ -101,9 +101,9 @@ class BenchConfig:
     pre-training data keeps the experts' own): the expert aims up to this far beside the object, then recovers
     onto it. 0: the experts' own demonstrations."""
     demonstrators: Literal["expert", "mixed"] = "expert"
-    """Every cell's own demonstrations (lmls collect --demonstrators; the trunks' pre-training data keeps the
-    experts' own): expert, the scripted experts as they are, or mixed, human-like demonstrators of several styles
-    (pace, pauses, hesitations, tremor, approach side)."""
+    """Who demonstrates in every cell's own data, as lmls collect --demonstrators: expert, the scripted experts
+    as they are, or mixed, human-like demonstrators of several styles (pace, pauses, hesitations, tremor,
+    approach side). The trunks' pre-training data stays the experts'."""
     stride: int = 2
     """Frame sub-sampling for every method."""
     pool_grid: int = 4
