@@ -445,6 +445,11 @@ def test_tables_follow_the_papers_layout(tmp_path: Path) -> None:
     base = REPORT_BASE | {"finished_cells": 3}
     write_report(tmp_path, {**base, "suite": "table1", "aggregates": [row("lmls", "push", 9), row("bc", "push", 4)]})
     tables = (tmp_path / "tables.md").read_text()
+    assert "human-like" not in tables
+    mixed = base | {"config": base["config"] | {"demonstrators": "mixed"}}
+    write_report(tmp_path, {**mixed, "suite": "table1", "aggregates": [row("lmls", "push", 9)]})
+    assert "own demonstrations by human-like demonstrators" in (tmp_path / "tables.md").read_text()
+    write_report(tmp_path, {**base, "suite": "table1", "aggregates": [row("lmls", "push", 9), row("bc", "push", 4)]})
     assert "| Pushing | 45% (10–50) (85%) | 20% (10–50) (70%) | — (70%) | — (65%) | — (—) |" in tables
     assert "| LMLS | push | 100 | pretrain | 1 | 9 of 20 | 45% | 10–50% | 10 of 20 | 50% | 20–60% |" in tables
     sides = {"left": 5, "right": 4, "neither": 11, "goal_side": 6}

@@ -98,8 +98,7 @@ def test_styles_are_drawn_evenly_within_their_ranges_and_reproducibly() -> None:
             low, high = getattr(ranges, name)
             assert low <= getattr(d, name) <= high, (d.style, name)
     assert DemoStyle.draw(np.random.default_rng([4, 7, 2])) == draws[7]
-    again = _commands(draws[7], [EXPERT] * 40, seed=3)
-    np.testing.assert_array_equal(again, _commands(draws[7], [EXPERT] * 40, seed=3))
+    assert {DemoStyle.draw(np.random.default_rng([4, k, 2]), approach=False).approach_cm for k in range(20)} == {0.0}
 
 
 def test_a_mixed_collection_records_each_demonstrator_and_what_it_executed(tmp_path: Path) -> None:
@@ -113,21 +112,40 @@ def test_a_mixed_collection_records_each_demonstrator_and_what_it_executed(tmp_p
         progress=False,
     )
     ds = EpisodeDataset(collect(config).root)
-    styles = []
+    styles, held_steps, misfit = [], 0, {"executed": 0.0, "expert": 0.0}
     for episode in range(ds.num_episodes):
         info = ds.episode_info(episode)
         demonstrator = info["demonstrator"]
         styles.append(demonstrator["style"])
         assert demonstrator["style"] in STYLES and ds.success(episode)
-        assert np.linalg.norm(info["approach_offset_m"]) <= STYLES[demonstrator["style"]].approach_cm[1] / 100
+        assert np.linalg.norm(info["approach_offset_m"]) <= demonstrator["approach_cm"] / 100 + 1e-5
         expert = ds.feature(episode, "expert_command")
         executed = ds.feature(episode, "executed_command")
         np.testing.assert_array_equal(executed[:-1, 3], expert[:-1, 3])  # the gripper is the expert's
         assert np.abs(executed[:-1, :3] - expert[:-1, :3]).mean() > 0.01  # the person's hand, not the expert's
+        # The camera poses record what was executed: the camera's path follows the executed commands (1 cm a
+        # unit, with the hand's lag) far more closely than the expert's.
+        path = ds.camera_poses(episode)[:, :3, 3] - ds.camera_poses(episode)[0, :3, 3]
+        for name, commands in (("executed", executed), ("expert", expert)):
+            integrated = np.vstack([np.zeros(3), np.cumsum(commands[:-1, :3] * 0.01, axis=0)])
+            misfit[name] += float(np.linalg.norm(path - integrated, axis=1).mean())
+        held_steps += int((np.linalg.norm(executed[:-1, :3], axis=1) < 0.05).sum())
+    assert held_steps > 0  # some demonstrator paused
+    assert misfit["executed"] < 0.8 * misfit["expert"], misfit
     source = json.loads((ds.root / "meta" / "info.json").read_text())["lmls"]["source"]
     assert source["demonstrators"] == "mixed"
     record = json.loads((ds.root / "meta" / "lmls_config.json").read_text())
     assert record["config"]["demonstrators"] == "mixed"
+
+
+def test_an_expert_collection_records_no_demonstrator(tmp_path: Path) -> None:
+    config = CollectConfig(
+        task="push", episodes=1, out=tmp_path / "expert", seed=5, camera=SimCameraConfig(image_size=32), progress=False
+    )
+    ds = EpisodeDataset(collect(config).root)
+    assert "demonstrator" not in ds.episode_info(0) and "approach_offset_m" not in ds.episode_info(0)
+    assert "demonstrators" not in json.loads((ds.root / "meta" / "info.json").read_text())["lmls"]["source"]
+    np.testing.assert_array_equal(ds.feature(0, "executed_command")[:-1], ds.feature(0, "expert_command")[:-1])
 
 
 def test_mixed_demonstrators_with_an_approach_offset_or_an_unknown_regime_are_refused(capsys) -> None:

@@ -26,14 +26,15 @@ from selenium.webdriver.common.keys import Keys  # noqa: E402
 from selenium.webdriver.support.ui import WebDriverWait  # noqa: E402
 
 LENGTHS = (12, 20, 9)
-FPS = 10
+FPS = 4
+"""The test dataset's frame rate, not the page's fallback (10), so playback shows that it reads the dataset's."""
 
 
 def _executable(*names: str) -> str:
     for name in names:
         if found := shutil.which(name):
             return found
-    pytest.fail(f"none of {', '.join(names)} is installed: make test-browser installs Debian's chromium-driver")
+    pytest.skip(f"none of {', '.join(names)} is installed: make test-browser installs Debian's chromium and driver")
 
 
 @pytest.fixture
@@ -113,15 +114,24 @@ def test_a_person_labels_with_buttons_and_keys_plays_an_episode_and_saves(
 
     _click(driver, "next-episode")
     _wait_for(driver, "head", "episode 1 (2 of 3")
+    assert driver.execute_script("return fps") == FPS
     _click(driver, "play")
-    WebDriverWait(driver, 10).until(lambda d: _frame(d) >= 3, "playback never advanced")
+    start = time.monotonic()
+    WebDriverWait(driver, 10, poll_frequency=0.05).until(lambda d: _frame(d) >= 4, "playback never advanced")
+    assert 3 / FPS < time.monotonic() - start < 3 * 4 / FPS  # four frames at the dataset's rate
     _click(driver, "play")  # pause
     paused = _frame(driver)
-    time.sleep(4 / FPS)
+    time.sleep(3 / FPS)
     assert _frame(driver) == paused and "play" in _text(driver, "play")
     ActionChains(driver).send_keys(" ").perform()  # space plays on to the episode's end, where playback stops
-    _wait_for(driver, "head", "frame 19 of 0..19", timeout=10)
+    _wait_for(driver, "head", "frame 19 of 0..19", timeout=20)
     WebDriverWait(driver, 5).until(lambda d: "pause" not in _text(d, "play"), "playback went on past the end")
+    _click(driver, "back-10")  # frame 9: the ticked box makes the key mark this frame only
+    _click(driver, "only")
+    ActionChains(driver).send_keys("o").perform()
+    _click(driver, "only")
+    _wait_for(driver, "head", "frame 9 of 0..19, open")
+    _click(driver, "forward-10")
     keys = ActionChains(driver)
     keys.send_keys("c").send_keys("p").perform()  # frame 19 closed, then back to episode 0 (labels kept in memory)
     _wait_for(driver, "head", "episode 0 (1 of 3")
@@ -130,5 +140,5 @@ def test_a_person_labels_with_buttons_and_keys_plays_an_episode_and_saves(
     _wait_for(driver, "status", "all saved")
     labels = read_labels(dataset)
     np.testing.assert_array_equal(labels[0], expected)
-    np.testing.assert_array_equal(labels[1], [-1] * 19 + [1])
+    np.testing.assert_array_equal(labels[1], [-1] * 9 + [0] + [-1] * 9 + [1])
     np.testing.assert_array_equal(labels[2], [-1] * LENGTHS[2])  # never opened, never written

@@ -236,7 +236,7 @@ button:hover { background: #444; }  kbd { color: #9cf; font-size: 12px; }
   <button id="closed">closed <kbd>c</kbd></button>
   <button id="open">open <kbd>o</kbd></button>
   <button id="unlabel">unlabel <kbd>u</kbd></button>
-  <label><input type="checkbox" id="only"> this frame only (<kbd>shift</kbd> with the key),
+  <label><input type="checkbox" id="only"> this frame only (or hold <kbd>shift</kbd>),
     else from here to the end</label>
   <button id="save">save <kbd>s</kbd></button>
 </div>
@@ -311,26 +311,28 @@ async function save() {
   }
   draw();
 }
+const one = (ev) => ev.shiftKey || $("only").checked;  // mark the frame shown only, else to the episode's end
 const episode = (step) => { const e = ep + step; if (e >= 0 && e < episodes.length) { i = 0; load(e); } };
 const KEYS = {
   arrowright: (ev) => go(ev.shiftKey ? 10 : 1), arrowleft: (ev) => go(ev.shiftKey ? -10 : -1),
-  c: (ev) => mark(1, ev.shiftKey), o: (ev) => mark(0, ev.shiftKey), u: (ev) => mark(-1, ev.shiftKey),
+  c: (ev) => mark(1, one(ev)), o: (ev) => mark(0, one(ev)), u: (ev) => mark(-1, one(ev)),
   n: () => episode(1), p: () => episode(-1), s: () => save(), " ": () => play(),
 };
 const BUTTONS = {
   "prev-episode": () => episode(-1), "back-10": () => go(-10), back: () => go(-1), play: () => play(),
   forward: () => go(1), "forward-10": () => go(10), "next-episode": () => episode(1),
-  closed: () => mark(1, $("only").checked), open: () => mark(0, $("only").checked),
-  unlabel: () => mark(-1, $("only").checked), save: () => save(),
+  closed: (ev) => mark(1, one(ev)), open: (ev) => mark(0, one(ev)), unlabel: (ev) => mark(-1, one(ev)),
+  save: () => save(),
 };
 for (const [id, action] of Object.entries(BUTTONS)) {
-  $(id).addEventListener("click", (ev) => { ev.currentTarget.blur(); action(); });  // keys stay the page's
+  $(id).addEventListener("click", (ev) => { ev.currentTarget.blur(); action(ev); });  // keys stay the page's
 }
 $("only").addEventListener("change", (ev) => ev.currentTarget.blur());
 document.addEventListener("keydown", (ev) => {
   const action = KEYS[ev.key.toLowerCase()];
   if (!action || ev.ctrlKey || ev.metaKey || ev.altKey) return;
   ev.preventDefault();
+  if (ev.repeat && ev.key === " ") return;  // a held space plays once, not on and off
   action(ev);
 });
 $("strip").addEventListener("click", (ev) => {

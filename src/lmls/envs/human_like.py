@@ -28,10 +28,15 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-__all__ = ["DEMONSTRATORS", "HESITATION_GAIN", "STYLES", "TREMOR_STILL", "DemoStyle", "HumanLike", "StyleRanges"]
-
-DEMONSTRATORS = ("expert", "mixed")
-"""`lmls collect --demonstrators`: the task's scripted experts as they are, or human-like variants of them."""
+__all__ = [
+    "HESITATION_GAIN",
+    "STYLES",
+    "TREMOR_CORRELATION",
+    "TREMOR_STILL",
+    "DemoStyle",
+    "HumanLike",
+    "StyleRanges",
+]
 
 HESITATION_GAIN = -0.3
 """A hesitation's command, a fraction of the expert's (negative: the hand backs off)."""
@@ -116,8 +121,9 @@ class DemoStyle:
     approach_cm: float
 
     @classmethod
-    def draw(cls, rng: np.random.Generator) -> DemoStyle:
-        """A style drawn from STYLES (equally likely), its parameters uniform within the style's ranges."""
+    def draw(cls, rng: np.random.Generator, approach: bool = True) -> DemoStyle:
+        """A style drawn from STYLES (equally likely), its parameters uniform within the style's ranges;
+        `approach=False` (tasks without an object to aim beside, e.g. the knob): no approach offset."""
         name = list(STYLES)[int(rng.integers(len(STYLES)))]
         ranges = STYLES[name]
 
@@ -135,7 +141,7 @@ class DemoStyle:
             grasp_pause=ranges.grasp_pause,
             hesitation_rate=uniform(ranges.hesitation_rate),
             tremor=uniform(ranges.tremor),
-            approach_cm=uniform(ranges.approach_cm),
+            approach_cm=uniform(ranges.approach_cm) if approach else 0.0,
         )
 
     def record(self) -> dict:

@@ -332,9 +332,9 @@ def write_report(out: Path, record: dict) -> Path:
             else ""
         )
         + (
-            ", human-like demonstrations (lmls collect --demonstrators mixed)"
+            "; every cell's own demonstrations by human-like demonstrators (lmls collect --demonstrators mixed)"
             if config.get("demonstrators") == "mixed"
-            else ", the scripted experts' demonstrations"
+            else ""
         )
         + f"; each group's training seeds (the seeds column) "
         f"x {config['episodes']} evaluation episodes on the {config.get('split', 'val')} starts with "

@@ -69,9 +69,10 @@ class CollectConfig:
     demonstrators: Literal["expert", "mixed"] = "expert"
     """expert: the task's scripted experts as they are (one pace, no pauses, the same path from the same start).
     mixed: human-like demonstrators, one drawn per episode from three styles (brisk, careful, loose): the
-    expert's commands paced at 45-100% with a slow sway, pauses (also to grasp), brief hesitations, a tremor
+    expert's commands at a mean pace of 45-100% with a slow sway, pauses (also to grasp), brief hesitations, a tremor
     that grows with the motion (up to 0.35 cm a step), and on Meta-World tasks an approach aimed up to 2.5 cm
-    beside the object; the camera poses record what was executed. Step limits are doubled."""
+    beside the object; the camera poses record what was executed. The step limit is doubled (unless
+    --max-steps is given)."""
     action_noise: float = 0.0
     """Std of Gaussian noise added to the expert's xyz command, Meta-World units (1 = 1 cm per step)."""
     approach_offset: float = 0.0
@@ -266,7 +267,8 @@ def _collect(config: CollectConfig, start: float) -> CollectResult:
                 demonstrator = None
                 if mixed:
                     style_rng = np.random.default_rng([config.seed, attempt, 2])
-                    demonstrator = HumanLike(DemoStyle.draw(style_rng), style_rng, task.expert_unit_m)
+                    style = DemoStyle.draw(style_rng, approach=offsets)
+                    demonstrator = HumanLike(style, style_rng, task.expert_unit_m)
                     if offsets:
                         task.expert.radius = demonstrator.style.approach_cm / 100.0
                 episode = record_episode(
