@@ -309,3 +309,62 @@ def test_a_collection_whose_encoder_stalls_starts_over_and_gives_the_same_datase
     assert any("collecting again from the first episode (try 2 of 3)" in r.getMessage() for r in caplog.records)
     assert digest(again.root) == digest(out)  # the same frames, poses and states, byte for byte
     assert sorted(p.name for p in tmp_path.iterdir()) == ["again"]  # nothing of the abandoned try is left
+
+
+class _Done:
+    def __init__(self, episode: object) -> None:
+        self.episode = episode
+
+    def get(self) -> object:
+        return self.episode
+
+
+@pytest.mark.parametrize("experts", [1, 2, 3])
+def test_attempts_run_ahead_are_yielded_as_the_serial_loop_records_them(experts: int) -> None:
+    """A fake simulator where some attempts fail: the parallel schedule yields the serial loop's episodes (the same
+    attempts with the same experts, in order), restarting what it ran ahead with the wrong expert."""
+    from lmls.sources.collect import ordered_attempts
+
+    fails = {2, 3, 7, 11, 12, 13}
+    started: list[tuple[int, int]] = []
+
+    def submit(attempt: int, expert: int) -> _Done:
+        started.append((attempt, expert))
+        return _Done((attempt, expert, attempt not in fails))
+
+    def serial() -> list[tuple[int, int, bool]]:
+        kept, out = 0, []
+        for attempt in range(20):
+            out.append((attempt, kept % experts, attempt not in fails))
+            kept += attempt not in fails
+        return out
+
+    kept = [0]
+    got = []
+    for episode in ordered_attempts(submit, experts, 20, 4, lambda: kept[0]):
+        got.append(episode)
+        kept[0] += episode[2]
+    assert got == serial()
+    assert len(started) > 20 if experts > 1 else len(started) == 20  # run ahead again only where experts alternate
+
+
+@pytest.mark.parametrize("task", ["push", "obstacle-push"])
+def test_workers_collect_the_same_dataset(task: str, tmp_path: Path) -> None:
+    serial = collect(dataclasses.replace(push_config(tmp_path / "serial"), task=task, episodes=3))
+    parallel = collect(dataclasses.replace(push_config(tmp_path / "parallel"), task=task, episodes=3, workers=2))
+    assert digest(parallel.root) == digest(serial.root)  # frames, poses, states and videos, byte for byte
+    assert (parallel.kept, parallel.discarded) == (serial.kept, serial.discarded)
+
+
+def test_the_first_frame_shows_this_episodes_goal_not_the_last_ones() -> None:
+    """The image at a reset is the scene as it is (Meta-World moves its goal marker after its last forward pass,
+    which left the previous episode's marker in the first frame): the same as a render after a full forward pass."""
+    import mujoco
+
+    with SimTask("push", SimCameraConfig(image_size=48)) as task:
+        for k in range(4):
+            first = task.reset(episode_seed(3, k)).image
+            mujoco.mj_forward(task.env.model, task.env.data)
+            np.testing.assert_array_equal(first, task.render(), err_msg=f"episode {k}")
+            for _ in range(5):
+                task.step(task.expert_action(), render=False)

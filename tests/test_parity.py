@@ -8,7 +8,8 @@ line of metrics.jsonl (wall-clock times dropped, 6 significant digits); and for 
 deterministic part of eval_info.json (every per-episode record with its per-step trace; wall-clock times,
 paths, argv and the echoed config dropped).
 
-The fixture holds one record per machine it was made on (`machines`), each the same code's results there.
+The fixture holds one record per machine it was made on (`machines`), each the same code's results there (a
+record may lack cases that changed since it was made: a case is compared with the records that hold it).
 The guarantee depends on the machine:
 - a fingerprint the fixture holds (CPU model and vector flags, torch, numpy and MuJoCo versions, torch's
   thread count): every tensor is bit-identical (sha256), every recorded value is equal, and so is the input
@@ -468,8 +469,12 @@ def _tolerant_view(record: dict[str, Any]) -> dict[str, Any]:
     return view
 
 
-def nearest_machine(machines: list[dict[str, Any]], fingerprint: dict[str, Any]) -> dict[str, Any] | None:
-    """The fixture's record for this fingerprint, else the first with the same vector capability, else the first."""
+def nearest_machine(
+    machines: list[dict[str, Any]], fingerprint: dict[str, Any], case: str | None = None
+) -> dict[str, Any] | None:
+    """The fixture's record for this fingerprint, else the first with the same vector capability, else the first;
+    with `case`, among the records that hold that case."""
+    machines = [m for m in machines if case is None or case in m["cases"]]
     for wanted in (
         lambda m: m["fingerprint"] == fingerprint,
         lambda m: m["fingerprint"].get("torch_cpu_capability") == fingerprint.get("torch_cpu_capability"),
@@ -493,8 +498,6 @@ class Golden:
     def __init__(self) -> None:
         self.fingerprint = machine_fingerprint()
         self.machines = stored_machines(json.loads(FIXTURE.read_text()) if FIXTURE.is_file() else {})
-        self.stored = nearest_machine(self.machines, self.fingerprint) or {"fingerprint": {}, "cases": {}}
-        self.exact = self.stored["fingerprint"] == self.fingerprint
         self.new: dict[str, Any] = {}
 
     def check(self, name: str, settings: dict[str, Any], record: dict[str, Any]) -> None:
@@ -502,9 +505,11 @@ class Golden:
         if UPDATE:
             self.new[name] = record
             return
-        expected = self.stored["cases"].get(name)
-        if expected is None:
+        stored = nearest_machine(self.machines, self.fingerprint, name)
+        if stored is None:
             pytest.fail(f"{FIXTURE} has no case {name!r}; record it with LMLS_UPDATE_PARITY=1 (see the docstring)")
+        self.stored, self.exact = stored, stored["fingerprint"] == self.fingerprint
+        expected = stored["cases"][name]
         assert record["settings"] == expected["settings"], (
             f"{name}: the case's settings are not the fixture's; a new API changes the builder functions, "
             "not the settings (or regenerate the fixture, if results are meant to change)"
@@ -597,6 +602,9 @@ def test_each_machine_is_compared_with_its_own_record_or_the_nearest() -> None:
     assert nearest_machine(machines, avx2 | {"cpu": "B"})["cases"] == {"x": 2}  # the same kernels
     assert nearest_machine(machines, {"torch_cpu_capability": "DEFAULT"})["cases"] == {"x": 1}  # the first
     assert nearest_machine([], avx2) is None
+    partial = [{"fingerprint": avx512, "cases": {"x": 1}}, {"fingerprint": avx2, "cases": {"x": 2, "y": 3}}]
+    assert nearest_machine(partial, avx512, "y")["cases"]["y"] == 3  # a case only another machine holds
+    assert nearest_machine(partial, avx512, "z") is None
     one = {"fingerprint": avx2, "cases": {"x": 3}}  # a file of one machine
     assert stored_machines(one) == [one] and stored_machines({"machines": machines}) == machines
     assert stored_machines({}) == []

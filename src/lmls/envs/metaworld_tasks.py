@@ -293,6 +293,11 @@ class SimTask:
         self.env.seeded_rand_vec = True
         self.env.seed(int(seed) % 2**32)
         state, info = self.env.reset()
+        # Meta-World moves the goal's site after its last forward pass, so the first image would show the marker
+        # where the previous episode had it. Positions only (no forward pass: the solver's warm start, and so the
+        # physics, stay exactly what they were).
+        self._mujoco.mj_kinematics(self.env.model, self.env.data)
+        self._mujoco.mj_camlight(self.env.model, self.env.data)
         self._state = state
         reset_expert = getattr(self.expert, "reset", None)  # lmls experts may draw per-episode choices
         if reset_expert is not None:

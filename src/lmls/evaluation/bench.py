@@ -159,7 +159,8 @@ class BenchConfig:
     """Recompute the chosen cells that the results folder already records (default: keep and skip them, so a
     committed results folder in a fresh clone resumes where it stopped, without the --work cache)."""
     workers: int | None = None
-    """Evaluation processes (None: the suite's, 2; smoke 1)."""
+    """Processes simulating episodes in parallel, in collections and evaluations (None: the suite's, 2; smoke
+    1); the data and results equal a serial run's."""
     progress: bool = True
     """Show progress bars."""
     plan: bool = False

@@ -70,6 +70,7 @@ def dataset(bench: Bench, task: str, demos: int, corrective: bool = True) -> Pat
         camera=camera,
         approach_offset=offset,
         demonstrators=demonstrators,
+        workers=bench.budget.workers,
         overwrite=True,
         progress=config.progress,
     )

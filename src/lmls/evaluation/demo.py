@@ -68,7 +68,8 @@ class DemoConfig:
     goal: GoalImage = GoalImage.INDEPENDENT
     """Goal images: independent (a second, noisy demonstration's end view), replica or perturbed."""
     workers: int = 2
-    """Evaluation processes (episodes run in parallel; results equal a serial run's)."""
+    """Processes that simulate episodes in parallel, in the collection and in each evaluation (the data and
+    results equal a serial run's)."""
     progress: bool = True
     """Show progress bars."""
     planner: PlannerConfig = field(default_factory=PlannerConfig)
@@ -118,6 +119,7 @@ def run_demo(config: DemoConfig) -> Path:
         seed=config.seed,
         action_noise=config.action_noise,
         camera=SimCameraConfig(image_size=config.image_size, tilt=config.tilt),
+        workers=config.workers,
         progress=config.progress,
         overwrite=True,
     )

@@ -38,7 +38,7 @@ __all__ = ["collect_stage", "collected_as", "evaluate_stage", "pretrain_stage", 
 
 log = logging.getLogger(__name__)
 
-_HOW = ("out", "progress", "overwrite")
+_HOW = ("out", "progress", "overwrite", "workers")
 """CollectConfig fields that say where and how a collection reports, not what it collects."""
 
 

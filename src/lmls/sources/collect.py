@@ -16,11 +16,15 @@ command is kept beside the executed one.
 
 from __future__ import annotations
 
+import collections
+import contextlib
 import logging
+import os
 import time
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
 import tyro
@@ -36,7 +40,7 @@ from lmls.envs.sim_camera import SimCameraConfig
 from lmls.envs.starts import SPLIT_SEEDS, episode_seed
 from lmls.errors import ConfigError, SourceError
 
-__all__ = ["CollectConfig", "CollectResult", "collect", "record_episode"]
+__all__ = ["CollectConfig", "CollectResult", "collect", "parallel_attempts", "record_attempt", "record_episode"]
 
 log = logging.getLogger(__name__)
 
@@ -87,6 +91,9 @@ class CollectConfig:
     """Keep episodes that did not solve the task (they are discarded by default)."""
     max_attempts: int | None = None
     """Attempts before giving up on reaching `episodes` successes (None: 2 x episodes + 10)."""
+    workers: int = 1
+    """Processes that simulate and render episodes in parallel while this one encodes and writes them (1: all
+    in this process); the dataset is the same for any number."""
     # Camera and storage
     camera: SimCameraConfig = field(default_factory=SimCameraConfig)
     """The simulated wrist camera."""
@@ -124,6 +131,8 @@ class CollectConfig:
             raise ConfigError(f"max_steps must be >= 1, got {self.max_steps}")
         if self.settle_steps < 0:
             raise ConfigError(f"settle_steps must be >= 0, got {self.settle_steps}")
+        if self.workers < 1:
+            raise ConfigError(f"workers must be >= 1, got {self.workers}")
 
     @property
     def attempts_allowed(self) -> int:
@@ -227,15 +236,48 @@ def collect(config: CollectConfig) -> CollectResult:
     raise AssertionError("unreachable")
 
 
+def _prepare_task(task: SimTask, config: CollectConfig) -> int:
+    """Sets up `task`'s experts for `config` (corrective approaches); returns the attempts' step limit."""
+    mixed = config.demonstrators == "mixed"
+    if _offsets(task, config):
+        task.offset_approach(config.approach_offset / 100.0)  # mixed: each episode's radius is its style's
+    return config.max_steps or task.spec.max_steps * (2 if mixed else 1)
+
+
+def _offsets(task: SimTask, config: CollectConfig) -> bool:
+    return config.approach_offset > 0 or (config.demonstrators == "mixed" and task.spec.kind == "metaworld")
+
+
+def record_attempt(task: SimTask, config: CollectConfig, attempt: int, expert_index: int, max_steps: int) -> Episode:
+    """Attempt `attempt` of a collection, by the task's expert `expert_index` (mod the number of experts): the
+    same episode in any process, as everything it draws comes from (config.seed, attempt)."""
+    seed = episode_seed(config.seed, attempt)
+    noise_rng = np.random.default_rng([config.seed, attempt, 1])
+    expert = task.select_expert(expert_index)  # tasks with several experts alternate them by kept episode
+    offsets = _offsets(task, config)
+    demonstrator = None
+    if config.demonstrators == "mixed":
+        style_rng = np.random.default_rng([config.seed, attempt, 2])
+        style = DemoStyle.draw(style_rng, approach=offsets)
+        demonstrator = HumanLike(style, style_rng, task.expert_unit_m)
+        if offsets:
+            task.expert.radius = demonstrator.style.approach_cm / 100.0
+    episode = record_episode(task, seed, max_steps, config.settle_steps, config.action_noise, noise_rng, demonstrator)
+    episode.info["attempt"] = attempt
+    episode.info["expert"] = expert
+    if demonstrator is not None:
+        episode.info["demonstrator"] = demonstrator.summary()
+    if offsets:  # this episode's correction: how far off it aimed, when it recovered
+        episode.info["approach_offset_m"] = task.expert.offset[:2].round(5).tolist()
+        episode.info["approach_dropped_at_step"] = task.expert.dropped_at
+    return episode
+
+
 def _collect(config: CollectConfig, start: float) -> CollectResult:
     from tqdm import tqdm
 
     with make_sim_task(config.task, config.camera) as task:
-        mixed = config.demonstrators == "mixed"
-        offsets = config.approach_offset > 0 or (mixed and task.spec.kind == "metaworld")
-        if offsets:
-            task.offset_approach(config.approach_offset / 100.0)  # mixed: each episode's radius is its style's
-        max_steps = config.max_steps or task.spec.max_steps * (2 if mixed else 1)
+        max_steps = _prepare_task(task, config)
         source = {
             "kind": task.spec.kind,
             "task": config.task,
@@ -244,7 +286,7 @@ def _collect(config: CollectConfig, start: float) -> CollectResult:
             "expert": task.spec.policy,
             "expert_revision": task.spec.revision,  # which version of the experts made the demonstrations
         }
-        if mixed:  # only where it differs, so the experts' own datasets stay byte-identical
+        if config.demonstrators == "mixed":  # only where it differs, so the experts' own datasets stay the same
             source["demonstrators"] = config.demonstrators
         writer = DatasetWriter(
             config.out,
@@ -257,30 +299,15 @@ def _collect(config: CollectConfig, start: float) -> CollectResult:
         writer.attach_json("lmls_config.json", config_record("collect", config))
         kept = discarded = frames = 0
         bar = tqdm(total=config.episodes, desc=f"collect {config.task}", unit="ep", disable=not config.progress)
-        with writer, bar:
-            for attempt in range(config.attempts_allowed):
-                if kept == config.episodes:
-                    break
-                seed = episode_seed(config.seed, attempt)
-                noise_rng = np.random.default_rng([config.seed, attempt, 1])
-                expert = task.select_expert(kept)  # tasks with several experts alternate them by episode
-                demonstrator = None
-                if mixed:
-                    style_rng = np.random.default_rng([config.seed, attempt, 2])
-                    style = DemoStyle.draw(style_rng, approach=offsets)
-                    demonstrator = HumanLike(style, style_rng, task.expert_unit_m)
-                    if offsets:
-                        task.expert.radius = demonstrator.style.approach_cm / 100.0
-                episode = record_episode(
-                    task, seed, max_steps, config.settle_steps, config.action_noise, noise_rng, demonstrator
-                )
-                episode.info["attempt"] = attempt
-                episode.info["expert"] = expert
-                if demonstrator is not None:
-                    episode.info["demonstrator"] = demonstrator.summary()
-                if offsets:  # this episode's correction: how far off it aimed, when it recovered
-                    episode.info["approach_offset_m"] = task.expert.offset[:2].round(5).tolist()
-                    episode.info["approach_dropped_at_step"] = task.expert.dropped_at
+        if config.workers == 1:
+            attempts = (
+                record_attempt(task, config, attempt, kept_so_far, max_steps)
+                for attempt, kept_so_far in _serial_attempts(config, lambda: kept)
+            )
+        else:
+            attempts = parallel_attempts(config, len(task.experts), lambda: kept)
+        with writer, bar, contextlib.closing(attempts):  # closed first: a pool's workers stop before the writer ends
+            for episode in attempts:
                 if episode.success or config.keep_failures:
                     writer.add_episode(episode)
                     kept += 1
@@ -289,6 +316,8 @@ def _collect(config: CollectConfig, start: float) -> CollectResult:
                 else:
                     discarded += 1
                 bar.set_postfix(discarded=discarded)
+                if kept == config.episodes:
+                    break
             if kept < config.episodes:
                 raise SourceError(
                     f"{config.task}: only {kept} of {config.episodes} episodes succeeded in "
@@ -296,3 +325,59 @@ def _collect(config: CollectConfig, start: float) -> CollectResult:
                     "raise --max-steps or --max-attempts, or pass --keep-failures"
                 )
     return CollectResult(Path(config.out), kept, discarded, frames, time.perf_counter() - start)
+
+
+def _serial_attempts(config: CollectConfig, kept: Callable[[], int]) -> Iterator[tuple[int, int]]:
+    for attempt in range(config.attempts_allowed):
+        yield attempt, kept()
+
+
+_WORKER: dict[str, object] = {}
+"""A collection worker's own simulator, config and step limit (`parallel_attempts`)."""
+
+
+def _start_worker(config: CollectConfig) -> None:
+    os.environ.setdefault("LP_NUM_THREADS", "1")  # Mesa's software renderer: one thread a worker, not every core
+    task = make_sim_task(config.task, config.camera)
+    _WORKER.update(task=task, config=config, max_steps=_prepare_task(task, config))
+
+
+def _run_attempt(job: tuple[int, int]) -> Episode:
+    attempt, expert_index = job
+    return record_attempt(_WORKER["task"], _WORKER["config"], attempt, expert_index, _WORKER["max_steps"])
+
+
+def parallel_attempts(config: CollectConfig, experts: int, kept: Callable[[], int]) -> Iterator[Episode]:
+    """The attempts `collect` records, in attempt order, simulated and rendered by `config.workers` processes
+    (`ordered_attempts` schedules them). `kept()` is the number of episodes kept so far."""
+    import multiprocessing
+
+    pool = multiprocessing.get_context("spawn").Pool(config.workers, initializer=_start_worker, initargs=(config,))
+    try:
+        submit = lambda attempt, expert: pool.apply_async(_run_attempt, ((attempt, expert),))  # noqa: E731
+        yield from ordered_attempts(submit, experts, config.attempts_allowed, 2 * config.workers, kept)
+    finally:
+        pool.terminate()
+        pool.join()
+
+
+def ordered_attempts(
+    submit: Callable[[int, int], Any], experts: int, attempts: int, window: int, kept: Callable[[], int]
+) -> Iterator[Episode]:
+    """Runs attempts ahead of the writer and yields their episodes in attempt order, as the serial loop would.
+
+    `submit(attempt, expert)` starts an attempt and returns something whose get() gives its episode. Each is
+    started with the expert it gets if every attempt before it is kept (kept episodes alternate the experts);
+    where one was not, those queued behind it had the wrong expert and are started again."""
+    queue: collections.deque = collections.deque()
+    attempt = 0
+    while attempt < attempts:
+        while len(queue) < window and attempt + len(queue) < attempts:
+            ahead, expert = attempt + len(queue), (kept() + len(queue)) % experts
+            queue.append((expert, submit(ahead, expert)))
+        expert, result = queue.popleft()
+        if expert != kept() % experts:  # an attempt before it was not kept: the queue assumed the wrong experts
+            queue.clear()
+            continue
+        yield result.get()
+        attempt += 1
