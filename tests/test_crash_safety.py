@@ -44,7 +44,17 @@ def lmls(*args: object) -> list[str]:
 
 
 def _listing(folder: Path) -> dict[str, int]:
-    return {str(p): p.stat().st_size for p in folder.rglob("*") if p.exists()} if folder.exists() else {}
+    """Every path below `folder` with its size; what the watched process removes while it is read is left out
+    (os.walk skips a folder that vanished, where rglob raises)."""
+    listing = {}
+    for root, folders, files in os.walk(folder):
+        for name in (*folders, *files):
+            path = Path(root) / name
+            try:
+                listing[str(path)] = path.stat().st_size
+            except FileNotFoundError:
+                continue
+    return listing
 
 
 def write_window(argv: list[str], watch: Path) -> tuple[float, float]:

@@ -300,9 +300,9 @@ def _collect(config: CollectConfig, start: float) -> CollectResult:
         kept = discarded = frames = 0
         bar = tqdm(total=config.episodes, desc=f"collect {config.task}", unit="ep", disable=not config.progress)
         if config.workers == 1:
+            # lazily, one attempt at a time, each by the expert of the episodes kept so far (read when it runs)
             attempts = (
-                record_attempt(task, config, attempt, kept_so_far, max_steps)
-                for attempt, kept_so_far in _serial_attempts(config, lambda: kept)
+                record_attempt(task, config, attempt, kept, max_steps) for attempt in range(config.attempts_allowed)
             )
         else:
             attempts = parallel_attempts(config, len(task.experts), lambda: kept)
@@ -325,11 +325,6 @@ def _collect(config: CollectConfig, start: float) -> CollectResult:
                     "raise --max-steps or --max-attempts, or pass --keep-failures"
                 )
     return CollectResult(Path(config.out), kept, discarded, frames, time.perf_counter() - start)
-
-
-def _serial_attempts(config: CollectConfig, kept: Callable[[], int]) -> Iterator[tuple[int, int]]:
-    for attempt in range(config.attempts_allowed):
-        yield attempt, kept()
 
 
 _WORKER: dict[str, object] = {}
