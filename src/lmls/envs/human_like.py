@@ -25,8 +25,11 @@ record the motion that was executed.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
+from typing import Literal
 
 import numpy as np
+
+from lmls.errors import ConfigError
 
 __all__ = [
     "HESITATION_GAIN",
@@ -34,9 +37,27 @@ __all__ = [
     "TREMOR_CORRELATION",
     "TREMOR_STILL",
     "DemoStyle",
+    "Demonstrators",
     "HumanLike",
     "StyleRanges",
+    "check_demonstrations",
 ]
+
+Demonstrators = Literal["expert", "mixed"]
+"""Who demonstrates (`lmls collect --demonstrators`, `lmls bench --demonstrators`): the task's scripted experts
+as they are, or human-like demonstrators over them."""
+
+
+def check_demonstrations(approach_offset_cm: float, demonstrators: str) -> None:
+    """Refuses an approach offset outside [0, 10] cm, and one given with mixed demonstrators (each of whom draws
+    their own), as lmls collect and lmls bench take them."""
+    if not 0.0 <= approach_offset_cm <= 10.0:
+        raise ConfigError(f"approach_offset must be in [0, 10] cm, got {approach_offset_cm}")
+    if demonstrators == "mixed" and approach_offset_cm > 0:
+        raise ConfigError(
+            "demonstrators mixed draws each episode's approach offset from its style; leave approach_offset at 0"
+        )
+
 
 HESITATION_GAIN = -0.3
 """A hesitation's command, a fraction of the expert's (negative: the hand backs off)."""

@@ -42,6 +42,7 @@ import tyro
 
 from lmls.atomic import write_text
 from lmls.config_io import config_to_dict
+from lmls.envs.human_like import Demonstrators, check_demonstrations
 from lmls.envs.starts import Split
 from lmls.errors import ConfigError
 from lmls.evaluation import cell_stages
@@ -100,7 +101,7 @@ class BenchConfig:
     """Corrective demonstrations in every cell's own data, cm (lmls collect --approach-offset; the trunks'
     pre-training data keeps the experts' own): the expert aims up to this far beside the object, then recovers
     onto it. 0: the experts' own demonstrations."""
-    demonstrators: Literal["expert", "mixed"] = "expert"
+    demonstrators: Demonstrators = "expert"
     """Who demonstrates in every cell's own data, as lmls collect --demonstrators: expert, the scripted experts
     as they are, or mixed, human-like demonstrators of several styles (pace, pauses, hesitations, tremor,
     approach side). The trunks' pre-training data stays the experts'."""
@@ -177,12 +178,7 @@ class BenchConfig:
     def __post_init__(self) -> None:
         SUITES.get(self.suite)
         self.split, self.goal, self.goal_offset = check_protocol(self.split, self.goal, self.goal_offset)
-        if not 0.0 <= self.approach_offset <= 10.0:
-            raise ConfigError(f"approach_offset must be in [0, 10] cm, got {self.approach_offset}")
-        if self.demonstrators == "mixed" and self.approach_offset > 0:
-            raise ConfigError(
-                "demonstrators mixed draws each episode's approach offset from its style; leave approach_offset at 0"
-            )
+        check_demonstrations(self.approach_offset, self.demonstrators)
         if self.stop_rule not in STOP_RULES:
             raise ConfigError(f"stop_rule must be one of {', '.join(STOP_RULES)}, got {self.stop_rule!r}")
         if self.representation not in ("pretrain", "random", "file"):

@@ -24,7 +24,7 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any
 
 import numpy as np
 import tyro
@@ -34,7 +34,7 @@ from lmls.data.episode import Episode
 from lmls.data.video import EncoderStalled, VideoSettings
 from lmls.data.writer import DatasetWriter
 from lmls.envs.expert_run import SettleAfterSolved, noisy_command
-from lmls.envs.human_like import DemoStyle, HumanLike
+from lmls.envs.human_like import Demonstrators, DemoStyle, HumanLike, check_demonstrations
 from lmls.envs.metaworld_tasks import METAWORLD_V3, TASKS, SimTask, make_sim_task
 from lmls.envs.sim_camera import SimCameraConfig
 from lmls.envs.starts import SPLIT_SEEDS, episode_seed
@@ -70,7 +70,7 @@ class CollectConfig:
     """Base seed: attempt k uses the configuration and noise drawn from (seed, k); never 1000 or 2000, the base
     seeds of lmls eval's val and test starts."""
     # Demonstrations
-    demonstrators: Literal["expert", "mixed"] = "expert"
+    demonstrators: Demonstrators = "expert"
     """expert: the task's scripted experts as they are (one pace, no pauses, the same path from the same start).
     mixed: human-like demonstrators, one drawn per episode from three styles (brisk, careful, loose): the
     expert's commands at a mean pace of 45-100% with a slow sway, pauses (also to grasp), brief hesitations, a tremor
@@ -110,16 +110,11 @@ class CollectConfig:
             raise ConfigError(f"episodes must be >= 1, got {self.episodes}")
         if self.action_noise < 0:
             raise ConfigError(f"action_noise must be >= 0, got {self.action_noise}")
-        if not 0.0 <= self.approach_offset <= 10.0:
-            raise ConfigError(f"approach_offset must be in [0, 10] cm, got {self.approach_offset}")
+        check_demonstrations(self.approach_offset, self.demonstrators)
         if self.approach_offset > 0 and TASKS.get(self.task).kind != "metaworld":
             raise ConfigError(
                 f"approach_offset needs a Meta-World task (its observation holds the object's position); "
                 f"{self.task} is a {TASKS.get(self.task).kind} task"
-            )
-        if self.demonstrators == "mixed" and self.approach_offset > 0:
-            raise ConfigError(
-                "demonstrators mixed draws each episode's approach offset from its style; leave approach_offset at 0"
             )
         evaluation = {seed: split.value for split, seed in SPLIT_SEEDS.items()}
         if self.seed in evaluation:
