@@ -13,12 +13,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import statistics
 import subprocess
 import sys
 import time
 from pathlib import Path
+
+from lmls.machine import describe
 
 COMMANDS = [
     [],
@@ -58,15 +59,6 @@ def once(args: list[str]) -> tuple[float, float, list[str]]:
     return seconds, peak_kib / 1024.0, heavy
 
 
-def cpu_model() -> str:
-    """The CPU's model name from /proc/cpuinfo (platform.processor() is often empty on Linux)."""
-    cpuinfo = Path("/proc/cpuinfo")
-    for line in cpuinfo.read_text().splitlines() if cpuinfo.is_file() else []:
-        if line.startswith("model name"):
-            return line.split(":", 1)[1].strip()
-    return platform.processor() or platform.machine()
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path("results/bench_cli.json"))
@@ -87,13 +79,7 @@ def main() -> None:
         for name, results in runs.items()
     ]
     record = {
-        "machine": {
-            "platform": platform.platform(),
-            "cpu": cpu_model(),
-            "cpus": os.cpu_count(),
-            "python": platform.python_version(),
-            "load_average": os.getloadavg(),
-        },
+        "machine": {**describe(), "load_average": os.getloadavg()},
         "repeats": args.repeats,
         "rows": rows,
     }

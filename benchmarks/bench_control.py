@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import time
 from pathlib import Path
 
@@ -28,6 +27,7 @@ from lmls.control.config import PlannerConfig
 from lmls.control.lmls_planner import LMLSController
 from lmls.data.augment import augment
 from lmls.data.config import AugmentConfig
+from lmls.machine import describe
 from lmls.models.encoder import Trunk
 from lmls.models.lmls_model import LMLSModel
 from lmls.training.config import LossConfig
@@ -146,14 +146,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("results/bench_control.json"), help="JSON output")
     args = parser.parse_args()
     torch.set_num_threads(os.cpu_count() or 1)
-    results = {
-        "machine": {
-            "cpus": os.cpu_count(),
-            "torch": torch.__version__,
-            "platform": platform.platform(),
-            "device": "cpu",
-        }
-    }
+    results = {"machine": {**describe(), "device": "cpu"}}
     results["act"] = bench_act(args.size, args.candidates, args.repeats)
     results["training"] = bench_training(args.size, 64, args.negatives, args.steps)
     args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -18,13 +18,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 import tempfile
 from pathlib import Path
 
 import numpy as np
+
+from lmls.machine import describe
 
 
 def synthetic_dataset(root: Path, episodes: int, length: int, size: int) -> Path:
@@ -105,7 +106,7 @@ def main() -> None:
                 row = {"mode": name, **run(dataset, work, processes, mode, args.epochs)}
                 rows.append(row)
                 print(f"{name:14s} {processes} process(es): {row['samples_per_s']:8.1f} samples/s")
-    record = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count()}, "rows": rows}
+    record = {"machine": describe(), "rows": rows}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(record, indent=2) + "\n")
 

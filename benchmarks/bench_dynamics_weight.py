@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import shlex
 import time
 from pathlib import Path
@@ -26,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from bench_levers import lmls  # a sibling script: python puts its folder on the path
+from lmls.machine import describe
 
 
 def retrained(run: Path, weight: float, work: Path) -> Path:
@@ -129,7 +129,7 @@ def main() -> None:
         "goal": "independent",
         "success_rule": "success_end",
         "max_steps": args.max_steps,
-        "machine": {"platform": platform.platform(), "cpus": os.cpu_count()},
+        "machine": describe(),
         "wall_seconds": time.perf_counter() - started,
         "rows": rows,
         "held_out": diagnostics,

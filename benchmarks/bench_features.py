@@ -15,9 +15,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import time
 from pathlib import Path
+
+from lmls.machine import describe
 
 
 def main() -> None:
@@ -60,7 +61,7 @@ def main() -> None:
     record = {
         "benchmark": "features",
         "torch": torch.__version__,
-        "machine": platform.processor() or platform.machine(),
+        "machine": describe(),
         "threads": 1,
         "size": args.size,
         "batch": args.batch,

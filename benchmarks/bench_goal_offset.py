@@ -18,12 +18,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import shlex
 import time
 from pathlib import Path
 
 from bench_levers import lmls  # a sibling script: python puts its folder on the path
+from lmls.machine import describe
 
 
 def main() -> None:
@@ -96,7 +96,7 @@ def main() -> None:
         "split": split,
         "success_rule": "success_end",
         "max_steps": max_steps,
-        "machine": {"platform": platform.platform(), "cpus": os.cpu_count()},
+        "machine": describe(),
         "wall_seconds": time.perf_counter() - started,
         "rows": rows,
     }

@@ -18,13 +18,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import shlex
 import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from lmls.machine import describe
 
 # Datasets: name -> `lmls collect` arguments (besides --out).
 DATASETS: dict[str, list[str]] = {
@@ -385,7 +386,7 @@ def main() -> None:
         rows[(name, row["episodes"], args.split, args.goal)] = row
         print(markdown([row]).splitlines()[-1], flush=True)
         args.out.parent.mkdir(parents=True, exist_ok=True)
-        record = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count()}, "cells": list(rows.values())}
+        record = {"machine": describe(), "cells": list(rows.values())}
         args.out.write_text(json.dumps(record, indent=2) + "\n")
         args.out.with_suffix(".md").write_text(markdown(list(rows.values())))
 

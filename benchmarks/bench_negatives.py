@@ -18,13 +18,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import resource
 import subprocess
 import sys
 import time
 from pathlib import Path
+
+from lmls.machine import describe
 
 MODES = ("per-sample", "shared", "chunked")
 
@@ -92,7 +92,7 @@ def main() -> None:
             rows.append(row)
             print(f"{mode:10s} B={batch:4d} M={negatives:6d}: {row['step_ms']:9.1f} ms, peak {row['peak_mib']:.0f} MiB")
     record = {
-        "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "device": args.device},
+        "machine": {**describe(), "device": args.device},
         "chunk": args.chunk,
         "rows": rows,
     }

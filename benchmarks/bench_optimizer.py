@@ -17,9 +17,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import platform
 import time
 from pathlib import Path
+
+from lmls.machine import describe
 
 KINDS = {"per-tensor": {"foreach": False}, "foreach": {"foreach": True}, "fused": {"fused": True}}
 
@@ -87,7 +88,7 @@ def write_record(args: argparse.Namespace, benchmark: str, results: dict, **fact
     record = {
         "benchmark": benchmark,
         **facts,
-        "machine": platform.processor() or platform.machine(),
+        "machine": describe(),
         "threads": 1,
         "steps": args.steps,
         "repeats": args.repeats,

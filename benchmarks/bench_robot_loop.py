@@ -22,7 +22,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import tempfile
 import time
 from pathlib import Path
@@ -33,6 +32,7 @@ from lmls import geometry
 from lmls.arm.panda_scene import PandaSceneConfig
 from lmls.control.controller import Action
 from lmls.envs.sim_arm import SimArm
+from lmls.machine import describe
 from lmls.robot.loop import RobotSetup, RunConfig, drive
 
 
@@ -96,7 +96,7 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=Path("results/bench_robot_loop.json"))
     args = parser.parse_args()
     os.environ.setdefault("MUJOCO_GL", "egl")
-    machine = {"platform": platform.platform(), "cpus": os.cpu_count(), "load_average": os.getloadavg()}
+    machine = {**describe(), "load_average": os.getloadavg()}
     if args.estops:
         record = {"machine": machine, "setpoint_hz": 100.0, "control_hz": 5.0, **estop_trials(args.estops, 64)}
         print(json.dumps(record, indent=2))
@@ -121,7 +121,7 @@ def main() -> None:
         info = json.loads((result.out / "run_info.json").read_text())
     arm.close()
     record = {
-        "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "load_average": os.getloadavg()},
+        "machine": machine,
         "controller": "scripted circle" if args.checkpoint is None else str(args.checkpoint),
         "image_size": image_size,
         "control_hz": config.control_hz,

@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import sys
 import tempfile
 from pathlib import Path
@@ -28,6 +27,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 from lmls.data.dataset import EpisodeDataset
+from lmls.machine import describe
 from lmls.sources.import_common import OutputConfig
 from lmls.sources.sfm import SfmConfig, run_sfm
 from test_sfm import FAST, HEIGHT, WIDTH, pose_errors, render_orbit, write_video
@@ -73,7 +73,7 @@ def main() -> None:
             "fast": bench(video, truth, Path(work) / "fast", args.threads, dict(FAST)),
         }
     results = {
-        "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": platform.python_version()},
+        "machine": describe(),
         "resolution": f"{WIDTH}x{HEIGHT}",
         "frames": args.frames,
         "threads": args.threads,

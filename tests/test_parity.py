@@ -36,6 +36,12 @@ Regenerate the fixture only when a change is meant to change results:
 alone: the other machines' records describe the old code. To add a machine's record for the same code (its
 results are meant to be the others', only its kernels differ), run the module there with
 LMLS_UPDATE_PARITY=add: the other machines' records are kept.
+
+A change that only reorders floating-point operations in some cases (a blocked kernel in place of autograd's
+ops, the same function) changes their bits on every machine, but not their values beyond rounding. Re-record
+those cases with `add` on the machines at hand, and list them under `rounding_changed` in the records of the
+machines that are not: such a record's cases are compared with the tolerances above even on its own
+fingerprint, until `add` records them there again (which drops them from the list).
 """
 
 from __future__ import annotations
@@ -46,6 +52,7 @@ import json
 import math
 import os
 import platform
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -508,7 +515,8 @@ class Golden:
         stored = nearest_machine(self.machines, self.fingerprint, name)
         if stored is None:
             pytest.fail(f"{FIXTURE} has no case {name!r}; record it with LMLS_UPDATE_PARITY=1 (see the docstring)")
-        self.stored, self.exact = stored, stored["fingerprint"] == self.fingerprint
+        rounded = name in stored.get("rounding_changed", [])
+        self.stored, self.exact = stored, stored["fingerprint"] == self.fingerprint and not rounded
         expected = stored["cases"][name]
         assert record["settings"] == expected["settings"], (
             f"{name}: the case's settings are not the fixture's; a new API changes the builder functions, "
@@ -519,6 +527,12 @@ class Golden:
         found = differences(record, expected, self.exact, name)
         if self.exact:
             how = "same machine fingerprint as the fixture's, so bit-identical tensors and equal records are required"
+        elif rounded:
+            how = (
+                "a record made before a change of floating-point rounding in this case (its `rounding_changed`), "
+                f"so only tensor sums and sums of squares to rtol {TENSOR_RTOL} and other numbers to rtol "
+                f"{VALUE_RTOL} / atol {VALUE_ATOL} are checked; record it again here with LMLS_UPDATE_PARITY=add"
+            )
         else:
             changed = {
                 k: (self.fingerprint.get(k), self.stored["fingerprint"].get(k))
@@ -541,7 +555,10 @@ class Golden:
         mine = next((m for m in self.machines if m["fingerprint"] == self.fingerprint), None)
         cases = {**(mine["cases"] if mine else {}), **self.new}
         others = [m for m in self.machines if m is not mine] if ADD_MACHINE else []
-        machines = [*others, {"fingerprint": self.fingerprint, "cases": dict(sorted(cases.items()))}]
+        record: dict[str, Any] = {"fingerprint": self.fingerprint, "cases": dict(sorted(cases.items()))}
+        if rounded := [c for c in (mine or {}).get("rounding_changed", []) if c not in self.new]:
+            record["rounding_changed"] = rounded
+        machines = [*others, record]
         FIXTURE.parent.mkdir(parents=True, exist_ok=True)
         FIXTURE.write_text(_dumps({"machines": machines}) + "\n")
 
@@ -608,3 +625,35 @@ def test_each_machine_is_compared_with_its_own_record_or_the_nearest() -> None:
     one = {"fingerprint": avx2, "cases": {"x": 3}}  # a file of one machine
     assert stored_machines(one) == [one] and stored_machines({"machines": machines}) == machines
     assert stored_machines({}) == []
+
+
+def test_a_case_whose_rounding_changed_is_compared_tolerantly_on_its_own_machine(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    monkeypatch.setattr(sys.modules[__name__], "UPDATE", False)  # compares even while the fixture is re-recorded
+    golden = Golden()
+    tensor = {"dtype": "float32", "shape": [2], "sha256": "a" * 64, "sum": 1.0, "sumsq": 0.5}
+    stored = {"settings": {}, "checkpoints": {"last": {"tensors": {"w": tensor}}}, "metrics": {"loss": 0.5}}
+    golden.machines = [{"fingerprint": golden.fingerprint, "cases": {"x": stored, "y": stored}}]
+
+    def record(total: float) -> dict[str, Any]:
+        return {
+            "checkpoints": {"last": {"tensors": {"w": tensor | {"sha256": "b" * 64, "sum": total}}}},
+            "metrics": {"loss": 0.5},
+        }
+
+    near = record(1.0 + 1e-6)
+    with pytest.raises(AssertionError, match="bit-identical"):
+        golden.check("x", {}, near)  # the record's own fingerprint: exact
+    golden.machines[0]["rounding_changed"] = ["x"]
+    golden.check("x", {}, near)  # rounding only: within the tolerances
+    far = record(1.1)
+    with pytest.raises(AssertionError, match="rounding_changed"):
+        golden.check("x", {}, far)
+    with pytest.raises(AssertionError, match="bit-identical"):
+        golden.check("y", {}, near)  # a case not listed stays exact
+    monkeypatch.setattr(sys.modules[__name__], "FIXTURE", tmp_path / "parity.json")
+    monkeypatch.setattr(sys.modules[__name__], "ADD_MACHINE", True)
+    golden.new = {"x": stored}  # `add` records x again here: the list drops it
+    golden.write()
+    assert "rounding_changed" not in json.loads((tmp_path / "parity.json").read_text())["machines"][0]

@@ -30,7 +30,6 @@ import json
 import logging
 import math
 import os
-import platform
 import resource
 import time
 from dataclasses import asdict, dataclass, field
@@ -53,6 +52,7 @@ from lmls.evaluation.goal_images import GoalImage
 from lmls.evaluation.statistics import paired_difference, seed_interval
 from lmls.evaluation.suites import SUITES, Budget, Cell
 from lmls.file_lock import locked
+from lmls.machine import describe
 from lmls.models.config import TrunkWeights
 
 log = logging.getLogger(__name__)
@@ -424,7 +424,7 @@ def run_bench(config: BenchConfig) -> Path:
             record = {
                 "suite": config.suite,
                 "config": bench.as_dict(),
-                "machine": {"platform": platform.platform(), "cpus": os.cpu_count()},
+                "machine": describe(),
                 "wall_seconds": latest.get("wall_seconds", 0.0) + time.perf_counter() - started,
                 "peak_rss_mb": max(latest.get("peak_rss_mb", 0.0), _peak_rss_mb()),
                 "finished_cells": len(runs),

@@ -5,7 +5,9 @@
 
 The first layer of F is stored split, W [i; a] = W_i i + W_a a, so scoring one
 image against N candidate actions computes W_i i once and W_a a once per
-candidate set: `forward_candidates` is the planner's and InfoNCE's hot path.
+candidate set: `forward_candidates` is the planner's hot path, and
+`candidate_terms` gives InfoNCE's fused loss (`lmls.training.info_nce`) the
+same split.
 Actions are standardised with dataset statistics (buffers) before entering F.
 """
 
@@ -59,3 +61,11 @@ class Dynamics(nn.Module):
         """Every embedding with every candidate: (B, D), (N, hidden) or (B, N, hidden) -> (B, N, D)."""
         hidden = self.embed_in(embeddings)[:, None, :] + action_features  # (B, N, hidden)
         return F.normalize(self.rest(hidden), dim=-1)
+
+    def candidate_terms(self, embeddings: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """F's layers as scoring many candidates uses them: W_i i + b_i (B, hidden), the standardised actions,
+        W_a (hidden, |a|), then the second and third layers' weights and biases."""
+        _, second, _, third = self.rest
+        standardised = (actions - self.action_mean) / self.action_std
+        weights = (second.weight, second.bias, third.weight, third.bias)
+        return self.embed_in(embeddings), standardised, self.action_in.weight, *weights

@@ -187,8 +187,9 @@ class LossConfig:
     temperature: float = 1.0
     """tau dividing the cosine logits (paper and the authors' code: 1, raw cosines)."""
     chunk: int | None = None
-    """Score negatives this many at a time, recomputing each chunk in the backward pass, so memory is bounded
-    by batch x chunk x hidden instead of batch x M x hidden (None: all at once)."""
+    """Where InfoNCE runs through autograd (on a GPU, under autocast; lmls.training.info_nce), score negatives
+    this many at a time, recomputing each chunk in the backward pass, so memory is bounded by batch x chunk x
+    hidden instead of batch x M x hidden (None: all at once). The CPU's fused loss holds one block whatever M."""
 
     def __post_init__(self) -> None:
         if self.temperature <= 0:

@@ -17,30 +17,9 @@ import torch.nn.functional as F
 
 from lmls.models.dynamics import Dynamics
 from lmls.training.config import LossConfig
+from lmls.training.info_nce import info_nce
 
 __all__ = ["lmls_loss"]
-
-
-def _chunk_scores(dynamics: Dynamics, z_t: torch.Tensor, actions: torch.Tensor, z_goal: torch.Tensor) -> torch.Tensor:
-    """cos(F(i_t, a), i_g) for candidate actions (N, |a|) or (B, N, |a|): (B, N)."""
-    return torch.einsum("bnd,bd->bn", dynamics.forward_candidates(z_t, dynamics.action_features(actions)), z_goal)
-
-
-def _scores(
-    dynamics: Dynamics, z_t: torch.Tensor, actions: torch.Tensor, z_goal: torch.Tensor, chunk: int | None
-) -> torch.Tensor:
-    """`_chunk_scores` of all candidates, `chunk` at a time with activation checkpointing when given
-    (the action features too are made per chunk, so nothing of size B x M x hidden is held)."""
-    count = actions.shape[-2]
-    if chunk is None or chunk >= count:
-        return _chunk_scores(dynamics, z_t, actions, z_goal)
-    from torch.utils.checkpoint import checkpoint
-
-    parts = [
-        checkpoint(_chunk_scores, dynamics, z_t, actions[..., start : start + chunk, :], z_goal, use_reentrant=False)
-        for start in range(0, count, chunk)
-    ]
-    return torch.cat(parts, dim=1)
 
 
 def lmls_loss(
@@ -64,18 +43,18 @@ def lmls_loss(
         raise ValueError("pass either negatives (dataset mode) or pool + pool_labels (pool mode)")
     positive = dynamics(z_t, actions)  # (B, D)
     if negatives is not None:
-        scores = _scores(dynamics, z_t, negatives, z_goal, config.chunk)  # (B, M)
-        logits = torch.cat([(positive * z_goal).sum(-1, keepdim=True), scores], dim=1)  # (B, 1+M)
-        labels = torch.zeros(len(z_t), dtype=torch.long, device=z_t.device)
+        extra = (positive * z_goal).sum(-1, keepdim=True)  # (B, 1): the positive's logit, label 0
+        candidates, labels = negatives, torch.zeros(len(z_t), dtype=torch.long, device=z_t.device)
     else:
         assert pool_labels is not None
-        logits = _scores(dynamics, z_t, pool, z_goal, config.chunk)  # (B, P)
-        labels = pool_labels
-    logits = logits / config.temperature
-    loss_distance = F.cross_entropy(logits, labels)
+        extra, candidates, labels = None, pool, pool_labels
+    loss_distance, scores = info_nce(
+        dynamics, z_t, candidates, z_goal, extra, labels, config.temperature, chunk=config.chunk
+    )
     loss_dynamics = F.mse_loss(positive, z_next)
     loss = config.distance_weight * loss_distance + config.dynamics_weight * loss_dynamics
     with torch.no_grad():
+        logits = scores if extra is None else torch.cat([extra, scores], dim=1)
         top1 = (logits.argmax(dim=1) == labels).float().mean()
     return loss, {
         "loss": loss.item(),
