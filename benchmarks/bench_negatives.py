@@ -4,19 +4,23 @@
     python benchmarks/bench_negatives.py --device cuda   # on a GPU: peak memory from torch.cuda
 
 One training step of the LMLS loss (forward and backward through F, 128-d
-embeddings, 128 hidden units, 3-d actions) for three ways of scoring the
+embeddings, 128 hidden units, 3-d actions, Adam) for four ways of scoring the
 negatives:
-- per-sample: B x M negatives (the paper's sampling), F's first layer factorised;
+- per-sample: B x M negatives (the paper's sampling), through lmls's loss
+  (`lmls.training.info_nce`: fused on the CPU, autograd on a GPU);
 - shared: one set of M negatives for the batch (`--shared-negatives`): the action share
   of F's first layer is computed M times instead of B x M;
-- chunked: per-sample, scored `--chunk` at a time with activation checkpointing
-  (`--chunk`), so memory is bounded by B x chunk.
+- autograd: per-sample, through autograd's ops (`info_nce.autograd_only`), every
+  B x M x hidden intermediate kept for the backward pass;
+- chunked: autograd, scored `--chunk` at a time with activation checkpointing
+  (`--chunk`, where autograd runs), so memory is bounded by B x chunk.
 Each configuration runs in its own process, so its peak resident memory (CPU) is its own.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import resource
 import subprocess
@@ -26,7 +30,7 @@ from pathlib import Path
 
 from lmls.machine import describe
 
-MODES = ("per-sample", "shared", "chunked")
+MODES = ("per-sample", "shared", "autograd", "chunked")
 
 
 def measure(mode: str, batch: int, negatives: int, chunk: int, device: str, steps: int) -> dict[str, float]:
@@ -35,6 +39,7 @@ def measure(mode: str, batch: int, negatives: int, chunk: int, device: str, step
 
     from lmls.models.dynamics import Dynamics
     from lmls.training.config import LossConfig
+    from lmls.training.info_nce import autograd_only
     from lmls.training.losses import lmls_loss
 
     torch.manual_seed(0)
@@ -50,7 +55,8 @@ def measure(mode: str, batch: int, negatives: int, chunk: int, device: str, step
     times = []
     for k in range(steps + 2):
         started = time.perf_counter()
-        loss, _ = lmls_loss(dynamics, z[0], actions, z[1], z[2], config, negatives=pool)
+        with autograd_only() if mode in ("autograd", "chunked") else contextlib.nullcontext():
+            loss, _ = lmls_loss(dynamics, z[0], actions, z[1], z[2], config, negatives=pool)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()

@@ -24,14 +24,13 @@ share the machine's load. The JSON names the machine (CPU model and flags, threa
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import statistics
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 from lmls.machine import describe
+from lmls.training.info_nce import autograd_only
 
 
 def matmul_gflops(size: int, repeats: int) -> float:
@@ -88,7 +87,7 @@ class Step:
         if self.fused:
             self._step()
         else:
-            with autograd_scores():
+            with autograd_only():
                 self._step()
 
     def _step(self) -> None:
@@ -112,24 +111,9 @@ class Step:
         from torch.utils.flop_counter import FlopCounterMode
 
         counter = FlopCounterMode(display=False)
-        with counter, autograd_scores():
+        with counter, autograd_only():
             self._step()
         return int(counter.get_total_flops())
-
-
-@contextlib.contextmanager
-def autograd_scores() -> Iterator[None]:
-    """InfoNCE through plain autograd (`reference_info_nce`) instead of lmls's fused loss."""
-    from unittest import mock
-
-    from lmls.training.info_nce import reference_info_nce
-
-    def plain(dynamics, embeddings, candidates, goals, extra, labels, temperature, chunk=None, block_rows=None):
-        terms = dynamics.candidate_terms(embeddings, candidates)
-        return reference_info_nce(*terms, goals, extra, labels, temperature, chunk)
-
-    with mock.patch("lmls.training.losses.info_nce", plain):
-        yield
 
 
 def main() -> None:

@@ -411,12 +411,21 @@ def test_demo_runs_end_to_end_and_reports(tmp_path: Path) -> None:
     assert (tmp_path / "demo" / "push-correct-demos" / "meta" / "info.json").is_file()
     assert (tmp_path / "demo" / "losses.png").is_file()
     assert (tmp_path / "demo" / "run" / "eval-push-correct-lmls" / "rollout-000.mp4").is_file()
+    timings = json.loads((tmp_path / "demo" / "timings.json").read_text())
+    stages = timings["stages"]
+    assert set(stages) == {"collect", "train", "train epochs", "evaluate lmls", "evaluate random"}
+    assert (
+        0 < stages["train epochs"] < stages["train"]
+        and sum(stages.values()) - stages["train epochs"] <= timings["seconds"]
+    )
+    assert "trunk features and start-up" in text and timings["machine"]["cpus"]
     data = tmp_path / "demo" / "push-correct-demos" / "meta" / "info.json"
     collected = data.stat().st_mtime_ns
     evaluated = [(tmp_path / "demo" / "run" / f"eval-push-correct-{m}" / "eval_info.json") for m in ("lmls", "random")]
     stamps = [e.stat().st_mtime_ns for e in evaluated]
     rerun = run_demo(tiny)  # resumes: nothing is collected, trained or evaluated again
     assert "Final validation metrics: {'val/" in rerun.read_text() and data.stat().st_mtime_ns == collected
+    assert json.loads((tmp_path / "demo" / "timings.json").read_text())["stages"]["train epochs"] == 0.0
     assert [e.stat().st_mtime_ns for e in evaluated] == stamps
     other = run_demo(dataclasses.replace(tiny, tilt=0.0))  # other settings: collected and trained again
     saved = json.loads((tmp_path / "demo" / "push-correct-demos" / "meta" / "lmls_config.json").read_text())

@@ -28,6 +28,7 @@ from lmls.envs.sim_camera import SimCameraConfig
 from lmls.envs.starts import Split
 from lmls.evaluation.config import EvalConfig, check_protocol
 from lmls.evaluation.goal_images import GoalImage
+from lmls.machine import describe
 from lmls.methods import METHODS
 from lmls.training.config import LMLSConfig, RunConfig
 from lmls.training.presets import CPU_EPOCHS, apply_preset
@@ -123,11 +124,13 @@ def run_demo(config: DemoConfig) -> Path:
         progress=config.progress,
         overwrite=True,
     )
+    stages: dict[str, float] = {}  # this invocation's seconds per stage (a stage whose output exists is ~0)
     if not collected_as(dataset, wanted):
         if (dataset / "meta" / "info.json").is_file():
             log.warning("%s: collected with other settings; collecting again and retraining %s", dataset, run)
         shutil.rmtree(run, ignore_errors=True)  # a run (and its evaluations) trained on other demonstrations
         collect_stage(wanted)
+    stages["collect"] = time.perf_counter() - started
     preset = apply_preset(LMLSConfig(run=RunConfig(dataset=dataset)), "cpu")
     train_config = dataclasses.replace(
         preset,
@@ -141,9 +144,14 @@ def run_demo(config: DemoConfig) -> Path:
         ),
         optim=dataclasses.replace(preset.optim, epochs=config.epochs),
     )
+    before = _epoch_seconds(run / "metrics.jsonl")
+    stage_started = time.perf_counter()
     checkpoint, _ = train_stage(train_config)
+    stages["train"] = time.perf_counter() - stage_started
+    stages["train epochs"] = _epoch_seconds(run / "metrics.jsonl") - before  # the rest: trunk features, start-up
     results = {}
     for method in ("lmls", "random"):  # the trained model, and random actions on the same starts
+        stage_started = time.perf_counter()
         results[method] = evaluate_stage(
             EvalConfig(
                 checkpoint=checkpoint,
@@ -160,6 +168,7 @@ def run_demo(config: DemoConfig) -> Path:
                 planner=config.planner,
             )
         )
+        stages[f"evaluate {method}"] = time.perf_counter() - stage_started
     curves = _plot_losses(run / "metrics.jsonl", out / "losses.png")
     grid = train_config.run.encoder.pool_grid
     pooling = "global average pool" if grid == 1 else f"{grid} x {grid} pooled"
@@ -197,8 +206,26 @@ def run_demo(config: DemoConfig) -> Path:
         "",
         f"Rollout videos (observation | goal): `{Path(results['lmls']['eval_dir']).relative_to(out)}/rollout-000.mp4`",
         "",
-        f"Wall time: {seconds:.0f} s on this machine.",
+        f"Wall time: {seconds:.0f} s on this machine ({_stage_summary(stages)}; `timings.json`).",
     ]
+    write_text(
+        out / "timings.json", json.dumps({"seconds": seconds, "stages": stages, "machine": describe()}, indent=2)
+    )
     report = out / "report.md"
     write_text(report, "\n".join(lines) + "\n")
     return report
+
+
+def _epoch_seconds(metrics: Path) -> float:
+    """Seconds of the training epochs a run's metrics record."""
+    rows = map(json.loads, metrics.read_text().splitlines()) if metrics.is_file() else []
+    return sum(row.get("train/epoch_seconds", 0.0) for row in rows)
+
+
+def _stage_summary(stages: dict[str, float]) -> str:
+    epochs = stages["train epochs"]
+    return (
+        f"collection {stages['collect']:.0f} s, training {stages['train']:.0f} s "
+        f"(trunk features and start-up {stages['train'] - epochs:.0f} s, epochs {epochs:.0f} s), "
+        f"evaluation {stages['evaluate lmls']:.0f} s (LMLS) and {stages['evaluate random']:.0f} s (random)"
+    )

@@ -26,18 +26,33 @@ Its loss, scores and gradients are `reference_info_nce`'s to rounding (tests/tes
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
+
 import torch
 import torch.nn.functional as F
 
 from lmls.models.dynamics import Dynamics
 
-__all__ = ["BLOCK_ROWS", "info_nce", "reference_info_nce"]
+__all__ = ["BLOCK_ROWS", "autograd_only", "info_nce", "reference_info_nce"]
 
 BLOCK_ROWS = 4096
 """Rows (sample x candidate pairs) per block: 4,096 x 128 floats is 2 MiB per tensor, so a block's working set
 stays in a core's L2 or the shared L3 cache (chosen with benchmarks/bench_training_flops.py)."""
 
 _EPS = 1e-12  # F.normalize's
+_FUSED = [True]  # False within `autograd_only`
+
+
+@contextlib.contextmanager
+def autograd_only() -> Iterator[None]:
+    """Within it, `info_nce` is `reference_info_nce` everywhere: the autograd version the fused loss is measured
+    against (benchmarks/bench_training_flops.py, benchmarks/bench_negatives.py)."""
+    _FUSED.append(False)
+    try:
+        yield
+    finally:
+        _FUSED.pop()
 
 
 def _logits(extra: torch.Tensor | None, scores: torch.Tensor, temperature: float) -> torch.Tensor:
@@ -201,7 +216,7 @@ def info_nce(
     memory is one block's whatever N is, and `chunk` is not needed."""
     terms = (*dynamics.candidate_terms(embeddings, candidates), goals)
     plain = embeddings.device.type != "cpu" or embeddings.dtype not in (torch.float32, torch.float64)
-    if plain or torch.is_autocast_enabled("cpu"):
+    if plain or not _FUSED[-1] or torch.is_autocast_enabled("cpu"):
         return reference_info_nce(*terms, extra, labels, temperature, chunk)
     tensors = [t.contiguous() for t in terms]
     if extra is not None:
