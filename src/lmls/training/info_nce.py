@@ -125,9 +125,10 @@ class _InfoNCE(torch.autograd.Function):
             d_extra = None if extra is None else torch.empty_like(extra)
             d_w2, d_b2 = torch.zeros_like(w2), w2.new_zeros(w2.shape[0])
             d_w3, d_b3 = torch.zeros_like(w3), w3.new_zeros(w3.shape[0])
-            # the action weight's gradient as (|a|, H) = a^T d: BLAS is several times faster in this order than d^T a
-            d_action_weight_t = action_weight.new_zeros(action_weight.shape[1], hidden_dim)
+            # the action weight's gradient as (|a|, H) = a^T d: BLAS is several times faster in this order than d^T a;
+            # shared candidates sum d over the batch first, per candidate
             d_shared = embedded.new_zeros(count, hidden_dim) if shared else None
+            d_action_weight_t = None if shared else action_weight.new_zeros(action_weight.shape[1], hidden_dim)
         for start in range(0, batch, per_block):
             stop = min(batch, start + per_block)
             k = stop - start
