@@ -51,7 +51,7 @@ def bench_act(size: int, candidates: int, repeats: int) -> dict[str, float]:
         controller.act(image, goal)
         total.append(time.perf_counter() - start)
         start = time.perf_counter()
-        embedding, _ = controller._encode(image)
+        embedding, _ = controller.encode(image)
         encoder.append(time.perf_counter() - start)
         start = time.perf_counter()
         int(torch.argmin(controller.scores(embedding, controller.goal_embedding(goal))))
