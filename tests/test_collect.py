@@ -106,6 +106,31 @@ def test_camera_options_change_what_the_camera_sees() -> None:
     assert view[1] - base_view[1] > 0.4 and view[0] == pytest.approx(base_view[0], abs=1e-9)
 
 
+@pytest.mark.parametrize("name", ["push-correct", "pick-place", "door-open", "dial-turn"])
+def test_leaving_out_the_floor_reflection_changes_no_pixel_the_wrist_camera_sees(name: str) -> None:
+    """The default (cheap) rendering skips MuJoCo's mirrored pass for the reflective floor; along an expert's
+    episode every image equals the one rendered with the reflection."""
+    import mujoco
+
+    camera = SimCameraConfig(image_size=64, tilt=15.0)
+    with make_sim_task(name, camera) as task:
+        flags = task._renderer.scene.flags
+        assert flags[mujoco.mjtRndFlag.mjRND_REFLECTION] == 0
+        task.reset(episode_seed(0, 3))
+        compared = 0
+        for _ in range(40):
+            without = task.render()
+            flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 1
+            with_reflection = task.render()
+            flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+            np.testing.assert_array_equal(without, with_reflection)
+            compared += int(without.std() > 0)  # a real view, not a blank frame
+            task.step(task.expert_action(), render=False)
+        assert compared == 40
+    with make_sim_task(name, dataclasses.replace(camera, shadows=True)) as task:
+        assert task._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] == 1
+
+
 def test_a_recorded_camera_is_rebuilt_with_defaults_for_options_it_predates() -> None:
     camera = SimCameraConfig(image_size=48, fov=100, mount_offset=(0.0, -0.05, 0.02), tilt=15.0, table_texture="grid")
     record = json.loads(json.dumps(config_to_dict(camera)))  # as a dataset's lmls_config.json holds it

@@ -277,7 +277,9 @@ class SimTask:
         model = self.env.model
         self.camera_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, CAMERA_NAME)
         apply_camera_config(model, self.camera_id, self.camera)
-        self._renderer = make_renderer(model, self.camera.image_size, self.camera.image_size)
+        self._renderer = make_renderer(
+            model, self.camera.image_size, self.camera.image_size, reflections=self.camera.shadows
+        )
         self._state = np.zeros(39)
 
     @property

@@ -56,7 +56,9 @@ class SimCameraConfig:
     table_texture: TableTexture = TableTexture.WOOD
     """Table top appearance."""
     shadows: bool = False
-    """Render shadows and anti-aliasing (about 7x slower off-screen; off by default)."""
+    """Render shadows, anti-aliasing and the floor's reflection (about 10x slower off-screen; off by default).
+    MuJoCo draws the whole scene a second time for a reflective floor; the wrist camera does not see
+    Meta-World's floor, so leaving the reflection out changes no pixel of its images."""
 
     def __post_init__(self) -> None:
         if not 16 <= self.image_size <= 1024 or self.image_size % 2:
@@ -146,18 +148,23 @@ def load_triton_before_mesa() -> None:
         importlib.import_module("triton")
 
 
-def make_renderer(model, height: int, width: int):
-    """A MuJoCo off-screen renderer (Triton loaded first); SourceError saying how to install GL if none can be made."""
+def make_renderer(model, height: int, width: int, reflections: bool = True):
+    """A MuJoCo off-screen renderer (Triton loaded first); SourceError saying how to install GL if none can be made.
+    Without `reflections`, reflective planes are drawn as plain ones: MuJoCo skips the mirrored pass over the
+    whole scene that each of them costs, which is most of a software-rendered frame's time."""
     import mujoco
 
     load_triton_before_mesa()
     try:
-        return mujoco.Renderer(model, height, width)
+        renderer = mujoco.Renderer(model, height, width)
     except Exception as err:  # mujoco raises plain Exceptions when no GL context can be made
         raise SourceError(
             f"cannot render off-screen with MUJOCO_GL={os.environ.get('MUJOCO_GL')} ({err}); "
             "install libegl1 libgl1-mesa-dri (or libosmesa6 and set MUJOCO_GL=osmesa): `make gl`"
         ) from None
+    if not reflections:
+        renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0  # kept: update_scene leaves the flags be
+    return renderer
 
 
 def render_displaced(renderer, data, camera_id: int, offset: np.ndarray) -> np.ndarray:
