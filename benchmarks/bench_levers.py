@@ -18,12 +18,15 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import shlex
 import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+
+import numpy as np
 
 from lmls.machine import describe
 
@@ -250,6 +253,23 @@ for _seed in (0, 1, 2):
         )
 
 
+# `lmls demo`'s recipe (the cpu preset on its push-correct data) and the levers that would make it cheaper, each
+# with three training seeds on the same demonstrations; `--compare demo demo-views1 ...` gives the paired verdict.
+DEMO_VARIANTS: dict[str, tuple[str, list[str]]] = {
+    "demo": ("the demo's recipe: 4 augmented views cached per frame, 40 epochs", ["--epochs", "40"]),
+    "demo-views1": ("1 augmented view cached per frame (5 trunk passes -> 2)", ["--epochs", "40", "--views", "1"]),
+    "demo-views1-e20": ("1 augmented view, 20 epochs", ["--epochs", "20", "--views", "1"]),
+}
+for _seed in (0, 1, 2):
+    for _name, (_lever, _args) in DEMO_VARIANTS.items():
+        CELLS[_name + (f"-s{_seed}" if _seed else "")] = Cell(
+            f"{_lever} (push-correct; training seed {_seed})",
+            "push-correct100-tilt15",
+            [*FROZEN, "--pool-grid", "4", *_args, *(["--seed", str(_seed)] if _seed else [])],
+            task="push-correct",
+        )
+
+
 def lmls(args: list[str], log: Path) -> None:
     """Runs one lmls command, its output appended to `log`; raises on failure."""
     command = [sys.executable, "-m", "lmls", *args]
@@ -263,11 +283,12 @@ def lmls(args: list[str], log: Path) -> None:
 
 
 def run_key(cell: Cell) -> str:
-    """Runs are shared by cells that differ only in planner settings or epochs (a run resumes to more)."""
+    """Runs are shared by cells that differ only in planner settings, or in epochs where the last checkpoint is
+    evaluated (a run resumes to more); the best checkpoint of a longer run is not the shorter run's best."""
     import hashlib
 
     args = list(cell.train)
-    if "--epochs" in args:
+    if "--epochs" in args and cell.checkpoint == "last":
         del args[args.index("--epochs") : args.index("--epochs") + 2]
     key = f"{cell.dataset}-" + hashlib.sha1(json.dumps(args).encode()).hexdigest()[:8]
     return f"{key}-{cell.revision}" if cell.revision else key
@@ -325,6 +346,7 @@ def run_cell(
         "checkpoint_epoch": saved["epoch"],
         "val_top1": saved["metrics"].get("val/top1"),
         "val_gripper_accuracy": saved["metrics"].get("val/gripper_accuracy"),
+        "outcomes_end": [int(r["success_end"]) for r in info["records"]],  # by start, for paired comparisons
         "eval_seconds": info["seconds"],
         "train_epoch_seconds": train_seconds,
     }
@@ -345,6 +367,46 @@ def markdown(rows: list[dict[str, object]]) -> str:
             f"{low:.0%}–{high:.0%} | {anywhere} | {top1} | {r['checkpoint_epoch']} |"
         )
     return "\n".join(lines) + "\n"
+
+
+def seed_group(rows: list[dict[str, object]], base: str) -> list[dict[str, object]]:
+    """A cell's rows over training seeds: `base` (seed 0) and `base-s1`, `base-s2`, ..."""
+    pattern = re.compile(re.escape(base) + r"(-s\d+)?")
+    return sorted((r for r in rows if pattern.fullmatch(str(r["cell"]))), key=lambda r: str(r["cell"]))
+
+
+def compare(rows: list[dict[str, object]], bases: list[str]) -> list[dict[str, object]]:
+    """Each group's mean success_end over seeds with its seed-aware interval, and its paired difference from the
+    first group's (same starts and goals; `lmls.evaluation.statistics`)."""
+    from lmls.evaluation.statistics import paired_difference, seed_interval
+
+    groups = {base: seed_group(rows, base) for base in bases}
+    missing = [base for base, group in groups.items() if not group or any("outcomes_end" not in r for r in group)]
+    if missing:
+        raise SystemExit(f"no finished cells with per-start outcomes for {missing}; run them first")
+    reference = np.array([r["outcomes_end"] for r in groups[bases[0]]])
+    out = []
+    for base, group in groups.items():
+        outcomes = np.array([r["outcomes_end"] for r in group])
+        rate = seed_interval(outcomes.sum(axis=1), [outcomes.shape[1]] * len(group))
+        entry = {
+            "group": base,
+            "cells": [r["cell"] for r in group],
+            "successes": [int(k) for k in outcomes.sum(axis=1)],
+            "episodes": int(outcomes.shape[1]),
+            "rate": [rate.estimate, rate.low, rate.high],
+        }
+        if base != bases[0]:
+            diff = paired_difference(outcomes, reference)
+            entry["minus_" + bases[0]] = [diff.estimate, diff.low, diff.high]
+        out.append(entry)
+        line = f"{base}: success_end {entry['successes']} of {entry['episodes']}, {100 * rate.estimate:.0f}% "
+        line += f"({100 * rate.low:.0f}-{100 * rate.high:.0f})"
+        if base != bases[0]:
+            line += f"; minus {bases[0]}: {100 * diff.estimate:+.0f} points "
+            line += f"({100 * diff.low:+.0f} to {100 * diff.high:+.0f})"
+        print(line, flush=True)
+    return out
 
 
 def main() -> None:
@@ -368,7 +430,19 @@ def main() -> None:
     )
     parser.add_argument("--work", type=Path, default=Path("runs/levers"), help="datasets, runs and evals")
     parser.add_argument("--out", type=Path, default=Path("results/levers.json"))
+    parser.add_argument(
+        "--compare",
+        nargs="*",
+        default=[],
+        help="cell names without their -sN seed suffix: after the run, each group's success_end over its seeds, "
+        "and its paired difference from the first group's (95%% intervals over seeds and starts)",
+    )
     args = parser.parse_args()
+    if args.compare and not args.cells:
+        previous = json.loads(args.out.read_text())["cells"] if args.out.is_file() else []
+        wanted = (args.episodes, args.split, args.goal)
+        compare([r for r in previous if (r["episodes"], r.get("split"), r.get("goal")) == wanted], args.compare)
+        return
     if args.list or not args.cells:
         for name, cell in CELLS.items():
             print(f"{name:18s} {cell.lever}")
@@ -389,6 +463,11 @@ def main() -> None:
         record = {"machine": describe(), "cells": list(rows.values())}
         args.out.write_text(json.dumps(record, indent=2) + "\n")
         args.out.with_suffix(".md").write_text(markdown(list(rows.values())))
+    if args.compare:
+        chosen = [r for r in rows.values() if r["episodes"] == args.episodes and r.get("split") == args.split]
+        comparisons = compare([r for r in chosen if r.get("goal") == args.goal], args.compare)
+        record = {"machine": describe(), "cells": list(rows.values()), "comparisons": comparisons}
+        args.out.write_text(json.dumps(record, indent=2) + "\n")
 
 
 if __name__ == "__main__":
