@@ -427,6 +427,13 @@ def test_demo_runs_end_to_end_and_reports(tmp_path: Path) -> None:
     assert "Final validation metrics: {'val/" in rerun.read_text() and data.stat().st_mtime_ns == collected
     assert json.loads((tmp_path / "demo" / "timings.json").read_text())["stages"]["train epochs"] == 0.0
     assert [e.stat().st_mtime_ns for e in evaluated] == stamps
+    assert "and 4 augmented views of each frame" in rerun.read_text()
+    fewer = run_demo(dataclasses.replace(tiny, views=1))  # other training settings: trained and evaluated again
+    assert "and 1 augmented view of each frame" in fewer.read_text() and data.stat().st_mtime_ns == collected
+    assert json.loads((tmp_path / "demo" / "timings.json").read_text())["stages"]["train epochs"] > 0
+    saved_run = json.loads((tmp_path / "demo" / "run" / "config.json").read_text())["config"]
+    assert saved_run["run"]["views"] == 1
+    assert all(e.stat().st_mtime_ns != stamp for e, stamp in zip(evaluated, stamps, strict=True))
     other = run_demo(dataclasses.replace(tiny, tilt=0.0))  # other settings: collected and trained again
     saved = json.loads((tmp_path / "demo" / "push-correct-demos" / "meta" / "lmls_config.json").read_text())
     assert saved["config"]["camera"]["tilt"] == 0.0 and "pitched 0 degrees forward" in other.read_text()

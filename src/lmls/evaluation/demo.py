@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from lmls.atomic import replaced, write_text
+from lmls.config_io import config_to_dict, differing_settings
 from lmls.control.config import PlannerConfig
 from lmls.data.config import AugmentConfig
 from lmls.envs.metaworld_tasks import TASKS
@@ -58,6 +59,9 @@ class DemoConfig:
     carried puck's goal then stays in view; docs/LEARNING.md measures 0, 15 and 30)."""
     epochs: int = CPU_EPOCHS
     """Training epochs; the rest of training is the `cpu` preset (frozen trunk, cached features)."""
+    views: int = 4
+    """Random augmented views of each frame whose trunk features are cached for training (the `cpu` preset: 4);
+    each costs one trunk pass per frame."""
     episodes: int = 20
     """Evaluation episodes per controller."""
     max_steps: int = 150
@@ -140,10 +144,15 @@ def run_demo(config: DemoConfig) -> Path:
             seed=config.seed,
             progress=config.progress,
             save_every=config.epochs,
+            views=config.views,
             augment=AugmentConfig(input_size=config.image_size),
         ),
         optim=dataclasses.replace(preset.optim, epochs=config.epochs),
     )
+    changed = _changed_training(run, train_config)
+    if changed:
+        log.warning("%s: trained with other settings (%s); training again", run, changed)
+        shutil.rmtree(run)
     before = _epoch_seconds(run / "metrics.jsonl")
     stage_started = time.perf_counter()
     checkpoint, _ = train_stage(train_config)
@@ -181,7 +190,9 @@ def run_demo(config: DemoConfig) -> Path:
         "",
         f"{config.demos} scripted demonstrations at {config.image_size} px (action noise {config.action_noise}, "
         f"wrist camera pitched {config.tilt:g} degrees forward), "
-        f"frozen random-init ResNet-18 trunk ({pooling}), {config.epochs} epochs of head + dynamics, "
+        f"frozen random-init ResNet-18 trunk ({pooling}; its features cached for the centre view and "
+        f"{config.views} augmented view{'s' if config.views > 1 else ''} of each frame), "
+        f"{config.epochs} epochs of head + dynamics, "
         f"checkpoint `{checkpoint.name}` (epoch {epoch}, lowest validation InfoNCE), "
         f"{config.episodes} evaluation episodes per controller on the same {config.split.value} starts with "
         f"{config.goal.value} goal images, actions executed by the servo (camera driven to each target pose). "
@@ -214,6 +225,21 @@ def run_demo(config: DemoConfig) -> Path:
     report = out / "report.md"
     write_text(report, "\n".join(lines) + "\n")
     return report
+
+
+def _changed_training(run: Path, config: LMLSConfig) -> str:
+    """The settings the run in `run` was started with that differ from `config`'s ("" when none, or no run):
+    a run may resume to more epochs, not be cut to fewer (its best checkpoint could come from a later epoch)."""
+    saved = run / "config.json"
+    if not saved.is_file():
+        return ""
+    old = json.loads(saved.read_text())["config"]
+    new = config_to_dict(config)
+    skip = ("optim.epochs", "run.save_every", "run.progress")
+    differ = [f"{name} {a} -> {b}" for name, a, b in differing_settings(old, new, new, skip)]
+    if old["optim"]["epochs"] > config.optim.epochs:
+        differ.append(f"optim.epochs {old['optim']['epochs']} -> {config.optim.epochs}")
+    return ", ".join(differ)
 
 
 def _epoch_seconds(metrics: Path) -> float:
