@@ -13,6 +13,7 @@ from lmls import geometry
 from lmls.config_io import config_to_dict
 from lmls.data.dataset import EpisodeDataset
 from lmls.data.inspect import digest
+from lmls.envs import metaworld_tasks
 from lmls.envs.metaworld_tasks import METAWORLD_V3, TASKS, SimTask, make_sim_task
 from lmls.envs.sim_camera import SimCameraConfig, TableTexture
 from lmls.envs.starts import episode_seed
@@ -393,3 +394,24 @@ def test_the_first_frame_shows_this_episodes_goal_not_the_last_ones() -> None:
             np.testing.assert_array_equal(first, task.render(), err_msg=f"episode {k}")
             for _ in range(5):
                 task.step(task.expert_action(), render=False)
+
+
+@pytest.mark.parametrize("name", ["pick-place", "push-correct", "door-open"])
+def test_the_contact_test_gives_meta_worlds_answer_at_every_step(name: str) -> None:
+    """SimTask replaces Meta-World's `touching_object` (a Python loop over contacts, inside every reward) by one on
+    MuJoCo's contact arrays; along an expert's episode, through its grasp, both give the same answer."""
+    with make_sim_task(name, SimCameraConfig(image_size=32)) as task:
+        env = task.env
+        assert env.touching_object.func is metaworld_tasks.touching_object  # installed on this environment
+        original = type(env).touching_object
+        answers = []
+        for seed in (0, 1):
+            task.reset(episode_seed(seed, 0))
+            for _ in range(80):
+                for geom in {int(g) for g in env.data.contact.geom.ravel()}:  # everything in contact now
+                    answers.append(original(env, geom))
+                    assert env.touching_object(geom) == answers[-1]
+                task.step(task.expert_action(), render=False)
+        assert not all(answers)
+        if name == "pick-place":
+            assert any(answers)  # the grasp is in the episode: a True answer was compared too

@@ -43,6 +43,7 @@ __all__ = [
     "SimTaskSpec",
     "make_sim_task",
     "metaworld_policy",
+    "touching_object",
 ]
 
 CAMERA_NAME = "gripperPOV"
@@ -247,6 +248,20 @@ class SimStep:
     `success` is whether this state solves it."""
 
 
+def touching_object(data, pads: tuple[int, int], object_geom_id: int) -> bool:
+    """Meta-World's `touching_object` (both finger pads push on the object), read from MuJoCo's contact arrays
+    instead of a Python loop over contacts (a fifth of an evaluation step's time). Each pad's forces are summed
+    in contact order, as Meta-World sums them, so the answer is the same bit for bit."""
+    contact = data.contact
+    geoms, rows = contact.geom, contact.efc_address
+    on_object = (geoms == object_geom_id).any(axis=1)
+
+    def force(pad: int) -> float:
+        return sum(float(data.efc_force[row]) for row in rows[on_object & (geoms == pad).any(axis=1)])
+
+    return force(pads[0]) > 0 and force(pads[1]) > 0
+
+
 class SimTask:
     """One Meta-World environment rendered from the wrist camera."""
 
@@ -273,6 +288,12 @@ class SimTask:
         self.expert_name = self.spec.expert_names[0] if self.spec.expert_names else self.spec.policy
         if self.spec.prepare is not None:
             self.spec.prepare(self.env)
+        try:
+            pads = (self.env.data.geom("leftpad_geom").id, self.env.data.geom("rightpad_geom").id)
+        except KeyError:  # not a Sawyer scene with finger pads: Meta-World's own test stays
+            pass
+        else:
+            self.env.touching_object = partial(touching_object, self.env.data, pads)
         warnings.filterwarnings("ignore", message="Constant\\(s\\) may be too high", category=UserWarning)
         model = self.env.model
         self.camera_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, CAMERA_NAME)
