@@ -3,7 +3,10 @@
     python benchmarks/bench_control.py --out results/bench_control.json
 
 act(): one 224 px wrist image through the LMLS controller with 4096 candidates,
-split into encoder (resize + trunk + head), dynamics + scoring, and the rest.
+split into encoder (resize + trunk + head), dynamics + scoring, and the rest, and
+set against one plain fp32 torchvision ResNet-18 forward pass timed in the same
+process. Encoders: the trunk by each CPU path (eager, traced and frozen, channels-
+last, torch.compile, bf16 autocast), with its features' error against eager fp32.
 Training: samples/s of lmls's frozen-mode step (cached trunk features, F's
 first layer factorised) against a straightforward reference step at the same
 batch size and negatives (trunk run on the images every step, F applied to the
@@ -14,6 +17,7 @@ does not depend on them.
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import os
 import time
@@ -136,6 +140,60 @@ def bench_training(size: int, batch: int, negatives: int, steps: int) -> dict[st
     }
 
 
+def _median_ms(fn, repeats: int) -> float:
+    with torch.inference_mode():
+        for _ in range(3):
+            fn()
+        times = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            fn()
+            times.append(time.perf_counter() - start)
+    return float(np.median(times)) * 1000
+
+
+def bench_encoder_paths(size: int, repeats: int) -> dict[str, object]:
+    """One image through ResNet-18 by each CPU path, in this process, beside a plain torchvision ResNet-18:
+    the reference act() is compared against. Each path's features are compared with the eager fp32 trunk's."""
+    from torchvision.models import resnet18
+
+    from lmls.machine import cpuinfo
+    from lmls.models.encoder import inference_trunk
+
+    torch.manual_seed(0)
+    x = torch.rand(1, 3, size, size)
+    plain = resnet18(weights=None).eval()
+    trunk = Trunk().eval()
+    with torch.inference_mode():
+        reference = trunk(x)
+    last = copy.deepcopy(trunk).to(memory_format=torch.channels_last)
+    paths = {
+        "plain torchvision resnet18, fp32": (plain, x),
+        "trunk eager fp32": (trunk, x),
+        "trunk traced + frozen fp32 (lmls's default)": (inference_trunk(trunk, size, torch.device("cpu")), x),
+        "trunk eager channels-last": (last, x.contiguous(memory_format=torch.channels_last)),
+        "trunk torch.compile (inductor)": (torch.compile(copy.deepcopy(trunk)), x),
+    }
+    flags = cpuinfo()[1]
+    out: dict[str, object] = {"bf16_hardware": "avx512_bf16" in flags or "amx_bf16" in flags}
+    rows = {}
+    for name, (module, inp) in paths.items():
+        rows[name] = {"ms": _median_ms(lambda m=module, i=inp: m(i), repeats)}
+        if name != "plain torchvision resnet18, fp32":
+            with torch.inference_mode():
+                got = module(inp)
+            rows[name]["max_relative_error"] = float((got - reference).abs().max() / reference.abs().max())
+    with torch.autocast("cpu", dtype=torch.bfloat16):  # emulated where the CPU has no bf16 instructions
+        rows["trunk eager bf16 autocast"] = {"ms": _median_ms(lambda: trunk(x), repeats)}
+        with torch.inference_mode():
+            got = trunk(x).float()
+    rows["trunk eager bf16 autocast"]["max_relative_error"] = float(
+        (got - reference).abs().max() / reference.abs().max()
+    )
+    out["paths"] = rows
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--size", type=int, default=224, help="input pixels")
@@ -148,6 +206,10 @@ def main() -> None:
     torch.set_num_threads(os.cpu_count() or 1)
     results = {"machine": {**describe(), "device": "cpu"}}
     results["act"] = bench_act(args.size, args.candidates, args.repeats)
+    results["encoders"] = bench_encoder_paths(args.size, args.repeats)
+    plain = results["encoders"]["paths"]["plain torchvision resnet18, fp32"]["ms"]
+    results["act"]["plain_resnet18_ms"] = plain
+    results["act"]["act_over_plain_resnet18"] = results["act"]["act_ms"] / plain
     results["training"] = bench_training(args.size, 64, args.negatives, args.steps)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=2) + "\n")
