@@ -1,4 +1,4 @@
-"""The trunk's images/s when the frozen-mode feature cache is built: eager against `inference_trunk`.
+"""The trunk's images/s when the frozen-mode feature cache is built: eager, `inference_trunk` and torch.compile.
 
     python benchmarks/bench_features.py --out results/bench_features.json
 
@@ -6,14 +6,16 @@ A ResNet-18 trunk with the bench's 4 x 4 pooled features, batches of 64
 images at 128 px (the bench's input size), one thread, in eval mode under
 `torch.inference_mode`: the eager module against the traced, frozen and
 optimised one that `lmls.data.trunk_features` and the controllers use on a
-CPU. The two alternate within each repeat so that they share the machine's
-load; the JSON holds each one's median seconds per batch, images/s, the ratio
-and the largest feature difference between them.
+CPU, and the eager module under torch.compile (inductor; its compilation is
+timed apart). They alternate within each repeat so that they share the
+machine's load; the JSON holds each one's median seconds per batch, images/s,
+its ratio to eager and its largest feature difference from eager.
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import time
 from pathlib import Path
@@ -32,18 +34,25 @@ def main() -> None:
     parser.add_argument("--batch", type=int, default=64)
     parser.add_argument("--pool-grid", type=int, default=4)
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--out", type=Path, default=Path("results/bench_features.json"))
     args = parser.parse_args()
-    torch.set_num_threads(1)
+    torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     eager = Trunk(args.pool_grid).eval()
-    trunks = {"eager": eager, "inference_trunk": inference_trunk(eager, args.size, torch.device("cpu"))}
+    trunks = {
+        "eager": eager,
+        "inference_trunk": inference_trunk(eager, args.size, torch.device("cpu")),
+        "compile": torch.compile(copy.deepcopy(eager)),
+    }
     images = torch.rand(args.batch, 3, args.size, args.size)
     seconds: dict[str, list[float]] = {name: [] for name in trunks}
-    features = {}
+    features, warm_up = {}, {}
     with torch.inference_mode():
         for name, trunk in trunks.items():
-            features[name] = trunk(images)  # warm-up
+            start = time.perf_counter()
+            features[name] = trunk(images)  # warm-up (compile: its compilation)
+            warm_up[name] = time.perf_counter() - start
         for _ in range(args.repeats):
             for name, trunk in trunks.items():
                 start = time.perf_counter()
@@ -52,17 +61,26 @@ def main() -> None:
     rows = {}
     for name, times in seconds.items():
         median = float(np.median(times))
-        rows[name] = {"seconds_per_batch": median, "images_per_second": args.batch / median}
-    ratio = rows["inference_trunk"]["images_per_second"] / rows["eager"]["images_per_second"]
-    difference = float((features["inference_trunk"] - features["eager"]).abs().max())
+        rows[name] = {
+            "seconds_per_batch": median,
+            "images_per_second": args.batch / median,
+            "first_call_seconds": warm_up[name],
+            "over_eager": float(np.median(seconds["eager"])) / median,
+            "max_feature_difference": float((features[name] - features["eager"]).abs().max()),
+        }
+    ratio = rows["inference_trunk"]["over_eager"]
+    difference = rows["inference_trunk"]["max_feature_difference"]
     for name, row in rows.items():
-        print(f"{name:16} {row['seconds_per_batch']:.3f} s per batch  {row['images_per_second']:6.1f} images/s")
-    print(f"inference_trunk / eager: x{ratio:.2f}; largest feature difference {difference:.1e}")
+        print(
+            f"{name:16} {row['seconds_per_batch']:.3f} s per batch  {row['images_per_second']:6.1f} images/s  "
+            f"x{row['over_eager']:.2f} eager  first call {row['first_call_seconds']:.1f} s  "
+            f"largest feature difference {row['max_feature_difference']:.1e}"
+        )
     record = {
         "benchmark": "features",
         "torch": torch.__version__,
         "machine": describe(),
-        "threads": 1,
+        "threads": args.threads,
         "size": args.size,
         "batch": args.batch,
         "pool_grid": args.pool_grid,
