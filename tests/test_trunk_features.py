@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 import torch
 
 from lmls.data.augment import augment, center_view
@@ -68,7 +69,8 @@ def test_a_second_trunk_feature_builder_waits_and_reads_the_first_ones_cache(
     builder.join(60)
     assert made and cache.path == made[0].path
     assert calls["first"] > 0 and calls["second"] == 0  # computed once
-    np.testing.assert_array_equal(cache.features, made[0].features)
+    np.testing.assert_array_equal(cache.centre, made[0].centre)
+    np.testing.assert_array_equal(cache.augmented, made[0].augmented)
     assert not list(cache.path.parent.glob("*partial*"))  # no scratch file left behind
 
 
@@ -116,6 +118,43 @@ def test_the_cache_holds_the_eager_trunks_features_of_every_view(dataset_root: P
     with torch.no_grad():
         centre = trunk.eval()(center_view(images, config)).numpy()
         view_1 = trunk(augment(images, config, generator)).numpy()
-    np.testing.assert_allclose(cache.features[:8, 0], centre, rtol=1e-4, atol=1e-4)
-    np.testing.assert_allclose(cache.features[:8, 1], view_1, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(cache.centre[:8], centre, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(cache.augmented[:8, 0], view_1, rtol=1e-4, atol=1e-4)
     assert np.abs(centre - view_1).max() > 1e-2  # the views differ, so the comparison can tell them apart
+    lookup = cache.lookup(frames[:3], np.array([0, 1, 2])).numpy()
+    np.testing.assert_array_equal(lookup, [cache.centre[0], cache.augmented[1, 0], cache.augmented[2, 1]])
+
+
+def test_centre_views_are_shared_across_seeds_and_a_centre_only_cache_makes_no_augmented_views(
+    dataset_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from lmls.data import trunk_features
+
+    ds = EpisodeDataset(dataset_root, progress=False)
+    config, cpu, folder = AugmentConfig(input_size=32), torch.device("cpu"), tmp_path / "features"
+    trunk = make_trunk()
+    passes = {"n": 0}
+    real = trunk_features.inference_trunk
+
+    def counting(*args: object) -> object:  # the cache's trunk, its batches counted
+        net = real(*args)
+
+        def run(x: torch.Tensor) -> torch.Tensor:
+            passes["n"] += 1
+            return net(x)
+
+        return run
+
+    monkeypatch.setattr(trunk_features, "inference_trunk", counting)
+    seed_0 = TrunkFeatureCache(ds, trunk, config, 2, 0, cpu, folder, 8, False)
+    batches = -(-len(seed_0.frames) // 8)
+    assert passes["n"] == 3 * batches  # the centre view and two augmented views of every batch
+    seed_1 = TrunkFeatureCache(ds, trunk, config, 2, 1, cpu, folder, 8, False)
+    assert passes["n"] == 5 * batches  # only seed 1's augmented views are new
+    assert seed_1.path == seed_0.path and seed_1.augmented_path != seed_0.augmented_path
+    assert np.abs(np.asarray(seed_1.augmented) - np.asarray(seed_0.augmented)).max() > 1e-3
+    centre_only = TrunkFeatureCache(ds, trunk, config, 0, 7, cpu, folder, 8, False)
+    assert passes["n"] == 5 * batches and centre_only.augmented is None  # read from the shared store
+    np.testing.assert_array_equal(centre_only.centre, seed_0.centre)
+    with pytest.raises(KeyError, match="centre views only"):
+        centre_only.lookup(centre_only.frames[:2], np.array([0, 1]))

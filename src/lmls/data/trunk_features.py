@@ -7,15 +7,17 @@ frames every step, so gradients reach the trunk. Methods trained on the same
 dataset, trunk and augmentation share the cache, so a benchmark cell encodes
 its frames once.
 
-The cache holds frozen-trunk features of every used frame, per augmented view,
-memory-mapped on disk. View 0 is the centre crop (validation, statistics);
-views 1..V are random training augmentations drawn from (seed, view, frame),
-so a rebuilt cache is identical. The cache is keyed by the dataset, the
-trunk's weights, the augmentation settings, the stride and V, and is reused
-across runs: the paper's 500-epoch schedule then trains only the head, F and G
-on these. The trunk runs traced and frozen on a CPU (`inference_trunk`, as the
-controllers run it); its features equal the eager trunk's to about 1e-5, so
-caches built either way are interchangeable and the key does not say which.
+The cache holds frozen-trunk features of every used frame, memory-mapped on
+disk: the centre crop (validation, statistics, IQL) in one store that every
+training seed shares, and V random training augmentations, drawn from
+(seed, view, frame) so that a rebuilt cache is identical, in another. The
+stores are keyed by the dataset, the trunk's weights, the augmentation
+settings and the stride (the augmented one by the seed and V too), and are
+reused across runs: the paper's 500-epoch schedule then trains only the head,
+F and G on these. The trunk runs traced and frozen on a CPU
+(`inference_trunk`, as the controllers run it); its features equal the eager
+trunk's to about 1e-5, so caches built either way are interchangeable and the
+key does not say which.
 """
 
 from __future__ import annotations
@@ -55,7 +57,13 @@ def used_frames(ds: EpisodeDataset) -> np.ndarray:
 
 
 class TrunkFeatureCache:
-    """features[row(frame), view] -> (F,) float32 trunk features."""
+    """Frozen-trunk features of every used frame: the centre view, and `views` random augmented views.
+
+    Two memory-mapped stores, each built once under its own lock: the centre views
+    (keyed by the dataset, trunk, augmentation settings, stride and camera, so every
+    training seed and method shares them) and, with views >= 1, the augmented views
+    (keyed by those and the seed and V as well). A consumer of centre views only
+    (IQL; statistics) asks for views=0 and costs one trunk pass per frame."""
 
     def __init__(
         self,
@@ -69,61 +77,86 @@ class TrunkFeatureCache:
         batch_size: int = 64,
         progress: bool = True,
     ) -> None:
+        if views < 0:
+            raise ValueError(f"views must be >= 0, got {views}")
         self.frames = used_frames(ds)
         self.views = views
         self._row = np.full(int(ds.reader.lengths.sum()), -1, dtype=np.int64)
         self._row[self.frames] = np.arange(len(self.frames))
-        key = json.dumps(
-            {
-                "dataset": str(ds.root.resolve()),
-                "info": (ds.root / "meta/info.json").stat().st_mtime_ns,
-                "trunk": trunk_fingerprint(trunk),
-                "pool_grid": trunk.pool_grid,
-                "augment": augment_config.__dict__,
-                "views": views,
-                "seed": seed,
-                "stride": ds.stride,
-                "camera": ds.camera_key,
-            },
-            sort_keys=True,
-        )
-        folder = Path(cache_dir or default_cache_dir()) / "features" / hashlib.sha1(key.encode()).hexdigest()[:16]
-        self.path = folder / "features.npy"
-        # One process builds a key; another asking for it meanwhile waits and then reads the finished cache.
-        with locked(folder / ".lock", f"{folder}: another process is computing these trunk features; waiting"):
-            if not (folder / "done.json").is_file():
-                self._build(ds, trunk, augment_config, seed, device, batch_size, folder, progress)
-                write_text(folder / "done.json", key)
-        self.features = np.load(self.path, mmap_mode="r")
+        shared = {
+            "dataset": str(ds.root.resolve()),
+            "info": (ds.root / "meta/info.json").stat().st_mtime_ns,
+            "trunk": trunk_fingerprint(trunk),
+            "pool_grid": trunk.pool_grid,
+            "augment": augment_config.__dict__,
+            "stride": ds.stride,
+            "camera": ds.camera_key,
+        }
+        root = Path(cache_dir or default_cache_dir()) / "features"
+        inference = None
 
-    def _build(
+        def store(key: dict, shape: tuple[int, ...], build) -> Path:
+            nonlocal inference
+            text = json.dumps(key, sort_keys=True)
+            folder = root / hashlib.sha1(text.encode()).hexdigest()[:16]
+            path = folder / "features.npy"
+            # One process builds a key; another asking for it meanwhile waits and then reads the finished store.
+            with locked(folder / ".lock", f"{folder}: another process is computing these trunk features; waiting"):
+                if not (folder / "done.json").is_file():
+                    folder.mkdir(parents=True, exist_ok=True)
+                    if inference is None:
+                        inference = inference_trunk(trunk.to(device), augment_config.input_size, device)
+                    with built_array(path, np.float32, shape) as out:  # renamed in when complete
+                        build(inference, out)
+                    write_text(folder / "done.json", text)
+            return path
+
+        dim = trunk.feature_dim
+        self.path = store(
+            {**shared, "store": "centre"},
+            (len(self.frames), dim),
+            lambda net, out: self._fill(ds, net, augment_config, seed, 0, device, batch_size, out, progress),
+        )
+        self.centre = np.load(self.path, mmap_mode="r")
+        self.augmented_path: Path | None = None
+        self.augmented: np.ndarray | None = None
+        if views:
+            self.augmented_path = store(
+                {**shared, "store": "augmented", "views": views, "seed": seed},
+                (len(self.frames), views, dim),
+                lambda net, out: self._fill(ds, net, augment_config, seed, views, device, batch_size, out, progress),
+            )
+            self.augmented = np.load(self.augmented_path, mmap_mode="r")
+
+    def _fill(
         self,
         ds: EpisodeDataset,
-        trunk: Trunk,
+        trunk: torch.nn.Module,
         config: AugmentConfig,
         seed: int,
+        views: int,
         device: torch.device,
         batch_size: int,
-        folder: Path,
+        out: np.ndarray,
         progress: bool,
     ) -> None:
+        """Writes the centre views (views=0) or augmented views 1..views of every frame into `out`."""
         from tqdm import tqdm
 
-        folder.mkdir(parents=True, exist_ok=True)
-        shape = (len(self.frames), self.views + 1, trunk.feature_dim)
-        trunk = inference_trunk(trunk.to(device), config.input_size, device)
         chunks = range(0, len(self.frames), batch_size)
-        with built_array(self.path, np.float32, shape) as out, torch.inference_mode():  # renamed in when complete
-            for start in tqdm(chunks, desc="trunk features", unit="batch", disable=not progress, leave=False):
+        label = f"trunk features ({views} augmented views)" if views else "trunk features (centre views)"
+        with torch.inference_mode():
+            for start in tqdm(chunks, desc=label, unit="batch", disable=not progress, leave=False):
                 frames = self.frames[start : start + batch_size]
                 images = torch.from_numpy(np.stack([ds.image_at(int(f)) for f in frames]))
-                out[start : start + len(frames), 0] = trunk(center_view(images, config).to(device)).cpu().numpy()
-                for view in range(1, self.views + 1):
+                if not views:
+                    out[start : start + len(frames)] = trunk(center_view(images, config).to(device)).cpu().numpy()
+                for view in range(1, views + 1):
                     generator = torch.Generator().manual_seed(
                         int(np.random.SeedSequence([seed, view, start]).generate_state(1)[0])
                     )
                     x = augment(images, config, generator).to(device)
-                    out[start : start + len(frames), view] = trunk(x).cpu().numpy()
+                    out[start : start + len(frames), view - 1] = trunk(x).cpu().numpy()
 
     def rows(self, frames: np.ndarray) -> np.ndarray:
         rows = self._row[frames]
@@ -132,12 +165,21 @@ class TrunkFeatureCache:
         return rows
 
     def lookup(self, frames: np.ndarray, views: np.ndarray) -> torch.Tensor:
-        """(B,) frames and (B,) views -> (B, F) float32 features."""
-        return torch.from_numpy(np.ascontiguousarray(self.features[self.rows(frames), views]))
+        """(B,) frames and (B,) views (0: the centre view, 1..V: an augmented one) -> (B, F) float32 features."""
+        rows, views = self.rows(frames), np.asarray(views)
+        if self.augmented is None or not views.any():
+            if views.any():
+                raise KeyError("an augmented view was asked for, but this cache holds centre views only")
+            return torch.from_numpy(np.ascontiguousarray(self.centre[rows]))
+        out = np.empty((len(rows), self.centre.shape[1]), np.float32)
+        centre = views == 0
+        out[centre] = self.centre[rows[centre]]
+        out[~centre] = self.augmented[rows[~centre], views[~centre] - 1]
+        return torch.from_numpy(out)
 
     def centre_features(self) -> np.ndarray:
-        """(N, F) view-0 features of every cached frame (for statistics)."""
-        return np.asarray(self.features[:, 0])
+        """(N, F) centre-view features of every cached frame (for statistics)."""
+        return np.asarray(self.centre)
 
 
 class TrunkFeatures:
@@ -176,6 +218,8 @@ class TrunkFeatures:
         The random draws are made for all B frames; with `rows`, only those frames are
         encoded (a data-parallel process's share of a global batch): (len(rows), F)."""
         if self.cache is not None:
+            if train and not self.views:
+                raise ValueError("training views were asked of a feature cache built with views=0")
             views = (
                 torch.randint(1, self.views + 1, (len(frames),), generator=generator).numpy()
                 if train

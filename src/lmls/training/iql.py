@@ -150,7 +150,7 @@ def train_iql(config: IQLConfig) -> TrainResult:
     )
     trunk = run.make_trunk()
     algo_device = "cuda:0" if run.device.type == "cuda" else "cpu:0"
-    features = run.features(trunk)
+    features = run.features(trunk, views=0)  # IQL reads centre views only
     generator = torch.Generator()
     centre = torch.cat(
         [features(index.frame[i : i + 512], generator, train=False) for i in range(0, len(index), 512)]

@@ -177,8 +177,10 @@ class TrainingRun:
         state, self._trunk_state = self._trunk_state, None  # read when the run was checked; not kept past here
         return make_trunk(encoder.weights, encoder.weights_path, encoder.pool_grid, state=state)
 
-    def features(self, trunk: Trunk) -> TrunkFeatures:
-        """Trunk features of dataset frames: the shared feature cache (frozen) or the trunk itself (fine-tune)."""
+    def features(self, trunk: Trunk, views: int | None = None) -> TrunkFeatures:
+        """Trunk features of dataset frames: the shared feature cache (frozen) or the trunk itself (fine-tune).
+        `views`: augmented views to cache per frame (default the run's; 0 for a method that reads centre views
+        only, whose cache then costs one trunk pass per frame)."""
         run = self.settings
         with distributed.main_first(self.world):  # rank 0 builds the feature cache
             return TrunkFeatures(
@@ -186,7 +188,7 @@ class TrainingRun:
                 trunk,
                 run.augment,
                 self.frozen,
-                run.views,
+                run.views if views is None else views,
                 run.seed,
                 self.device,
                 run.cache_dir,
