@@ -259,6 +259,7 @@ DEMO_VARIANTS: dict[str, tuple[str, list[str]]] = {
     "demo": ("the demo's recipe: 4 augmented views cached per frame, 40 epochs", ["--epochs", "40"]),
     "demo-views1": ("1 augmented view cached per frame (5 trunk passes -> 2)", ["--epochs", "40", "--views", "1"]),
     "demo-views1-e20": ("1 augmented view, 20 epochs", ["--epochs", "20", "--views", "1"]),
+    "demo-e20": ("4 augmented views, 20 epochs", ["--epochs", "20"]),
 }
 for _seed in (0, 1, 2):
     for _name, (_lever, _args) in DEMO_VARIANTS.items():
