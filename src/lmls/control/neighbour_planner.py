@@ -80,17 +80,10 @@ def embedded_transitions(
     ) as ds:  # fmt: skip
         split = split_episodes(ds.num_episodes, float(train["val_fraction"]), int(train["seed"]))
         index = TransitionIndex(ds, split[1] if held_out else split[0], saved["model"]["encoding"])
-        features = TrunkFeatures(
-            ds,
-            model.trunk,
-            AugmentConfig(**train["augment"]),
-            frozen,
-            0,
-            int(train["seed"]),
-            device,
-            cache_dir,
-            progress=False,
-        )  # fmt: skip: centre views only, the store training built
+        features = TrunkFeatures(  # centre views only: the cache's shared store, which training built
+            ds, model.trunk, AugmentConfig(**train["augment"]), frozen, views=0, seed=int(train["seed"]),
+            device=device, cache_dir=cache_dir, progress=False,
+        )  # fmt: skip
         # every frame once (a transition's next frame is the following one's current frame)
         frames, rows = np.unique(np.concatenate([index.frame, index.next_frame]), return_inverse=True)
         generator = torch.Generator().manual_seed(0)  # unused: the centre view has no random draws

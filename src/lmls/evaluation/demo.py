@@ -228,17 +228,20 @@ def run_demo(config: DemoConfig) -> Path:
 
 
 def _changed_training(run: Path, config: LMLSConfig) -> str:
-    """The settings the run in `run` was started with that differ from `config`'s ("" when none, or no run):
-    a run may resume to more epochs, not be cut to fewer (its best checkpoint could come from a later epoch)."""
-    saved = run / "config.json"
+    """The settings the run in `run` was started with that differ from `config`'s ("" when none, or no run), as
+    the trainer compares them before resuming (`lmls.training.run.OPERATIONAL` may differ); and a run that went
+    past `config`'s epochs, whose best checkpoint could come from a later epoch."""
+    from lmls.models.checkpoint import last_checkpoint
+    from lmls.training.run import OPERATIONAL
+
+    saved = last_checkpoint(run) / "config.json"
     if not saved.is_file():
         return ""
-    old = json.loads(saved.read_text())["config"]
+    record = json.loads(saved.read_text())
     new = config_to_dict(config)
-    skip = ("optim.epochs", "run.save_every", "run.progress")
-    differ = [f"{name} {a} -> {b}" for name, a, b in differing_settings(old, new, new, skip)]
-    if old["optim"]["epochs"] > config.optim.epochs:
-        differ.append(f"optim.epochs {old['optim']['epochs']} -> {config.optim.epochs}")
+    differ = [f"{name} {a} -> {b}" for name, a, b in differing_settings(record["config"], new, new, OPERATIONAL)]
+    if int(record["epoch"]) > config.optim.epochs:
+        differ.append(f"{record['epoch']} epochs trained, {config.optim.epochs} asked")
     return ", ".join(differ)
 
 
