@@ -379,7 +379,7 @@ def seed_group(rows: list[dict[str, object]], base: str) -> list[dict[str, objec
 def compare(rows: list[dict[str, object]], bases: list[str]) -> list[dict[str, object]]:
     """Each group's mean success_end over seeds with its seed-aware interval, and its paired difference from the
     first group's (same starts and goals; `lmls.evaluation.statistics`)."""
-    from lmls.evaluation.statistics import paired_difference, seed_interval
+    from lmls.evaluation.statistics import paired_difference, seed_interval, verdict
 
     groups = {base: seed_group(rows, base) for base in bases}
     missing = [base for base, group in groups.items() if not group or any("outcomes_end" not in r for r in group)]
@@ -395,17 +395,23 @@ def compare(rows: list[dict[str, object]], bases: list[str]) -> list[dict[str, o
             "cells": [r["cell"] for r in group],
             "successes": [int(k) for k in outcomes.sum(axis=1)],
             "episodes": int(outcomes.shape[1]),
-            "rate": [rate.estimate, rate.low, rate.high],
+            "rate": rate.estimate,
+            "ci95": rate.as_list(),
         }
         if base != bases[0]:
             diff = paired_difference(outcomes, reference)
-            entry["minus_" + bases[0]] = [diff.estimate, diff.low, diff.high]
+            entry |= {
+                "versus": bases[0],
+                "difference": diff.estimate,
+                "difference_ci95": diff.as_list(),
+                "verdict": verdict(diff, min(len(outcomes), len(reference))),
+            }
         out.append(entry)
         line = f"{base}: success_end {entry['successes']} of {entry['episodes']}, {100 * rate.estimate:.0f}% "
         line += f"({100 * rate.low:.0f}-{100 * rate.high:.0f})"
         if base != bases[0]:
             line += f"; minus {bases[0]}: {100 * diff.estimate:+.0f} points "
-            line += f"({100 * diff.low:+.0f} to {100 * diff.high:+.0f})"
+            line += f"({100 * diff.low:+.0f} to {100 * diff.high:+.0f}): {entry['verdict']}"
         print(line, flush=True)
     return out
 
@@ -439,10 +445,15 @@ def main() -> None:
         "and its paired difference from the first group's (95%% intervals over seeds and starts)",
     )
     args = parser.parse_args()
-    if args.compare and not args.cells:
-        previous = json.loads(args.out.read_text())["cells"] if args.out.is_file() else []
+
+    def this_protocol(rows: list[dict[str, object]]) -> list[dict[str, object]]:  # the rows --compare reads
         wanted = (args.episodes, args.split, args.goal)
-        compare([r for r in previous if (r["episodes"], r.get("split"), r.get("goal")) == wanted], args.compare)
+        return [r for r in rows if (r["episodes"], r.get("split"), r.get("goal")) == wanted]
+
+    if args.compare and not args.cells:  # the comparisons of cells already run, written into --out
+        record = json.loads(args.out.read_text()) if args.out.is_file() else {"cells": []}
+        record["comparisons"] = compare(this_protocol(record["cells"]), args.compare)
+        args.out.write_text(json.dumps(record, indent=2) + "\n")
         return
     if args.list or not args.cells:
         for name, cell in CELLS.items():
@@ -465,8 +476,7 @@ def main() -> None:
         args.out.write_text(json.dumps(record, indent=2) + "\n")
         args.out.with_suffix(".md").write_text(markdown(list(rows.values())))
     if args.compare:
-        chosen = [r for r in rows.values() if r["episodes"] == args.episodes and r.get("split") == args.split]
-        comparisons = compare([r for r in chosen if r.get("goal") == args.goal], args.compare)
+        comparisons = compare(this_protocol(list(rows.values())), args.compare)
         record = {"machine": describe(), "cells": list(rows.values()), "comparisons": comparisons}
         args.out.write_text(json.dumps(record, indent=2) + "\n")
 

@@ -24,7 +24,7 @@ from lmls.evaluation.bench_folder import PROTOCOL_VERSION
 from lmls.evaluation.config import EvalConfig
 from lmls.evaluation.goal_images import GoalImage, make_goal
 from lmls.evaluation.rollout import Execution, run_episode
-from lmls.evaluation.statistics import paired_difference, seed_interval, wilson_interval
+from lmls.evaluation.statistics import paired_difference, seed_interval, verdict, wilson_interval
 from lmls.sources.collect import CollectConfig
 
 # --- starts ---------------------------------------------------------------------------------------------------
@@ -235,6 +235,9 @@ def test_paired_difference_says_better_only_when_its_interval_excludes_zero() ->
     noisy = paired_difference(base[:, :10].astype(int), (rng.random((3, 10)) < 0.4).astype(int))
     assert not noisy.excludes_zero()  # ten starts cannot tell two equal methods apart
     assert paired_difference(np.ones((3, 5)), np.zeros((3, 5))).as_list() == [1.0, 1.0]
+    assert verdict(clear, 3) == "better" and verdict(same, 3) == "not distinguishable"
+    assert verdict(paired_difference(base.astype(int), better.astype(int)), 3) == "worse"
+    assert verdict(clear, 1).startswith("not called")  # one seed says nothing of the spread between seeds
     with pytest.raises(ValueError, match="same starts"):
         paired_difference(np.ones((3, 5)), np.zeros((3, 6)))
 

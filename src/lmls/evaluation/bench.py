@@ -49,7 +49,7 @@ from lmls.evaluation.bench_folder import check_folder, evaluation_protocol
 from lmls.evaluation.bench_launcher import SubmititConfig
 from lmls.evaluation.config import check_protocol
 from lmls.evaluation.goal_images import GoalImage
-from lmls.evaluation.statistics import paired_difference, seed_interval
+from lmls.evaluation.statistics import paired_difference, seed_interval, verdict
 from lmls.evaluation.suites import SUITES, Budget, Cell
 from lmls.file_lock import locked
 from lmls.machine import describe
@@ -347,9 +347,6 @@ def _comparisons(runs: list[dict], reference: str = "lmls") -> list[dict]:
             if method == reference or ours.shape[1:] != theirs.shape[1:]:
                 continue
             difference = paired_difference(ours, theirs)
-            verdict = "better" if difference.low > 0 else "worse" if difference.high < 0 else "not distinguishable"
-            if min(len(ours), len(theirs)) < 2:  # one seed says nothing of the spread between seeds
-                verdict = "not called: fewer than 2 seeds"
             rows.append(
                 {
                     "task": task,
@@ -359,7 +356,7 @@ def _comparisons(runs: list[dict], reference: str = "lmls") -> list[dict]:
                     "versus": method,
                     "difference": difference.estimate,
                     "ci95": difference.as_list(),
-                    "verdict": verdict,
+                    "verdict": verdict(difference, min(len(ours), len(theirs))),
                     "seeds": [int(ours.shape[0]), int(theirs.shape[0])],
                     "starts": int(ours.shape[1]),
                 }

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["BOOTSTRAP_DRAWS", "Interval", "paired_difference", "seed_interval", "wilson_interval"]
+__all__ = ["BOOTSTRAP_DRAWS", "Interval", "paired_difference", "seed_interval", "verdict", "wilson_interval"]
 
 BOOTSTRAP_DRAWS = 10_000
 """Bootstrap resamples of every interval (fixed random stream: the same outcomes give the same interval)."""
@@ -71,6 +71,14 @@ def seed_interval(successes: Sequence[int], episodes: Sequence[int], seed: int =
     # the interval holds the estimate: at 0/n the Jeffreys draws are tiny but never 0 (the Jeffreys interval's own
     # convention puts its bound there too)
     return Interval(estimate, min(float(low), estimate), max(float(high), estimate))
+
+
+def verdict(difference: Interval, seeds: int) -> str:
+    """What a paired difference of A minus B says: "better" or "worse" only when its interval excludes zero,
+    and nothing with fewer than 2 seeds a side (one seed says nothing of the spread between seeds)."""
+    if seeds < 2:
+        return "not called: fewer than 2 seeds"
+    return "better" if difference.low > 0 else "worse" if difference.high < 0 else "not distinguishable"
 
 
 def paired_difference(a: np.ndarray, b: np.ndarray, seed: int = 0) -> Interval:
