@@ -140,16 +140,17 @@ def bench_training(size: int, batch: int, negatives: int, steps: int) -> dict[st
     }
 
 
-def _median_ms(fn, repeats: int) -> float:
+def _median_ms(fn, repeats: int) -> tuple[float, torch.Tensor]:
+    """fn()'s median milliseconds over `repeats` calls after 3 warm-up calls, and its last output."""
     with torch.inference_mode():
         for _ in range(3):
             fn()
         times = []
         for _ in range(repeats):
             start = time.perf_counter()
-            fn()
+            out = fn()
             times.append(time.perf_counter() - start)
-    return float(np.median(times)) * 1000
+    return float(np.median(times)) * 1000, out
 
 
 def bench_encoder_paths(size: int, repeats: int) -> dict[str, object]:
@@ -164,34 +165,34 @@ def bench_encoder_paths(size: int, repeats: int) -> dict[str, object]:
     x = torch.rand(1, 3, size, size)
     plain = resnet18(weights=None).eval()
     trunk = Trunk().eval()
-    with torch.inference_mode():
-        reference = trunk(x)
-    last = copy.deepcopy(trunk).to(memory_format=torch.channels_last)
+    traced = inference_trunk(trunk, size, torch.device("cpu"))
+    last, x_last = (
+        copy.deepcopy(trunk).to(memory_format=torch.channels_last),
+        x.contiguous(memory_format=torch.channels_last),
+    )
+    compiled = torch.compile(copy.deepcopy(trunk))
+
+    def bf16() -> torch.Tensor:
+        with torch.autocast("cpu", dtype=torch.bfloat16):  # emulated where the CPU has no bf16 instructions
+            return trunk(x).float()
+
     paths = {
-        "plain torchvision resnet18, fp32": (plain, x),
-        "trunk eager fp32": (trunk, x),
-        "trunk traced + frozen fp32 (lmls's default)": (inference_trunk(trunk, size, torch.device("cpu")), x),
-        "trunk eager channels-last": (last, x.contiguous(memory_format=torch.channels_last)),
-        "trunk torch.compile (inductor)": (torch.compile(copy.deepcopy(trunk)), x),
+        "trunk eager fp32": lambda: trunk(x),
+        "trunk traced + frozen fp32 (lmls's default)": lambda: traced(x),
+        "trunk eager channels-last": lambda: last(x_last),
+        "trunk torch.compile (inductor)": lambda: compiled(x),
+        "trunk eager bf16 autocast": bf16,
     }
     flags = cpuinfo()[1]
-    out: dict[str, object] = {"bf16_hardware": "avx512_bf16" in flags or "amx_bf16" in flags}
-    rows = {}
-    for name, (module, inp) in paths.items():
-        rows[name] = {"ms": _median_ms(lambda m=module, i=inp: m(i), repeats)}
-        if name != "plain torchvision resnet18, fp32":
-            with torch.inference_mode():
-                got = module(inp)
-            rows[name]["max_relative_error"] = float((got - reference).abs().max() / reference.abs().max())
-    with torch.autocast("cpu", dtype=torch.bfloat16):  # emulated where the CPU has no bf16 instructions
-        rows["trunk eager bf16 autocast"] = {"ms": _median_ms(lambda: trunk(x), repeats)}
-        with torch.inference_mode():
-            got = trunk(x).float()
-    rows["trunk eager bf16 autocast"]["max_relative_error"] = float(
-        (got - reference).abs().max() / reference.abs().max()
-    )
-    out["paths"] = rows
-    return out
+    rows: dict[str, dict[str, float]] = {
+        "plain torchvision resnet18, fp32": {"ms": _median_ms(lambda: plain(x), repeats)[0]}
+    }
+    with torch.inference_mode():
+        reference = trunk(x)
+    for name, path in paths.items():
+        ms, got = _median_ms(path, repeats)
+        rows[name] = {"ms": ms, "max_relative_error": float((got - reference).abs().max() / reference.abs().max())}
+    return {"bf16_hardware": "avx512_bf16" in flags or "amx_bf16" in flags, "paths": rows}
 
 
 def main() -> None:
