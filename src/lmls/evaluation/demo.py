@@ -59,7 +59,7 @@ class DemoConfig:
     carried puck's goal then stays in view; docs/LEARNING.md measures 0, 15 and 30)."""
     epochs: int = CPU_EPOCHS
     """Training epochs; the rest of training is the `cpu` preset (frozen trunk, cached features)."""
-    views: int = 4
+    views: int = RunConfig.views
     """Random augmented views of each frame whose trunk features are cached for training (the `cpu` preset: 4);
     each costs one trunk pass per frame."""
     episodes: int = 20
