@@ -235,6 +235,17 @@ def test_settings_added_later_at_their_old_behaviour_leave_the_protocol_as_it_wa
     assert "planner.stop_patience" not in protocol and "planner.stop_rise" not in protocol
 
 
+def test_the_encoder_paths_keep_the_protocol_key_that_traced_and_eager_had() -> None:
+    """planner.encoder replaced the boolean planner.optimize_encoder: traced and eager are written as that key was
+    (so folders and cached evaluations stay valid), a new path under its own name (so it is never mixed)."""
+    from lmls.evaluation.bench_folder import _legacy_encoder
+
+    protocol = evaluation_protocol()
+    assert protocol["planner.optimize_encoder"] is True and "planner.encoder" not in protocol
+    assert _legacy_encoder({"planner.encoder": "eager"}) == {"planner.optimize_encoder": False}
+    assert _legacy_encoder({"planner.encoder": "bf16"}) == {"planner.encoder": "bf16"}
+
+
 def test_a_folder_made_before_stop_rule_existed_holds_runs_without_a_stop(tmp_path: Path) -> None:
     out = tmp_path / "results"
     out.mkdir()

@@ -124,7 +124,7 @@ def test_planner_can_search_a_user_grid(checkpoint: Path) -> None:
 
 def test_optimised_encoder_matches_the_model(checkpoint: Path) -> None:
     fast = LMLSController.from_pretrained(checkpoint)
-    plain = LMLSController.from_pretrained(checkpoint, PlannerConfig(optimize_encoder=False))
+    plain = LMLSController.from_pretrained(checkpoint, PlannerConfig(encoder="eager"))
     image = np.random.default_rng(4).integers(0, 255, (32, 32, 3), dtype=np.uint8)
     torch.testing.assert_close(fast.encode(image)[0], plain.encode(image)[0], atol=1e-4, rtol=1e-4)
     assert fast.act(image, image).info["candidate"] == plain.act(image, image).info["candidate"]

@@ -11,9 +11,9 @@ from safetensors.torch import save_file
 from torchvision.models import resnet18
 
 from lmls.errors import ConfigError, LmlsError
-from lmls.models.config import EncoderConfig, TrunkWeights
+from lmls.models.config import ENCODER_PATHS, EncoderConfig, TrunkWeights
 from lmls.models.dynamics import Dynamics
-from lmls.models.encoder import Encoder, ProjectionHead, Trunk, make_trunk
+from lmls.models.encoder import Encoder, ProjectionHead, Trunk, encoder_path, make_trunk
 from lmls.models.gripper import GripperClassifier
 
 IMAGENET_MEAN = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
@@ -169,3 +169,37 @@ def test_standardisation_floors_dead_features() -> None:
     spike = torch.tensor([[0.0, 0.0, 0.0, 1.0]])  # an augmented view where the dead feature fires
     assert goal_inputs.standardize(spike).abs().max() < 100  # not 10^6
     assert torch.equal(head.feature_std, goal_inputs.feature_std)
+
+
+_COMPILE_SLOW = pytest.mark.slow  # inductor compiles a ResNet-18 for minutes with an empty cache on two cores
+
+
+@pytest.mark.parametrize(
+    "path", [pytest.param(p, marks=_COMPILE_SLOW) if p == "compile" else p for p in ENCODER_PATHS if p != "eager"]
+)
+def test_every_encoder_path_computes_the_eager_trunks_features(path: str, images) -> None:
+    """Each inference path of the trunk against the eager fp32 reference, on two images and a batch of one:
+    the fp32 paths to float rounding, bf16 to its 8-bit mantissa (cosine, per image)."""
+    torch.manual_seed(0)
+    trunk = Trunk(pool_grid=2).eval()
+    with torch.no_grad():
+        for layer in trunk.modules():  # batch norm statistics away from identity, as trained weights have
+            if isinstance(layer, torch.nn.BatchNorm2d):
+                layer.running_mean.uniform_(-0.2, 0.2)
+                layer.running_var.uniform_(0.5, 2.0)
+        reference = trunk(images)
+        fast = encoder_path(trunk, 64, torch.device("cpu"), path)
+        out, single = fast(images), fast(images[:1])
+    assert out.dtype == torch.float32 and out.shape == reference.shape
+    if path == "bf16":
+        cosine = torch.nn.functional.cosine_similarity(out, reference, dim=1)
+        assert float(cosine.min()) > 0.99 and not torch.equal(out, reference)
+    else:
+        torch.testing.assert_close(out, reference, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(single, out[:1], atol=2e-2 if path == "bf16" else 1e-4, rtol=2e-2)
+    assert trunk.training is False and next(trunk.parameters()).is_contiguous()  # the given trunk is left as it was
+
+
+def test_an_unknown_encoder_path_lists_the_valid_ones() -> None:
+    with pytest.raises(ValueError, match="valid: traced, eager, channels-last, compile, bf16"):
+        encoder_path(Trunk(), 32, torch.device("cpu"), "int4")

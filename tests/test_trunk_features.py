@@ -134,7 +134,7 @@ def test_centre_views_are_shared_across_seeds_and_a_centre_only_cache_makes_no_a
     config, cpu, folder = AugmentConfig(input_size=32), torch.device("cpu"), tmp_path / "features"
     trunk = make_trunk()
     passes = {"n": 0}
-    real = trunk_features.inference_trunk
+    real = trunk_features.encoder_path
 
     def counting(*args: object) -> object:  # the cache's trunk, its batches counted
         net = real(*args)
@@ -145,7 +145,7 @@ def test_centre_views_are_shared_across_seeds_and_a_centre_only_cache_makes_no_a
 
         return run
 
-    monkeypatch.setattr(trunk_features, "inference_trunk", counting)
+    monkeypatch.setattr(trunk_features, "encoder_path", counting)
     seed_0 = TrunkFeatureCache(ds, trunk, config, 2, 0, cpu, folder, 8, False)
     batches = -(-len(seed_0.frames) // 8)
     assert passes["n"] == 3 * batches  # the centre view and two augmented views of every batch
@@ -158,3 +158,20 @@ def test_centre_views_are_shared_across_seeds_and_a_centre_only_cache_makes_no_a
     np.testing.assert_array_equal(centre_only.centre, seed_0.centre)
     with pytest.raises(KeyError, match="centre views only"):
         centre_only.lookup(centre_only.frames[:2], np.array([0, 1]))
+
+
+def test_an_encoder_path_other_than_traced_or_eager_builds_a_cache_of_its_own(
+    dataset_root: Path, tmp_path: Path
+) -> None:
+    """traced and eager features agree to float rounding and share one store; bf16's differ and are kept apart,
+    so a cache never mixes features of two precisions."""
+    ds = EpisodeDataset(dataset_root, progress=False)
+    config, cpu, folder = AugmentConfig(input_size=32), torch.device("cpu"), tmp_path / "features"
+    trunk = make_trunk()
+    traced = TrunkFeatureCache(ds, trunk, config, 0, 0, cpu, folder, 8, False)
+    eager = TrunkFeatureCache(ds, trunk, config, 0, 0, cpu, folder, 8, False, encoder="eager")
+    bf16 = TrunkFeatureCache(ds, trunk, config, 0, 0, cpu, folder, 8, False, encoder="bf16")
+    assert eager.path == traced.path and bf16.path != traced.path
+    reference, low = np.asarray(traced.centre), np.asarray(bf16.centre)
+    cosine = (reference * low).sum(1) / (np.linalg.norm(reference, axis=1) * np.linalg.norm(low, axis=1))
+    assert cosine.min() > 0.99 and not np.array_equal(reference, low)

@@ -40,7 +40,7 @@ class _FeaturePolicy(ABC):
         self.image_shape = tuple(self.info["image_shape"])
         self.gripper_trained = bool(saved.get("gripper_trained", True))
         self.device = device
-        self.images = ImageFeatures(network.trunk, self.info, device, execution.optimize_encoder)
+        self.images = ImageFeatures(network.trunk, self.info, device, execution.encoder)
 
     def reset(self, seed: int | None = None) -> None:
         self.images.reset()

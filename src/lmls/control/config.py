@@ -5,6 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from lmls.errors import ConfigError
+from lmls.models.config import EncoderPath
 
 __all__ = ["PlannerConfig", "PolicyConfig"]
 
@@ -39,8 +40,12 @@ class PlannerConfig:
     """How a sequence is scored when horizon > 1: sum (the distance to the goal of every state it predicts, as
     shooting MPC does, so its first action must itself approach the goal) or final (its last predicted state
     only: a sequence's order barely matters, so the executed first action is barely chosen)."""
-    optimize_encoder: bool = True
-    """Trace and freeze the trunk for inference on CPU (folds batch norm into the convolutions)."""
+    encoder: EncoderPath = "traced"
+    """How the trunk runs on a CPU: traced (traced and frozen, batch norm folded into the convolutions),
+    eager (the plain fp32 module, the reference), channels-last (eager fp32 in NHWC memory), compile
+    (torch.compile with inductor; compiles at start-up) or bf16 (channels-last under bf16 autocast; fast
+    only on CPUs with bf16 instructions). On a GPU, traced runs eager. The script
+    benchmarks/bench_encoder_decisions.py compares each path's decisions with eager's."""
     grid: int | None = None
     """Replace the candidates by a grid of grid^3 translations (odd counts include zero motion)."""
     grid_extent: float | None = None

@@ -2,9 +2,10 @@
 
 Every trained controller (LMLS and the baselines) encodes the current image
 each step and the goal image once per goal: the training centre view at the
-checkpoint's input size, then the trunk, traced and frozen for inference on a
-CPU (`inference_trunk`: batch norm folded; the eager trunk where tracing cannot
-run), as the training feature cache computes them.
+checkpoint's input size, then the trunk, by default traced and frozen for
+inference on a CPU (`inference_trunk`: batch norm folded; the eager trunk where
+tracing cannot run), as the training feature cache computes them. The planner's
+`encoder` option picks another path (`encoder_path`).
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import torch
 
 from lmls.data.augment import center_view
 from lmls.data.config import AugmentConfig
-from lmls.models.encoder import Trunk, inference_trunk
+from lmls.models.encoder import Trunk, encoder_path
 
 __all__ = ["ImageFeatures"]
 
@@ -22,11 +23,11 @@ __all__ = ["ImageFeatures"]
 class ImageFeatures:
     """features(image) -> (1, F) trunk features; goal(image) the same, computed once per distinct goal."""
 
-    def __init__(self, trunk: Trunk, model_info: dict, device: torch.device, optimize: bool = True) -> None:
+    def __init__(self, trunk: Trunk, model_info: dict, device: torch.device, path: str = "traced") -> None:
         self.view = AugmentConfig(input_size=int(model_info["input_size"]), jitter=0.0, grayscale_p=0.0)
         self.device = device
         trunk = trunk.eval()
-        self.trunk = inference_trunk(trunk, self.view.input_size, device) if optimize else trunk
+        self.trunk = encoder_path(trunk, self.view.input_size, device, path)
         self._goal_key: bytes | None = None
         self._goal: torch.Tensor | None = None
 

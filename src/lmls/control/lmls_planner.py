@@ -71,7 +71,7 @@ class LMLSController:
         with torch.no_grad():
             self._candidate_features = model.dynamics.action_features(self.candidates)  # (N, hidden)
         self._rng = torch.Generator(device="cpu").manual_seed(config.candidate_seed)
-        self.images = ImageFeatures(model.trunk, model_info, self.device, config.optimize_encoder)
+        self.images = ImageFeatures(model.trunk, model_info, self.device, config.encoder)
 
     @staticmethod
     def _grid_candidates(config: PlannerConfig, model_info: dict) -> torch.Tensor:

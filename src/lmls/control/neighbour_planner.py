@@ -120,7 +120,7 @@ class NeighbourController:
         self.step_size = config.step_size if config.step_size is not None else float(model_info["median_step_m"])
         self.image_shape = tuple(model_info["image_shape"])
         self.gripper_trained = gripper_trained
-        self.images = ImageFeatures(model.trunk, model_info, self.device, config.optimize_encoder)
+        self.images = ImageFeatures(model.trunk, model_info, self.device, config.encoder)
 
     @classmethod
     def from_pretrained(

@@ -14,10 +14,11 @@ training seed shares, and V random training augmentations, drawn from
 stores are keyed by the dataset, the trunk's weights, the augmentation
 settings and the stride (the augmented one by the seed and V too), and are
 reused across runs: the paper's 500-epoch schedule then trains only the head,
-F and G on these. The trunk runs traced and frozen on a CPU
+F and G on these. The trunk runs traced and frozen on a CPU by default
 (`inference_trunk`, as the controllers run it); its features equal the eager
 trunk's to about 1e-5, so caches built either way are interchangeable and the
-key does not say which.
+key does not say which. The other encoder paths (`encoder_path`: channels-last,
+compile, bf16) are keyed by name.
 """
 
 from __future__ import annotations
@@ -35,7 +36,7 @@ from lmls.data.config import AugmentConfig
 from lmls.data.dataset import EpisodeDataset
 from lmls.data.decoded_frames import default_cache_dir
 from lmls.file_lock import locked
-from lmls.models.encoder import Trunk, inference_trunk
+from lmls.models.encoder import Trunk, encoder_path
 
 __all__ = ["TrunkFeatureCache", "TrunkFeatures", "trunk_fingerprint", "used_frames"]
 
@@ -76,6 +77,7 @@ class TrunkFeatureCache:
         cache_dir: Path | None = None,
         batch_size: int = 64,
         progress: bool = True,
+        encoder: str = "traced",
     ) -> None:
         if views < 0:
             raise ValueError(f"views must be >= 0, got {views}")
@@ -91,7 +93,7 @@ class TrunkFeatureCache:
             "augment": augment_config.__dict__,
             "stride": ds.stride,
             "camera": ds.camera_key,
-        }
+        } | ({} if encoder in ("traced", "eager") else {"encoder": encoder})
         root = Path(cache_dir or default_cache_dir()) / "features"
         inference = None
 
@@ -105,7 +107,7 @@ class TrunkFeatureCache:
                 if not (folder / "done.json").is_file():
                     folder.mkdir(parents=True, exist_ok=True)
                     if inference is None:
-                        inference = inference_trunk(trunk.to(device), augment_config.input_size, device)
+                        inference = encoder_path(trunk.to(device), augment_config.input_size, device, encoder)
                     with built_array(path, np.float32, shape) as out:  # renamed in when complete
                         build(inference, out)
                     write_text(folder / "done.json", text)
@@ -196,6 +198,7 @@ class TrunkFeatures:
         device: torch.device,
         cache_dir: Path | None = None,
         progress: bool = True,
+        encoder: str = "traced",
     ) -> None:
         self.ds, self.trunk, self.augment, self.views, self.device = ds, trunk, augment_config, views, device
         self.channels_last = False
@@ -205,7 +208,9 @@ class TrunkFeatures:
         self._kept: dict[int, np.ndarray] = {}
         """Fine-tune mode: frames decoded once and kept for the whole run (G's labelled frames)."""
         self.cache = (
-            TrunkFeatureCache(ds, trunk, augment_config, views, seed, device, cache_dir, progress=progress)
+            TrunkFeatureCache(
+                ds, trunk, augment_config, views, seed, device, cache_dir, progress=progress, encoder=encoder
+            )
             if frozen
             else None
         )

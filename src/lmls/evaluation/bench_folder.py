@@ -55,7 +55,17 @@ def evaluation_protocol() -> dict[str, Any]:
 
     defaults = config_to_dict(EvalConfig(checkpoint=Path(".")))
     protocol = flatten({k: v for k, v in defaults.items() if k not in _PER_CELL})
-    return {k: v for k, v in protocol.items() if k not in _ADDED_SETTINGS or v != _ADDED_SETTINGS[k]}
+    protocol = {k: v for k, v in protocol.items() if k not in _ADDED_SETTINGS or v != _ADDED_SETTINGS[k]}
+    return _legacy_encoder(protocol)
+
+
+def _legacy_encoder(protocol: dict[str, Any]) -> dict[str, Any]:
+    """planner.encoder's two first paths under the name they had (planner.optimize_encoder: traced True, eager
+    False), so that folders and evaluations made before the other paths existed stay valid."""
+    protocol = dict(protocol)
+    if protocol.get("planner.encoder") in ("traced", "eager"):
+        protocol["planner.optimize_encoder"] = protocol.pop("planner.encoder") == "traced"
+    return protocol
 
 
 # Version 1 (no protocol_version field) left out settings whose values its runs all shared: the paper's push on

@@ -9,10 +9,15 @@ from __future__ import annotations
 import enum
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal, get_args
 
 from lmls.errors import ConfigError, UnknownNameError
 
-__all__ = ["EncoderConfig", "TrunkWeights"]
+__all__ = ["ENCODER_PATHS", "EncoderConfig", "EncoderPath", "TrunkWeights"]
+
+EncoderPath = Literal["traced", "eager", "channels-last", "compile", "bf16"]
+"""How the trunk runs for inference (`lmls.models.encoder.encoder_path`); eager fp32 is the reference."""
+ENCODER_PATHS: tuple[str, ...] = get_args(EncoderPath)
 
 
 class TrunkWeights(str, enum.Enum):

@@ -17,6 +17,7 @@ embedding.
 
 from __future__ import annotations
 
+import copy
 import logging
 from pathlib import Path
 
@@ -24,10 +25,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from lmls.models.config import EncoderConfig, TrunkWeights
+from lmls.models.config import ENCODER_PATHS, EncoderConfig, TrunkWeights
 from lmls.models.weights import apply_trunk_weights, load_trunk_state_dict
 
-__all__ = ["TRUNK_DIM", "Encoder", "ProjectionHead", "Trunk", "inference_trunk", "make_trunk"]
+__all__ = ["TRUNK_DIM", "Encoder", "ProjectionHead", "Trunk", "encoder_path", "inference_trunk", "make_trunk"]
 
 log = logging.getLogger(__name__)
 
@@ -97,6 +98,40 @@ def inference_trunk(trunk: Trunk, input_size: int, device: torch.device) -> nn.M
             log.info("using the eager trunk for inference (tracing failed: %s)", str(err).splitlines()[-1])
             return trunk
         return optimized
+
+
+class _ChannelsLast(nn.Module):
+    """The eager trunk in channels-last memory, optionally under CPU bf16 autocast (features returned as fp32)."""
+
+    def __init__(self, trunk: Trunk, bf16: bool) -> None:
+        super().__init__()
+        self.trunk = copy.deepcopy(trunk).eval().to(memory_format=torch.channels_last)
+        self.bf16 = bf16
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        images = images.contiguous(memory_format=torch.channels_last)
+        with torch.autocast(images.device.type, dtype=torch.bfloat16, enabled=self.bf16):
+            return self.trunk(images).float()
+
+
+def encoder_path(trunk: Trunk, input_size: int, device: torch.device, path: str = "traced") -> nn.Module:
+    """The trunk as `path` runs it for inference: traced (`inference_trunk`, the default), eager (the fp32
+    reference), channels-last (eager fp32, NHWC memory), compile (torch.compile, inductor; compiled on the first
+    call, once per process) or bf16 (channels-last under bf16 autocast, fast only where the CPU has bf16
+    instructions, e.g. AVX-512 BF16 or AMX; features in fp32). Every path takes and returns what `Trunk` does."""
+    if path not in ENCODER_PATHS:
+        raise ValueError(f"unknown encoder path {path!r}; valid: {', '.join(ENCODER_PATHS)}")
+    trunk = trunk.eval()
+    if path == "traced":
+        return inference_trunk(trunk, input_size, device)
+    if path == "eager":
+        return trunk
+    if path == "compile":
+        compiled = torch.compile(copy.deepcopy(trunk))
+        with torch.no_grad():
+            compiled(torch.zeros(1, 3, input_size, input_size, device=device))  # compile now, not at step 1
+        return compiled
+    return _ChannelsLast(trunk, bf16=path == "bf16")
 
 
 def std_floor(std: torch.Tensor, fraction: float = 0.01) -> torch.Tensor:

@@ -21,7 +21,7 @@ import tyro
 from lmls import geometry
 from lmls.data.config import AugmentConfig, GoalMode
 from lmls.errors import ConfigError
-from lmls.models.config import EncoderConfig, TrunkWeights
+from lmls.models.config import EncoderConfig, EncoderPath, TrunkWeights
 
 __all__ = [
     "BCConfig",
@@ -89,6 +89,10 @@ class RunConfig:
     """frozen (trunk fixed, features cached once) or finetune (every weight trains; the paper, a GPU job)."""
     views: int = 4
     """Frozen mode: augmented views cached per frame (view 0, the centre crop, is extra)."""
+    feature_encoder: EncoderPath = "traced"
+    """Frozen mode: how the trunk computes the cached features (as the planner's --encoder: traced, eager,
+    channels-last, compile or bf16). traced and eager give the same features to about 1e-5 and share a
+    cache; the others have caches of their own."""
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
     """Image encoder and its initial weights."""
     augment: AugmentConfig = field(default_factory=AugmentConfig)

@@ -193,6 +193,7 @@ class TrainingRun:
                 self.device,
                 run.cache_dir,
                 run.progress and self.world.main,
+                run.feature_encoder,
             )
 
     def resume(self, model: torch.nn.Module, optimizer: torch.optim.Optimizer | None) -> dict | None:
