@@ -54,6 +54,7 @@ from lmls.evaluation.statistics import wilson_interval
 __all__ = [
     "EvalResult",
     "Execution",
+    "checkpoint_camera",
     "evaluate",
     "revision_mismatch",
     "run_episode",
@@ -80,7 +81,7 @@ class EvalResult:
     """--held-out: the report on the run's held-out demonstrations (lmls.evaluation.held_out)."""
 
 
-def _camera_for(saved: dict) -> SimCameraConfig:
+def checkpoint_camera(saved: dict) -> SimCameraConfig:
     """The camera the checkpoint's data was recorded with (from its saved config)."""
     source = saved["model"].get("source", {})
     camera = source.get("camera") if source.get("kind") in ("metaworld", "panda") else None
@@ -385,7 +386,7 @@ def evaluate(config: EvalConfig) -> EvalResult:
     config = dataclasses.replace(config, controller=config.controller or checkpoint_method(checkpoint))
     out = config.out or _default_out(checkpoint, config)
     saved = load_checkpoint_config(checkpoint)  # the controller has the weights; only the config is needed
-    camera = _camera_for(saved)
+    camera = checkpoint_camera(saved)
     mismatch = revision_mismatch(checkpoint, saved["model"].get("source", {}), config.task)
     if mismatch:
         log.warning("%s", mismatch)
