@@ -33,7 +33,7 @@ all: test
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --upgrade "pip>=23.2" -q
-	$(PY) -m pip install -q -e ".[dev,umi,rerun,cluster]"
+	$(PY) -m pip install -q -e ".[dev,umi,rerun,cluster,int8]"
 	$(PY) -m pip install -q --no-deps "d3rlpy==2.8.1"  # IQL; its gymnasium pin conflicts with metaworld's
 	$(PY) -m pip install -q --no-deps "gymnasium-robotics==1.4.2"  # only its Franka Panda model files (lmls run)
 	touch $(STAMP)

@@ -1,7 +1,7 @@
 """Whether a faster encoder path decides as the fp32 reference does: on recorded states, and closed loop.
 
-    python benchmarks/bench_encoder_decisions.py runs/demo/run --task push \
-        --paths traced channels-last compile bf16 --episodes 20 --out results/encoder_decisions.json
+    python benchmarks/bench_encoder_decisions.py runs/demo/run/checkpoints/best --task push-correct \
+        --paths traced channels-last compile bf16 int8 --episodes 20 --out results/encoder_decisions.json
 
 1. Recorded states: the checkpoint's LMLS planner with the eager fp32 trunk (the reference) runs
    --states-episodes episodes from the val starts; every --every-th state it visits is kept with its goal image.
@@ -143,7 +143,7 @@ def main() -> None:
     parser.add_argument(
         "--paths",
         nargs="+",
-        default=["traced", "channels-last", "compile", "bf16"],
+        default=["traced", "channels-last", "compile", "bf16", "int8"],
         help="encoder paths compared with eager (lmls eval --encoder)",
     )
     parser.add_argument("--states-episodes", type=int, default=5, help="val episodes whose states are recorded")
@@ -159,6 +159,8 @@ def main() -> None:
     import torch
 
     from lmls.evaluation.statistics import paired_difference, wilson_interval
+
+    sys.stdout.reconfigure(line_buffering=True)  # progress shows while the closed-loop evaluations run
     from lmls.machine import describe
 
     if args.threads:

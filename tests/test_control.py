@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -128,6 +129,32 @@ def test_optimised_encoder_matches_the_model(checkpoint: Path) -> None:
     image = np.random.default_rng(4).integers(0, 255, (32, 32, 3), dtype=np.uint8)
     torch.testing.assert_close(fast.encode(image)[0], plain.encode(image)[0], atol=1e-4, rtol=1e-4)
     assert fast.act(image, image).info["candidate"] == plain.act(image, image).info["candidate"]
+
+
+@pytest.mark.slow  # inductor compiles the quantized trunk
+def test_the_int8_controller_calibrates_on_its_training_frames_and_its_trunk_agrees_with_fp32(checkpoint: Path) -> None:
+    """Trunk features on frames of the kind it was calibrated for (wrist views of the task; uniform noise would be
+    clipped). The embedding's agreement depends on the head's standardisation, which can magnify the error of a
+    feature of small spread: bench_encoder_decisions.py measures what matters, the planner's choices."""
+    from lmls.data.dataset import EpisodeDataset
+
+    fast = LMLSController.from_pretrained(checkpoint, PlannerConfig(encoder="int8"))
+    plain = LMLSController.from_pretrained(checkpoint, PlannerConfig(encoder="eager"))
+    with EpisodeDataset(checkpoint.parent / "push", progress=False) as ds:
+        images = [ds.image(e, t) for e in range(ds.num_episodes) for t in (1, ds.episode_length(e) // 2)]
+    features = [(fast.encode(image)[1][0], plain.encode(image)[1][0]) for image in images]
+    cosines = [float(torch.nn.functional.cosine_similarity(a, b, dim=0)) for a, b in features]
+    assert min(cosines) > 0.99 and not all(torch.equal(a, b) for a, b in features), cosines
+
+
+def test_the_int8_controller_says_when_its_calibration_dataset_is_missing(checkpoint: Path, tmp_path: Path) -> None:
+    moved = tmp_path / "run"
+    shutil.copytree(checkpoint, moved)
+    saved = json.loads((moved / "checkpoints/last/config.json").read_text())
+    saved["config"]["run"]["dataset"] = str(tmp_path / "gone")
+    (moved / "checkpoints/last/config.json").write_text(json.dumps(saved))
+    with pytest.raises(ConfigError, match=r"--encoder int8 calibrates on the checkpoint's training frames.*gone"):
+        LMLSController.from_pretrained(moved, PlannerConfig(encoder="int8"))
 
 
 def test_planner_refuses_wrong_images(checkpoint: Path) -> None:

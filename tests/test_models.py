@@ -171,15 +171,16 @@ def test_standardisation_floors_dead_features() -> None:
     assert torch.equal(head.feature_std, goal_inputs.feature_std)
 
 
-_COMPILE_SLOW = pytest.mark.slow  # inductor compiles a ResNet-18 for minutes with an empty cache on two cores
+_COMPILED = pytest.mark.slow  # inductor compiles a ResNet-18 for minutes with an empty cache on two cores
 
 
 @pytest.mark.parametrize(
-    "path", [pytest.param(p, marks=_COMPILE_SLOW) if p == "compile" else p for p in ENCODER_PATHS if p != "eager"]
+    "path", [pytest.param(p, marks=_COMPILED) if p in ("compile", "int8") else p for p in ENCODER_PATHS if p != "eager"]
 )
 def test_every_encoder_path_computes_the_eager_trunks_features(path: str, images) -> None:
     """Each inference path of the trunk against the eager fp32 reference, on two images and a batch of one:
-    the fp32 paths to float rounding, bf16 to its 8-bit mantissa (cosine, per image)."""
+    the fp32 paths to float rounding, bf16 and int8 to their precision (cosine per image; int8 calibrated on
+    other images of the same kind)."""
     torch.manual_seed(0)
     trunk = Trunk(pool_grid=2).eval()
     with torch.no_grad():
@@ -188,18 +189,26 @@ def test_every_encoder_path_computes_the_eager_trunks_features(path: str, images
                 layer.running_mean.uniform_(-0.2, 0.2)
                 layer.running_var.uniform_(0.5, 2.0)
         reference = trunk(images)
-        fast = encoder_path(trunk, 64, torch.device("cpu"), path)
+        calibration = torch.rand(16, 3, 64, 64, generator=torch.Generator().manual_seed(2))
+        fast = encoder_path(trunk, 64, torch.device("cpu"), path, calibration)
         out, single = fast(images), fast(images[:1])
     assert out.dtype == torch.float32 and out.shape == reference.shape
-    if path == "bf16":
+    low_precision = path in ("bf16", "int8")
+    if low_precision:
         cosine = torch.nn.functional.cosine_similarity(out, reference, dim=1)
         assert float(cosine.min()) > 0.99 and not torch.equal(out, reference)
     else:
         torch.testing.assert_close(out, reference, atol=1e-4, rtol=1e-4)
-    torch.testing.assert_close(single, out[:1], atol=2e-2 if path == "bf16" else 1e-4, rtol=2e-2)
+    tolerance = 5e-2 if low_precision else 1e-4
+    torch.testing.assert_close(single, out[:1], atol=tolerance, rtol=tolerance)
     assert trunk.training is False and next(trunk.parameters()).is_contiguous()  # the given trunk is left as it was
 
 
+def test_the_int8_trunk_needs_its_calibration_images() -> None:
+    with pytest.raises(ValueError, match="needs calibration images"):
+        encoder_path(Trunk(), 32, torch.device("cpu"), "int8")
+
+
 def test_an_unknown_encoder_path_lists_the_valid_ones() -> None:
-    with pytest.raises(ValueError, match="valid: traced, eager, channels-last, compile, bf16"):
+    with pytest.raises(ValueError, match="valid: traced, eager, channels-last, compile, bf16, int8"):
         encoder_path(Trunk(), 32, torch.device("cpu"), "int4")

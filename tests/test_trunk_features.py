@@ -175,3 +175,19 @@ def test_an_encoder_path_other_than_traced_or_eager_builds_a_cache_of_its_own(
     reference, low = np.asarray(traced.centre), np.asarray(bf16.centre)
     cosine = (reference * low).sum(1) / (np.linalg.norm(reference, axis=1) * np.linalg.norm(low, axis=1))
     assert cosine.min() > 0.99 and not np.array_equal(reference, low)
+
+
+def test_int8_calibrates_on_frames_spread_over_the_whole_dataset(dataset_root: Path) -> None:
+    from lmls.data.trunk_features import calibration_images
+
+    ds = EpisodeDataset(dataset_root, progress=False)
+    view = AugmentConfig(input_size=32)
+    images = calibration_images(ds, view, count=6)
+    assert images.shape == (6, 3, 32, 32)
+    first = center_view(torch.from_numpy(ds.image(0, 0))[None], view)[0]
+    last_episode = ds.num_episodes - 1
+    last = center_view(torch.from_numpy(ds.image(last_episode, ds.episode_length(last_episode) - 1))[None], view)[0]
+    torch.testing.assert_close(images[0], first)  # the dataset's first frame and its last
+    torch.testing.assert_close(images[-1], last)
+    torch.testing.assert_close(calibration_images(ds, view, count=6), images)  # the same frames every time
+    assert len(calibration_images(ds, view, count=10**6)) == sum(ds.episode_length(e) for e in range(ds.num_episodes))

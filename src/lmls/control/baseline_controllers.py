@@ -22,7 +22,7 @@ import torch
 from lmls import geometry
 from lmls.control.config import PlannerConfig, PolicyConfig
 from lmls.control.controller import Action, check_images
-from lmls.control.image_features import ImageFeatures
+from lmls.control.image_features import ImageFeatures, checkpoint_calibration
 
 __all__ = ["BCController", "IBCController", "IQLController"]
 
@@ -40,7 +40,8 @@ class _FeaturePolicy(ABC):
         self.image_shape = tuple(self.info["image_shape"])
         self.gripper_trained = bool(saved.get("gripper_trained", True))
         self.device = device
-        self.images = ImageFeatures(network.trunk, self.info, device, execution.encoder)
+        calibration = checkpoint_calibration(saved, execution.encoder)
+        self.images = ImageFeatures(network.trunk, self.info, device, execution.encoder, calibration)
 
     def reset(self, seed: int | None = None) -> None:
         self.images.reset()

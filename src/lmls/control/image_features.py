@@ -5,29 +5,65 @@ each step and the goal image once per goal: the training centre view at the
 checkpoint's input size, then the trunk, by default traced and frozen for
 inference on a CPU (`inference_trunk`: batch norm folded; the eager trunk where
 tracing cannot run), as the training feature cache computes them. The planner's
-`encoder` option picks another path (`encoder_path`).
+`encoder` option picks another path (`encoder_path`; int8 calibrates on the
+checkpoint's training frames, `checkpoint_calibration`).
 """
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import numpy as np
 import torch
 
 from lmls.data.augment import center_view
 from lmls.data.config import AugmentConfig
+from lmls.errors import ConfigError
 from lmls.models.encoder import Trunk, encoder_path
 
-__all__ = ["ImageFeatures"]
+__all__ = ["ImageFeatures", "checkpoint_calibration"]
+
+
+def _view(model_info: dict) -> AugmentConfig:
+    return AugmentConfig(input_size=int(model_info["input_size"]), jitter=0.0, grayscale_p=0.0)
+
+
+def checkpoint_calibration(saved: dict, encoder: str) -> torch.Tensor | None:
+    """For --encoder int8, the images its trunk calibrates on: `calibration_images` of the checkpoint's training
+    dataset, at the controller's view; None for every other path."""
+    if encoder != "int8":
+        return None
+    from lmls.data.dataset import EpisodeDataset
+    from lmls.data.trunk_features import calibration_images
+    from lmls.models.checkpoint import migrate_config
+
+    train = migrate_config(saved["config"], str(saved.get("method", "lmls")))["run"]
+    dataset = Path(train["dataset"])
+    if not (dataset / "meta" / "info.json").is_file():
+        raise ConfigError(
+            f"--encoder int8 calibrates on the checkpoint's training frames, and its dataset {dataset} (field "
+            "config.run.dataset of its config.json) is not an lmls dataset here: restore the dataset at that path, "
+            "or choose another --encoder"
+        )
+    with EpisodeDataset(dataset, stride=int(train["stride"]), progress=False) as ds:
+        return calibration_images(ds, _view(saved["model"]))
 
 
 class ImageFeatures:
     """features(image) -> (1, F) trunk features; goal(image) the same, computed once per distinct goal."""
 
-    def __init__(self, trunk: Trunk, model_info: dict, device: torch.device, path: str = "traced") -> None:
-        self.view = AugmentConfig(input_size=int(model_info["input_size"]), jitter=0.0, grayscale_p=0.0)
+    def __init__(
+        self,
+        trunk: Trunk,
+        model_info: dict,
+        device: torch.device,
+        path: str = "traced",
+        calibration: torch.Tensor | None = None,
+    ) -> None:
+        self.view = _view(model_info)
         self.device = device
         trunk = trunk.eval()
-        self.trunk = encoder_path(trunk, self.view.input_size, device, path)
+        self.trunk = encoder_path(trunk, self.view.input_size, device, path, calibration)
         self._goal_key: bytes | None = None
         self._goal: torch.Tensor | None = None
 

@@ -21,7 +21,7 @@ import torch
 from lmls import geometry
 from lmls.control.config import PlannerConfig
 from lmls.control.controller import Action, check_images
-from lmls.control.image_features import ImageFeatures
+from lmls.control.image_features import ImageFeatures, checkpoint_calibration
 from lmls.control.stop_test import StopTest
 from lmls.errors import ConfigError
 from lmls.models.checkpoint import load_checkpoint
@@ -48,6 +48,7 @@ class LMLSController:
         model_info: dict,
         config: PlannerConfig,
         gripper_trained: bool = True,
+        calibration: torch.Tensor | None = None,
     ) -> None:
         self.model = model.eval()
         self.config = config
@@ -71,7 +72,7 @@ class LMLSController:
         with torch.no_grad():
             self._candidate_features = model.dynamics.action_features(self.candidates)  # (N, hidden)
         self._rng = torch.Generator(device="cpu").manual_seed(config.candidate_seed)
-        self.images = ImageFeatures(model.trunk, model_info, self.device, config.encoder)
+        self.images = ImageFeatures(model.trunk, model_info, self.device, config.encoder, calibration)
 
     @staticmethod
     def _grid_candidates(config: PlannerConfig, model_info: dict) -> torch.Tensor:
@@ -92,9 +93,9 @@ class LMLSController:
     ) -> LMLSController:
         """The controller of a checkpoint folder (or a run folder's checkpoints/last)."""
         model, candidates, saved = load_checkpoint(Path(path), device)
-        return cls(
-            model, candidates, saved["model"], config or PlannerConfig(), bool(saved.get("gripper_trained", True))
-        )
+        config = config or PlannerConfig()
+        trained = bool(saved.get("gripper_trained", True))
+        return cls(model, candidates, saved["model"], config, trained, checkpoint_calibration(saved, config.encoder))
 
     def reset(self, seed: int | None = None) -> None:
         self.images.reset()

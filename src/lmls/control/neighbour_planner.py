@@ -22,7 +22,7 @@ import torch
 from lmls import geometry
 from lmls.control.config import PlannerConfig
 from lmls.control.controller import Action, check_images
-from lmls.control.image_features import ImageFeatures
+from lmls.control.image_features import ImageFeatures, checkpoint_calibration
 from lmls.control.lmls_planner import gripper_command
 from lmls.control.stop_test import StopTest
 from lmls.errors import ConfigError
@@ -82,7 +82,7 @@ def embedded_transitions(
         index = TransitionIndex(ds, split[1] if held_out else split[0], saved["model"]["encoding"])
         features = TrunkFeatures(  # centre views only: the cache's shared store, which training built
             ds, model.trunk, AugmentConfig(**train["augment"]), frozen, views=0, seed=int(train["seed"]),
-            device=device, cache_dir=cache_dir, progress=False,
+            device=device, cache_dir=cache_dir, progress=False, encoder=train.get("feature_encoder", "traced"),
         )  # fmt: skip
         # every frame once (a transition's next frame is the following one's current frame)
         frames, rows = np.unique(np.concatenate([index.frame, index.next_frame]), return_inverse=True)
@@ -110,6 +110,7 @@ class NeighbourController:
         model_info: dict,
         config: PlannerConfig,
         gripper_trained: bool = True,
+        calibration: torch.Tensor | None = None,
     ) -> None:
         self.model = model.eval()
         self.memory = memory
@@ -120,7 +121,7 @@ class NeighbourController:
         self.step_size = config.step_size if config.step_size is not None else float(model_info["median_step_m"])
         self.image_shape = tuple(model_info["image_shape"])
         self.gripper_trained = gripper_trained
-        self.images = ImageFeatures(model.trunk, model_info, self.device, config.encoder)
+        self.images = ImageFeatures(model.trunk, model_info, self.device, config.encoder, calibration)
 
     @classmethod
     def from_pretrained(
@@ -129,7 +130,9 @@ class NeighbourController:
         """The distance-only controller of an LMLS checkpoint, its memory read from the run's dataset."""
         model, _, saved = load_checkpoint(Path(path), device)
         memory = transition_memory(model, saved, torch.device(device))
-        return cls(model, memory, saved["model"], config or PlannerConfig(), bool(saved.get("gripper_trained", True)))
+        config = config or PlannerConfig()
+        trained = bool(saved.get("gripper_trained", True))
+        return cls(model, memory, saved["model"], config, trained, checkpoint_calibration(saved, config.encoder))
 
     def reset(self, seed: int | None = None) -> None:
         self.images.reset()

@@ -18,7 +18,7 @@ F and G on these. The trunk runs traced and frozen on a CPU by default
 (`inference_trunk`, as the controllers run it); its features equal the eager
 trunk's to about 1e-5, so caches built either way are interchangeable and the
 key does not say which. The other encoder paths (`encoder_path`: channels-last,
-compile, bf16) are keyed by name.
+compile, bf16, int8 calibrated on `calibration_images`) are keyed by name.
 """
 
 from __future__ import annotations
@@ -38,7 +38,10 @@ from lmls.data.decoded_frames import default_cache_dir
 from lmls.file_lock import locked
 from lmls.models.encoder import Trunk, encoder_path
 
-__all__ = ["TrunkFeatureCache", "TrunkFeatures", "trunk_fingerprint", "used_frames"]
+__all__ = ["TrunkFeatureCache", "TrunkFeatures", "calibration_images", "trunk_fingerprint", "used_frames"]
+
+CALIBRATION_FRAMES = 64
+"""Frames the int8 trunk observes to set its activation ranges."""
 
 
 def trunk_fingerprint(trunk: Trunk) -> str:
@@ -55,6 +58,15 @@ def used_frames(ds: EpisodeDataset) -> np.ndarray:
     return np.concatenate(
         [int(ds.reader.from_index[e]) + np.arange(ds.episode_length(e)) * ds.stride for e in range(ds.num_episodes)]
     )
+
+
+def calibration_images(ds: EpisodeDataset, view: AugmentConfig, count: int = CALIBRATION_FRAMES) -> torch.Tensor:
+    """(count, 3, S, S) centre views of sub-sampled frames spread evenly over the dataset, in episode order: what
+    the int8 trunk calibrates on (the same frames for the feature cache and for the controllers)."""
+    frames = [(e, t) for e in range(ds.num_episodes) for t in range(ds.episode_length(e))]
+    picks = np.linspace(0, len(frames) - 1, min(count, len(frames))).round().astype(np.int64)
+    images = np.stack([ds.image(*frames[int(k)]) for k in picks])
+    return center_view(torch.from_numpy(images), view)
 
 
 class TrunkFeatureCache:
@@ -107,7 +119,10 @@ class TrunkFeatureCache:
                 if not (folder / "done.json").is_file():
                     folder.mkdir(parents=True, exist_ok=True)
                     if inference is None:
-                        inference = encoder_path(trunk.to(device), augment_config.input_size, device, encoder)
+                        calibration = calibration_images(ds, augment_config) if encoder == "int8" else None
+                        inference = encoder_path(
+                            trunk.to(device), augment_config.input_size, device, encoder, calibration
+                        )
                     with built_array(path, np.float32, shape) as out:  # renamed in when complete
                         build(inference, out)
                     write_text(folder / "done.json", text)

@@ -15,7 +15,7 @@ from lmls.errors import ConfigError, UnknownNameError
 
 __all__ = ["ENCODER_PATHS", "EncoderConfig", "EncoderPath", "TrunkWeights"]
 
-EncoderPath = Literal["traced", "eager", "channels-last", "compile", "bf16"]
+EncoderPath = Literal["traced", "eager", "channels-last", "compile", "bf16", "int8"]
 """How the trunk runs for inference (`lmls.models.encoder.encoder_path`); eager fp32 is the reference."""
 ENCODER_PATHS: tuple[str, ...] = get_args(EncoderPath)
 

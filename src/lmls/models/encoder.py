@@ -28,7 +28,16 @@ from torch import nn
 from lmls.models.config import ENCODER_PATHS, EncoderConfig, TrunkWeights
 from lmls.models.weights import apply_trunk_weights, load_trunk_state_dict
 
-__all__ = ["TRUNK_DIM", "Encoder", "ProjectionHead", "Trunk", "encoder_path", "inference_trunk", "make_trunk"]
+__all__ = [
+    "TRUNK_DIM",
+    "Encoder",
+    "ProjectionHead",
+    "Trunk",
+    "encoder_path",
+    "inference_trunk",
+    "int8_trunk",
+    "make_trunk",
+]
 
 log = logging.getLogger(__name__)
 
@@ -114,11 +123,14 @@ class _ChannelsLast(nn.Module):
             return self.trunk(images).float()
 
 
-def encoder_path(trunk: Trunk, input_size: int, device: torch.device, path: str = "traced") -> nn.Module:
+def encoder_path(
+    trunk: Trunk, input_size: int, device: torch.device, path: str = "traced", calibration: torch.Tensor | None = None
+) -> nn.Module:
     """The trunk as `path` runs it for inference: traced (`inference_trunk`, the default), eager (the fp32
     reference), channels-last (eager fp32, NHWC memory), compile (torch.compile, inductor; compiled on the first
-    call, once per process) or bf16 (channels-last under bf16 autocast, fast only where the CPU has bf16
-    instructions, e.g. AVX-512 BF16 or AMX; features in fp32). Every path takes and returns what `Trunk` does."""
+    call, once per process), bf16 (channels-last under bf16 autocast, fast only where the CPU has bf16
+    instructions, e.g. AVX-512 BF16 or AMX; features in fp32) or int8 (`int8_trunk`: post-training static
+    quantization calibrated on `calibration`, CPU only). Every path takes and returns what `Trunk` does."""
     if path not in ENCODER_PATHS:
         raise ValueError(f"unknown encoder path {path!r}; valid: {', '.join(ENCODER_PATHS)}")
     trunk = trunk.eval()
@@ -126,12 +138,75 @@ def encoder_path(trunk: Trunk, input_size: int, device: torch.device, path: str 
         return inference_trunk(trunk, input_size, device)
     if path == "eager":
         return trunk
+    if path == "int8":
+        if calibration is None:
+            raise ValueError("the int8 trunk needs calibration images (B, 3, S, S) in [0, 1]")
+        return int8_trunk(trunk, calibration, device)
     if path == "compile":
         compiled = torch.compile(copy.deepcopy(trunk))
         with torch.no_grad():
             compiled(torch.zeros(1, 3, input_size, input_size, device=device))  # compile now, not at step 1
         return compiled
     return _ChannelsLast(trunk, bf16=path == "bf16")
+
+
+def _block_forward(self: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """torchvision's BasicBlock.forward, with a ReLU module of its own after the residual add (`relu_out`)."""
+    identity = x if self.downsample is None else self.downsample(x)
+    out = self.relu(self.bn1(self.conv1(x)))
+    out = self.bn2(self.conv2(out))
+    return self.relu_out(out + identity)
+
+
+def int8_trunk(trunk: Trunk, calibration: torch.Tensor, device: torch.device) -> nn.Module:
+    """The trunk quantized to int8 by PyTorch's PT2E flow (torchao's X86InductorQuantizer: int8 activations,
+    per-channel int8 weights, batch norm folded), its activation ranges observed on `calibration` (B, 3, S, S)
+    in [0, 1], then compiled by inductor with frozen weights into oneDNN's int8 kernels (at load, once per
+    process). Needs `pip install 'lmls[int8]'`; CPU only.
+
+    torchvision's BasicBlock calls one ReLU module twice, after its first convolution and after the residual
+    add; the quantizer groups a module's calls into one partition and refuses a partition with two outputs, so
+    each block gets a second ReLU module for the add (the same function)."""
+    from torchvision.models.resnet import BasicBlock
+
+    try:
+        import torchao.quantization.pt2e.quantizer.x86_inductor_quantizer as x86
+        from torchao.quantization.pt2e.quantize_pt2e import convert_pt2e, prepare_pt2e
+    except ImportError as err:
+        raise ImportError(f"the int8 encoder needs torchao ({err}): pip install 'lmls[int8]'") from None
+    if device.type != "cpu":
+        raise ValueError(f"the int8 encoder runs on the CPU only, not {device}")
+    model = copy.deepcopy(trunk).eval()
+    for block in model.modules():
+        if isinstance(block, BasicBlock):
+            block.relu_out = nn.ReLU()
+            block.forward = _block_forward.__get__(block)
+    batch = torch.export.Dim("batch", min=1, max=4096)
+    with torch.no_grad():
+        exported = torch.export.export(model, (calibration[:2],), dynamic_shapes={"images": {0: batch}}).module()
+        quantizer = x86.X86InductorQuantizer().set_global(x86.get_default_x86_inductor_quantization_config())
+        prepared = prepare_pt2e(exported, quantizer)
+        for start in range(0, len(calibration), 32):
+            prepared(calibration[start : start + 32])
+        quantized = _Frozen(torch.compile(convert_pt2e(prepared)))
+        quantized(calibration[:1])  # compile now, for one image and for a batch
+        quantized(calibration[:2])
+    return quantized
+
+
+class _Frozen(nn.Module):
+    """Runs a compiled module with inductor's freezing on (weights as constants: what lowers quantized convolutions
+    to oneDNN's int8 kernels), for every compilation it makes, and only for those."""
+
+    def __init__(self, compiled: nn.Module) -> None:
+        super().__init__()
+        self.compiled = compiled
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        import torch._inductor.config as inductor_config
+
+        with inductor_config.patch(freezing=True):
+            return self.compiled(images)
 
 
 def std_floor(std: torch.Tensor, fraction: float = 0.01) -> torch.Tensor:

@@ -91,8 +91,8 @@ class RunConfig:
     """Frozen mode: augmented views cached per frame (view 0, the centre crop, is extra)."""
     feature_encoder: EncoderPath = "traced"
     """Frozen mode: how the trunk computes the cached features (as the planner's --encoder: traced, eager,
-    channels-last, compile or bf16). traced and eager give the same features to about 1e-5 and share a
-    cache; the others have caches of their own."""
+    channels-last, compile, bf16 or int8, calibrated on 64 of the dataset's frames). traced and eager give
+    the same features to about 1e-5 and share a cache; the others have caches of their own."""
     encoder: EncoderConfig = field(default_factory=EncoderConfig)
     """Image encoder and its initial weights."""
     augment: AugmentConfig = field(default_factory=AugmentConfig)
