@@ -5,8 +5,9 @@
 act(): one 224 px wrist image through the LMLS controller with 4096 candidates,
 split into encoder (resize + trunk + head), dynamics + scoring, and the rest, and
 set against one plain fp32 torchvision ResNet-18 forward pass timed in the same
-process. Encoders: the trunk by each CPU path (eager, traced and frozen, channels-
-last, torch.compile, bf16 autocast), with its features' error against eager fp32.
+process. Encoders: the trunk by each of lmls's CPU paths (`--encoder`: traced,
+eager, channels-last, compile, bf16, int8), with its features' error against
+eager fp32.
 Training: samples/s of lmls's frozen-mode step (cached trunk features, F's
 first layer factorised) against a straightforward reference step at the same
 batch size and negatives (trunk run on the images every step, F applied to the
@@ -17,7 +18,6 @@ does not depend on them.
 from __future__ import annotations
 
 import argparse
-import copy
 import json
 import os
 import time
@@ -154,43 +154,32 @@ def _median_ms(fn, repeats: int) -> tuple[float, torch.Tensor]:
 
 
 def bench_encoder_paths(size: int, repeats: int) -> dict[str, object]:
-    """One image through ResNet-18 by each CPU path, in this process, beside a plain torchvision ResNet-18:
-    the reference act() is compared against. Each path's features are compared with the eager fp32 trunk's."""
+    """One image through ResNet-18 by each of lmls's CPU paths (`lmls eval --encoder`), in this process, beside a
+    plain torchvision ResNet-18: the reference act() is compared against. Each path's features are compared with
+    the eager fp32 trunk's (int8's calibrated on random images here: its error says little; its latency does
+    not depend on them)."""
     from torchvision.models import resnet18
 
     from lmls.machine import cpuinfo
-    from lmls.models.encoder import inference_trunk
+    from lmls.models.config import ENCODER_PATHS
+    from lmls.models.encoder import encoder_path
 
     torch.manual_seed(0)
     x = torch.rand(1, 3, size, size)
     plain = resnet18(weights=None).eval()
     trunk = Trunk().eval()
-    traced = inference_trunk(trunk, size, torch.device("cpu"))
-    last, x_last = (
-        copy.deepcopy(trunk).to(memory_format=torch.channels_last),
-        x.contiguous(memory_format=torch.channels_last),
-    )
-    compiled = torch.compile(copy.deepcopy(trunk))
-
-    def bf16() -> torch.Tensor:
-        with torch.autocast("cpu", dtype=torch.bfloat16):  # emulated where the CPU has no bf16 instructions
-            return trunk(x).float()
-
-    paths = {
-        "trunk eager fp32": lambda: trunk(x),
-        "trunk traced + frozen fp32 (lmls's default)": lambda: traced(x),
-        "trunk eager channels-last": lambda: last(x_last),
-        "trunk torch.compile (inductor)": lambda: compiled(x),
-        "trunk eager bf16 autocast": bf16,
-    }
+    calibration = torch.rand(8, 3, size, size)
     flags = cpuinfo()[1]
     rows: dict[str, dict[str, float]] = {
         "plain torchvision resnet18, fp32": {"ms": _median_ms(lambda: plain(x), repeats)[0]}
     }
     with torch.inference_mode():
         reference = trunk(x)
-    for name, path in paths.items():
-        ms, got = _median_ms(path, repeats)
+    for path in ENCODER_PATHS:
+        with torch.no_grad():
+            net = encoder_path(trunk, size, torch.device("cpu"), path, calibration)
+        ms, got = _median_ms(lambda net=net: net(x), repeats)
+        name = f"trunk {path}" + (" (lmls's default)" if path == "traced" else "")
         rows[name] = {"ms": ms, "max_relative_error": float((got - reference).abs().max() / reference.abs().max())}
     return {"bf16_hardware": "avx512_bf16" in flags or "amx_bf16" in flags, "paths": rows}
 

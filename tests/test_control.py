@@ -153,7 +153,9 @@ def test_the_int8_controller_says_when_its_calibration_dataset_is_missing(checkp
     saved = json.loads((moved / "checkpoints/last/config.json").read_text())
     saved["config"]["run"]["dataset"] = str(tmp_path / "gone")
     (moved / "checkpoints/last/config.json").write_text(json.dumps(saved))
-    with pytest.raises(ConfigError, match=r"--encoder int8 calibrates on the checkpoint's training frames.*gone"):
+    with pytest.raises(
+        ConfigError, match=r"gone .field config.run.dataset. is not an lmls dataset here; --encoder int8 calibrates"
+    ):
         LMLSController.from_pretrained(moved, PlannerConfig(encoder="int8"))
 
 

@@ -21,11 +21,26 @@ from lmls.data.config import AugmentConfig
 from lmls.errors import ConfigError
 from lmls.models.encoder import Trunk, encoder_path
 
-__all__ = ["ImageFeatures", "checkpoint_calibration"]
+__all__ = ["ImageFeatures", "checkpoint_calibration", "training_run"]
 
 
 def _view(model_info: dict) -> AugmentConfig:
     return AugmentConfig(input_size=int(model_info["input_size"]), jitter=0.0, grayscale_p=0.0)
+
+
+def training_run(saved: dict, purpose: str) -> tuple[dict, Path]:
+    """(the run's training settings in today's layout, its dataset folder) of a checkpoint's config.json; a
+    ConfigError saying what needs the dataset (`purpose`) where it is not an lmls dataset here."""
+    from lmls.models.checkpoint import migrate_config
+
+    train = migrate_config(saved["config"], str(saved.get("method", "lmls")))["run"]
+    dataset = Path(train["dataset"])
+    if not (dataset / "meta" / "info.json").is_file():
+        raise ConfigError(
+            f"config.json of the checkpoint: dataset {dataset} (field config.run.dataset) is not an lmls dataset "
+            f"here; {purpose}: run from the folder the run was trained in, or restore the dataset at that path"
+        )
+    return train, dataset
 
 
 def checkpoint_calibration(saved: dict, encoder: str) -> torch.Tensor | None:
@@ -35,16 +50,8 @@ def checkpoint_calibration(saved: dict, encoder: str) -> torch.Tensor | None:
         return None
     from lmls.data.dataset import EpisodeDataset
     from lmls.data.trunk_features import calibration_images
-    from lmls.models.checkpoint import migrate_config
 
-    train = migrate_config(saved["config"], str(saved.get("method", "lmls")))["run"]
-    dataset = Path(train["dataset"])
-    if not (dataset / "meta" / "info.json").is_file():
-        raise ConfigError(
-            f"--encoder int8 calibrates on the checkpoint's training frames, and its dataset {dataset} (field "
-            "config.run.dataset of its config.json) is not an lmls dataset here: restore the dataset at that path, "
-            "or choose another --encoder"
-        )
+    train, dataset = training_run(saved, "--encoder int8 calibrates on the run's training frames")
     with EpisodeDataset(dataset, stride=int(train["stride"]), progress=False) as ds:
         return calibration_images(ds, _view(saved["model"]))
 

@@ -22,7 +22,7 @@ import torch
 from lmls import geometry
 from lmls.control.config import PlannerConfig
 from lmls.control.controller import Action, check_images
-from lmls.control.image_features import ImageFeatures, checkpoint_calibration
+from lmls.control.image_features import ImageFeatures, checkpoint_calibration, training_run
 from lmls.control.lmls_planner import gripper_command
 from lmls.control.stop_test import StopTest
 from lmls.errors import ConfigError
@@ -62,16 +62,8 @@ def embedded_transitions(
     from lmls.data.dataset import EpisodeDataset
     from lmls.data.transitions import TransitionIndex, split_episodes
     from lmls.data.trunk_features import TrunkFeatures
-    from lmls.models.checkpoint import migrate_config
 
-    train = migrate_config(saved["config"], str(saved.get("method", "lmls")))["run"]
-    dataset = Path(train["dataset"])
-    if not (dataset / "meta" / "info.json").is_file():
-        raise ConfigError(
-            f"config.json of the checkpoint: dataset {dataset} (field config.run.dataset) is not an lmls dataset here; "
-            "the run's transitions are read from it: run from the folder the run was "
-            "trained in, or restore the dataset at that path"
-        )
+    train, dataset = training_run(saved, "the run's transitions are read from it")
     frozen = train["mode"] == "frozen"
     cache_dir = Path(train["cache_dir"]) if train.get("cache_dir") else None
     with EpisodeDataset(
