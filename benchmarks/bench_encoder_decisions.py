@@ -14,8 +14,9 @@
    starts and goals; the paired difference of success_end against eager with its bootstrap interval
    (`lmls.evaluation.statistics.paired_difference`).
 
-The issue's rule for a default: the same choice on at least 99% of states, or closed-loop success not lower
-(the paired interval's upper end at or above zero). Writes --out (every number, the commands and the machine).
+The rule for a default: the same choice on at least 99% of states, or closed-loop success shown not lower (the
+paired interval's lower end at or above zero; an interval that merely holds zero is too few episodes to say).
+Writes --out (every number, the commands and the machine).
 """
 
 from __future__ import annotations
@@ -187,7 +188,7 @@ def main() -> None:
                 "ci95": list(wilson_interval(row["successes"], row["episodes"])),
                 "minus_eager": difference.estimate,
                 "minus_eager_ci95": difference.as_list(),
-                "not_lower": difference.high >= 0,
+                "not_lower": difference.low >= 0,  # the interval shows it is not lower, not only "not shown lower"
             }
             loop.append(row)
             print(

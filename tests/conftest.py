@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 from pathlib import Path
 
@@ -9,6 +10,11 @@ import numpy as np
 import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")
+
+# torch's triton carries its own LLVM. Imported after pycolmap has run in the same process (test_sfm, then a test
+# whose imports load triton), its static initialisers were seen to crash in free(); imported first, they do not.
+with contextlib.suppress(ImportError):
+    import triton  # noqa: F401
 
 from lmls import geometry
 from lmls.data.episode import Episode

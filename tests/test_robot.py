@@ -207,7 +207,9 @@ def test_realtime_drive_reports_timing_and_stops_when_done(arm, tmp_path: Path) 
     )
     assert result.stopped_by == "done" and result.steps == 4
     timing = result.timing
-    assert timing["setpoints"] >= 3 * 20 and 0 <= timing["setpoint_missed"] <= timing["setpoints"]
+    # about 20 set-points a control period over 3 periods; after an overrun (a busy host) the stream skips ahead
+    # to the present instead of sending the set-points it missed, so a few may be missing
+    assert timing["setpoints"] >= 0.8 * 3 * 20 and 0 <= timing["setpoint_missed"] <= timing["setpoints"]
     assert timing["setpoint_lateness_p99_ms"] >= timing["setpoint_lateness_p50_ms"] >= 0
     assert timing["control_compute_mean_ms"] > 0
 
