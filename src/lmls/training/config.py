@@ -81,7 +81,8 @@ class RunConfig:
     goal: GoalMode = GoalMode.LAST
     """Goal image of a training tuple: the episode's last frame (paper) or a random later frame (authors' code)."""
     val_fraction: float = 0.1
-    """Share of episodes held out for validation, split by episode; the same split for every method and seed."""
+    """Share of episodes held out for validation, split by episode and drawn from --seed: every method trained
+    with the same seed holds out the same episodes."""
     seed: int = 0
     """Seed of the split, sampling, augmentation and initialisation."""
     # Trunk
