@@ -26,7 +26,7 @@ from lmls.evaluation.bench import (
     task_revisions,
 )
 from lmls.evaluation.bench_folder import PROTOCOL_VERSION, check_folder, evaluation_protocol, migrate_folder
-from lmls.evaluation.bench_report import differing_inputs, write_report
+from lmls.evaluation.bench_report import differing_inputs, paper_rate, write_report
 from lmls.evaluation.cell_stages import digest, sim_task
 from lmls.evaluation.suites import SUITES, Cell
 from lmls.file_lock import locked
@@ -430,6 +430,13 @@ REPORT_BASE = {
 }
 
 
+def test_paper_rates_compare_like_with_like() -> None:
+    assert paper_rate("push", "lmls", 100) == 85 and paper_rate("push", "iql", 100) == 65  # Table 1, 100 demos
+    assert paper_rate("pick-place", "lmls", 100) == 10 and paper_rate("pick-place", "ibc", 400) == 30  # Table 2
+    assert paper_rate("pick-place", "iql", 100) is None and paper_rate("pick-place", "iql", 400) == 45
+    assert paper_rate("door-open", "bc", 100) == 40 and paper_rate("door-open", "bc", 400) is None
+
+
 def test_tables_follow_the_papers_layout(tmp_path: Path) -> None:
     def row(method: str, task: str, successes: int, representation: str = "pretrain", **extra: object) -> dict:
         return {
@@ -460,8 +467,16 @@ def test_tables_follow_the_papers_layout(tmp_path: Path) -> None:
     mixed = base | {"config": base["config"] | {"demonstrators": "mixed"}}
     write_report(tmp_path, {**mixed, "suite": "table1", "aggregates": [row("lmls", "push", 9)]})
     assert "own demonstrations by human-like demonstrators" in (tmp_path / "tables.md").read_text()
-    write_report(tmp_path, {**base, "suite": "table1", "aggregates": [row("lmls", "push", 9), row("bc", "push", 4)]})
+    seeded = row("lmls", "pick-place", 9) | {"seeds": [0, 1], "per_seed": [4, 5], "episodes": 40}
+    aggregates = [row("lmls", "push", 9), row("bc", "push", 4), seeded, row("iql", "pick-place", 2)]
+    write_report(tmp_path, {**base, "suite": "table1", "aggregates": aggregates})
+    tables = (tmp_path / "tables.md").read_text()
     assert "| Pushing | 45% (10–50) (85%) | 20% (10–50) (70%) | — (70%) | — (65%) | — (—) |" in tables
+    # the paper's pick-place row is at 400 demonstrations: its rate at 100 (Table 2) is given beside it, where known
+    pick_place = "| Pick and Place | 45% (10–50) (60% at 400 demos, 10% at 100) | — (30% at 400 demos, 10% at 100) |"
+    assert pick_place in tables
+    assert "10% (10–50) (45% at 400 demos) |" in tables
+    assert (tmp_path / "per_task.png").stat().st_size > 0
     assert "| LMLS | push | 100 | pretrain | 1 | 9 of 20 | 45% | 10–50% | 10 of 20 | 50% | 20–60% |" in tables
     sides = {"left": 5, "right": 4, "neither": 11, "goal_side": 6}
     write_report(tmp_path, {**base, "suite": "multimodal", "aggregates": [row("bc", "obstacle-push", 2, sides=sides)]})

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from lmls.atomic import replaced, write_text
 
-__all__ = ["PAPER", "differing_inputs", "write_report"]
+__all__ = ["PAPER", "PAPER_TABLE1_DEMOS", "differing_inputs", "paper_rate", "write_report"]
 
 TASK_NAMES = {
     "push": "Pushing",
@@ -53,6 +53,20 @@ PAPER: dict[str, dict] = {
     },
     "multimodal": {"lmls": 95, "bc": 0, "iql": 90},
 }
+PAPER_TABLE1_DEMOS = {"push": 100, "pick-place": 400, "door-open": 100, "dial-turn": 100}
+"""Demonstrations behind each row of the paper's Table 1 (its pick-place row is at 400, Table 2's count)."""
+_SCALING_METHODS = ("lmls", "bc", "ibc")  # the order of PAPER["scaling"]'s numbers
+
+
+def paper_rate(task: str, method: str, demos: int) -> int | None:
+    """The paper's rate (%) for `method` on `task` at `demos` demonstrations: Table 2's where it has that count,
+    else Table 1's if its row is at that count, else None."""
+    scaling = PAPER["scaling"].get(task, {}).get(demos)
+    if scaling is not None and method in _SCALING_METHODS:
+        return scaling[_SCALING_METHODS.index(method)]
+    if PAPER_TABLE1_DEMOS.get(task) == demos:
+        return PAPER["table1"].get(task, {}).get(method)
+    return None
 
 
 def _cell(row: dict | None) -> str:
@@ -65,6 +79,15 @@ def _cell(row: dict | None) -> str:
 
 def _paper(value: int | None) -> str:
     return "—" if value is None else f"{value}%"
+
+
+def _paper_table1(task: str, method: str, demos: int) -> str:
+    """The paper's Table 1 rate, and where its row has another demonstration count, its rate at `demos` too."""
+    table1 = _paper(PAPER["table1"][task].get(method))
+    if PAPER_TABLE1_DEMOS[task] == demos or table1 == "—":
+        return table1
+    at = paper_rate(task, method, demos)
+    return f"{table1} at {PAPER_TABLE1_DEMOS[task]} demos" + ("" if at is None else f", {at}% at {demos}")
 
 
 def _find(rows: list[dict], **match: object) -> dict | None:
@@ -85,10 +108,11 @@ def _table1(rows: list[dict], record: dict) -> list[str]:
         "| task | " + " | ".join(f"{METHOD_NAMES[m]} (paper)" for m in methods) + " |",
         "|---|" + "---|" * len(methods),
     ]
-    for task, paper in PAPER["table1"].items():
-        cells = [
-            f"{_cell(_find(rows, method=m, task=task, representation=rep))} ({_paper(paper.get(m))})" for m in methods
-        ]
+    for task in PAPER["table1"]:
+        cells = []
+        for m in methods:
+            row = _find(rows, method=m, task=task, representation=rep)
+            cells.append(f"{_cell(row)} ({_paper_table1(task, m, row['demos'] if row else 100)})")
         lines.append(f"| {TASK_NAMES[task]} | " + " | ".join(cells) + " |")
     return lines
 
@@ -223,7 +247,9 @@ def differing_inputs(runs: list[dict]) -> list[str]:
     return lines
 
 
-def _plots(out: Path, rows: list[dict]) -> list[str]:
+def _plots(out: Path, rows: list[dict], split: str) -> list[str]:
+    """success_vs_demos.png where a task has several demonstration counts, and per_task.png: each method's rate at
+    its largest count with its interval, each training seed's rate, and the paper's at the same count."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -264,8 +290,10 @@ def _plots(out: Path, rows: list[dict]) -> list[str]:
     keys = sorted({(r["method"], r["representation"]) for r in rows})
     fig, ax = plt.subplots(figsize=(max(6, 1.8 * len(tasks) * max(1, len(keys)) / 2), 4))
     width = 0.8 / max(1, len(keys))
+    paper_drawn = seeds_drawn = False
     for i, key in enumerate(keys):
         xs, ys, errors = [], [], [[], []]
+        seed_xs, seed_ys, paper_xs, paper_ys = [], [], [], []
         for j, task in enumerate(tasks):
             row = max(
                 (r for r in rows if (r["method"], r["representation"]) == key and r["task"] == task),
@@ -274,13 +302,39 @@ def _plots(out: Path, rows: list[dict]) -> list[str]:
             )
             if row is None:
                 continue
-            xs.append(j + i * width)
+            x = j + i * width
+            xs.append(x)
             ys.append(100 * row["rate"])
             errors[0].append(100 * (row["rate"] - row["ci95"][0]))
             errors[1].append(100 * (row["ci95"][1] - row["rate"]))
+            counts = row.get("per_seed")
+            if counts and len(counts) > 1 and None not in counts:  # each training seed's rate on its bar
+                per_seed = row["episodes"] / len(counts)
+                seed_xs += [x] * len(counts)
+                seed_ys += [100 * c / per_seed for c in counts]
+            paper = paper_rate(task, key[0], row["demos"])
+            if paper is not None:
+                paper_xs.append(x)
+                paper_ys.append(paper)
         ax.bar(xs, ys, width, yerr=errors, capsize=3, label=f"{METHOD_NAMES[key[0]]} ({key[1]})")
+        if seed_xs:
+            ax.scatter(seed_xs, seed_ys, s=10, color="black", zorder=3, label=None if seeds_drawn else "each seed")
+            seeds_drawn = True
+        if paper_xs:
+            ax.scatter(
+                paper_xs,
+                paper_ys,
+                marker="_",
+                s=width * 900,
+                linewidths=2,
+                color="dimgray",
+                zorder=3,
+                label=None if paper_drawn else "paper, real robot (same demos)",
+            )
+            paper_drawn = True
     ax.set_xticks([j + 0.4 - width / 2 for j in range(len(tasks))], [TASK_NAMES.get(t, t) for t in tasks], fontsize=8)
-    ax.set(ylabel="success (%)", ylim=(0, 100))
+    rules = {r.get("rule", "success_end") for r in rows}
+    ax.set(ylabel=f"{'/'.join(sorted(rules))}, {split} starts (%)", ylim=(0, 100))
     ax.legend(fontsize=7)
     fig.tight_layout()
     with replaced(out / "per_task.png") as partial:
@@ -384,7 +438,7 @@ def write_report(out: Path, record: dict) -> Path:
             *(f"- {line}" for line in differing),
             "",
         ]
-    for name in _plots(out, rows):
+    for name in _plots(out, rows, config.get("split", "val")):
         lines += [f"![{name}]({name})", ""]
     path = out / "tables.md"
     write_text(path, "\n".join(lines))
