@@ -266,6 +266,16 @@ def _run_pretrain(config: Any) -> None:
 # --- bench ---------------------------------------------------------------------------------
 
 
+def _run_compare(config: Any) -> None:
+    from lmls.evaluation.bench_compare import compare_folders, comparison_table, write_comparison
+
+    comparison = compare_folders(config)
+    print("\n".join(comparison_table(comparison)))
+    if config.out is not None:
+        write_comparison(comparison, config, config.out)
+        print(f"wrote {config.out}")
+
+
 def _run_bench(config: Any) -> None:
     from lmls.evaluation.bench import migrate, plan_bench, run_bench
 
@@ -409,6 +419,11 @@ def _commands() -> dict[str, Command]:
             "lmls.evaluation.bench:BenchConfig",
             _run_bench,
             "regenerate the paper's comparisons: a suite of collect, train, evaluate cells",
+        ),
+        "compare": Command(
+            "lmls.evaluation.bench_compare:CompareConfig",
+            _run_compare,
+            "paired differences between the runs of two bench results folders of one protocol",
         ),
         "demo": Command(
             "lmls.evaluation.demo:DemoConfig", _run_demo, "collect, train, evaluate and report on push (make demo)"

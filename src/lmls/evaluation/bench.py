@@ -45,11 +45,12 @@ from lmls.envs.human_like import Demonstrators, check_demonstrations
 from lmls.envs.starts import Split
 from lmls.errors import ConfigError
 from lmls.evaluation import cell_stages
+from lmls.evaluation.bench_compare import compare_runs
 from lmls.evaluation.bench_folder import check_folder, evaluation_protocol
 from lmls.evaluation.bench_launcher import SubmititConfig
 from lmls.evaluation.config import check_protocol
 from lmls.evaluation.goal_images import GoalImage
-from lmls.evaluation.statistics import paired_difference, seed_interval, verdict
+from lmls.evaluation.statistics import seed_interval
 from lmls.evaluation.suites import SUITES, Budget, Cell
 from lmls.file_lock import locked
 from lmls.machine import describe
@@ -329,41 +330,6 @@ def _aggregate(runs: list[dict]) -> list[dict]:
     return rows
 
 
-def _comparisons(runs: list[dict], reference: str = "lmls") -> list[dict]:
-    """Paired differences of success_end between `reference` and every other method of the same task, demos and
-    trunk, where both groups record every episode's outcome on the same starts."""
-    groups: dict[tuple, dict[str, list[dict]]] = {}
-    for run in runs:
-        if "outcomes_end" in run:
-            key = (run["task"], run["demos"], run["representation"])
-            groups.setdefault(key, {}).setdefault(run["method"], []).append(run)
-    rows = []
-    for (task, demos, representation), methods in sorted(groups.items()):
-        if reference not in methods:
-            continue
-        ours = np.array([r["outcomes_end"] for r in sorted(methods[reference], key=lambda r: r["seed"])])
-        for method, members in sorted(methods.items()):
-            theirs = np.array([r["outcomes_end"] for r in sorted(members, key=lambda r: r["seed"])])
-            if method == reference or ours.shape[1:] != theirs.shape[1:]:
-                continue
-            difference = paired_difference(ours, theirs)
-            rows.append(
-                {
-                    "task": task,
-                    "demos": demos,
-                    "representation": representation,
-                    "method": reference,
-                    "versus": method,
-                    "difference": difference.estimate,
-                    "ci95": difference.as_list(),
-                    "verdict": verdict(difference, min(len(ours), len(theirs))),
-                    "seeds": [int(ours.shape[0]), int(theirs.shape[0])],
-                    "starts": int(ours.shape[1]),
-                }
-            )
-    return rows
-
-
 def run_bench(config: BenchConfig) -> Path:
     """Runs (or resumes) every cell of the suite; writes results.json, tables.md and plots; returns the folder."""
     from lmls.data.inspect import digest
@@ -428,7 +394,7 @@ def run_bench(config: BenchConfig) -> Path:
                 "suite_cells": suite_cells,
                 "runs": runs,
                 "aggregates": _aggregate(runs),
-                "comparisons": _comparisons(runs),
+                "comparisons": compare_runs(runs, runs),
             }
             write_text(out / "results.json", json.dumps(record, indent=2) + "\n")
             write_report(out, record)  # after every cell, so a long suite can be read while it runs
@@ -503,7 +469,7 @@ def migrate(config: BenchConfig) -> str:
     from lmls.evaluation.bench_report import write_report
 
     out = results_folder(config)
-    said = migrate_folder(out, lambda runs: {"aggregates": _aggregate(runs), "comparisons": _comparisons(runs)})
+    said = migrate_folder(out, lambda runs: {"aggregates": _aggregate(runs), "comparisons": compare_runs(runs, runs)})
     if (out / "results.json").is_file():
         write_report(out, _earlier(out))
     return said

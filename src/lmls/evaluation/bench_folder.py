@@ -22,7 +22,15 @@ from lmls.config_io import read_json
 from lmls.errors import ConfigError
 from lmls.file_lock import locked
 
-__all__ = ["MIGRATIONS", "PROTOCOL_VERSION", "RUN_MIGRATIONS", "check_folder", "evaluation_protocol", "migrate_folder"]
+__all__ = [
+    "ADDED_OPTIONS",
+    "MIGRATIONS",
+    "PROTOCOL_VERSION",
+    "RUN_MIGRATIONS",
+    "check_folder",
+    "evaluation_protocol",
+    "migrate_folder",
+]
 
 PROTOCOL_VERSION = 3
 """The version of bench_config.json this lmls writes."""
@@ -150,14 +158,14 @@ def check_folder(out: Path, identity: dict[str, Any], write: bool = True) -> Non
         write_text(saved_file, json.dumps(identity, indent=2) + "\n")
 
 
-_ADDED = {"stop_rule": "none", "approach_offset": 0.0, "demonstrators": "expert"}
+ADDED_OPTIONS = {"stop_rule": "none", "approach_offset": 0.0, "demonstrators": "expert"}
 """Options added within this protocol version -> the value every run before them had (a folder that predates
 one holds runs made with that value)."""
 
 
 def _refuse_other(saved_file: Path, identity: dict[str, Any]) -> None:
     saved = read_json(saved_file, ConfigError, fix="restore it from a copy or pass --out to start a new folder")
-    saved = {k: v for k, v in _ADDED.items() if k not in saved} | saved
+    saved = {k: v for k, v in ADDED_OPTIONS.items() if k not in saved} | saved
     if _version(saved) != PROTOCOL_VERSION:
         raise ConfigError(
             f"{saved_file}: results of protocol version {_version(saved)}, and this lmls writes version "

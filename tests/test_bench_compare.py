@@ -1,0 +1,83 @@
+"""lmls compare: paired differences across two bench results folders of one protocol."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lmls.cli import main
+from lmls.errors import ConfigError
+from lmls.evaluation.bench_compare import CompareConfig, compare_folders, compare_runs
+from lmls.evaluation.statistics import paired_difference
+
+STARTS = 20
+
+
+def _run(method: str, seed: int, outcomes: list[int], task: str = "push", base_seed: int = 2000) -> dict:
+    return {
+        "method": method,
+        "task": task,
+        "demos": 100,
+        "representation": "pretrain",
+        "seed": seed,
+        "outcomes_end": outcomes,
+        "eval_base_seed": base_seed,
+    }
+
+
+def _outcomes(rng: np.random.Generator, rate: float) -> list[int]:
+    return [int(x) for x in rng.random(STARTS) < rate]
+
+
+def _folder(path: Path, runs: list[dict], **config: object) -> Path:
+    path.mkdir(parents=True)
+    settings = {"protocol_version": 3, "suite": "table1", "split": "test", "goal": "independent"}
+    settings |= {"episodes": STARTS, "max_steps": 150, "stop_rule": "none"} | config
+    (path / "bench_config.json").write_text(json.dumps(settings))
+    (path / "results.json").write_text(json.dumps({"runs": runs}))
+    return path
+
+
+def test_two_folders_are_compared_paired_on_their_starts(tmp_path: Path, capsys) -> None:
+    rng = np.random.default_rng(0)
+    stopped = [_run("lmls", s, _outcomes(rng, 0.8)) for s in range(3)]
+    plain = [_run("lmls", s, _outcomes(rng, 0.3)) for s in range(3)] + [_run("bc", s, [0] * STARTS) for s in range(3)]
+    plain.append(_run("ibc", 0, [1] * STARTS, base_seed=1000))  # other starts: never paired
+    ours = _folder(tmp_path / "stop", stopped, stop_rule="val")
+    theirs = _folder(tmp_path / "plain", plain)
+
+    comparison = compare_folders(CompareConfig(ours, theirs))
+    assert comparison.recipe_differences == {"stop_rule": ("val", "none")}
+    rows = {row["versus"]: row for row in comparison.rows}
+    assert sorted(rows) == ["bc", "lmls"]  # LMLS against itself across folders; IBC's starts differ
+    expected = paired_difference(np.array([r["outcomes_end"] for r in stopped]), np.zeros((3, STARTS)))
+    assert rows["bc"]["difference"] == pytest.approx(expected.estimate)
+    assert rows["bc"]["ci95"] == pytest.approx(expected.as_list())
+    assert rows["bc"]["verdict"] == "better" and rows["bc"]["seeds"] == [3, 3]
+    assert [row["versus"] for row in compare_folders(CompareConfig(ours, theirs, versus=("bc",))).rows] == ["bc"]
+
+    # within one folder a method is not compared with itself (the bench's own comparisons)
+    assert [row["versus"] for row in compare_runs(plain, plain)] == ["bc"]
+
+    out = tmp_path / "cmp.json"
+    main(["compare", str(ours), str(theirs), "--out", str(out)])
+    printed = capsys.readouterr().out
+    assert "Recipes differ" in printed and "stop_rule: 'val' / 'none'" in printed
+    assert "| push | 100 | pretrain | LMLS | BC |" in printed
+    record = json.loads(out.read_text())
+    assert record["command"] == f"lmls compare {ours} {theirs} --method lmls" and len(record["comparisons"]) == 2
+
+
+def test_folders_of_other_protocols_or_without_the_method_are_refused(tmp_path: Path) -> None:
+    runs = [_run("lmls", 0, [1] * STARTS), _run("bc", 0, [0] * STARTS)]
+    test = _folder(tmp_path / "test", runs)
+    val = _folder(tmp_path / "val", runs, split="val", goal="replica")
+    with pytest.raises(ConfigError, match=r"different protocols \(split='test' against 'val', goal="):
+        compare_folders(CompareConfig(test, val))
+    with pytest.raises(ConfigError, match="no iql runs"):
+        compare_folders(CompareConfig(test, test, method="iql"))
+    with pytest.raises(ConfigError, match="bench_config.json"):
+        compare_folders(CompareConfig(tmp_path / "missing", test))
