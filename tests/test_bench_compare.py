@@ -32,12 +32,24 @@ def _outcomes(rng: np.random.Generator, rate: float) -> list[int]:
     return [int(x) for x in rng.random(STARTS) < rate]
 
 
+def _aggregate(runs: list[dict]) -> list[dict]:
+    """What the bench aggregates of each method's runs, as far as the plot reads it."""
+    rows = []
+    for method in sorted({r["method"] for r in runs}):
+        counts = [sum(r["outcomes_end"]) for r in runs if r["method"] == method]
+        rate = sum(counts) / (STARTS * len(counts))
+        rows.append({"method": method, "task": "push", "demos": 100, "representation": "pretrain"})
+        rows[-1] |= {"rule": "success_end", "per_seed": counts, "episodes": STARTS * len(counts)}
+        rows[-1] |= {"rate": rate, "ci95": [max(0.0, rate - 0.1), min(1.0, rate + 0.1)]}
+    return rows
+
+
 def _folder(path: Path, runs: list[dict], **config: object) -> Path:
     path.mkdir(parents=True)
     settings = {"protocol_version": 3, "suite": "table1", "split": "test", "goal": "independent"}
     settings |= {"episodes": STARTS, "max_steps": 150, "stop_rule": "none"} | config
     (path / "bench_config.json").write_text(json.dumps(settings))
-    (path / "results.json").write_text(json.dumps({"runs": runs}))
+    (path / "results.json").write_text(json.dumps({"runs": runs, "aggregates": _aggregate(runs)}))
     return path
 
 
@@ -62,8 +74,9 @@ def test_two_folders_are_compared_paired_on_their_starts(tmp_path: Path, capsys)
     # within one folder a method is not compared with itself (the bench's own comparisons)
     assert [row["versus"] for row in compare_runs(plain, plain)] == ["bc"]
 
-    out = tmp_path / "cmp.json"
-    main(["compare", str(ours), str(theirs), "--out", str(out)])
+    out, plot = tmp_path / "cmp.json", tmp_path / "cmp.png"
+    main(["compare", str(ours), str(theirs), "--out", str(out), "--plot", str(plot)])
+    assert plot.stat().st_size > 0
     printed = capsys.readouterr().out
     assert "Recipes differ" in printed and "stop_rule: 'val' / 'none'" in printed
     assert "| push | 100 | pretrain | LMLS | BC |" in printed

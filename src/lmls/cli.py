@@ -267,13 +267,16 @@ def _run_pretrain(config: Any) -> None:
 
 
 def _run_compare(config: Any) -> None:
-    from lmls.evaluation.bench_compare import compare_folders, comparison_table, write_comparison
+    from lmls.evaluation.bench_compare import compare_folders, comparison_table, plot_comparison, write_comparison
 
     comparison = compare_folders(config)
     print("\n".join(comparison_table(comparison)))
     if config.out is not None:
         write_comparison(comparison, config, config.out)
         print(f"wrote {config.out}")
+    if config.plot is not None:
+        plot_comparison(comparison, config.plot)
+        print(f"wrote {config.plot}")
 
 
 def _run_bench(config: Any) -> None:

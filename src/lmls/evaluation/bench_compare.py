@@ -31,6 +31,7 @@ __all__ = [
     "compare_folders",
     "compare_runs",
     "comparison_table",
+    "plot_comparison",
     "write_comparison",
 ]
 
@@ -58,6 +59,9 @@ class CompareConfig:
     where the folders are two)."""
     out: Path | None = None
     """Write the comparison (both folders, the settings that differ, every difference) to this JSON file."""
+    plot: Path | None = None
+    """Draw the compared methods' success per task (each with its interval, its seeds and the paper's rate) to
+    this PNG file."""
 
 
 @dataclass
@@ -68,6 +72,9 @@ class Comparison:
     recipe_differences: dict[str, tuple[Any, Any]]
     """Settings (bench_config.json keys) other than the protocol's in which the two folders differ."""
     rows: list[dict] = field(default_factory=list)
+    aggregates: tuple[list[dict], list[dict]] = ([], [])
+    """Each folder's aggregate rows (results.json)."""
+    split: str = "val"
 
 
 def compare_runs(
@@ -121,22 +128,21 @@ def compare_runs(
     return rows
 
 
-def _folder(path: Path) -> tuple[dict, list[dict]]:
+def _folder(path: Path) -> tuple[dict, dict]:
     """A results folder's bench_config.json (with the settings added since, at the value its runs had) and its
-    runs."""
+    results.json."""
     from lmls.evaluation.bench_folder import ADDED_OPTIONS
 
     fix = "give a folder written by lmls bench (--out)"
     config = read_json(path / "bench_config.json", ConfigError, fix=fix)
     config = {k: v for k, v in ADDED_OPTIONS.items() if k not in config} | config
-    results = read_json(path / "results.json", ConfigError, fix=fix)
-    return config, list(results.get("runs", []))
+    return config, read_json(path / "results.json", ConfigError, fix=fix)
 
 
 def compare_folders(config: CompareConfig) -> Comparison:
     """Refuses two folders of different protocols, then compares `config.method` of `ours` with `theirs`."""
-    ours_config, ours_runs = _folder(config.ours)
-    theirs_config, theirs_runs = _folder(config.theirs)
+    ours_config, ours = _folder(config.ours)
+    theirs_config, theirs = _folder(config.theirs)
     protocol = [k for k in PROTOCOL_KEYS if ours_config.get(k) != theirs_config.get(k)]
     if protocol:
         was = ", ".join(f"{k}={ours_config.get(k)!r} against {theirs_config.get(k)!r}" for k in protocol)
@@ -147,14 +153,37 @@ def compare_folders(config: CompareConfig) -> Comparison:
     keys = sorted((set(ours_config) | set(theirs_config)) - set(PROTOCOL_KEYS) - {"suite"})
     recipe = {k: (ours_config.get(k), theirs_config.get(k)) for k in keys if ours_config.get(k) != theirs_config.get(k)}
     same = config.ours.resolve() == config.theirs.resolve()
-    rows = compare_runs(ours_runs, theirs_runs, config.method, config.versus, same)
+    rows = compare_runs(ours.get("runs", []), theirs.get("runs", []), config.method, config.versus, same)
     if not rows:
         wanted = f" ({', '.join(config.versus)})" if config.versus else ""
         raise ConfigError(
             f"no runs to compare: {config.ours} has no {config.method} runs on the starts of {config.theirs}'s "
             f"methods{wanted} for the same task, demos and trunk"
         )
-    return Comparison((config.ours, config.theirs), recipe, rows)
+    aggregates = (ours.get("aggregates", []), theirs.get("aggregates", []))
+    return Comparison((config.ours, config.theirs), recipe, rows, aggregates, str(ours_config.get("split", "val")))
+
+
+def plot_comparison(comparison: Comparison, path: Path) -> None:
+    """Bars per task: the compared method of the first folder (labelled with its side of the settings that
+    differ), then each method it was compared with from the second."""
+    from lmls.evaluation.bench_report import METHOD_NAMES, task_bars
+
+    method = comparison.rows[0]["method"]
+    keys = {(r["task"], r["demos"], r["representation"]) for r in comparison.rows}
+
+    def compared(rows: list[dict], name: str) -> list[dict]:
+        return [r for r in rows if r["method"] == name and (r["task"], r["demos"], r["representation"]) in keys]
+
+    def label(name: str, side: int) -> str:
+        settings = ", ".join(f"{k}={v[side]}" for k, v in comparison.recipe_differences.items())
+        return f"{METHOD_NAMES.get(name, name)} ({settings})" if settings and name == method else METHOD_NAMES[name]
+
+    ours, theirs = comparison.aggregates
+    series = [(label(method, 0), method, compared(ours, method))]
+    for versus in sorted({r["versus"] for r in comparison.rows}, key=lambda m: (m != method, m)):
+        series.append((label(versus, 1), versus, compared(theirs, versus)))
+    task_bars(path, series, comparison.split)
 
 
 def comparison_table(comparison: Comparison) -> list[str]:

@@ -14,7 +14,7 @@ from pathlib import Path
 
 from lmls.atomic import replaced, write_text
 
-__all__ = ["PAPER", "PAPER_TABLE1_DEMOS", "differing_inputs", "paper_rate", "write_report"]
+__all__ = ["PAPER", "PAPER_TABLE1_DEMOS", "differing_inputs", "paper_rate", "task_bars", "write_report"]
 
 TASK_NAMES = {
     "push": "Pushing",
@@ -280,7 +280,8 @@ def _plots(out: Path, rows: list[dict], split: str) -> list[str]:
                         capsize=3,
                         color=line.get_color(),
                     )
-            ax.set(title=TASK_NAMES.get(task, task), xlabel="demonstrations", ylabel="success (%)", ylim=(0, 100))
+            ax.set(title=TASK_NAMES.get(task, task), xlabel="demonstrations", ylabel=_rate_label(rows, split))
+            ax.set_ylim(0, 100)
             ax.legend(fontsize=8)
         fig.tight_layout()
         with replaced(out / "success_vs_demos.png") as partial:
@@ -288,18 +289,38 @@ def _plots(out: Path, rows: list[dict], split: str) -> list[str]:
         plt.close(fig)
         written.append("success_vs_demos.png")
     keys = sorted({(r["method"], r["representation"]) for r in rows})
-    fig, ax = plt.subplots(figsize=(max(6, 1.8 * len(tasks) * max(1, len(keys)) / 2), 4))
-    width = 0.8 / max(1, len(keys))
+    series = [
+        (f"{METHOD_NAMES[m]} ({rep})", m, [r for r in rows if (r["method"], r["representation"]) == (m, rep)])
+        for m, rep in keys
+    ]
+    task_bars(out / "per_task.png", series, split)
+    written.append("per_task.png")
+    return written
+
+
+def _rate_label(rows: list[dict], split: str) -> str:
+    rules = sorted({r.get("rule", "success_end") for r in rows})
+    return f"{'/'.join(rules)}, {split} starts (%)"
+
+
+def task_bars(path: Path, series: list[tuple[str, str, list[dict]]], split: str) -> None:
+    """A bar chart of success per task: one bar per (label, method, aggregate rows) series at each task (its
+    largest demonstration count), with its interval, each training seed's rate and the paper's at that count."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [r for _, _, members in series for r in members]
+    tasks = sorted({r["task"] for r in rows})
+    fig, ax = plt.subplots(figsize=(max(6, 1.8 * len(tasks) * max(1, len(series)) / 2), 4))
+    width = 0.8 / max(1, len(series))
     paper_drawn = seeds_drawn = False
-    for i, key in enumerate(keys):
+    for i, (label, method, members) in enumerate(series):
         xs, ys, errors = [], [], [[], []]
         seed_xs, seed_ys, paper_xs, paper_ys = [], [], [], []
         for j, task in enumerate(tasks):
-            row = max(
-                (r for r in rows if (r["method"], r["representation"]) == key and r["task"] == task),
-                key=lambda r: r["demos"],
-                default=None,
-            )
+            row = max((r for r in members if r["task"] == task), key=lambda r: r["demos"], default=None)
             if row is None:
                 continue
             x = j + i * width
@@ -312,11 +333,11 @@ def _plots(out: Path, rows: list[dict], split: str) -> list[str]:
                 per_seed = row["episodes"] / len(counts)
                 seed_xs += [x] * len(counts)
                 seed_ys += [100 * c / per_seed for c in counts]
-            paper = paper_rate(task, key[0], row["demos"])
+            paper = paper_rate(task, method, row["demos"])
             if paper is not None:
                 paper_xs.append(x)
                 paper_ys.append(paper)
-        ax.bar(xs, ys, width, yerr=errors, capsize=3, label=f"{METHOD_NAMES[key[0]]} ({key[1]})")
+        ax.bar(xs, ys, width, yerr=errors, capsize=3, label=label)
         if seed_xs:
             ax.scatter(seed_xs, seed_ys, s=10, color="black", zorder=3, label=None if seeds_drawn else "each seed")
             seeds_drawn = True
@@ -333,15 +354,12 @@ def _plots(out: Path, rows: list[dict], split: str) -> list[str]:
             )
             paper_drawn = True
     ax.set_xticks([j + 0.4 - width / 2 for j in range(len(tasks))], [TASK_NAMES.get(t, t) for t in tasks], fontsize=8)
-    rules = {r.get("rule", "success_end") for r in rows}
-    ax.set(ylabel=f"{'/'.join(sorted(rules))}, {split} starts (%)", ylim=(0, 100))
-    ax.legend(fontsize=7)
+    ax.set(ylabel=_rate_label(rows, split), ylim=(0, 100))
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
     fig.tight_layout()
-    with replaced(out / "per_task.png") as partial:
+    with replaced(path) as partial:
         fig.savefig(partial, dpi=100)
     plt.close(fig)
-    written.append("per_task.png")
-    return written
 
 
 _STOP_RULES = {
