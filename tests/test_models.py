@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import pickle
 from pathlib import Path
 
@@ -11,9 +12,10 @@ from safetensors.torch import save_file
 from torchvision.models import resnet18
 
 from lmls.errors import ConfigError, LmlsError
+from lmls.models import encoder as encoder_module
 from lmls.models.config import ENCODER_PATHS, EncoderConfig, TrunkWeights
 from lmls.models.dynamics import Dynamics
-from lmls.models.encoder import Encoder, ProjectionHead, Trunk, encoder_path, make_trunk
+from lmls.models.encoder import Encoder, ProjectionHead, Trunk, available_path, encoder_path, make_trunk
 from lmls.models.gripper import GripperClassifier
 
 IMAGENET_MEAN = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
@@ -177,10 +179,11 @@ _COMPILED = pytest.mark.slow  # inductor compiles a ResNet-18 for minutes with a
 @pytest.mark.parametrize(
     "path", [pytest.param(p, marks=_COMPILED) if p in ("compile", "int8") else p for p in ENCODER_PATHS if p != "eager"]
 )
-def test_every_encoder_path_computes_the_eager_trunks_features(path: str, images) -> None:
+def test_every_encoder_path_computes_the_eager_trunks_features(path: str, images, monkeypatch) -> None:
     """Each inference path of the trunk against the eager fp32 reference, on two images and a batch of one:
     the fp32 paths to float rounding, bf16 and int8 to their precision (cosine per image; int8 calibrated on
-    other images of the same kind)."""
+    other images of the same kind). bf16 runs as on a CPU with bf16 instructions, whatever this one has."""
+    monkeypatch.setattr(encoder_module, "cpu_flags", lambda: {"avx512_bf16"})
     torch.manual_seed(0)
     trunk = Trunk(pool_grid=2).eval()
     with torch.no_grad():
@@ -202,6 +205,20 @@ def test_every_encoder_path_computes_the_eager_trunks_features(path: str, images
     tolerance = 5e-2 if low_precision else 1e-4
     torch.testing.assert_close(single, out[:1], atol=tolerance, rtol=tolerance)
     assert trunk.training is False and next(trunk.parameters()).is_contiguous()  # the given trunk is left as it was
+
+
+def test_bf16_on_a_cpu_without_bf16_instructions_runs_fp32_and_says_so_once(monkeypatch, caplog) -> None:
+    cpu, cuda = torch.device("cpu"), torch.device("cuda")
+    monkeypatch.setattr(encoder_module, "_FELL_BACK", set())
+    monkeypatch.setattr(encoder_module, "cpu_flags", lambda: {"avx2", "fma", "avx512_vnni"})
+    with caplog.at_level(logging.WARNING, logger="lmls.models.encoder"):
+        assert available_path("bf16", cpu) == "channels-last" == available_path("bf16", cpu)
+        fast = encoder_path(Trunk(), 32, cpu, "bf16")
+    assert sum("no native bf16 instructions" in r.getMessage() for r in caplog.records) == 1
+    assert not fast.bf16  # the fp32 channels-last module
+    assert available_path("int8", cpu) == "int8" and available_path("bf16", cuda) == "bf16"
+    monkeypatch.setattr(encoder_module, "cpu_flags", lambda: {"avx2", "amx_bf16"})
+    assert available_path("bf16", cpu) == "bf16"
 
 
 def test_the_int8_trunk_needs_its_calibration_images() -> None:

@@ -161,10 +161,14 @@ def test_centre_views_are_shared_across_seeds_and_a_centre_only_cache_makes_no_a
 
 
 def test_an_encoder_path_other_than_traced_or_eager_builds_a_cache_of_its_own(
-    dataset_root: Path, tmp_path: Path
+    dataset_root: Path, tmp_path: Path, monkeypatch
 ) -> None:
     """traced and eager features agree to float rounding and share one store; bf16's differ and are kept apart,
-    so a cache never mixes features of two precisions."""
+    so a cache never mixes features of two precisions. Where the CPU has no bf16 instructions, bf16 falls back
+    to channels-last fp32, and its features are kept as channels-last's."""
+    from lmls.models import encoder as encoder_module
+
+    monkeypatch.setattr(encoder_module, "cpu_flags", lambda: {"avx512_bf16"})
     ds = EpisodeDataset(dataset_root, progress=False)
     config, cpu, folder = AugmentConfig(input_size=32), torch.device("cpu"), tmp_path / "features"
     trunk = make_trunk()
@@ -175,6 +179,10 @@ def test_an_encoder_path_other_than_traced_or_eager_builds_a_cache_of_its_own(
     reference, low = np.asarray(traced.centre), np.asarray(bf16.centre)
     cosine = (reference * low).sum(1) / (np.linalg.norm(reference, axis=1) * np.linalg.norm(low, axis=1))
     assert cosine.min() > 0.99 and not np.array_equal(reference, low)
+    monkeypatch.setattr(encoder_module, "cpu_flags", lambda: {"avx2"})
+    fell_back = TrunkFeatureCache(ds, trunk, config, 0, 0, cpu, folder, 8, False, encoder="bf16")
+    channels_last = TrunkFeatureCache(ds, trunk, config, 0, 0, cpu, folder, 8, False, encoder="channels-last")
+    assert fell_back.path == channels_last.path != bf16.path
 
 
 def test_int8_calibrates_on_frames_spread_over_the_whole_dataset(dataset_root: Path) -> None:

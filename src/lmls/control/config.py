@@ -43,11 +43,11 @@ class PlannerConfig:
     encoder: EncoderPath = "traced"
     """How the trunk runs on a CPU: traced (traced and frozen, batch norm folded into the convolutions),
     eager (the plain fp32 module, the reference), channels-last (eager fp32 in NHWC memory), compile
-    (torch.compile with inductor; compiles at start-up), bf16 (channels-last under bf16 autocast; fast
-    only on CPUs with bf16 instructions) or int8 (post-training quantization calibrated on 64 of the
-    checkpoint's training frames, then compiled; needs lmls[int8] and the training dataset). On a GPU,
-    traced runs eager. The script benchmarks/bench_encoder_decisions.py compares each path's decisions
-    with eager's."""
+    (torch.compile with inductor; compiles at start-up), bf16 (channels-last under bf16 autocast; a CPU
+    without AVX-512 BF16 or AMX runs channels-last fp32 instead, and says so) or int8 (post-training
+    quantization calibrated on 64 of the checkpoint's training frames, then compiled; needs lmls[int8]
+    and the training dataset). On a GPU, traced runs eager. The script
+    benchmarks/bench_encoder_decisions.py compares each path's decisions with eager's."""
     grid: int | None = None
     """Replace the candidates by a grid of grid^3 translations (odd counts include zero motion)."""
     grid_extent: float | None = None

@@ -36,7 +36,7 @@ from lmls.data.config import AugmentConfig
 from lmls.data.dataset import EpisodeDataset
 from lmls.data.decoded_frames import default_cache_dir
 from lmls.file_lock import locked
-from lmls.models.encoder import Trunk, encoder_path
+from lmls.models.encoder import Trunk, available_path, encoder_path
 
 __all__ = ["TrunkFeatureCache", "TrunkFeatures", "calibration_images", "trunk_fingerprint", "used_frames"]
 
@@ -93,6 +93,7 @@ class TrunkFeatureCache:
     ) -> None:
         if views < 0:
             raise ValueError(f"views must be >= 0, got {views}")
+        encoder = available_path(encoder, device)  # a fallback's features are keyed as what computed them
         self.frames = used_frames(ds)
         self.views = views
         self._row = np.full(int(ds.reader.lengths.sum()), -1, dtype=np.int64)

@@ -29,10 +29,13 @@ from lmls.models.config import ENCODER_PATHS, EncoderConfig, TrunkWeights
 from lmls.models.weights import apply_trunk_weights, load_trunk_state_dict
 
 __all__ = [
+    "BF16_FLAGS",
     "TRUNK_DIM",
     "Encoder",
     "ProjectionHead",
     "Trunk",
+    "available_path",
+    "cpu_flags",
     "encoder_path",
     "inference_trunk",
     "int8_trunk",
@@ -109,6 +112,33 @@ def inference_trunk(trunk: Trunk, input_size: int, device: torch.device) -> nn.M
         return optimized
 
 
+BF16_FLAGS = frozenset({"avx512_bf16", "amx_bf16"})
+"""CPU flags of native bf16 matrix instructions; without them oneDNN emulates bf16, several times slower than
+fp32."""
+_FELL_BACK: set[str] = set()
+
+
+def cpu_flags() -> set[str]:
+    """This CPU's flags (/proc/cpuinfo)."""
+    from lmls.machine import cpuinfo
+
+    return cpuinfo()[1]
+
+
+def available_path(path: str, device: torch.device) -> str:
+    """The encoder path that runs for `path` on `device`: `path` itself, except bf16 on a CPU without native bf16
+    instructions (`BF16_FLAGS`), which falls back to fp32 channels-last and says so once per process."""
+    if path != "bf16" or device.type != "cpu" or cpu_flags() & BF16_FLAGS:
+        return path
+    if path not in _FELL_BACK:
+        _FELL_BACK.add(path)
+        log.warning(
+            "encoder path bf16: this CPU has no native bf16 instructions (AVX-512 BF16 or AMX), where bf16 is "
+            "emulated and slower than fp32; running the fp32 channels-last path instead"
+        )
+    return "channels-last"
+
+
 class _ChannelsLast(nn.Module):
     """The eager trunk in channels-last memory, optionally under CPU bf16 autocast (features returned as fp32)."""
 
@@ -128,11 +158,13 @@ def encoder_path(
 ) -> nn.Module:
     """The trunk as `path` runs it for inference: traced (`inference_trunk`, the default), eager (the fp32
     reference), channels-last (eager fp32, NHWC memory), compile (torch.compile, inductor; compiled on the first
-    call, once per process), bf16 (channels-last under bf16 autocast, fast only where the CPU has bf16
-    instructions, e.g. AVX-512 BF16 or AMX; features in fp32) or int8 (`int8_trunk`: post-training static
-    quantization calibrated on `calibration`, CPU only). Every path takes and returns what `Trunk` does."""
+    call, once per process), bf16 (channels-last under bf16 autocast, features in fp32; on a CPU without
+    bf16 instructions the fp32 channels-last path, `available_path`) or int8 (`int8_trunk`: post-training
+    static quantization calibrated on `calibration`, CPU only). Every path takes and returns what `Trunk`
+    does."""
     if path not in ENCODER_PATHS:
         raise ValueError(f"unknown encoder path {path!r}; valid: {', '.join(ENCODER_PATHS)}")
+    path = available_path(path, device)
     trunk = trunk.eval()
     if path == "traced":
         return inference_trunk(trunk, input_size, device)
