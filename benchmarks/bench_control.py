@@ -162,7 +162,7 @@ def bench_encoder_paths(size: int, repeats: int) -> dict[str, object]:
 
     from lmls.machine import cpuinfo
     from lmls.models.config import ENCODER_PATHS
-    from lmls.models.encoder import encoder_path
+    from lmls.models.encoder import available_path, encoder_path
 
     torch.manual_seed(0)
     x = torch.rand(1, 3, size, size)
@@ -180,7 +180,8 @@ def bench_encoder_paths(size: int, repeats: int) -> dict[str, object]:
             net = encoder_path(trunk, size, torch.device("cpu"), path, calibration)
         ms, got = _median_ms(lambda net=net: net(x), repeats)
         name = f"trunk {path}" + (" (lmls's default)" if path == "traced" else "")
-        rows[name] = {"ms": ms, "max_relative_error": float((got - reference).abs().max() / reference.abs().max())}
+        error = float((got - reference).abs().max() / reference.abs().max())
+        rows[name] = {"ms": ms, "max_relative_error": error, "runs_as": available_path(path, torch.device("cpu"))}
     return {"bf16_hardware": "avx512_bf16" in flags or "amx_bf16" in flags, "paths": rows}
 
 

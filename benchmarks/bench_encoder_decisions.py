@@ -101,8 +101,13 @@ def compare(path: str, ours: dict, reference: dict) -> dict[str, object]:
     gaps = (
         reference["scores"][rows, ours["candidates"][rows]] - reference["scores"][rows, reference["candidates"][rows]]
     )
+    import torch
+
+    from lmls.models.encoder import available_path
+
     return {
         "path": path,
+        "runs_as": available_path(path, torch.device("cpu")),  # bf16 without bf16 instructions: channels-last
         "states": int(same.size),
         "same_candidate": float(same.mean()),
         "same_gripper": float((ours["grippers"] == reference["grippers"]).mean()),
