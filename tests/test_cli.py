@@ -55,7 +55,7 @@ def test_unknown_command_and_format_list_the_valid_ones(capsys: pytest.CaptureFi
     assert (
         code == 2
         and "unknown command 'colect'; available: "
-        "bench, calibrate, collect, demo, eval, import, inspect, label, pretrain, run, sfm, stop-rule, train"
+        "bench, calibrate, collect, compare, demo, eval, import, inspect, label, pretrain, run, sfm, stop-rule, train"
         in err
     )
     code, _, err = run(capsys, "import", "rosbag")

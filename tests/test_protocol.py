@@ -19,7 +19,8 @@ from lmls.envs.metaworld_tasks import TASKS, SimTask, make_sim_task
 from lmls.envs.sim_camera import SimCameraConfig
 from lmls.envs.starts import SPLIT_SEEDS, Split, episode_seed
 from lmls.errors import ConfigError
-from lmls.evaluation.bench import BenchConfig, _aggregate, _comparisons, migrate
+from lmls.evaluation.bench import BenchConfig, _aggregate, migrate
+from lmls.evaluation.bench_compare import compare_runs
 from lmls.evaluation.bench_folder import PROTOCOL_VERSION
 from lmls.evaluation.config import EvalConfig
 from lmls.evaluation.goal_images import GoalImage, make_goal
@@ -262,13 +263,14 @@ def test_aggregates_report_per_seed_counts_and_comparisons_are_paired_by_start()
     assert rows["lmls"]["per_seed"] == [30, 30, 30] and rows["bc"]["seeds"] == [0, 1]
     assert rows["lmls"]["rule"] == "success_end" and rows["lmls"]["per_seed_any"] == [31, 31, 31]
     assert rows["bc"]["rate"] == pytest.approx(5 / starts)
-    (comparison,) = _comparisons(runs)
+    (comparison,) = compare_runs(runs, runs)
     assert comparison["versus"] == "bc" and comparison["difference"] == pytest.approx(25 / starts)
     assert comparison["verdict"] == "better" and comparison["seeds"] == [3, 2]
-    (lone,) = _comparisons([r for r in runs if r["method"] == "lmls"] + [run("bc", 0, [1] * 5 + [0] * 35)])
+    lone_bc = [r for r in runs if r["method"] == "lmls"] + [run("bc", 0, [1] * 5 + [0] * 35)]
+    (lone,) = compare_runs(lone_bc, lone_bc)
     assert lone["verdict"] == "not called: fewer than 2 seeds"  # one BC seed says nothing of its seed spread
     old = [{k: v for k, v in r.items() if k not in ("success_end", "outcomes_end")} for r in runs]
-    assert {r["rule"] for r in _aggregate(old)} == {"success_any"} and _comparisons(old) == []
+    assert {r["rule"] for r in _aggregate(old)} == {"success_any"} and compare_runs(old, old) == []
 
 
 def test_a_version_2_folder_is_refused_then_migrated_once_with_its_runs(tmp_path: Path) -> None:

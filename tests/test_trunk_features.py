@@ -13,6 +13,8 @@ import numpy as np
 import pytest
 import torch
 
+import lmls.data.trunk_features as trunk_features_module
+from lmls.atomic import built_array
 from lmls.data.augment import augment, center_view
 from lmls.data.config import AugmentConfig
 from lmls.data.dataset import EpisodeDataset
@@ -41,8 +43,11 @@ def test_a_lock_held_elsewhere_makes_the_next_holder_wait(tmp_path: Path) -> Non
 
 
 def test_a_second_trunk_feature_builder_waits_and_reads_the_first_ones_cache(
-    dataset_root: Path, tmp_path: Path
+    dataset_root: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
+    """Each store (centre views, augmented views) is built once. The second builder asks while the first
+    builds the centre views, waits, and reads them; the augmented store is built by whichever takes its lock
+    first, and the other waits for it and reads it."""
     ds = EpisodeDataset(dataset_root, progress=False)
     config = AugmentConfig(input_size=32)
     first = make_trunk()
@@ -62,13 +67,22 @@ def test_a_second_trunk_feature_builder_waits_and_reads_the_first_ones_cache(
         return forward_second(x)
 
     first.forward, second.forward = slow_first, counted_second  # type: ignore[method-assign]
+    built: dict[Path, list[str]] = {}
+
+    def counted_build(path: Path, *args, **kwargs):
+        built.setdefault(path, []).append(threading.current_thread().name)
+        return built_array(path, *args, **kwargs)
+
+    monkeypatch.setattr(trunk_features_module, "built_array", counted_build)
     made: list[TrunkFeatureCache] = []
     builder = _in_thread(lambda: TrunkFeatureCache(ds, first, config, 1, 0, cpu, folder, 8, False), made)
     assert building.wait(30)
     cache = TrunkFeatureCache(ds, second, config, 1, 0, cpu, folder, 8, False)  # asks while the first builds
     builder.join(60)
-    assert made and cache.path == made[0].path
-    assert calls["first"] > 0 and calls["second"] == 0  # computed once
+    assert made and cache.path == made[0].path and cache.augmented_path == made[0].augmented_path
+    assert sorted(built) == sorted([cache.path, cache.augmented_path])
+    assert all(len(by) == 1 for by in built.values())  # each store computed once
+    assert built[cache.path] == [builder.name] and calls["first"] > 0  # the second waited for the centre views
     np.testing.assert_array_equal(cache.centre, made[0].centre)
     np.testing.assert_array_equal(cache.augmented, made[0].augmented)
     assert not list(cache.path.parent.glob("*partial*"))  # no scratch file left behind
