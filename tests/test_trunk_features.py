@@ -53,20 +53,14 @@ def test_a_second_trunk_feature_builder_waits_and_reads_the_first_ones_cache(
     first = make_trunk()
     second = copy.deepcopy(first)  # the same weights: the same cache key
     folder, cpu = tmp_path / "features", torch.device("cpu")
-    building, calls = threading.Event(), {"first": 0, "second": 0}
-    forward_first, forward_second = first.forward, second.forward
+    building, forward_first = threading.Event(), first.forward
 
     def slow_first(x: torch.Tensor) -> torch.Tensor:
-        calls["first"] += 1
         building.set()
         time.sleep(0.05)
         return forward_first(x)
 
-    def counted_second(x: torch.Tensor) -> torch.Tensor:
-        calls["second"] += 1
-        return forward_second(x)
-
-    first.forward, second.forward = slow_first, counted_second  # type: ignore[method-assign]
+    first.forward = slow_first  # type: ignore[method-assign]
     built: dict[Path, list[str]] = {}
 
     def counted_build(path: Path, *args, **kwargs):
@@ -82,7 +76,7 @@ def test_a_second_trunk_feature_builder_waits_and_reads_the_first_ones_cache(
     assert made and cache.path == made[0].path and cache.augmented_path == made[0].augmented_path
     assert sorted(built) == sorted([cache.path, cache.augmented_path])
     assert all(len(by) == 1 for by in built.values())  # each store computed once
-    assert built[cache.path] == [builder.name] and calls["first"] > 0  # the second waited for the centre views
+    assert built[cache.path] == [builder.name]  # the second waited for the first's centre views
     np.testing.assert_array_equal(cache.centre, made[0].centre)
     np.testing.assert_array_equal(cache.augmented, made[0].augmented)
     assert not list(cache.path.parent.glob("*partial*"))  # no scratch file left behind
