@@ -17,7 +17,9 @@ STARTS = 20
 
 
 def _run(method: str, seed: int, outcomes: list[int], task: str = "push", base_seed: int = 2000) -> dict:
+    lmls_run = f"runs/{task}-lmls-s{seed}/checkpoints/best"  # random actions draw from the LMLS run's candidates
     return {
+        "checkpoint": lmls_run if method in ("lmls", "random") else f"runs/{task}-{method}-s{seed}/checkpoints/best",
         "method": method,
         "task": task,
         "demos": 100,
@@ -57,6 +59,7 @@ def test_two_folders_are_compared_paired_on_their_starts(tmp_path: Path, capsys)
     rng = np.random.default_rng(0)
     stopped = [_run("lmls", s, _outcomes(rng, 0.8)) for s in range(3)]
     plain = [_run("lmls", s, _outcomes(rng, 0.3)) for s in range(3)] + [_run("bc", s, [0] * STARTS) for s in range(3)]
+    plain += [_run("random", s, [0] * STARTS) for s in range(3)]
     plain.append(_run("ibc", 0, [1] * STARTS, base_seed=1000))  # other starts: never paired
     ours = _folder(tmp_path / "stop", stopped, stop_rule="val")
     theirs = _folder(tmp_path / "plain", plain)
@@ -64,15 +67,21 @@ def test_two_folders_are_compared_paired_on_their_starts(tmp_path: Path, capsys)
     comparison = compare_folders(CompareConfig(ours, theirs))
     assert comparison.recipe_differences == {"stop_rule": ("val", "none")}
     rows = {row["versus"]: row for row in comparison.rows}
-    assert sorted(rows) == ["bc", "lmls"]  # LMLS against itself across folders; IBC's starts differ
-    expected = paired_difference(np.array([r["outcomes_end"] for r in stopped]), np.zeros((3, STARTS)))
+    assert sorted(rows) == ["bc", "lmls", "random"]  # LMLS against itself across folders; IBC's starts differ
+    mine = np.array([r["outcomes_end"] for r in stopped])
+    expected = paired_difference(mine, np.zeros((3, STARTS)))
     assert rows["bc"]["difference"] == pytest.approx(expected.estimate)
     assert rows["bc"]["ci95"] == pytest.approx(expected.as_list())
     assert rows["bc"]["verdict"] == "better" and rows["bc"]["seeds"] == [3, 3]
+    # the same trained runs evaluated two ways are resampled together; random actions name the LMLS runs'
+    # checkpoints but are other runs
+    itself = paired_difference(mine, np.array([r["outcomes_end"] for r in plain[:3]]), same_runs=True)
+    assert rows["lmls"]["same_runs"] and rows["lmls"]["ci95"] == pytest.approx(itself.as_list())
+    assert not rows["random"]["same_runs"] and not rows["bc"]["same_runs"]
     assert [row["versus"] for row in compare_folders(CompareConfig(ours, theirs, versus=("bc",))).rows] == ["bc"]
 
     # within one folder a method is not compared with itself (the bench's own comparisons)
-    assert [row["versus"] for row in compare_runs(plain, plain)] == ["bc"]
+    assert [row["versus"] for row in compare_runs(plain, plain)] == ["bc", "random"]
 
     out, plot = tmp_path / "cmp.json", tmp_path / "cmp.png"
     main(["compare", str(ours), str(theirs), "--out", str(out), "--plot", str(plot)])
@@ -81,7 +90,7 @@ def test_two_folders_are_compared_paired_on_their_starts(tmp_path: Path, capsys)
     assert "Recipes differ" in printed and "stop_rule: 'val' / 'none'" in printed
     assert "| push | 100 | pretrain | LMLS | BC |" in printed
     record = json.loads(out.read_text())
-    assert record["command"] == f"lmls compare {ours} {theirs} --method lmls" and len(record["comparisons"]) == 2
+    assert record["command"] == f"lmls compare {ours} {theirs} --method lmls" and len(record["comparisons"]) == 3
 
 
 def test_folders_of_other_protocols_or_without_the_method_are_refused(tmp_path: Path) -> None:

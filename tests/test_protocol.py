@@ -243,6 +243,21 @@ def test_paired_difference_says_better_only_when_its_interval_excludes_zero() ->
         paired_difference(np.ones((3, 5)), np.zeros((3, 6)))
 
 
+def test_paired_difference_of_the_same_runs_resamples_them_once_for_both_sides() -> None:
+    rng = np.random.default_rng(1)
+    runs = rng.random((3, 50)) < np.array([[0.15], [0.5], [0.85]])  # three runs of very different skill
+    worse = runs.copy()
+    for row in worse:  # the same runs under a harder condition: each loses four of its successes
+        row[np.flatnonzero(row)[:4]] = False
+    joint = paired_difference(worse.astype(int), runs.astype(int), same_runs=True)
+    apart = paired_difference(worse.astype(int), runs.astype(int))
+    assert joint.estimate == apart.estimate == pytest.approx(-4 / 50)
+    assert joint.high < 0  # every draw of the runs and starts loses successes
+    assert apart.low < joint.low and apart.high > 0  # drawn apart, the runs' spread swamps the loss
+    with pytest.raises(ValueError, match="one row per run"):
+        paired_difference(np.ones((3, 5)), np.zeros((2, 5)), same_runs=True)
+
+
 def test_aggregates_report_per_seed_counts_and_comparisons_are_paired_by_start() -> None:
     def run(method: str, seed: int, outcomes: list[int]) -> dict:
         return {

@@ -96,6 +96,9 @@ def compare_runs(
     def outcomes(members: list[dict]) -> np.ndarray:
         return np.array([r["outcomes_end"] for r in sorted(members, key=lambda r: r["seed"])])
 
+    def checkpoints(members: list[dict]) -> list[str | None]:
+        return [r.get("checkpoint") for r in sorted(members, key=lambda r: r["seed"])]
+
     mine, other = grouped(ours), grouped(theirs)
     rows = []
     for key, methods in sorted(mine.items()):
@@ -109,7 +112,11 @@ def compare_runs(
             b = outcomes(members)
             if a.shape[1:] != b.shape[1:] or base_seeds != {r.get("eval_base_seed") for r in members}:
                 continue  # not the same starts
-            difference = paired_difference(a, b)
+            # a folder's runs evaluated again in another (another stop test) are the same trained runs on both
+            # sides; random actions name the LMLS run whose candidates they draw, so the method must match too
+            mine_ckpts = checkpoints(methods[reference])
+            same_runs = method == reference and None not in mine_ckpts and mine_ckpts == checkpoints(members)
+            difference = paired_difference(a, b, same_runs=same_runs)
             task, demos, representation = key
             rows.append(
                 {
@@ -123,6 +130,7 @@ def compare_runs(
                     "verdict": verdict(difference, min(len(a), len(b))),
                     "seeds": [int(a.shape[0]), int(b.shape[0])],
                     "starts": int(a.shape[1]),
+                    "same_runs": same_runs,
                 }
             )
     return rows
@@ -197,7 +205,8 @@ def comparison_table(comparison: Comparison) -> list[str]:
         lines += [f"Recipes differ ({ours} / {theirs}): {differing}.", ""]
     lines += [
         f"success_end of each {ours} run minus the {theirs} runs', on the same starts and goals; the 95% interval "
-        "resamples each side's seeds and, for both at once, the starts.",
+        "resamples each side's seeds and, for both at once, the starts; a row marked * compares the same trained "
+        "runs evaluated two ways, which are resampled together.",
         "",
         "| task | demos | trunk | method | minus | difference (points) | 95% CI | verdict | seeds |",
         "|---|---|---|---|---|---|---|---|---|",
@@ -209,7 +218,7 @@ def comparison_table(comparison: Comparison) -> list[str]:
         lines.append(
             f"| {row['task']} | {row['demos']} | {row['representation']} | {name} | {versus} | "
             f"{100 * row['difference']:+.0f} | {100 * low:+.0f} to {100 * high:+.0f} | {row['verdict']} | "
-            f"{row['seeds'][0]} / {row['seeds'][1]} |"
+            f"{row['seeds'][0]} / {row['seeds'][1]}{' *' if row.get('same_runs') else ''} |"
         )
     return lines
 

@@ -81,14 +81,18 @@ def verdict(difference: Interval, seeds: int) -> str:
     return "better" if difference.low > 0 else "worse" if difference.high < 0 else "not distinguishable"
 
 
-def paired_difference(a: np.ndarray, b: np.ndarray, seed: int = 0) -> Interval:
+def paired_difference(a: np.ndarray, b: np.ndarray, seed: int = 0, same_runs: bool = False) -> Interval:
     """Rate of A minus rate of B with a paired hierarchical bootstrap 95% interval.
 
     `a` (S_a, n) and `b` (S_b, n) hold 0/1 outcomes of each seed's run on the same n starts (column j is start j
-    for both). Each draw resamples A's seeds, B's seeds and, for both at once, the starts."""
+    for both). Each draw resamples A's seeds, B's seeds and, for both at once, the starts. `same_runs`: row i of
+    `a` and of `b` are the same trained run evaluated two ways (another stop test, another goal photo), so a
+    draw resamples the runs once for both, as it does the starts."""
     a, b = np.asarray(a, float), np.asarray(b, float)
     if a.ndim != 2 or b.ndim != 2 or a.shape[1] != b.shape[1] or a.shape[1] == 0 or not a.size or not b.size:
         raise ValueError(f"need (seeds, starts) outcomes on the same starts, got shapes {a.shape} and {b.shape}")
+    if same_runs and a.shape != b.shape:
+        raise ValueError(f"same_runs needs one row per run on both sides, got shapes {a.shape} and {b.shape}")
     rng = np.random.default_rng(seed)
     n = a.shape[1]
     estimate = float(a.mean() - b.mean())
@@ -97,7 +101,7 @@ def paired_difference(a: np.ndarray, b: np.ndarray, seed: int = 0) -> Interval:
         m = min(1000, BOOTSTRAP_DRAWS - i)
         starts = rng.integers(0, n, size=(m, n))
         seeds_a = rng.integers(0, a.shape[0], size=(m, a.shape[0]))
-        seeds_b = rng.integers(0, b.shape[0], size=(m, b.shape[0]))
+        seeds_b = seeds_a if same_runs else rng.integers(0, b.shape[0], size=(m, b.shape[0]))
         per_start_a = a[seeds_a].mean(axis=1)  # (m, n): the drawn seeds' mean outcome at each start
         per_start_b = b[seeds_b].mean(axis=1)
         rows = np.arange(m)[:, None]
