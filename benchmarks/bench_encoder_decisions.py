@@ -22,6 +22,7 @@ Writes --out (every number, the commands and the machine).
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import shlex
@@ -64,7 +65,8 @@ def decisions(checkpoint: Path, path: str, states: list[tuple]) -> dict[str, obj
     import torch
 
     from lmls.control.config import PlannerConfig
-    from lmls.control.lmls_planner import LMLSController, gripper_command
+    from lmls.control.gripper_rule import GripperRule
+    from lmls.control.lmls_planner import LMLSController
 
     controller = LMLSController.from_pretrained(checkpoint, PlannerConfig(encoder=path))
     candidates, grippers, embeddings, features, scores, ms = [], [], [], [], [], []
@@ -76,7 +78,8 @@ def decisions(checkpoint: Path, path: str, states: list[tuple]) -> dict[str, obj
             goal = controller.goal_embedding(goal_image)
             best, _ = controller.plan(embedding, goal)
             info: dict = {}
-            close = gripper_command(controller.model, feature, controller.config, info)
+            logits = functools.partial(controller.model.gripper_logits, feature)  # G's, also for a constant run
+            close = GripperRule().decide(logits, controller.config.gripper_threshold, info)
             candidates.append(best)
             grippers.append(bool(close))
             embeddings.append(embedding[0].numpy())

@@ -23,6 +23,8 @@ import shlex
 import time
 from pathlib import Path
 
+import numpy as np
+
 from bench_levers import lmls  # a sibling script: python puts its folder on the path
 from lmls.machine import describe
 
@@ -98,8 +100,10 @@ def main() -> None:
     for row in rows:
         interval = seed_interval(row["per_seed"], [row["episodes"]] * len(row["per_seed"]))
         row |= {"rate": interval.estimate, "ci95": interval.as_list()}
-    differences = [difference(rows, task, offset) for task in args.tasks for offset in args.offsets if offset > 0]
-    differences += [difference(rows, task, None) for task in args.tasks]
+    differences = []  # each offset and the independent goal against the 0 cm photo, where 0 cm was run
+    if 0 in args.offsets:
+        differences = [difference(rows, task, offset) for task in args.tasks for offset in args.offsets if offset]
+        differences += [difference(rows, task, None) for task in args.tasks]
     for row in differences:
         print(
             f"{row['task']}: {row['versus']} minus 0 cm, {row['starts']} starts: {100 * row['difference']:+.0f} "
@@ -126,8 +130,6 @@ def main() -> None:
 def difference(rows: list[dict], task: str, offset: float | None) -> dict:
     """The paired difference in success_end between the goal photo at `offset` cm (None: the independent
     demonstration's goal) and at 0 cm, for the same runs on the same starts (the first starts both ran)."""
-    import numpy as np
-
     from lmls.evaluation.statistics import paired_difference, verdict
 
     (zero,) = [r for r in rows if r["task"] == task and r["goal"] == "perturbed" and r["offset_cm"] == 0]

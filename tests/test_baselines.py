@@ -285,3 +285,47 @@ def test_baselines_run_closed_loop_on_collected_push_data(tmp_path: Path) -> Non
         info = json.loads((result.out / "eval_info.json").read_text())
         assert result.controller == method and info["controller"] == method
         assert info["records"][0]["steps"] == 3 and result.out.name == f"eval-push-{method}"
+
+
+def test_runs_whose_demonstrations_never_move_the_gripper_hold_it(tmp_path: Path) -> None:
+    """Door-open and dial-turn keep the gripper closed throughout: G sees one class, and near 0.5 its decision
+    would flip from image to image. The run records the state and every controller holds it."""
+    from lmls.control.gripper_rule import GripperRule
+    from lmls.control.lmls_planner import LMLSController
+    from lmls.training.config import LMLSConfig
+
+    closed = [sim_like_episode(14, k, reach_at=6, solved_at=11) for k in range(6)]
+    for episode in closed:
+        episode.gripper_labels = np.ones(14, np.int64)
+    root = write_dataset(tmp_path / "closed", closed)
+    images = [frame_pattern(k, 32, 32) for k in (3, 40, 77, 150, 333)]
+    runs = {
+        "bc": METHODS.get("bc").train(bc_config(root, tmp_path / "bc", epochs=1)),
+        "iql": train_iql(iql_config(root, tmp_path / "iql", steps=10)),
+        "lmls": METHODS.get("lmls").train(flat_config(LMLSConfig, **_settings(root, tmp_path / "lmls", epochs=1))),
+    }
+    for method, result in runs.items():
+        saved = json.loads((result.checkpoint / "config.json").read_text())
+        assert saved["gripper_constant"] == 1, method
+        controller = load_controller(result.checkpoint)
+        for image in images:
+            action = controller.act(image, images[-1])
+            assert action.gripper_close is True and action.info["gripper_probability"] == 1.0, method
+    assert isinstance(load_controller(runs["lmls"].checkpoint), LMLSController)
+
+    # with both states among the labels, G decides: its probability is its own, strictly between 0 and 1
+    mixed = METHODS.get("bc").train(bc_config(dataset_of_both(tmp_path), tmp_path / "bc-mixed", epochs=1))
+    assert json.loads((mixed.checkpoint / "config.json").read_text())["gripper_constant"] is None
+    probability = load_controller(mixed.checkpoint).act(images[0], images[-1]).info["gripper_probability"]
+    assert 0.0 < probability < 1.0
+    # a checkpoint from before lmls recorded the rule keeps G's decision; one without labels leaves the gripper
+    assert GripperRule.of({"gripper_trained": True}) == GripperRule(True, None)
+    untrained = GripperRule.of({"gripper_trained": False, "gripper_constant": None})
+    assert untrained.decide(lambda: torch.tensor([9.0]), 0.5, {}) is None
+    held_open: dict = {}
+    assert GripperRule(True, False).decide(lambda: torch.tensor([9.0]), 0.5, held_open) is False
+    assert held_open == {"gripper_probability": 0.0}
+
+
+def dataset_of_both(tmp_path: Path) -> Path:
+    return write_dataset(tmp_path / "both", [sim_like_episode(14, k, reach_at=6, solved_at=11) for k in range(6)])

@@ -22,6 +22,7 @@ import torch
 from lmls import geometry
 from lmls.control.config import PlannerConfig, PolicyConfig
 from lmls.control.controller import Action, check_images
+from lmls.control.gripper_rule import GripperRule
 from lmls.control.image_features import ImageFeatures, checkpoint_calibration
 
 __all__ = ["BCController", "IBCController", "IQLController"]
@@ -38,7 +39,7 @@ class _FeaturePolicy(ABC):
         step = execution.step_size
         self.step_size = step if step is not None else float(self.info["median_step_m"])
         self.image_shape = tuple(self.info["image_shape"])
-        self.gripper_trained = bool(saved.get("gripper_trained", True))
+        self.gripper = GripperRule.of(saved)
         self.device = device
         calibration = checkpoint_calibration(saved, execution.encoder)
         self.images = ImageFeatures(network.trunk, self.info, device, execution.encoder, calibration)
@@ -57,11 +58,9 @@ class _FeaturePolicy(ABC):
         features = self.images(image)
         chosen = self.decide(features, goal).astype(np.float64)
         motion = geometry.decode_action(chosen, self.encoding, step_size=self.step_size)
-        gripper, info = None, {}
-        if self.gripper_trained:
-            probability = float(torch.sigmoid(self.network.gripper_logits(features))[0])
-            gripper = probability > self.execution.gripper_threshold
-            info["gripper_probability"] = probability
+        info: dict = {}
+        threshold = self.execution.gripper_threshold
+        gripper = self.gripper.decide(lambda: self.network.gripper_logits(features), threshold, info)
         return Action(motion=motion, gripper_close=gripper, done=False, info=info)
 
 

@@ -21,21 +21,14 @@ import torch
 from lmls import geometry
 from lmls.control.config import PlannerConfig
 from lmls.control.controller import Action, check_images
+from lmls.control.gripper_rule import GripperRule
 from lmls.control.image_features import ImageFeatures, checkpoint_calibration
 from lmls.control.stop_test import StopTest
 from lmls.errors import ConfigError
 from lmls.models.checkpoint import load_checkpoint
 from lmls.models.lmls_model import LMLSModel
 
-__all__ = ["LMLSController", "gripper_command"]
-
-
-@torch.no_grad()
-def gripper_command(model: LMLSModel, features: torch.Tensor, config: PlannerConfig, info: dict) -> bool:
-    """Close the gripper when G(i_t) > the threshold; records G's probability in `info`."""
-    probability = float(torch.sigmoid(model.gripper_logits(features))[0])
-    info["gripper_probability"] = probability
-    return probability > config.gripper_threshold
+__all__ = ["LMLSController"]
 
 
 class LMLSController:
@@ -47,7 +40,7 @@ class LMLSController:
         candidates: torch.Tensor,
         model_info: dict,
         config: PlannerConfig,
-        gripper_trained: bool = True,
+        gripper: GripperRule | None = None,
         calibration: torch.Tensor | None = None,
     ) -> None:
         self.model = model.eval()
@@ -68,7 +61,8 @@ class LMLSController:
         self.candidates = candidates.to(self.device)
         self.step_size = config.step_size if config.step_size is not None else float(model_info["median_step_m"])
         self.image_shape = tuple(model_info["image_shape"])
-        self.gripper_trained = gripper_trained
+        self.gripper = gripper or GripperRule()
+        """How the gripper is decided: by G, unless the checkpoint holds a constant (`GripperRule.of`)."""
         with torch.no_grad():
             self._candidate_features = model.dynamics.action_features(self.candidates)  # (N, hidden)
         self._rng = torch.Generator(device="cpu").manual_seed(config.candidate_seed)
@@ -94,8 +88,8 @@ class LMLSController:
         """The controller of a checkpoint folder (or a run folder's checkpoints/last)."""
         model, candidates, saved = load_checkpoint(Path(path), device)
         config = config or PlannerConfig()
-        trained = bool(saved.get("gripper_trained", True))
-        return cls(model, candidates, saved["model"], config, trained, checkpoint_calibration(saved, config.encoder))
+        calibration = checkpoint_calibration(saved, config.encoder)
+        return cls(model, candidates, saved["model"], config, GripperRule.of(saved), calibration)
 
     def reset(self, seed: int | None = None) -> None:
         self.images.reset()
@@ -155,5 +149,5 @@ class LMLSController:
         info = {"distance": distance, "predicted_distance": predicted, "candidate": best}
         if self.report_candidates:  # every candidate's one-step predicted distance, for a view of the choice
             info["candidate_distances"] = self.scores(embedding, goal).cpu().numpy()
-        gripper = gripper_command(self.model, features, self.config, info) if self.gripper_trained else None
+        gripper = self.gripper.decide(lambda: self.model.gripper_logits(features), self.config.gripper_threshold, info)
         return Action(motion=motion, gripper_close=gripper, done=done, info=info)

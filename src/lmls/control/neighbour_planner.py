@@ -22,8 +22,8 @@ import torch
 from lmls import geometry
 from lmls.control.config import PlannerConfig
 from lmls.control.controller import Action, check_images
+from lmls.control.gripper_rule import GripperRule
 from lmls.control.image_features import ImageFeatures, checkpoint_calibration, training_run
-from lmls.control.lmls_planner import gripper_command
 from lmls.control.stop_test import StopTest
 from lmls.errors import ConfigError
 from lmls.models.checkpoint import load_checkpoint
@@ -101,7 +101,7 @@ class NeighbourController:
         memory: TransitionMemory,
         model_info: dict,
         config: PlannerConfig,
-        gripper_trained: bool = True,
+        gripper: GripperRule | None = None,
         calibration: torch.Tensor | None = None,
     ) -> None:
         self.model = model.eval()
@@ -112,7 +112,8 @@ class NeighbourController:
         self.device = next(model.parameters()).device
         self.step_size = config.step_size if config.step_size is not None else float(model_info["median_step_m"])
         self.image_shape = tuple(model_info["image_shape"])
-        self.gripper_trained = gripper_trained
+        self.gripper = gripper or GripperRule()
+        """How the gripper is decided: by G, unless the checkpoint holds a constant (`GripperRule.of`)."""
         self.images = ImageFeatures(model.trunk, model_info, self.device, config.encoder, calibration)
 
     @classmethod
@@ -123,8 +124,8 @@ class NeighbourController:
         model, _, saved = load_checkpoint(Path(path), device)
         memory = transition_memory(model, saved, torch.device(device))
         config = config or PlannerConfig()
-        trained = bool(saved.get("gripper_trained", True))
-        return cls(model, memory, saved["model"], config, trained, checkpoint_calibration(saved, config.encoder))
+        calibration = checkpoint_calibration(saved, config.encoder)
+        return cls(model, memory, saved["model"], config, GripperRule.of(saved), calibration)
 
     def reset(self, seed: int | None = None) -> None:
         self.images.reset()
@@ -151,5 +152,5 @@ class NeighbourController:
         motion = geometry.decode_action(chosen, self.encoding, step_size=self.step_size)
         done = self._stop.update(distance)
         info = {"distance": distance, "predicted_distance": predicted, "candidate": row}
-        gripper = gripper_command(self.model, features, self.config, info) if self.gripper_trained else None
+        gripper = self.gripper.decide(lambda: self.model.gripper_logits(features), self.config.gripper_threshold, info)
         return Action(motion=motion, gripper_close=gripper, done=done, info=info)

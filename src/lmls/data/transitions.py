@@ -17,7 +17,7 @@ from lmls.data.config import GoalMode
 from lmls.data.dataset import EpisodeDataset
 from lmls.errors import DatasetError
 
-__all__ = ["TransitionIndex", "labelled_frames", "split_episodes"]
+__all__ = ["TransitionIndex", "constant_label", "labelled_frames", "split_episodes"]
 
 
 def split_episodes(num_episodes: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -68,6 +68,14 @@ class TransitionIndex:
         position = last if mode is GoalMode.LAST else rng.integers(self.goal_first[rows], last + 1)
         base = np.array([self.episode_base[int(e)] for e in self.episode[rows]])
         return base + position * self.stride
+
+
+def constant_label(labels: np.ndarray) -> int | None:
+    """The label every one of `labels` (0 open, 1 closed) has, or None when they differ or there are none."""
+    labels = np.asarray(labels)
+    if not len(labels) or not (labels == labels[0]).all():
+        return None
+    return int(labels[0])
 
 
 def labelled_frames(

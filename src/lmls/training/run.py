@@ -34,7 +34,7 @@ from lmls import geometry
 from lmls.atomic import write_text
 from lmls.config_io import config_record, config_to_dict
 from lmls.data.dataset import EpisodeDataset
-from lmls.data.transitions import TransitionIndex, labelled_frames, split_episodes
+from lmls.data.transitions import TransitionIndex, constant_label, labelled_frames, split_episodes
 from lmls.data.trunk_features import TrunkFeatures
 from lmls.errors import ConfigError
 from lmls.models.checkpoint import last_checkpoint, load_weights
@@ -151,6 +151,11 @@ class TrainingRun:
         self.gripper_frames, self.gripper_labels = labelled_frames(
             self.ds, self.train_episodes, run.gripper_frames, run.seed
         )
+        self.gripper_constant = constant_label(self.gripper_labels)
+        """The gripper state every labelled training frame has (1 closed), or None; controllers then hold it."""
+        if self.gripper_constant is not None:
+            state = "closed" if self.gripper_constant else "open"
+            log.info("every labelled training frame has the gripper %s: the controllers hold it %s", state, state)
         self.val_gripper = (
             labelled_frames(self.ds, self.val_episodes, 512, run.seed)
             if len(self.val_episodes)
@@ -302,6 +307,7 @@ class TrainingRun:
             "model": self.model_info,
             "epoch": epoch + 1,
             "gripper_trained": bool(len(self.gripper_frames)),
+            "gripper_constant": self.gripper_constant,
             "metrics": {**metrics, **(run_metrics or {})},
             "best": self.best,
             "dataset_frames": self.ds.num_frames,

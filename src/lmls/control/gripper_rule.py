@@ -1,0 +1,48 @@
+"""How a controller decides the gripper: G against its threshold, or the one state the demonstrations held.
+
+A run whose labelled training frames all carry one label (a door opened, a dial turned or a puck pushed with
+the gripper closed throughout) gives G nothing to separate. Trained on one class, a classifier learns the
+prior only as far as its steps take it; near 0.5 its decision flips from image to image, and on a wrist
+camera each flip changes the image the next decision sees. Such a run's checkpoint records the label as
+`gripper_constant` (`lmls.data.transitions.constant_label`), and its controllers hold that state instead of
+asking G. Checkpoints written before
+lmls recorded it keep G's decision.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+
+__all__ = ["GripperRule"]
+
+
+@dataclass(frozen=True)
+class GripperRule:
+    """A checkpoint's gripper decision: none (no labelled frames), a constant, or G's probability."""
+
+    trained: bool = True
+    """Whether the run had gripper-labelled frames (False: the controller leaves the gripper to its caller)."""
+    constant: bool | None = None
+    """The state every labelled training frame had (True closed), held throughout; None: G decides."""
+
+    @classmethod
+    def of(cls, saved: dict) -> GripperRule:
+        """The rule of a checkpoint's saved config."""
+        constant = saved.get("gripper_constant")
+        return cls(bool(saved.get("gripper_trained", True)), None if constant is None else bool(constant))
+
+    def decide(self, logits: Callable[[], torch.Tensor], threshold: float, info: dict) -> bool | None:
+        """Close (True), open (False) or None; `logits()` gives G's (1,) logit and is called only when G decides.
+        Records G's probability (1 or 0 for a constant) in `info` as `gripper_probability`."""
+        if not self.trained:
+            return None
+        if self.constant is not None:
+            info["gripper_probability"] = float(self.constant)
+            return self.constant
+        with torch.no_grad():
+            probability = float(torch.sigmoid(logits())[0])
+        info["gripper_probability"] = probability
+        return probability > threshold
