@@ -1,12 +1,11 @@
 """How a controller decides the gripper: G against its threshold, or the one state the demonstrations held.
 
-A run whose labelled training frames all carry one label (a door opened, a dial turned or a puck pushed with
-the gripper closed throughout) gives G nothing to separate. Trained on one class, a classifier learns the
-prior only as far as its steps take it; near 0.5 its decision flips from image to image, and on a wrist
-camera each flip changes the image the next decision sees. Such a run's checkpoint records the label as
-`gripper_constant` (`lmls.data.transitions.constant_label`), and its controllers hold that state instead of
-asking G. Checkpoints written before
-lmls recorded it keep G's decision.
+A run whose labelled training frames all carry one label (a door opened or a dial turned with the gripper
+closed throughout) gives G nothing to separate. Trained on one class, a classifier learns the prior only as
+far as its steps take it; near 0.5 its decision flips from image to image, and on a wrist camera each flip
+changes the image the next decision sees. Such a run's checkpoint records the label as `gripper_constant`
+(`lmls.data.transitions.constant_label`), and its controllers hold that state instead of asking G.
+Checkpoints written before lmls recorded it keep G's decision.
 """
 
 from __future__ import annotations
