@@ -318,6 +318,14 @@ def test_runs_whose_demonstrations_never_move_the_gripper_hold_it(tmp_path: Path
     assert json.loads((mixed.checkpoint / "config.json").read_text())["gripper_constant"] is None
     probability = load_controller(mixed.checkpoint).act(images[0], images[-1]).info["gripper_probability"]
     assert 0.0 < probability < 1.0
+    # the state is read from every labelled training frame, not from G's subset of them
+    rare = [sim_like_episode(14, k, reach_at=6, solved_at=11) for k in range(6)]
+    for episode in rare:
+        episode.gripper_labels = np.ones(14, np.int64)
+        episode.gripper_labels[0] = 0  # one open frame per episode
+    sampled = bc_config(write_dataset(tmp_path / "rare", rare), tmp_path / "bc-rare", epochs=1, gripper_frames=1)
+    result = METHODS.get("bc").train(sampled)
+    assert json.loads((result.checkpoint / "config.json").read_text())["gripper_constant"] is None
     # a checkpoint from before lmls recorded the rule keeps G's decision; one without labels leaves the gripper
     assert GripperRule.of({"gripper_trained": True}) == GripperRule(True, None)
     untrained = GripperRule.of({"gripper_trained": False, "gripper_constant": None})

@@ -151,8 +151,9 @@ class TrainingRun:
         self.gripper_frames, self.gripper_labels = labelled_frames(
             self.ds, self.train_episodes, run.gripper_frames, run.seed
         )
-        self.gripper_constant = constant_label(self.gripper_labels)
-        """The gripper state every labelled training frame has (1 closed), or None; controllers then hold it."""
+        self.gripper_constant = constant_label(labelled_frames(self.ds, self.train_episodes, None, run.seed)[1])
+        """The gripper state every labelled training frame has (1 closed), or None; controllers then hold it.
+        Read from all of them: G's `gripper_frames` may be a subset that misses the rarer state."""
         if self.gripper_constant is not None:
             state = "closed" if self.gripper_constant else "open"
             log.info("every labelled training frame has the gripper %s: the controllers hold it %s", state, state)
