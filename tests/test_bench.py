@@ -30,6 +30,7 @@ from lmls.evaluation.bench_report import differing_inputs, paper_rate, write_rep
 from lmls.evaluation.cell_stages import digest, sim_task
 from lmls.evaluation.suites import SUITES, Cell
 from lmls.file_lock import locked
+from lmls.models.checkpoint import checkpoint_digest
 from lmls.models.config import TrunkWeights
 
 
@@ -58,6 +59,7 @@ def test_smoke_suite_runs_every_method_on_the_same_starts_then_resumes(tmp_path:
         assert 0 <= run["success_end"] <= 2 and 0 <= run["success_any"] <= 2 and len(run["outcomes_end"]) == 2
         assert run["eval_goal"] == "independent" and run["goal_camera_offset_cm"] >= 0
         info = json.loads((Path(run["eval_dir"]) / "eval_info.json").read_text())
+        assert info["checkpoint_digest"] == checkpoint_digest(Path(run["checkpoint"]))  # the weights it ran
         assert [r["seed"] for r in info["records"]] == [r["seed"] for r in first_records(runs)]  # identical starts
         assert info["controller"] == {"lmls-nodyn": "lmls", "distance-only": "neighbours"}.get(
             run["method"], run["method"]
@@ -598,12 +600,12 @@ def test_a_resumed_run_reports_the_epoch_it_went_on_from(tmp_path: Path, monkeyp
     def killed(self, train_config) -> None:
         out = train_config.run.out
         (out / "checkpoints" / "last").mkdir(parents=True)
-        (out / "checkpoints" / "last" / "config.json").write_text(json.dumps({"epoch": 2}))
+        (out / "checkpoints" / "last" / "config.json").write_text(json.dumps({"epoch": 2, "gripper_constant": None}))
         raise RuntimeError("killed after its second epoch")
 
     def rest(self, train_config) -> None:
         last = train_config.run.out / "checkpoints" / "last" / "config.json"
-        last.write_text(json.dumps({"epoch": train_config.optim.epochs}))
+        last.write_text(json.dumps({"epoch": train_config.optim.epochs, "gripper_constant": None}))
 
     def never(self, train_config) -> None:
         raise AssertionError("a finished run is trained again")
@@ -621,6 +623,71 @@ def test_a_resumed_run_reports_the_epoch_it_went_on_from(tmp_path: Path, monkeyp
     assert reached == 2 and json.loads((checkpoint / "config.json").read_text())["epoch"] == 5
     monkeypatch.setattr(Method, "train", never)
     assert cell_stages.train(config, cell, dataset) == (checkpoint, 5)  # reused whole: nothing left to train
+
+
+def test_a_finished_run_from_before_the_gripper_rule_is_trained_again(tmp_path: Path, monkeypatch) -> None:
+    trained = []
+
+    def train(self, train_config) -> None:
+        trained.append(train_config.run.out)
+        (train_config.run.out / "checkpoints" / "last").mkdir(parents=True)
+        record = {"epoch": train_config.optim.epochs, "gripper_trained": True, "gripper_constant": 1}
+        (train_config.run.out / "checkpoints" / "last" / "config.json").write_text(json.dumps(record))
+
+    from lmls.methods import Method
+
+    monkeypatch.setattr(cell_stages, "trunk", lambda config, cell: (TrunkWeights.RANDOM, None))
+    monkeypatch.setattr(Method, "train", train)
+    config = resolve(BenchConfig("scaling", work=tmp_path / "work", bc_epochs=5, progress=False))
+    cell, dataset = Cell("bc", "door-open", 50, "random", 0), tmp_path / "door-open-50"
+    checkpoint, _ = cell_stages.train(config, cell, dataset)
+    old = {"epoch": 5, "gripper_trained": True}  # finished, written before runs recorded gripper_constant
+    (checkpoint / "config.json").write_text(json.dumps(old))
+    (checkpoint / "stale").write_text("")
+    assert cell_stages.train(config, cell, dataset) == (checkpoint, 0) and len(trained) == 2
+    assert json.loads((checkpoint / "config.json").read_text())["gripper_constant"] == 1
+    assert not (checkpoint / "stale").exists()  # trained from scratch, not on top of the old folder
+    assert cell_stages.train(config, cell, dataset) == (checkpoint, 5) and len(trained) == 2  # now kept
+    untrained = {"epoch": 5, "gripper_trained": False}  # no labelled frames: no gripper to decide, kept
+    (checkpoint / "config.json").write_text(json.dumps(untrained))
+    assert cell_stages.train(config, cell, dataset) == (checkpoint, 5) and len(trained) == 2
+
+
+def test_an_evaluation_of_a_checkpoint_written_again_is_run_again(tmp_path: Path, monkeypatch) -> None:
+    import os
+
+    from lmls.evaluation import stages
+    from lmls.evaluation.config import EvalConfig
+
+    runs = []
+
+    def evaluate(config: EvalConfig) -> None:
+        runs.append(checkpoint_digest(config.checkpoint))
+        config.out.mkdir(parents=True)
+        info = {"config": config_to_dict(config), "checkpoint_digest": checkpoint_digest(config.checkpoint)}
+        (config.out / "eval_info.json").write_text(json.dumps(info, default=str))
+
+    monkeypatch.setattr("lmls.evaluation.rollout.evaluate", evaluate)
+    checkpoint = tmp_path / "run" / "checkpoints" / "epoch-0005"
+    checkpoint.mkdir(parents=True)
+    (checkpoint / "config.json").write_text(json.dumps({"model": {}, "method": "bc"}))
+    (checkpoint / "model.safetensors").write_bytes(b"weights")
+    config = EvalConfig(checkpoint=checkpoint, task="push", episodes=2, out=tmp_path / "eval", progress=False)
+    stages.evaluate_stage(config)
+    stages.evaluate_stage(config)
+    assert len(runs) == 1  # the same checkpoint: kept
+    (checkpoint / "model.safetensors").write_bytes(b"other weights")  # trained again at the same path
+    stages.evaluate_stage(config)
+    assert len(runs) == 2 and runs[0] != runs[1]
+    # an evaluation that predates the digest is kept unless the checkpoint is newer than it
+    saved = config.out / "eval_info.json"
+    saved.write_text(json.dumps({"config": json.loads(saved.read_text())["config"]}))
+    os.utime(checkpoint / "config.json", (saved.stat().st_mtime - 60,) * 2)
+    stages.evaluate_stage(config)
+    assert len(runs) == 2
+    os.utime(checkpoint / "config.json", (saved.stat().st_mtime + 60,) * 2)
+    stages.evaluate_stage(config)
+    assert len(runs) == 3
 
 
 def test_every_suite_method_is_one_registry_entry_that_trains_or_evaluates_a_trained_one() -> None:

@@ -376,7 +376,7 @@ def _run_job(k: int) -> dict[str, object]:
 
 def evaluate(config: EvalConfig) -> EvalResult:
     """Runs `lmls eval`: writes config.out (default <run>/eval-<task>-<controller>) whole, or nothing."""
-    from lmls.models.checkpoint import load_checkpoint_config
+    from lmls.models.checkpoint import checkpoint_digest, load_checkpoint_config
 
     checkpoint = Path(config.checkpoint)
     if config.rerun is not None:
@@ -393,6 +393,7 @@ def evaluate(config: EvalConfig) -> EvalResult:
     out.parent.mkdir(parents=True, exist_ok=True)
     with written_whole(out) as staged:  # a failed or interrupted evaluation leaves no folder (or the old one)
         summary = _run_episodes(config, camera, staged, mismatch, out)
+        summary["checkpoint_digest"] = checkpoint_digest(checkpoint)  # which weights these episodes ran
         if config.held_out:
             from lmls.evaluation.held_out import held_out_report
 

@@ -5,8 +5,10 @@ given and skips its work when the folder already holds it:
 
 - collect: a dataset collected with the same settings (its meta/lmls_config.json says so) is kept;
 - pretrain: a folder with its trunk.safetensors is kept;
-- train: a run whose newest checkpoint reached the config's epochs is kept, an unfinished one resumes;
-- evaluate: a folder whose eval_info.json was made with the same settings is kept.
+- train: a run whose newest checkpoint reached the config's epochs is kept, an unfinished one resumes (one
+  written before runs recorded `gripper_constant` is trained again);
+- evaluate: a folder whose eval_info.json was made with the same settings, of the checkpoint that is at its
+  path now (`checkpoint_digest`), is kept.
 
 So an interrupted experiment repeats only what is missing. Each stage holds a lock beside its folder
 (`.NAME.lock`) while it checks and makes it, so processes sharing a stage (the jobs of `lmls bench --launcher
@@ -93,12 +95,25 @@ def train_stage(config: Any) -> tuple[Path, int]:
     out = config.run.folder(config.method)
     with stage_lock(out):
         last = last_checkpoint(out) / "config.json"
+        if last.is_file() and _predates_gripper_rule(json.loads(last.read_text())):
+            log.warning(
+                "%s: trained before lmls recorded whether its demonstrations hold the gripper in one state "
+                "(gripper_constant); training it again",
+                out,
+            )
+            shutil.rmtree(out)
         reached = int(json.loads(last.read_text())["epoch"]) if last.is_file() else 0
         epochs = config.optim.epochs if hasattr(config, "optim") else config.epochs  # IQL: epochs of steps_per_epoch
         if reached < epochs:
             METHODS.get(config.method).train(config)
     best = out / "checkpoints" / "best"
     return (best if (best / "config.json").is_file() else last_checkpoint(out)), reached
+
+
+def _predates_gripper_rule(saved: dict) -> bool:
+    """Whether a checkpoint's config was written before runs recorded `gripper_constant`: its controllers would
+    let G decide a gripper that a run trained today holds (`lmls.control.gripper_rule`)."""
+    return bool(saved.get("gripper_trained", True)) and "gripper_constant" not in saved
 
 
 def evaluate_stage(config: EvalConfig, rerun_if: Callable[[dict], bool] | None = None) -> dict:
@@ -116,9 +131,25 @@ def evaluate_stage(config: EvalConfig, rerun_if: Callable[[dict], bool] | None =
     if saved.is_file():
         have = json.loads(saved.read_text()).get("config", {})
         defaults = config_to_dict(EvalConfig(checkpoint=config.checkpoint))
-        stale = rerun_if is not None and rerun_if(json.loads(saved.read_text()))
+        info = json.loads(saved.read_text())
+        stale = rerun_if is not None and rerun_if(info)
+        checkpoint = Path(config.checkpoint)
+        if _checkpoint_changed(info, saved, checkpoint):
+            log.warning("%s: its checkpoint %s was written again since; evaluating again", config.out, checkpoint)
+            stale = True
         if stale or differing_settings(have, config_to_dict(config), defaults, ("progress", "workers", "out")):
             shutil.rmtree(config.out)
     if not saved.is_file():
         evaluate(config)
     return json.loads(saved.read_text()) | {"eval_dir": str(config.out)}
+
+
+def _checkpoint_changed(info: dict, saved: Path, checkpoint: Path) -> bool:
+    """Whether the checkpoint an evaluation ran is no longer the file at its path: its recorded
+    `checkpoint_digest` differs, or, for evaluations that predate the digest, the checkpoint's config.json is
+    newer than the evaluation's eval_info.json."""
+    from lmls.models.checkpoint import checkpoint_digest, resolve_checkpoint
+
+    if "checkpoint_digest" in info:
+        return info["checkpoint_digest"] != checkpoint_digest(checkpoint)
+    return (resolve_checkpoint(checkpoint) / "config.json").stat().st_mtime > saved.stat().st_mtime

@@ -10,6 +10,7 @@ Nothing is unpickled.
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 from typing import Any
@@ -23,6 +24,7 @@ from lmls.models.weights import read_safetensors
 
 __all__ = [
     "CANDIDATES_KEY",
+    "checkpoint_digest",
     "last_checkpoint",
     "load_candidates",
     "load_checkpoint",
@@ -59,6 +61,19 @@ def resolve_checkpoint(path: Path) -> Path:
         f"{path}: no checkpoint here (expected model.safetensors and config.json, or a run folder "
         "with checkpoints/last)"
     )
+
+
+def checkpoint_digest(path: Path) -> str:
+    """A checkpoint's identity: the SHA-1 of its config.json and model.safetensors (16 hex digits). Two
+    checkpoints with one digest are the same file pair wherever they lie; a run trained again at the same path
+    gets another (its config records the epoch's metrics and what it learned)."""
+    folder = resolve_checkpoint(path)
+    digest = hashlib.sha1()
+    for name in ("config.json", "model.safetensors"):
+        with (folder / name).open("rb") as handle:
+            while block := handle.read(1 << 22):
+                digest.update(block)
+    return digest.hexdigest()[:16]
 
 
 def load_checkpoint_config(path: Path) -> dict:
