@@ -358,9 +358,19 @@ def run_record(run: Path) -> dict[str, Any]:
     return {"checkpoints": checkpoints, "metrics": metrics}
 
 
-EVAL_DROPPED = ("command", "lmls_version", "created", "argv", "config_type", "config", "seconds", "video_paths")
-"""eval_info.json's entries left out: the config record (time, argv, paths, the echoed settings), wall time and
-the videos' paths."""
+EVAL_DROPPED = (
+    "command",
+    "lmls_version",
+    "created",
+    "argv",
+    "config_type",
+    "config",
+    "seconds",
+    "video_paths",
+    "checkpoint_digest",
+)
+"""eval_info.json's entries left out: the config record (time, argv, paths, the echoed settings), wall time, the
+videos' paths and the checkpoint files' digest (their config.json holds the run's times and paths)."""
 EVAL_TIMES = ("eval_s", "eval_ep_s")
 """The wall times in eval_info.json's LeRobot-shaped `aggregated`, left out too."""
 
