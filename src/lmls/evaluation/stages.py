@@ -129,9 +129,9 @@ def evaluate_stage(config: EvalConfig, rerun_if: Callable[[dict], bool] | None =
     config = dataclasses.replace(config, controller=config.controller or checkpoint_method(config.checkpoint))
     saved = config.out / "eval_info.json"
     if saved.is_file():
-        have = json.loads(saved.read_text()).get("config", {})
-        defaults = config_to_dict(EvalConfig(checkpoint=config.checkpoint))
         info = json.loads(saved.read_text())
+        have = info.get("config", {})
+        defaults = config_to_dict(EvalConfig(checkpoint=config.checkpoint))
         stale = rerun_if is not None and rerun_if(info)
         checkpoint = Path(config.checkpoint)
         if _checkpoint_changed(info, saved, checkpoint):
