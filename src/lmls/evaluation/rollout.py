@@ -391,9 +391,10 @@ def evaluate(config: EvalConfig) -> EvalResult:
     if mismatch:
         log.warning("%s", mismatch)
     out.parent.mkdir(parents=True, exist_ok=True)
+    digest = checkpoint_digest(checkpoint)  # read before the episodes: the weights they run
     with written_whole(out) as staged:  # a failed or interrupted evaluation leaves no folder (or the old one)
         summary = _run_episodes(config, camera, staged, mismatch, out)
-        summary["checkpoint_digest"] = checkpoint_digest(checkpoint)  # which weights these episodes ran
+        summary["checkpoint_digest"] = digest
         if config.held_out:
             from lmls.evaluation.held_out import held_out_report
 
