@@ -10,6 +10,7 @@ seed and epochs) into --work. Every run at every weight is then evaluated with `
 Per cell the JSON holds each run's success_end and success_any, the success_end of the stop test `lmls stop-rule`
 chooses on that same evaluation (optimistic: chosen and counted on the same episodes), each run's held-out
 diagnostics (`lmls eval --held-out`: F rolled out along held-out demonstrations), the commands and the machine.
+Rows at a horizon > 1 are also paired against horizon 1 at the same weight (the same runs, starts and goals).
 Folders already in --work are reused, so an interrupted run resumes.
 """
 
@@ -121,6 +122,13 @@ def main() -> None:
                 a, b = np.array(cell["outcomes"][key]), np.array(reference["outcomes"][key])
                 difference = paired_difference(a, b)
                 row[f"paired_{key}"] = {"difference": difference.estimate, "ci95": difference.as_list()}
+        one_step = cells.get((weight, 1, "sum"))
+        if one_step is not None and horizon > 1:  # the same runs planned one step ahead, on the same starts
+            row["paired_against_horizon"] = 1
+            for key in ("success_end", "success_any"):
+                a, b = np.array(cell["outcomes"][key]), np.array(one_step["outcomes"][key])
+                difference = paired_difference(a, b, same_runs=True)
+                row[f"paired_horizon_{key}"] = {"difference": difference.estimate, "ci95": difference.as_list()}
         rows.append(row | {"runs": cell["runs"]})
     args.out.parent.mkdir(parents=True, exist_ok=True)
     result = {
