@@ -1,22 +1,25 @@
-"""LMLS's dynamics-loss weight and the planner's horizon, on the val starts.
+"""LMLS's dynamics-loss weight, checkpoint and planner horizon, on the val starts.
 
     python benchmarks/bench_dynamics_weight.py runs/bench/runs/pick-place-100-128px-tilt15-lmls-s{0,1,2}-* \
         --task pick-place --weights 1 128 --horizons 1 3 --out results/dynamics_weight.json
 
 Each RUN is an LMLS training run (a bench run folder). For every lambda_F in --weights other than the run's own,
 the run is trained again from its own config.json with only `loss.dynamics_weight` changed (same data, trunk,
-seed and epochs) into --work. Every run at every weight is then evaluated with `lmls eval` at every horizon in
---horizons (horizon > 1 with each --horizon-costs), on the val starts with independent goals, without a stop.
+seed and epochs) into --work. Every run at every weight is then evaluated with `lmls eval` from each of its
+--checkpoints at every horizon in --horizons (horizon > 1 with each --horizon-costs), on the val starts with
+independent goals, without a stop.
 Per cell the JSON holds each run's success_end and success_any, the success_end of the stop test `lmls stop-rule`
 chooses on that same evaluation (optimistic: chosen and counted on the same episodes), each run's held-out
 diagnostics (`lmls eval --held-out`: F rolled out along held-out demonstrations), the commands and the machine.
-Rows at a horizon > 1 are also paired against horizon 1 at the same weight (the same runs, starts and goals).
+Each row is paired (the same starts and goals) against the first weight, the first checkpoint and, at a horizon
+> 1, horizon 1, all else equal; another checkpoint or horizon is the same trained run, another weight is not.
 Folders already in --work are reused, so an interrupted run resumes.
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import shlex
@@ -60,6 +63,9 @@ def main() -> None:
     parser.add_argument("--weights", nargs="+", type=float, default=[1.0, 128.0], help="lambda_F values")
     parser.add_argument("--horizons", nargs="+", type=int, default=[1, 3], help="planner horizons, steps")
     parser.add_argument("--horizon-costs", nargs="+", default=["sum"], help="sum and/or final, for horizon > 1")
+    parser.add_argument(
+        "--checkpoints", nargs="+", default=["best"], help="checkpoints evaluated: best (lowest val InfoNCE), last, ..."
+    )
     parser.add_argument("--task", required=True, help="the simulated task the runs are evaluated on (lmls eval --task)")
     parser.add_argument("--episodes", type=int, default=50)
     parser.add_argument("--max-steps", type=int, default=150)
@@ -78,57 +84,63 @@ def main() -> None:
     for run in args.runs:
         for weight in args.weights:
             trained = retrained(run, weight, args.work)
-            checkpoint = trained / "checkpoints" / "best"
-            row = held_out_report(checkpoint)
+            row = held_out_report(trained / "checkpoints" / args.checkpoints[0])
             diagnostics.append({"run": str(run), "dynamics_weight": weight, "rollout": row["rollout"],
                                 "demo_rank_mean": row["demo_rank_mean"]})  # fmt: skip
-            for horizon in args.horizons:
-                for cost in args.horizon_costs if horizon > 1 else ["sum"]:
-                    name = f"{run.name}-dyn{weight:g}-h{horizon}" + (f"-{cost}" if horizon > 1 else "")
-                    out = args.work / "evals" / name
-                    evaluate = [str(checkpoint), "--task", args.task, "--split", "val", "--goal", "independent"]
-                    evaluate += ["--episodes", str(args.episodes), "--max-steps", str(args.max_steps)]
-                    evaluate += ["--horizon", str(horizon), "--horizon-cost", cost, "--workers", str(args.workers)]
-                    evaluate += ["--videos", "0", "--out", str(out), "--no-progress"]
-                    if not (out / "eval_info.json").is_file():
-                        lmls(["eval", *evaluate], args.work / "logs" / f"{run.name}.log")
-                    info = json.loads((out / "eval_info.json").read_text())
-                    sweep = run_stop_rule(StopRuleConfig(evaluations=[out]))
-                    cell = cells.setdefault((weight, horizon, cost), {"runs": []})
-                    records = info["records"]
-                    cell.setdefault("outcomes", {"success_end": [], "success_any": []})
-                    for key in ("success_end", "success_any"):
-                        cell["outcomes"][key].append([int(r[key]) for r in records])
-                    cell["runs"].append({
-                        "run": str(trained), "eval_dir": str(out), "command": "lmls " + shlex.join(info["argv"]),
-                        "success_end": info["successes"], "success_any": info["successes_any"],
-                        "stop_chosen": sweep.chosen.options(),
-                        "success_end_with_stop": int(sweep.successes[sweep.best][0]),
-                    })  # fmt: skip
-                    print(
-                        f"{name}: {info['successes']}/{info['episodes']} end, {info['successes_any']} any", flush=True
-                    )
+            for kept, horizon, cost in itertools.product(args.checkpoints, args.horizons, args.horizon_costs):
+                if horizon == 1 and cost != args.horizon_costs[0]:
+                    continue  # one step has no horizon cost
+                cost = cost if horizon > 1 else "sum"
+                checkpoint = trained / "checkpoints" / kept
+                name = f"{run.name}-dyn{weight:g}-h{horizon}" + (f"-{cost}" if horizon > 1 else "")
+                name += "" if kept == "best" else f"-{kept}"
+                out = args.work / "evals" / name
+                evaluate = [str(checkpoint), "--task", args.task, "--split", "val", "--goal", "independent"]
+                evaluate += ["--episodes", str(args.episodes), "--max-steps", str(args.max_steps)]
+                evaluate += ["--horizon", str(horizon), "--horizon-cost", cost, "--workers", str(args.workers)]
+                evaluate += ["--videos", "0", "--out", str(out), "--no-progress"]
+                if not (out / "eval_info.json").is_file():
+                    lmls(["eval", *evaluate], args.work / "logs" / f"{run.name}.log")
+                info = json.loads((out / "eval_info.json").read_text())
+                sweep = run_stop_rule(StopRuleConfig(evaluations=[out]))
+                cell = cells.setdefault((weight, kept, horizon, cost), {"runs": []})
+                records = info["records"]
+                cell.setdefault("outcomes", {"success_end": [], "success_any": []})
+                for key in ("success_end", "success_any"):
+                    cell["outcomes"][key].append([int(r[key]) for r in records])
+                cell["runs"].append({
+                    "run": str(trained), "eval_dir": str(out), "command": "lmls " + shlex.join(info["argv"]),
+                    "success_end": info["successes"], "success_any": info["successes_any"],
+                    "stop_chosen": sweep.chosen.options(),
+                    "success_end_with_stop": int(sweep.successes[sweep.best][0]),
+                })  # fmt: skip
+                print(f"{name}: {info['successes']}/{info['episodes']} end, {info['successes_any']} any", flush=True)
+
+    def paired(row: dict, cell: dict, reference: dict | None, axis: str, against: object, same_runs: bool) -> None:
+        """Adds `cell` minus `reference` (the same val starts and goals) to `row`, named by `axis`."""
+        if reference is None or reference is cell:
+            return
+        row[f"paired_against_{axis}"] = against
+        for key in ("success_end", "success_any"):
+            a, b = np.array(cell["outcomes"][key]), np.array(reference["outcomes"][key])
+            difference = paired_difference(a, b, same_runs=same_runs)
+            row[f"paired_{axis}_{key}"] = {"difference": difference.estimate, "ci95": difference.as_list()}
+
     rows = []
-    for (weight, horizon, cost), cell in cells.items():
-        row = {"dynamics_weight": weight, "horizon": horizon, "horizon_cost": cost, "episodes": args.episodes}
+    for (weight, kept, horizon, cost), cell in cells.items():
+        row = {"dynamics_weight": weight, "checkpoint": kept, "horizon": horizon, "horizon_cost": cost}
+        row["episodes"] = args.episodes
         for key in ("success_end", "success_any", "success_end_with_stop"):
             counts = [r[key] for r in cell["runs"]]
             interval = seed_interval(counts, [args.episodes] * len(counts))
             row[key] = {"per_seed": counts, "rate": interval.estimate, "ci95": interval.as_list()}
-        reference = cells.get((args.weights[0], horizon, cost))
-        if reference is not None and weight != args.weights[0]:  # paired: the same val starts and goals
-            row["paired_against_dynamics_weight"] = args.weights[0]
-            for key in ("success_end", "success_any"):
-                a, b = np.array(cell["outcomes"][key]), np.array(reference["outcomes"][key])
-                difference = paired_difference(a, b)
-                row[f"paired_{key}"] = {"difference": difference.estimate, "ci95": difference.as_list()}
-        one_step = cells.get((weight, 1, "sum"))
-        if one_step is not None and horizon > 1:  # the same runs planned one step ahead, on the same starts
-            row["paired_against_horizon"] = 1
-            for key in ("success_end", "success_any"):
-                a, b = np.array(cell["outcomes"][key]), np.array(one_step["outcomes"][key])
-                difference = paired_difference(a, b, same_runs=True)
-                row[f"paired_horizon_{key}"] = {"difference": difference.estimate, "ci95": difference.as_list()}
+        # another weight is another trained run; another checkpoint or horizon is the same run evaluated again
+        first = args.weights[0]
+        paired(row, cell, cells.get((first, kept, horizon, cost)), "dynamics_weight", first, same_runs=False)
+        paired(row, cell, cells.get((weight, args.checkpoints[0], horizon, cost)), "checkpoint",
+               args.checkpoints[0], same_runs=True)  # fmt: skip
+        if horizon > 1:
+            paired(row, cell, cells.get((weight, kept, 1, "sum")), "horizon", 1, same_runs=True)
         rows.append(row | {"runs": cell["runs"]})
     args.out.parent.mkdir(parents=True, exist_ok=True)
     result = {
