@@ -81,16 +81,14 @@ def main() -> None:
     started = time.perf_counter()
     cells: dict[tuple, dict] = {}
     diagnostics = []
+    plans = [(h, cost) for h in args.horizons for cost in (args.horizon_costs if h > 1 else ["sum"])]
     for run in args.runs:
         for weight in args.weights:
             trained = retrained(run, weight, args.work)
             row = held_out_report(trained / "checkpoints" / args.checkpoints[0])
             diagnostics.append({"run": str(run), "dynamics_weight": weight, "rollout": row["rollout"],
                                 "demo_rank_mean": row["demo_rank_mean"]})  # fmt: skip
-            for kept, horizon, cost in itertools.product(args.checkpoints, args.horizons, args.horizon_costs):
-                if horizon == 1 and cost != args.horizon_costs[0]:
-                    continue  # one step has no horizon cost
-                cost = cost if horizon > 1 else "sum"
+            for kept, (horizon, cost) in itertools.product(args.checkpoints, plans):
                 checkpoint = trained / "checkpoints" / kept
                 name = f"{run.name}-dyn{weight:g}-h{horizon}" + (f"-{cost}" if horizon > 1 else "")
                 name += "" if kept == "best" else f"-{kept}"
