@@ -85,9 +85,9 @@ def main() -> None:
     for run in args.runs:
         for weight in args.weights:
             trained = retrained(run, weight, args.work)
-            row = held_out_report(trained / "checkpoints" / args.checkpoints[0])
-            diagnostics.append({"run": str(run), "dynamics_weight": weight, "rollout": row["rollout"],
-                                "demo_rank_mean": row["demo_rank_mean"]})  # fmt: skip
+            report = held_out_report(trained / "checkpoints" / args.checkpoints[0])
+            diagnostics.append({"run": str(run), "dynamics_weight": weight, "rollout": report["rollout"],
+                                "demo_rank_mean": report["demo_rank_mean"]})  # fmt: skip
             for kept, (horizon, cost) in itertools.product(args.checkpoints, plans):
                 checkpoint = trained / "checkpoints" / kept
                 name = f"{run.name}-dyn{weight:g}-h{horizon}" + (f"-{cost}" if horizon > 1 else "")
