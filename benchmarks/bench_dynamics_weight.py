@@ -1,18 +1,22 @@
-"""LMLS's dynamics-loss weight, checkpoint and planner horizon, on the val starts.
+"""LMLS's training settings, checkpoint and planner horizon, on the val starts.
 
     python benchmarks/bench_dynamics_weight.py runs/bench/runs/pick-place-100-128px-tilt15-lmls-s{0,1,2}-* \
         --task pick-place --weights 1 128 --horizons 1 3 --out results/dynamics_weight.json
+    python benchmarks/bench_dynamics_weight.py runs/bench/runs/pick-place-100-128px-tilt15-lmls-s{0,1,2}-* \
+        --task pick-place --weights 1 --variants goal=last epochs=100 --out results/goal-pick-place.json
 
 Each RUN is an LMLS training run (a bench run folder). For every lambda_F in --weights other than the run's own,
-the run is trained again from its own config.json with only `loss.dynamics_weight` changed (same data, trunk,
-seed and epochs) into --work. Every run at every weight is then evaluated with `lmls eval` from each of its
---checkpoints at every horizon in --horizons (horizon > 1 with each --horizon-costs), on the val starts with
-independent goals, without a stop.
+and for every --variants entry (training options as the CLI's flags name them, `name:key=value,key=value`;
+the name defaults to the settings), the run is trained again from its own config.json with only those options
+changed (same data, trunk, seed and epochs unless named) into --work. Every run in every variant is then
+evaluated with `lmls eval` from each of its --checkpoints at every horizon in --horizons (horizon > 1 with each
+--horizon-costs), on the val starts with independent goals, without a stop.
 Per cell the JSON holds each run's success_end and success_any, the success_end of the stop test `lmls stop-rule`
 chooses on that same evaluation (optimistic: chosen and counted on the same episodes), each run's held-out
 diagnostics (`lmls eval --held-out`: F rolled out along held-out demonstrations), the commands and the machine.
 Each row is paired (the same starts and goals) against the first weight, the first checkpoint and, at a horizon
-> 1, horizon 1, all else equal; another checkpoint or horizon is the same trained run, another weight is not.
+> 1, horizon 1, all else equal; another checkpoint or horizon is the same trained run, another weight or variant
+is not.
 Folders already in --work are reused, so an interrupted run resumes.
 """
 
@@ -32,15 +36,29 @@ from bench_levers import lmls  # a sibling script: python puts its folder on the
 from lmls.machine import describe
 
 
-def retrained(run: Path, weight: float, work: Path) -> Path:
-    """`run` trained again with lambda_F = `weight` (the run itself where that is its own weight)."""
+def variant(text: str) -> tuple[str, dict]:
+    """(name, {option: value}) of a --variants entry `name:key=value,key=value` (values as JSON, else strings)."""
+    name, _, settings = text.partition(":") if ":" in text.split("=")[0] else ("", "", text)
+    options = {}
+    for setting in settings.split(","):
+        key, equals, value = setting.partition("=")
+        if not equals or not key:
+            raise SystemExit(f"--variants {text!r}: each setting is key=value (a training option's flag name)")
+        try:
+            options[key.replace("-", "_")] = json.loads(value)
+        except json.JSONDecodeError:
+            options[key.replace("-", "_")] = value
+    return name or "-".join(f"{k}-{v}" for k, v in options.items()), options
+
+
+def retrained(run: Path, name: str, options: dict, work: Path) -> Path:
+    """`run` trained again with `options` changed, as `work/<run>-<name>` (the run itself where its config
+    already has every one of them)."""
     from lmls.config_io import flat_config
     from lmls.evaluation.stages import train_stage
     from lmls.training.config import LMLSConfig
 
     saved = json.loads((run / "config.json").read_text())["config"]
-    if float(saved["loss"]["dynamics_weight"]) == weight:
-        return run
     values: dict = {}
 
     def leaves(tree: dict) -> None:  # flat_config takes the leaf names the CLI's flags use
@@ -51,16 +69,21 @@ def retrained(run: Path, weight: float, work: Path) -> Path:
                 values[key] = value
 
     leaves(saved)
-    out = work / f"{run.name}-dyn{weight:g}"
-    config = flat_config(LMLSConfig, **(values | {"dynamics_weight": weight, "out": str(out)}))
-    train_stage(config)
+    if all(values.get(key) == value for key, value in options.items()):
+        return run
+    out = work / f"{run.name}-{name}"
+    train_stage(flat_config(LMLSConfig, **(values | options | {"out": str(out)})))
     return out
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("runs", nargs="+", type=Path, help="LMLS run folders (one per training seed)")
-    parser.add_argument("--weights", nargs="+", type=float, default=[1.0, 128.0], help="lambda_F values")
+    parser.add_argument("--weights", nargs="+", type=float, default=[1.0], help="lambda_F values")
+    parser.add_argument(
+        "--variants", nargs="*", type=variant, default=[],
+        help="runs trained again with other options: [name:]key=value[,key=value] (e.g. goal=last, epochs=100)",
+    )  # fmt: skip
     parser.add_argument("--horizons", nargs="+", type=int, default=[1, 3], help="planner horizons, steps")
     parser.add_argument("--horizon-costs", nargs="+", default=["sum"], help="sum and/or final, for horizon > 1")
     parser.add_argument(
@@ -82,15 +105,17 @@ def main() -> None:
     cells: dict[tuple, dict] = {}
     diagnostics = []
     plans = [(h, cost) for h in args.horizons for cost in (args.horizon_costs if h > 1 else ["sum"])]
+    # the weights are variants named as the first results files named them (dyn1, dyn128), so their folders resume
+    variants = [(f"dyn{w:g}", {"dynamics_weight": w}) for w in args.weights] + args.variants
     for run in args.runs:
-        for weight in args.weights:
-            trained = retrained(run, weight, args.work)
+        for label, options in variants:
+            trained = retrained(run, label, options, args.work)
             report = held_out_report(trained / "checkpoints" / args.checkpoints[0])
-            diagnostics.append({"run": str(run), "dynamics_weight": weight, "rollout": report["rollout"],
+            diagnostics.append({"run": str(run), "variant": label, "options": options, "rollout": report["rollout"],
                                 "demo_rank_mean": report["demo_rank_mean"]})  # fmt: skip
             for kept, (horizon, cost) in itertools.product(args.checkpoints, plans):
                 checkpoint = trained / "checkpoints" / kept
-                name = f"{run.name}-dyn{weight:g}-h{horizon}" + (f"-{cost}" if horizon > 1 else "")
+                name = f"{run.name}-{label}-h{horizon}" + (f"-{cost}" if horizon > 1 else "")
                 name += "" if kept == "best" else f"-{kept}"
                 out = args.work / "evals" / name
                 evaluate = [str(checkpoint), "--task", args.task, "--split", "val", "--goal", "independent"]
@@ -101,7 +126,7 @@ def main() -> None:
                     lmls(["eval", *evaluate], args.work / "logs" / f"{run.name}.log")
                 info = json.loads((out / "eval_info.json").read_text())
                 sweep = run_stop_rule(StopRuleConfig(evaluations=[out]))
-                cell = cells.setdefault((weight, kept, horizon, cost), {"runs": []})
+                cell = cells.setdefault((label, kept, horizon, cost), {"runs": [], "options": options})
                 records = info["records"]
                 cell.setdefault("outcomes", {"success_end": [], "success_any": []})
                 for key in ("success_end", "success_any"):
@@ -125,24 +150,25 @@ def main() -> None:
             row[f"paired_{axis}_{key}"] = {"difference": difference.estimate, "ci95": difference.as_list()}
 
     rows = []
-    for (weight, kept, horizon, cost), cell in cells.items():
-        row = {"dynamics_weight": weight, "checkpoint": kept, "horizon": horizon, "horizon_cost": cost}
+    for (label, kept, horizon, cost), cell in cells.items():
+        row = {"variant": label, "options": cell["options"], "checkpoint": kept, "horizon": horizon}
+        row["horizon_cost"] = cost
         row["episodes"] = args.episodes
         for key in ("success_end", "success_any", "success_end_with_stop"):
             counts = [r[key] for r in cell["runs"]]
             interval = seed_interval(counts, [args.episodes] * len(counts))
             row[key] = {"per_seed": counts, "rate": interval.estimate, "ci95": interval.as_list()}
-        # another weight is another trained run; another checkpoint or horizon is the same run evaluated again
-        first = args.weights[0]
-        paired(row, cell, cells.get((first, kept, horizon, cost)), "dynamics_weight", first, same_runs=False)
-        paired(row, cell, cells.get((weight, args.checkpoints[0], horizon, cost)), "checkpoint",
+        # another variant is another trained run; another checkpoint or horizon is the same run evaluated again
+        first = variants[0][0]
+        paired(row, cell, cells.get((first, kept, horizon, cost)), "variant", first, same_runs=False)
+        paired(row, cell, cells.get((label, args.checkpoints[0], horizon, cost)), "checkpoint",
                args.checkpoints[0], same_runs=True)  # fmt: skip
         if horizon > 1:
-            paired(row, cell, cells.get((weight, kept, 1, "sum")), "horizon", 1, same_runs=True)
+            paired(row, cell, cells.get((label, kept, 1, "sum")), "horizon", 1, same_runs=True)
         rows.append(row | {"runs": cell["runs"]})
     args.out.parent.mkdir(parents=True, exist_ok=True)
     result = {
-        "benchmark": "dynamics_weight",
+        "benchmark": "dynamics_weight",  # the script's first row kind; rows name their variant
         "split": "val",
         "goal": "independent",
         "success_rule": "success_end",

@@ -13,7 +13,7 @@ import torch.nn.functional as F
 from lmls.data.config import GoalMode
 from lmls.data.dataset import EpisodeDataset
 from lmls.data.transitions import TransitionIndex, split_episodes
-from lmls.errors import DatasetError
+from lmls.errors import ConfigError, DatasetError
 from lmls.models.dynamics import Dynamics
 from lmls.training.config import LossConfig, NegativeMode, SamplerConfig
 from lmls.training.losses import lmls_loss
@@ -87,6 +87,26 @@ def test_pool_mode_labels_the_nearest_pool_action(dataset_root: Path) -> None:
     for action, label in zip(batch.actions, batch.pool_labels, strict=True):
         distances = np.linalg.norm(sampler.pool - action, axis=1)
         assert distances[label] == distances.min()
+
+
+def test_episode_negatives_come_from_the_samples_own_episode(dataset_root: Path) -> None:
+    index = TransitionIndex(EpisodeDataset(dataset_root), np.arange(3), "translation")
+    plain = TransitionSampler(index, SamplerConfig(negatives=6), GoalMode.LATER, 8, seed=2)
+    hard = TransitionSampler(index, SamplerConfig(negatives=6, episode_negatives=4), GoalMode.LATER, 8, seed=2)
+    a, b = plain.next_batch(), hard.next_batch()
+    np.testing.assert_array_equal(a.frames, b.frames)
+    np.testing.assert_array_equal(a.negatives[:, 4:], b.negatives[:, 4:])  # drawn before the episode's share
+    assert not np.array_equal(a.negatives[:, :4], b.negatives[:, :4])
+    for _ in range(2 * plain.batches_per_epoch):  # every row, over epochs
+        b = hard.next_batch()
+        rows = np.searchsorted(index.frame, b.frames)
+        for row, negatives in zip(rows, b.negatives[:, :4], strict=True):
+            own = index.actions[index.episode == index.episode[row]]
+            assert all((np.abs(own - n).max(1) == 0).any() for n in negatives)
+    with pytest.raises(ConfigError, match="episode_negatives"):
+        SamplerConfig(negatives=4, episode_negatives=5)
+    with pytest.raises(ConfigError, match="per-sample"):
+        SamplerConfig(negatives=8, episode_negatives=2, shared_negatives=True)
 
 
 def test_one_frame_episodes_cannot_be_trained_on(dataset_root: Path) -> None:

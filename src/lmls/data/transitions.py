@@ -62,6 +62,11 @@ class TransitionIndex:
     def __len__(self) -> int:
         return len(self.frame)
 
+    def episode_rows(self, rows: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:
+        """(len(rows), count) random transitions (rows of this index) of each of `rows`' own episode."""
+        first = rows - (self.goal_first[rows] - 1)  # an episode's transitions are consecutive rows
+        return first[:, None] + rng.integers(0, self.goal_last[rows][:, None], size=(len(rows), count))
+
     def goal_frames(self, rows: np.ndarray, mode: GoalMode, rng: np.random.Generator) -> np.ndarray:
         """Global frame indices of the goals of transitions `rows`."""
         last = self.goal_last[rows]

@@ -173,10 +173,19 @@ class SamplerConfig:
     """Where negatives come from: dataset (paper) or pool (authors' code)."""
     shared_negatives: bool = False
     """Dataset mode: one draw of M negatives for the whole batch (F's action share is computed M times, not B x M)."""
+    episode_negatives: int = 0
+    """Dataset mode: how many of each sample's M negatives are actions of its own episode (hard
+    negatives: what the demonstrator did elsewhere in the same scene); the rest come from the whole
+    dataset (paper: 0)."""
 
     def __post_init__(self) -> None:
         self.negative_mode = NegativeMode(self.negative_mode)
         _at_least_one(self, "negatives")
+        if not 0 <= self.episode_negatives <= self.negatives:
+            count = self.episode_negatives
+            raise ConfigError(f"episode_negatives must be in 0..negatives ({self.negatives}), got {count}")
+        if self.episode_negatives and (self.shared_negatives or self.negative_mode is NegativeMode.POOL):
+            raise ConfigError("episode_negatives needs per-sample dataset negatives (not shared_negatives, not pool)")
 
 
 @dataclass

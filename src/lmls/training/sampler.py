@@ -4,6 +4,9 @@
   for every sample; the positive is the true action at logit 0.
   negatives `pool` (the authors' code): one fixed pool of P training actions; the
   positive is the pool member nearest the true action, all others are negatives.
+  `episode_negatives` K replaces K of each sample's M dataset negatives with actions of
+  its own episode. The validation batch keeps dataset negatives, so the validation loss
+  (and the best checkpoint) is measured the same way whatever K.
 
 `TransitionSampler` has `state_dict`/`load_state_dict`, so an interrupted run
 resumes mid-epoch with the very batches it would have drawn.
@@ -90,6 +93,9 @@ class TransitionSampler:
         if self.pool is None:
             shape = (self.config.negatives,) if self.config.shared_negatives else (len(rows), self.config.negatives)
             negatives = self.index.actions[self.rng.integers(0, len(self.index), size=shape)]
+            if self.config.episode_negatives:  # drawn only when asked, so other runs keep their batches
+                own = self.index.episode_rows(rows, self.config.episode_negatives, self.rng)
+                negatives[:, : self.config.episode_negatives] = self.index.actions[own]
         else:
             labels = self.pool_labels(actions)
         return Batch(
