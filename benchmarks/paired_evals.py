@@ -1,0 +1,74 @@
+"""The paired difference between two sets of `lmls eval` folders evaluated on the same starts and goals.
+
+    python benchmarks/paired_evals.py runs/bench/evals/pick-place-100-lmls-pretrain-s{0,1,2}-* \
+        --versus runs/horizon/evals/pick-place-100-128px-tilt15-lmls-s{0,1,2}-*-dyn1-h1 \
+        --label "human-like minus scripted-expert demonstrations" --out results/mixed/pick-place-val/versus-expert.json
+
+Each side is one evaluation per training run (seed order). Both sides must hold the same episodes' seeds (the
+same starts and goal images), which the script checks. `--same-runs` says both sides are the same trained runs
+evaluated two ways (then the runs are resampled once for both); otherwise each side's runs are resampled
+separately (lmls.evaluation.statistics.paired_difference). The JSON holds each side's per-run counts, the
+difference with its 95% interval for success_end and success_any, the folders and the machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from lmls.evaluation.statistics import paired_difference
+from lmls.machine import describe
+
+
+def outcomes(folders: list[Path], key: str) -> tuple[np.ndarray, list[list[int]]]:
+    """(runs x episodes) 0/1 outcomes under `key`, and each run's episode seeds."""
+    infos = [json.loads((folder / "eval_info.json").read_text()) for folder in folders]
+    return (
+        np.array([[int(r[key]) for r in info["records"]] for info in infos]),
+        [[int(r["seed"]) for r in info["records"]] for info in infos],
+    )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("evals", nargs="+", type=Path, help="lmls eval folders of the method compared")
+    parser.add_argument("--versus", nargs="+", type=Path, required=True, help="lmls eval folders compared against")
+    parser.add_argument("--same-runs", action="store_true", help="both sides are the same trained runs")
+    parser.add_argument("--label", default="", help="what the difference is, for the JSON")
+    parser.add_argument("--out", type=Path, required=True)
+    args = parser.parse_args()
+    result: dict = {
+        "benchmark": "paired_evals",
+        "label": args.label,
+        "machine": describe(),
+        "same_runs": args.same_runs,
+        "evals": [str(p) for p in args.evals],
+        "versus": [str(p) for p in args.versus],
+    }
+    for key in ("success_end", "success_any"):
+        ours, our_seeds = outcomes(args.evals, key)
+        theirs, their_seeds = outcomes(args.versus, key)
+        if any(seeds != our_seeds[0] for seeds in our_seeds + their_seeds):
+            raise SystemExit("the evaluations do not share their episodes' seeds: not the same starts")
+        difference = paired_difference(ours, theirs, same_runs=args.same_runs)
+        result[key] = {
+            "per_run": ours.sum(1).tolist(),
+            "versus_per_run": theirs.sum(1).tolist(),
+            "episodes": ours.shape[1],
+            "difference": difference.estimate,
+            "ci95": difference.as_list(),
+        }
+        print(
+            f"{key}: {result[key]['per_run']} against {result[key]['versus_per_run']} of {ours.shape[1]}, "
+            f"{100 * difference.estimate:+.0f} points ({100 * difference.low:+.0f} to {100 * difference.high:+.0f})"
+        )
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2) + "\n")
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
