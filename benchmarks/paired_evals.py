@@ -23,13 +23,14 @@ from lmls.evaluation.statistics import paired_difference
 from lmls.machine import describe
 
 
-def outcomes(folders: list[Path], key: str) -> tuple[np.ndarray, list[list[int]]]:
-    """(runs x episodes) 0/1 outcomes under `key`, and each run's episode seeds."""
-    infos = [json.loads((folder / "eval_info.json").read_text()) for folder in folders]
-    return (
-        np.array([[int(r[key]) for r in info["records"]] for info in infos]),
-        [[int(r["seed"]) for r in info["records"]] for info in infos],
-    )
+def records(folders: list[Path]) -> list[list[dict]]:
+    """Each folder's per-episode records (its eval_info.json)."""
+    return [json.loads((folder / "eval_info.json").read_text())["records"] for folder in folders]
+
+
+def outcomes(runs: list[list[dict]], key: str) -> np.ndarray:
+    """(runs x episodes) 0/1 outcomes under `key`."""
+    return np.array([[int(r[key]) for r in run] for run in runs])
 
 
 def main() -> None:
@@ -48,11 +49,12 @@ def main() -> None:
         "evals": [str(p) for p in args.evals],
         "versus": [str(p) for p in args.versus],
     }
+    ours_runs, their_runs = records(args.evals), records(args.versus)
+    seeds = [[int(r["seed"]) for r in run] for run in ours_runs + their_runs]
+    if any(run != seeds[0] for run in seeds):
+        raise SystemExit("the evaluations do not share their episodes' seeds: not the same starts")
     for key in ("success_end", "success_any"):
-        ours, our_seeds = outcomes(args.evals, key)
-        theirs, their_seeds = outcomes(args.versus, key)
-        if any(seeds != our_seeds[0] for seeds in our_seeds + their_seeds):
-            raise SystemExit("the evaluations do not share their episodes' seeds: not the same starts")
+        ours, theirs = outcomes(ours_runs, key), outcomes(their_runs, key)
         difference = paired_difference(ours, theirs, same_runs=args.same_runs)
         result[key] = {
             "per_run": ours.sum(1).tolist(),
