@@ -642,8 +642,33 @@ def test_eval_oracle_distance_runs_and_is_recorded(checkpoint: Path, tmp_path: P
     evaluate(dataclasses.replace(config, out=tmp_path / "oracle", trace=True))
     info = json.loads((tmp_path / "oracle" / "eval_info.json").read_text())
     assert info["oracle_distance"] == 4 and info["records"][0]["steps"] == 3
-    with pytest.raises(ConfigError, match="oracle_distance must be >= 0"):
+    with pytest.raises(ConfigError, match="oracle_distance and true_dynamics must be >= 0"):
         EvalConfig(checkpoint=checkpoint, oracle_distance=-1)
+
+
+def test_eval_true_dynamics_scores_reached_images_and_records_how_f_ranks_them(
+    checkpoint: Path, tmp_path: Path
+) -> None:
+    controller = LMLSController.from_pretrained(checkpoint)
+    rng = np.random.default_rng(1)
+    images, goal = rng.integers(0, 255, (3, 32, 32, 3), dtype=np.uint8), rng.integers(0, 255, (32, 32, 3), np.uint8)
+    one_by_one = [float(-(controller.encode(image)[0][0] @ controller.goal_embedding(goal)[0])) for image in images]
+    np.testing.assert_allclose(controller.image_distances(images, goal), one_by_one, atol=1e-5)  # batched = single
+    embedding, _ = controller.encode(images[0])
+    predicted = controller.predicted_distances(images[0], goal)
+    np.testing.assert_allclose(predicted, controller.scores(embedding, controller.goal_embedding(goal)).numpy())
+    config = EvalConfig(checkpoint=checkpoint, episodes=2, max_steps=3, videos=0, progress=False, true_dynamics=4)
+    evaluate(dataclasses.replace(config, out=tmp_path / "true"))
+    info = json.loads((tmp_path / "true" / "eval_info.json").read_text())
+    assert info["true_dynamics"] == 4 and info["oracle_distance"] == 0
+    rows = [row for r in info["records"] for row in r["true_dynamics"]]
+    assert len(rows) == sum(r["steps"] for r in info["records"]) == 6
+    overall = info["true_dynamics_fit"]["overall"]
+    assert overall["steps"] == 6 and overall["regret"] >= 0.0 and 0.0 <= overall["picks_best"] <= 1.0
+    assert all(row[1] is None or -1.0 <= row[1] <= 1.0 for row in rows)
+    assert sum(v["steps"] for k, v in info["true_dynamics_fit"].items() if k != "overall") == 6
+    with pytest.raises(ConfigError, match="use one"):
+        EvalConfig(checkpoint=checkpoint, oracle_distance=4, true_dynamics=4)
 
 
 def test_eval_held_out_reports_the_runs_held_out_demonstrations(checkpoint: Path, tmp_path: Path, capsys) -> None:

@@ -1,4 +1,5 @@
-"""Diagnostics of lmls eval: --agreement (the scripted expert's motion and gripper, by phase) and --oracle-distance."""
+"""Diagnostics of lmls eval: --agreement (the scripted expert's motion and gripper, by phase), --oracle-distance
+and --true-dynamics."""
 
 from __future__ import annotations
 
@@ -120,3 +121,65 @@ def test_the_oracle_needs_an_lmls_checkpoints_candidates() -> None:
         task.reset(0)
         with pytest.raises(ConfigError, match="needs a Meta-World task and an LMLS checkpoint"):
             oracle_motion(task, object(), False, 4, np.random.default_rng(0), lambda m: None)
+
+
+class SeesPixels(Candidates):
+    """What --true-dynamics needs of a controller too: d of images (here the mean pixel difference from the goal)
+    and F's predicted distances of every candidate (here set by the test)."""
+
+    def __init__(self, predicted: np.ndarray) -> None:
+        super().__init__()
+        self.predicted = predicted
+
+    def image_distances(self, images: np.ndarray, goal_image: np.ndarray) -> np.ndarray:
+        return np.abs(images.astype(float) - goal_image.astype(float)).mean(axis=(1, 2, 3))
+
+    def predicted_distances(self, image: np.ndarray, goal_image: np.ndarray) -> np.ndarray:
+        return self.predicted
+
+
+def test_true_dynamics_executes_the_candidate_whose_reached_image_is_closest_and_rates_f() -> None:
+    from lmls.evaluation.executors import EXECUTORS
+    from lmls.evaluation.oracle import true_dynamics_motion
+
+    servo = EXECUTORS.get("servo")
+    with SimTask("pick-place", SimCameraConfig(image_size=32)) as task:
+        step = task.reset(episode_seed(1000, 3))
+        goal = np.full_like(step.image, 255)  # a white goal: d favours whichever view is brightest
+
+        def run(motion: np.ndarray) -> tuple:
+            return servo(task, motion, False, 8, 0.002)
+
+        before = task.snapshot()
+        probe = SeesPixels(np.zeros(4))
+        true = []
+        for k in range(4):  # d of each candidate's reached image, found independently of the oracle
+            task.restore(before)
+            true.append(probe.image_distances(run(probe.candidate_motion(k))[0].image[None], goal)[0])
+        task.restore(before)
+        true = np.array(true)
+        assert len(set(true.round(9))) == 4  # the candidates reach different views
+        results = {}
+        for name, predicted in (("right", true.copy()), ("reversed", -true)):
+            controller = SeesPixels(predicted)
+            results[name] = true_dynamics_motion(task, controller, step.image, goal, 4, np.random.default_rng(0), run)
+            task.restore(before)
+    for motion, distance, _ in results.values():  # whatever F predicts, the image reached decides
+        assert distance == pytest.approx(true.min()) and np.array_equal(motion, probe.candidate_motion(true.argmin()))
+    right, reversed_ = results["right"][2], results["reversed"][2]
+    assert right.rank_correlation == pytest.approx(1.0) and right.regret == 0.0 and right.picks_best
+    assert reversed_.rank_correlation == pytest.approx(-1.0) and not reversed_.picks_best
+    assert reversed_.regret == pytest.approx(true.max() - true.min())
+
+
+def test_true_dynamics_summary_counts_every_step_by_phase() -> None:
+    from lmls.evaluation.oracle import FitOfF, fit_record, summarise_fits
+
+    episodes = [
+        [fit_record("approach", FitOfF(0.5, 0.1, False)), fit_record("approach", FitOfF(float("nan"), 0.0, True))],
+        [fit_record("carry or turn", FitOfF(-0.5, 0.3, False))],
+    ]
+    summary = summarise_fits(episodes)
+    assert summary["overall"]["steps"] == 3 and summary["overall"]["rank_correlation"] == pytest.approx(0.0)
+    assert summary["approach"] == {"steps": 2, "rank_correlation": 0.5, "regret": 0.05, "picks_best": 0.5}
+    assert summary["carry or turn"]["regret"] == pytest.approx(0.3)

@@ -387,9 +387,9 @@ def eval_record(out: Path) -> dict[str, Any]:
 # --- comparison ------------------------------------------------------------------------------------------------
 
 
-NEWER_THAN_FIXTURE = frozenset({"sum_reward", "max_reward", "reward", "per_episode", "aggregated"})
-"""Keys lmls writes that the fixture's machine has not recorded yet (the episodes' Meta-World rewards and the
-LeRobot-shaped summary of them): where the fixture lacks them they are not compared, and regenerating the fixture
+NEWER_THAN_FIXTURE = frozenset({"sum_reward", "max_reward", "reward", "per_episode", "aggregated", "true_dynamics"})
+"""Keys lmls writes that the fixture's machine has not recorded yet (the episodes' Meta-World rewards, the
+LeRobot-shaped summary of them, the --true-dynamics setting): where the fixture lacks them they are not compared, and regenerating the fixture
 on its machine records them. Values computed on another machine cannot be added by hand: they would differ from
 that machine's in the last bits, which its bit-exact check compares."""
 

@@ -57,7 +57,8 @@ def checkpoint_calibration(saved: dict, encoder: str) -> torch.Tensor | None:
 
 
 class ImageFeatures:
-    """features(image) -> (1, F) trunk features; goal(image) the same, computed once per distinct goal."""
+    """features(image) -> (1, F) trunk features (`batch` for several); goal(image) the same, computed once per
+    distinct goal."""
 
     def __init__(
         self,
@@ -76,7 +77,12 @@ class ImageFeatures:
 
     @torch.no_grad()
     def __call__(self, image: np.ndarray) -> torch.Tensor:
-        x = center_view(torch.from_numpy(image)[None], self.view).to(self.device)
+        return self.batch(image[None])
+
+    @torch.no_grad()
+    def batch(self, images: np.ndarray) -> torch.Tensor:
+        """(B, F) trunk features of a batch of images (B, H, W, 3)."""
+        x = center_view(torch.from_numpy(np.ascontiguousarray(images)), self.view).to(self.device)
         return self.trunk(x)
 
     def goal(self, goal_image: np.ndarray) -> torch.Tensor:

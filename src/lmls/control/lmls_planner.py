@@ -132,6 +132,19 @@ class LMLSController:
         best = int(torch.argmin(total if self.config.horizon_cost == "sum" else final))
         return int(choices[best, 0]), float(final[best])
 
+    @torch.no_grad()
+    def predicted_distances(self, image: np.ndarray, goal_image: np.ndarray) -> np.ndarray:
+        """C_g(F(i_t, a)) of every candidate from one image: (N,), the scores the one-step plan minimises."""
+        embedding, _ = self.encode(image)
+        return self.scores(embedding, self.goal_embedding(goal_image)).cpu().numpy()
+
+    @torch.no_grad()
+    def image_distances(self, images: np.ndarray, goal_image: np.ndarray) -> np.ndarray:
+        """d(i, i_g) = -cos(i, i_g) of each of a batch of images (B, H, W, 3): (B,), the learned distance of
+        images themselves (no F)."""
+        embeddings = self.model.head(self.images.batch(images))
+        return (-(embeddings @ self.goal_embedding(goal_image)[0])).cpu().numpy()
+
     def candidate_motion(self, index: int) -> np.ndarray:
         """(4, 4) camera-frame motion of candidate `index`."""
         chosen = self.candidates[index].cpu().numpy().astype(np.float64)

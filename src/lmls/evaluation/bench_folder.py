@@ -48,6 +48,7 @@ _ADDED_SETTINGS = {
     "planner.stop_patience": None,
     "planner.stop_rise": None,
     "oracle_distance": 0,
+    "true_dynamics": 0,
     "planner.horizon_cost": "sum",  # the protocol's horizon is 1, where sum and final are the same plan
 }
 """lmls eval settings added within this protocol version -> the value that does what evaluations did before

@@ -93,6 +93,10 @@ class EvalConfig:
     oracle_distance: int = 0
     """Diagnostic: at every step, score this many of the checkpoint's candidates by executing each in the
     simulator and reading Meta-World's shaped reward, instead of by d and F (0: off; LMLS checkpoints)."""
+    true_dynamics: int = 0
+    """Diagnostic: at every step, score this many of the checkpoint's candidates by executing each in the
+    simulator, rendering the image it reaches and reading the learned distance d of that image, instead of d of
+    F's prediction; also records how F ranks the same candidates (0: off; LMLS checkpoints)."""
 
     def __post_init__(self) -> None:
         TASKS.get(self.task)
@@ -105,8 +109,13 @@ class EvalConfig:
                 "substeps must be >= 1, tolerance > 0 and gripper_steps >= 0, got "
                 f"{self.substeps}, {self.tolerance} and {self.gripper_steps}"
             )
-        if self.oracle_distance < 0:
-            raise ConfigError(f"oracle_distance must be >= 0 candidates, got {self.oracle_distance}")
+        if self.oracle_distance < 0 or self.true_dynamics < 0:
+            raise ConfigError(
+                f"oracle_distance and true_dynamics must be >= 0 candidates, got {self.oracle_distance} and "
+                f"{self.true_dynamics}"
+            )
+        if self.oracle_distance and self.true_dynamics:
+            raise ConfigError("--oracle-distance and --true-dynamics each choose the executed candidate; use one")
         if self.episodes < 1 or self.max_steps < 1 or self.workers < 1:
             raise ConfigError(
                 "episodes, max_steps and workers must be >= 1, got "

@@ -48,7 +48,7 @@ from lmls.evaluation.agreement import StepAgreement, phase_of, step_agreement, s
 from lmls.evaluation.config import EvalConfig
 from lmls.evaluation.executors import EXECUTORS
 from lmls.evaluation.goal_images import GoalImage, make_goal
-from lmls.evaluation.oracle import oracle_motion
+from lmls.evaluation.oracle import FitOfF, fit_record, oracle_motion, summarise_fits, true_dynamics_motion
 from lmls.evaluation.statistics import wilson_interval
 
 __all__ = [
@@ -150,6 +150,9 @@ class Execution:
     oracle_distance: int = 0
     """Diagnostic: score this many candidates a step in the simulator instead of by d and F (lmls.evaluation.oracle;
     0: off)."""
+    true_dynamics: int = 0
+    """Diagnostic: score this many candidates a step by d of the image each really reaches, instead of by F's
+    prediction (lmls.evaluation.oracle; 0: off)."""
 
 
 _ORACLE_STREAM = 91
@@ -191,6 +194,7 @@ def run_episode(
     agreement: list[StepAgreement] = []
     oracle_rng = np.random.default_rng([seed % 2**32, _ORACLE_STREAM])
     rewards: list[float] = []  # Meta-World's dense reward of the state each controller step ends in
+    fits: list[tuple[str, FitOfF]] = []  # --true-dynamics: each step's phase, how F ranked its executed candidates
     for steps in range(1, max_steps + 1):  # steps is the episode length afterwards
         expert = task.expert_action() if execution.oracle_gripper or execution.agreement else None
         action = controller.act(step.image, goal)
@@ -214,6 +218,15 @@ def run_episode(
                 return execute(task, motion, close, execution.substeps, execution.tolerance, render=False)
 
             motion, _ = oracle_motion(task, controller, close, execution.oracle_distance, oracle_rng, candidate)
+            action = dataclasses.replace(action, motion=motion)
+        elif execution.true_dynamics:  # the candidates scored by d of the images they really reach, not by F
+
+            def rendered(motion: np.ndarray, close: bool | None = close) -> tuple:
+                return execute(task, motion, close, execution.substeps, execution.tolerance)
+
+            count = execution.true_dynamics
+            motion, _, fit = true_dynamics_motion(task, controller, step.image, goal, count, oracle_rng, rendered)
+            fits.append((phase_of(step.info, bool(step.success)), fit))
             action = dataclasses.replace(action, motion=motion)
         if execution.agreement:
             camera = task.camera_pose()
@@ -264,6 +277,7 @@ def run_episode(
         "seconds": time.perf_counter() - started,
         **({"trace": trace} if execution.trace else {}),
         **({"agreement": [list(a) for a in agreement]} if execution.agreement else {}),
+        **({"true_dynamics": [fit_record(phase, fit) for phase, fit in fits]} if execution.true_dynamics else {}),
     }
 
 
@@ -334,6 +348,7 @@ def _run_job(k: int) -> dict[str, object]:
         config.trace,
         config.agreement,
         config.oracle_distance,
+        config.true_dynamics,
     )
     controller = _WORKER["controller"]
     view = {} if config.rerun is not None and (config.rerun_episodes < 0 or k < config.rerun_episodes) else None
@@ -493,6 +508,10 @@ def _run_episodes(config: EvalConfig, camera: SimCameraConfig, out: Path, mismat
         "goal_camera_offset_deg": _mean(records, "goal_camera_offset_deg"),
         "oracle_gripper": config.oracle_gripper,
         "oracle_distance": config.oracle_distance,
+        "true_dynamics": config.true_dynamics,
+        **(
+            {"true_dynamics_fit": summarise_fits([r["true_dynamics"] for r in records])} if config.true_dynamics else {}
+        ),
         **({"agreement": summarise([r["agreement"] for r in records])} if config.agreement else {}),
         "executor": config.executor,
         "gripper_steps": config.gripper_steps,
