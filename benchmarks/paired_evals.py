@@ -8,7 +8,9 @@ Each side is one evaluation per training run (seed order). Both sides must hold 
 same starts and goal images), which the script checks. `--same-runs` says both sides are the same trained runs
 evaluated two ways (then the runs are resampled once for both); otherwise each side's runs are resampled
 separately (lmls.evaluation.statistics.paired_difference). The JSON holds each side's per-run counts, the
-difference with its 95% interval for success_end and success_any, the folders and the machine.
+difference with its 95% interval for success_end and success_any, the folders and the machine. Where the first
+side's evaluations ran with --true-dynamics, the JSON also pools how F ranked their executed candidates
+(lmls.evaluation.oracle.summarise_fits), per run and over all runs.
 """
 
 from __future__ import annotations
@@ -19,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lmls.evaluation.oracle import summarise_fits
 from lmls.evaluation.statistics import paired_difference
 from lmls.machine import describe
 
@@ -67,6 +70,17 @@ def main() -> None:
             f"{key}: {result[key]['per_run']} against {result[key]['versus_per_run']} of {ours.shape[1]}, "
             f"{100 * difference.estimate:+.0f} points ({100 * difference.low:+.0f} to {100 * difference.high:+.0f})"
         )
+    if all("true_dynamics" in r for run in ours_runs for r in run):
+        per_run = [[r["true_dynamics"] for r in run] for run in ours_runs]
+        pooled = summarise_fits([episode for run in per_run for episode in run])
+        result["true_dynamics_fit"] = {"pooled": pooled, "per_run": [summarise_fits(run) for run in per_run]}
+        for phase, fit in pooled.items():
+            if fit["steps"]:
+                rho = "none" if fit["rank_correlation"] is None else f"{fit['rank_correlation']:.2f}"
+                print(
+                    f"F against the reached images, {phase}: {fit['steps']} steps, rho {rho}, "
+                    f"picks the best in {fit['picks_best']:.0%}, regret {fit['regret']:.4f}"
+                )
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2) + "\n")
     print(f"wrote {args.out}")
