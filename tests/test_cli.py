@@ -232,3 +232,18 @@ def test_inspect_names_a_truncated_data_parquet(capsys: pytest.CaptureFixture[st
     code, _, err = run(capsys, "inspect", str(dataset_root))
     assert code == 1 and "file-000.parquet: cannot read" in err and "Traceback" not in err
     assert len(err.strip().splitlines()) == 1
+
+
+def test_help_reads_each_option_docstring_as_one_paragraph() -> None:
+    from tyro import _docstrings
+
+    from lmls.cli import _unwrapped
+    from lmls.training.config import SamplerConfig
+
+    # SamplerConfig.episode_negatives wraps over three indented lines in the source
+    help_text = _docstrings.get_field_docstring(SamplerConfig, "episode_negatives", ())
+    assert "\n" not in help_text and "(hard negatives: what the demonstrator did" in help_text
+    assert (
+        _unwrapped("One\n    (two) three.\n\n    Next:\n    - a\n      b\n    1. c")
+        == "One (two) three.\n\nNext:\n- a b\n1. c"
+    )

@@ -15,6 +15,7 @@ import importlib
 import io
 import logging
 import os
+import re
 import sys
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
@@ -464,6 +465,30 @@ def _commands() -> dict[str, Command]:
 _GROUPS = {"import": "format"}
 
 _TYRO_CONFIG = (tyro.conf.OmitArgPrefixes, tyro.conf.EnumChoicesFromValues)
+
+
+def _unwrapped(helptext: str) -> str:
+    """A docstring as one paragraph per blank-line-separated block: each line break within a block becomes a
+    space, except before a list item ("- ", "* ", "1. "), which keeps its own line."""
+    paragraphs = []
+    for block in re.split(r"\n[ \t]*\n", helptext):
+        lines = [line.strip() for line in block.splitlines() if line.strip()]
+        joined: list[str] = []
+        for line in lines:
+            if joined and not re.match(r"([-*+]|\d+[.)])\s", line):
+                joined[-1] = f"{joined[-1]} {line}"
+            else:
+                joined.append(line)
+        paragraphs.append("\n".join(joined))
+    return "\n\n".join(paragraphs).strip()
+
+
+# tyro joins a field docstring's lines before it strips their indentation, and keeps a break before every line
+# that does not start with a letter, so an indented continuation line (every docstring here wraps at 105
+# characters) starts a new line in --help. Its joining step is replaced by one that strips the indentation
+# first; where tyro has no such step (another version), help stays as tyro writes it.
+if hasattr(tyro, "_strings") and hasattr(tyro._strings, "remove_single_line_breaks"):
+    tyro._strings.remove_single_line_breaks = _unwrapped
 
 
 def _print_overview(commands: dict[str, Command]) -> None:
