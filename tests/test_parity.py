@@ -389,9 +389,9 @@ def eval_record(out: Path) -> dict[str, Any]:
 
 NEWER_THAN_FIXTURE = frozenset({"sum_reward", "max_reward", "reward", "per_episode", "aggregated", "true_dynamics"})
 """Keys lmls writes that the fixture's machine has not recorded yet (the episodes' Meta-World rewards, the
-LeRobot-shaped summary of them, the --true-dynamics setting): where the fixture lacks them they are not compared, and regenerating the fixture
-on its machine records them. Values computed on another machine cannot be added by hand: they would differ from
-that machine's in the last bits, which its bit-exact check compares."""
+LeRobot-shaped summary of them, the --true-dynamics setting): where the fixture lacks them they are not
+compared, and regenerating the fixture on its machine records them. Values computed on another machine cannot be
+added by hand: they would differ from that machine's in the last bits, which its bit-exact check compares."""
 
 
 def _close(actual: float, expected: float, rtol: float, atol: float) -> bool:
