@@ -115,12 +115,14 @@ def test_the_oracle_executes_the_candidate_that_reaches_the_highest_reward() -> 
 
 def test_the_oracle_needs_an_lmls_checkpoints_candidates() -> None:
     from lmls.errors import ConfigError
-    from lmls.evaluation.oracle import oracle_motion
+    from lmls.evaluation.oracle import oracle_motion, true_dynamics_motion
 
     with SimTask("pick-place", SimCameraConfig(image_size=32)) as task:
         task.reset(0)
         with pytest.raises(ConfigError, match="needs a Meta-World task and an LMLS checkpoint"):
             oracle_motion(task, object(), False, 4, np.random.default_rng(0), lambda m: None)
+        with pytest.raises(ConfigError, match="--true-dynamics needs an LMLS checkpoint"):
+            true_dynamics_motion(task, Candidates(), np.zeros(1), np.zeros(1), 4, np.random.default_rng(0), print)
 
 
 class SeesPixels(Candidates):

@@ -94,9 +94,9 @@ def true_dynamics_motion(
     """(the motion of the best of `count` random candidates by the learned distance of the image it reaches,
     that distance, how F ranks the same candidates from `image`). `execute(motion)` runs one candidate from the
     current state and renders the image it reaches."""
-    indices, motions, reached = _executed(task, controller, count, rng, execute, "--true-dynamics")
     if not hasattr(controller, "image_distances"):
         raise ConfigError("--true-dynamics needs an LMLS checkpoint (it scores images by the learned distance)")
+    indices, motions, reached = _executed(task, controller, count, rng, execute, "--true-dynamics")
     true = controller.image_distances(np.stack([step.image for step in reached]), goal_image)
     predicted = controller.predicted_distances(image, goal_image)[indices]
     best, pick = int(np.argmin(true)), int(np.argmin(predicted))
