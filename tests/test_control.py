@@ -654,9 +654,6 @@ def test_eval_true_dynamics_scores_reached_images_and_records_how_f_ranks_them(
     images, goal = rng.integers(0, 255, (3, 32, 32, 3), dtype=np.uint8), rng.integers(0, 255, (32, 32, 3), np.uint8)
     one_by_one = [float(-(controller.encode(image)[0][0] @ controller.goal_embedding(goal)[0])) for image in images]
     np.testing.assert_allclose(controller.image_distances(images, goal), one_by_one, atol=1e-5)  # batched = single
-    embedding, _ = controller.encode(images[0])
-    predicted = controller.predicted_distances(images[0], goal)
-    np.testing.assert_allclose(predicted, controller.scores(embedding, controller.goal_embedding(goal)).numpy())
     config = EvalConfig(checkpoint=checkpoint, episodes=2, max_steps=3, videos=0, progress=False, true_dynamics=4)
     evaluate(dataclasses.replace(config, out=tmp_path / "true"))
     info = json.loads((tmp_path / "true" / "eval_info.json").read_text())

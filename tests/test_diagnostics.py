@@ -122,22 +122,16 @@ def test_the_oracle_needs_an_lmls_checkpoints_candidates() -> None:
         with pytest.raises(ConfigError, match="needs a Meta-World task and an LMLS checkpoint"):
             oracle_motion(task, object(), False, 4, np.random.default_rng(0), lambda m: None)
         with pytest.raises(ConfigError, match="--true-dynamics needs an LMLS checkpoint"):
-            true_dynamics_motion(task, Candidates(), np.zeros(1), np.zeros(1), 4, np.random.default_rng(0), print)
+            true_dynamics_motion(task, Candidates(), np.zeros(4), np.zeros(1), 4, np.random.default_rng(0), print)
+        with pytest.raises(ConfigError, match="--true-dynamics needs an LMLS checkpoint"):  # no predicted distances
+            true_dynamics_motion(task, SeesPixels(), None, np.zeros(1), 4, np.random.default_rng(0), print)
 
 
 class SeesPixels(Candidates):
-    """What --true-dynamics needs of a controller too: d of images (here the mean pixel difference from the goal)
-    and F's predicted distances of every candidate (here set by the test)."""
-
-    def __init__(self, predicted: np.ndarray) -> None:
-        super().__init__()
-        self.predicted = predicted
+    """What --true-dynamics needs of a controller too: d of images (here the mean pixel difference from the goal)."""
 
     def image_distances(self, images: np.ndarray, goal_image: np.ndarray) -> np.ndarray:
         return np.abs(images.astype(float) - goal_image.astype(float)).mean(axis=(1, 2, 3))
-
-    def predicted_distances(self, image: np.ndarray, goal_image: np.ndarray) -> np.ndarray:
-        return self.predicted
 
 
 def test_true_dynamics_executes_the_candidate_whose_reached_image_is_closest_and_rates_f() -> None:
@@ -153,7 +147,7 @@ def test_true_dynamics_executes_the_candidate_whose_reached_image_is_closest_and
             return servo(task, motion, False, 8, 0.002)
 
         before = task.snapshot()
-        probe = SeesPixels(np.zeros(4))
+        probe = SeesPixels()
         true = []
         for k in range(4):  # d of each candidate's reached image, found independently of the oracle
             task.restore(before)
@@ -162,9 +156,8 @@ def test_true_dynamics_executes_the_candidate_whose_reached_image_is_closest_and
         true = np.array(true)
         assert len(set(true.round(9))) == 4  # the candidates reach different views
         results = {}
-        for name, predicted in (("right", true.copy()), ("reversed", -true)):
-            controller = SeesPixels(predicted)
-            results[name] = true_dynamics_motion(task, controller, step.image, goal, 4, np.random.default_rng(0), run)
+        for name, predicted in (("right", true.copy()), ("reversed", -true)):  # F's distances of the 4 candidates
+            results[name] = true_dynamics_motion(task, probe, predicted, goal, 4, np.random.default_rng(0), run)
             task.restore(before)
     for motion, distance, _ in results.values():  # whatever F predicts, the image reached decides
         assert distance == pytest.approx(true.min()) and np.array_equal(motion, probe.candidate_motion(true.argmin()))

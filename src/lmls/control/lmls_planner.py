@@ -47,7 +47,8 @@ class LMLSController:
         self.config = config
         self._stop = StopTest.of(config).start()  # reset() starts it again for each episode
         self.report_candidates = False
-        """Whether act() adds every candidate's predicted distance to its info (`candidate_distances`)."""
+        """Whether act() adds every candidate's predicted distance to its info (`candidate_distances`: a Rerun
+        view's, and `--true-dynamics`'s comparison of F with the images the candidates reach)."""
         self.info = model_info
         self.encoding = geometry.ActionEncoding.parse(model_info["encoding"])
         self.device = next(model.parameters()).device
@@ -131,12 +132,6 @@ class LMLSController:
             total += final
         best = int(torch.argmin(total if self.config.horizon_cost == "sum" else final))
         return int(choices[best, 0]), float(final[best])
-
-    @torch.no_grad()
-    def predicted_distances(self, image: np.ndarray, goal_image: np.ndarray) -> np.ndarray:
-        """C_g(F(i_t, a)) of every candidate from one image: (N,), the scores the one-step plan minimises."""
-        embedding, _ = self.encode(image)
-        return self.scores(embedding, self.goal_embedding(goal_image)).cpu().numpy()
 
     @torch.no_grad()
     def image_distances(self, images: np.ndarray, goal_image: np.ndarray) -> np.ndarray:

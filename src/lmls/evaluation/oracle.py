@@ -85,20 +85,21 @@ class FitOfF:
 def true_dynamics_motion(
     task: Any,
     controller: Any,
-    image: np.ndarray,
+    predicted: np.ndarray | None,
     goal_image: np.ndarray,
     count: int,
     rng: np.random.Generator,
     execute: Callable[[np.ndarray], tuple],
 ) -> tuple[np.ndarray, float, FitOfF]:
     """(the motion of the best of `count` random candidates by the learned distance of the image it reaches,
-    that distance, how F ranks the same candidates from `image`). `execute(motion)` runs one candidate from the
+    that distance, how F ranks the same candidates). `predicted` is F's predicted distance of every candidate
+    from the current state (the step's `candidate_distances`); `execute(motion)` runs one candidate from the
     current state and renders the image it reaches."""
-    if not hasattr(controller, "image_distances"):
+    if predicted is None or not hasattr(controller, "image_distances"):
         raise ConfigError("--true-dynamics needs an LMLS checkpoint (it scores images by the learned distance)")
     indices, motions, reached = _executed(task, controller, count, rng, execute, "--true-dynamics")
     true = controller.image_distances(np.stack([step.image for step in reached]), goal_image)
-    predicted = controller.predicted_distances(image, goal_image)[indices]
+    predicted = np.asarray(predicted)[indices]
     best, pick = int(np.argmin(true)), int(np.argmin(predicted))
     constant = np.ptp(true) == 0 or np.ptp(predicted) == 0
     rho = float("nan") if constant else float(spearmanr(predicted, true).statistic)

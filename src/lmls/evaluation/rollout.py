@@ -225,7 +225,8 @@ def run_episode(
                 return execute(task, motion, close, execution.substeps, execution.tolerance)
 
             count = execution.true_dynamics
-            motion, _, fit = true_dynamics_motion(task, controller, step.image, goal, count, oracle_rng, rendered)
+            predicted = action.info.get("candidate_distances")  # F's, for every candidate (report_candidates)
+            motion, _, fit = true_dynamics_motion(task, controller, predicted, goal, count, oracle_rng, rendered)
             fits.append((phase_of(step.info, bool(step.success)), fit))
             action = dataclasses.replace(action, motion=motion)
         if execution.agreement:
@@ -352,8 +353,8 @@ def _run_job(k: int) -> dict[str, object]:
     )
     controller = _WORKER["controller"]
     view = {} if config.rerun is not None and (config.rerun_episodes < 0 or k < config.rerun_episodes) else None
-    if hasattr(controller, "report_candidates"):
-        controller.report_candidates = view is not None
+    if hasattr(controller, "report_candidates"):  # every candidate's predicted distance, for a view or --true-dynamics
+        controller.report_candidates = view is not None or config.true_dynamics > 0
     record = run_episode(
         _WORKER["task"],
         controller,
