@@ -206,7 +206,7 @@ def run_episode(
         if action.done:
             done = True
             break
-        phase = phase_of(step.info, bool(step.success)) if execution.agreement else ""
+        phase = phase_of(step.info, bool(step.success)) if execution.agreement or execution.true_dynamics else ""
         close = bool(expert[3] > 0) if execution.oracle_gripper else action.gripper_close
         if execution.gripper_steps and bool(close) != closed:  # a blocking grasp or release, hand held still
             step, simulated = task.actuate_gripper(bool(close), execution.gripper_steps)
@@ -227,7 +227,7 @@ def run_episode(
             count = execution.true_dynamics
             predicted = action.info.get("candidate_distances")  # F's, for every candidate (report_candidates)
             motion, _, fit = true_dynamics_motion(task, controller, predicted, goal, count, oracle_rng, rendered)
-            fits.append((phase_of(step.info, bool(step.success)), fit))
+            fits.append((phase, fit))
             action = dataclasses.replace(action, motion=motion)
         if execution.agreement:
             camera = task.camera_pose()
