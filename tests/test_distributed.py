@@ -176,8 +176,10 @@ def test_share_splits_a_batch_into_near_equal_contiguous_parts() -> None:
     np.testing.assert_array_equal(np.concatenate(parts), np.arange(10))
 
 
-def test_weighted_shares_of_a_batch_add_up_to_its_loss(dataset: Path, tmp_path: Path) -> None:
-    """What each process computes: its rows' loss, weighted by its share, sums to the global batch's loss."""
+@pytest.mark.parametrize("views", [0, 2])
+def test_weighted_shares_of_a_batch_add_up_to_its_loss(dataset: Path, tmp_path: Path, views: int) -> None:
+    """What each process computes: its rows' loss, weighted by its share, sums to the global batch's loss (with
+    view negatives too: each process embeds its own rows' negative frames)."""
     from lmls.data.dataset import EpisodeDataset
     from lmls.data.transitions import TransitionIndex
     from lmls.data.trunk_features import TrunkFeatures
@@ -186,7 +188,14 @@ def test_weighted_shares_of_a_batch_add_up_to_its_loss(dataset: Path, tmp_path: 
     from lmls.training import trainer as trainer_module
     from lmls.training.sampler import TransitionSampler
 
-    config = _config(dataset, tmp_path / "run", cache_dir=tmp_path / "cache")
+    from lmls.data.transitions import ViewNeighbours
+
+    config = _config(
+        dataset,
+        tmp_path / "run",
+        cache_dir=tmp_path / "cache",
+        sampler=SamplerConfig(negatives=8, view_negatives=views),
+    )
     ds = EpisodeDataset(dataset, frame_cache=True, cache_dir=tmp_path / "cache", progress=False)
     index = TransitionIndex(ds, np.arange(ds.num_episodes), "translation")
     model = LMLSModel(make_trunk("random", None, 1), 16, 3)
@@ -194,8 +203,10 @@ def test_weighted_shares_of_a_batch_add_up_to_its_loss(dataset: Path, tmp_path: 
         ds, model.trunk, config.run.augment, True, config.run.views, 0, torch.device("cpu"), tmp_path / "cache", False
     )
     embedder = trainer_module._Embedder(model, features, torch.device("cpu"))
-    sampler = TransitionSampler(index, config.sampler, config.run.goal, 9, 0)
+    neighbours = ViewNeighbours(ds, np.arange(ds.num_episodes), 4) if views else None
+    sampler = TransitionSampler(index, config.sampler, config.run.goal, 9, 0, neighbours)
     batch = sampler.next_batch()
+    assert (batch.view_negatives is None) == (views == 0)
     full, _ = trainer_module._batch_loss(embedder, batch, sampler, config, torch.Generator().manual_seed(3), True)
     total = 0.0
     for rank in range(3):
@@ -208,10 +219,12 @@ def test_weighted_shares_of_a_batch_add_up_to_its_loss(dataset: Path, tmp_path: 
     assert len(rows) == 3 and not np.array_equal(rows, np.arange(9))
 
 
+@pytest.mark.parametrize("views", [0, 2])
 def test_streaming_decode_in_loader_workers_matches_the_frame_cache(
-    dataset: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    dataset: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, views: int
 ) -> None:
-    """Fine-tune mode without the decoded-frame cache: DataLoader workers decode each batch's frames."""
+    """Fine-tune mode without the decoded-frame cache: DataLoader workers decode each batch's frames (the view
+    negatives' frames too)."""
     from lmls.data.frame_stream import FrameLoader
     from lmls.training import trainer as trainer_module
     from lmls.training.config import TrainMode
@@ -226,7 +239,9 @@ def test_streaming_decode_in_loader_workers_matches_the_frame_cache(
 
     monkeypatch.setattr(trainer_module, "FrameLoader", CountingLoader)
 
-    common = dict(mode=TrainMode.FINETUNE, epochs=1, gripper_frames=20)
+    common = dict(
+        mode=TrainMode.FINETUNE, epochs=1, gripper_frames=20, sampler=SamplerConfig(negatives=8, view_negatives=views)
+    )
     cached = tmp_path / "cached"
     train(_config(dataset, cached, cache_dir=tmp_path / "cache1", **common))
     assert list((tmp_path / "cache1").glob("frames/*/frames.npy"))  # the reference decoded every frame once

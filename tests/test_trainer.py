@@ -119,6 +119,20 @@ def test_finetune_mode_trains_every_weight(small_dataset: Path, tmp_path: Path) 
     assert torch.equal(frozen[key], initial)
 
 
+def test_view_negatives_train_and_the_validation_loss_is_measured_without_them(
+    small_dataset: Path, tmp_path: Path
+) -> None:
+    train(config(small_dataset, tmp_path / "plain", epochs=2))
+    train(config(small_dataset, tmp_path / "views", epochs=2, sampler=SamplerConfig(negatives=16, view_negatives=3)))
+    read = lambda run: [json.loads(x) for x in (tmp_path / run / "metrics.jsonl").read_text().splitlines()]  # noqa: E731
+    plain, views = read("plain"), read("views")
+    assert all(-1 <= m["train/view_cos"] <= 1 for m in views) and "train/view_cos" not in plain[0]
+    assert "val/view_cos" not in views[0]  # the validation batch has no view negatives
+    assert plain[0]["val/loss_distance"] != views[0]["val/loss_distance"]  # the same batch, other weights
+    _, _, saved = load_checkpoint(tmp_path / "views")
+    assert saved["config"]["sampler"]["view_negatives"] == 3
+
+
 def test_gripper_subset_and_matrix_encoding(small_dataset: Path, tmp_path: Path) -> None:
     train(config(small_dataset, tmp_path / "run", epochs=1, gripper_frames=10, encoding="matrix"))
     _, candidates, saved = load_checkpoint(tmp_path / "run")

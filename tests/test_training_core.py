@@ -12,7 +12,7 @@ import torch.nn.functional as F
 
 from lmls.data.config import GoalMode
 from lmls.data.dataset import EpisodeDataset
-from lmls.data.transitions import TransitionIndex, split_episodes
+from lmls.data.transitions import TransitionIndex, ViewNeighbours, split_episodes
 from lmls.errors import ConfigError, DatasetError
 from lmls.models.dynamics import Dynamics
 from lmls.training.config import LossConfig, NegativeMode, SamplerConfig
@@ -109,6 +109,70 @@ def test_episode_negatives_come_from_the_samples_own_episode(dataset_root: Path)
         SamplerConfig(negatives=8, episode_negatives=2, shared_negatives=True)
 
 
+@pytest.mark.parametrize("stride", [1, 2])
+def test_view_neighbours_are_the_nearest_frames_of_other_episodes_in_the_other_gripper_state(
+    dataset_root: Path, stride: int
+) -> None:
+    ds = EpisodeDataset(dataset_root, stride=stride)
+    neighbours = ViewNeighbours(ds, np.arange(3), 3, block=5)  # blocks smaller than the frames
+    centre, label, owner = [], [], []
+    for e in range(3):
+        centre.append(ds.camera_poses(e)[:, :3, 3])
+        label.append(ds.gripper_labels(e))
+        owner.append(np.full(ds.episode_length(e), e))
+    centre, label, owner = np.concatenate(centre), np.concatenate(label), np.concatenate(owner)
+    assert len(neighbours.frames) == len(centre) and (np.diff(neighbours.frames) > 0).all()
+    for row, found in enumerate(neighbours.table):
+        allowed = np.flatnonzero((owner != owner[row]) & (label != label[row]))
+        distance = np.linalg.norm(centre[allowed] - centre[row], axis=1)
+        expected = neighbours.frames[allowed[np.argsort(distance, kind="stable")[:3]]]
+        np.testing.assert_array_equal(found, expected)
+    rows = np.searchsorted(neighbours.frames, neighbours.table[neighbours.table >= 0])
+    assert (label[rows] != np.repeat(label, 3)).all()  # never the goal's own gripper state
+
+    index = TransitionIndex(ds, np.arange(3), "translation")
+    config = SamplerConfig(negatives=6, view_negatives=2)
+    sampler = TransitionSampler(index, config, GoalMode.LATER, 8, seed=2, views=neighbours)
+    plain = TransitionSampler(index, SamplerConfig(negatives=6), GoalMode.LATER, 8, seed=2)
+    batch, reference = sampler.next_batch(), plain.next_batch()
+    np.testing.assert_array_equal(batch.goal_frames, reference.goal_frames)  # drawn after the goals
+    np.testing.assert_array_equal(batch.negatives, reference.negatives)
+    for _ in range(2 * sampler.batches_per_epoch):
+        batch = sampler.next_batch()
+        assert batch.view_negatives.shape == (len(batch.frames), 2)
+        goal_rows = np.searchsorted(neighbours.frames, batch.goal_frames)
+        for drawn, row in zip(batch.view_negatives, goal_rows, strict=True):
+            assert set(drawn) <= set(neighbours.table[row])
+    with pytest.raises(ConfigError, match="ViewNeighbours"):
+        TransitionSampler(index, config, GoalMode.LATER, 8, seed=2)
+    with pytest.raises(ConfigError, match="pool"):
+        SamplerConfig(negatives=6, view_negatives=2, negative_mode=NegativeMode.POOL)
+
+
+def test_view_neighbours_need_both_gripper_states(tmp_path: Path) -> None:
+    from conftest import make_episode, write_dataset
+
+    episodes = [make_episode(10, seed=k) for k in range(2)]
+    for episode in episodes:
+        episode.gripper_labels[:] = 1  # a task the expert does with the gripper closed throughout
+    ds = EpisodeDataset(write_dataset(tmp_path / "closed", episodes))
+    with pytest.raises(DatasetError, match="open and closed"):
+        ViewNeighbours(ds, np.arange(2), 4)
+
+
+def test_a_goal_without_view_neighbours_draws_none(dataset_root: Path) -> None:
+    ds = EpisodeDataset(dataset_root)
+    neighbours = ViewNeighbours(ds, np.arange(3), 2)
+    neighbours.table[0] = -1  # as for an unlabelled goal frame
+    neighbours.table[1, 1] = -1  # one neighbour only
+    drawn = neighbours.draw(neighbours.frames[[0, 1, 2]], 50, np.random.default_rng(0))
+    assert (drawn[0] == -1).all()
+    assert (drawn[1] == neighbours.table[1, 0]).all()
+    assert set(drawn[2]) == set(neighbours.table[2])
+    with pytest.raises(DatasetError, match="not one of"):
+        neighbours.draw(np.array([neighbours.frames[-1] + 1]), 1, np.random.default_rng(0))
+
+
 def test_one_frame_episodes_cannot_be_trained_on(dataset_root: Path) -> None:
     with pytest.raises(DatasetError, match="no episode has two frames"):
         TransitionIndex(EpisodeDataset(dataset_root, stride=50), np.arange(3), "translation")
@@ -141,6 +205,34 @@ def test_loss_matches_the_written_formula() -> None:
     assert parts["loss_dynamics"] == pytest.approx(expected_f.item(), rel=1e-5)
     loss.backward()
     assert dynamics.action_in.weight.grad is not None
+
+
+def test_view_negatives_join_the_softmax_after_the_positive_and_absent_ones_are_left_out() -> None:
+    torch.manual_seed(2)
+    dynamics = Dynamics(embedding_dim=8, action_dim=3, hidden_dim=16)
+    z_t, z_next, z_goal = unit(torch.randn(4, 8)), unit(torch.randn(4, 8)), unit(torch.randn(4, 8))
+    actions, negatives = torch.randn(4, 3), torch.randn(4, 5, 3)
+    views = unit(torch.randn(4, 3, 8)).requires_grad_()
+    present = torch.ones(4, 3, dtype=torch.bool)
+    present[1, 2] = present[3, 0] = False
+    config = LossConfig(temperature=0.2, dynamics_weight=0.0)
+    loss, parts = lmls_loss(dynamics, z_t, actions, z_next, z_goal, config, negatives=negatives, views=views,
+                            view_present=present)  # fmt: skip
+    positive = dynamics(z_t, actions)
+    expected = []
+    for b in range(4):
+        logits = [positive[b] @ z_goal[b]] + [views[b, k] @ z_goal[b] for k in range(3) if present[b, k]]
+        logits += [dynamics(z_t[b : b + 1], negatives[b, j : j + 1])[0] @ z_goal[b] for j in range(5)]
+        expected.append(F.cross_entropy(torch.stack(logits)[None] / 0.2, torch.zeros(1, dtype=torch.long)))
+    torch.testing.assert_close(loss, torch.stack(expected).mean())
+    assert parts["view_cos"] == pytest.approx((views * z_goal[:, None]).sum(-1)[present].mean().item(), rel=1e-5)
+    loss.backward()
+    assert views.grad[1, 2].abs().max() == 0 and views.grad[0, 0].abs().max() > 0  # a left-out one learns nothing
+    plain, _ = lmls_loss(dynamics, z_t, actions, z_next, z_goal, config, negatives=negatives)
+    assert loss.item() > plain.item()  # more negatives, a harder softmax
+    with pytest.raises(ValueError, match="dataset negatives"):
+        lmls_loss(dynamics, z_t, actions, z_next, z_goal, config, pool=torch.randn(6, 3),
+                  pool_labels=torch.zeros(4, dtype=torch.long), views=views)  # fmt: skip
 
 
 def test_shared_and_chunked_negatives_give_the_same_loss_and_gradients() -> None:

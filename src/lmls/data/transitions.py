@@ -6,6 +6,10 @@ share one address. With a read-time stride k, a transition is frame t -> t + k.
 
 - goal `last` (paper): i_g is the episode's last (sub-sampled) frame;
   goal `later` (the authors' code): a uniformly random later frame of the episode.
+
+`ViewNeighbours` finds, for every frame of some episodes, the frames of the other episodes whose camera
+was nearest where it was taken with the gripper in the other state: the hard negative states of
+`SamplerConfig.view_negatives`.
 """
 
 from __future__ import annotations
@@ -17,7 +21,7 @@ from lmls.data.config import GoalMode
 from lmls.data.dataset import EpisodeDataset
 from lmls.errors import DatasetError
 
-__all__ = ["TransitionIndex", "constant_label", "labelled_frames", "split_episodes"]
+__all__ = ["TransitionIndex", "ViewNeighbours", "constant_label", "labelled_frames", "split_episodes"]
 
 
 def split_episodes(num_episodes: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -99,3 +103,51 @@ def labelled_frames(
         chosen = np.sort(np.random.default_rng([seed, 41]).choice(len(frames_arr), size=limit, replace=False))
         frames_arr, labels_arr = frames_arr[chosen], labels_arr[chosen]
     return frames_arr, labels_arr
+
+
+class ViewNeighbours:
+    """For each sub-sampled frame of `episodes`, the `count` frames of the other ones among them whose camera
+    centre is nearest its own and whose gripper label is the other state (0 open against 1 closed).
+
+    `frames` are the global indices of every sub-sampled frame of the episodes (ascending), `table` (len(frames),
+    count) their neighbours' global indices, -1 where there are fewer (an unlabelled frame has none)."""
+
+    def __init__(self, ds: EpisodeDataset, episodes: np.ndarray, count: int, block: int = 256) -> None:
+        if count < 1:
+            raise DatasetError(f"count must be >= 1, got {count}")
+        frames, centres, labels, owners = [], [], [], []
+        for episode in np.sort(np.asarray(episodes, dtype=int)):
+            base = int(ds.reader.from_index[episode])
+            frames.append(base + np.arange(ds.episode_length(int(episode))) * ds.stride)
+            centres.append(ds.camera_poses(int(episode))[:, :3, 3])
+            labels.append(ds.gripper_labels(int(episode)))
+            owners.append(np.full(len(frames[-1]), episode))
+        self.frames = np.concatenate(frames)
+        centre, label, owner = np.concatenate(centres), np.concatenate(labels), np.concatenate(owners)
+        if not ((label == 0).any() and (label == 1).any()):
+            raise DatasetError(
+                f"{ds.root}: view negatives need frames with the gripper open and closed; these episodes' labels "
+                f"are {sorted(set(label.tolist()))} (1 closed, 0 open, -1 unlabelled)"
+            )
+        self.table = np.full((len(self.frames), count), -1, dtype=np.int64)
+        for start in range(0, len(self.frames), block):
+            part = slice(start, start + block)
+            distance = ((centre[part, None, :] - centre[None, :, :]) ** 2).sum(-1)
+            allowed = (label[part, None] >= 0) & (label[None, :] >= 0) & (label[part, None] != label[None, :])
+            allowed &= owner[part, None] != owner[None, :]
+            distance[~allowed] = np.inf
+            nearest = np.argsort(distance, axis=1, kind="stable")[:, :count]
+            found = np.take_along_axis(distance, nearest, axis=1) < np.inf
+            self.table[part] = np.where(found, self.frames[nearest], -1)
+
+    def draw(self, goals: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:
+        """(len(goals), count) global frame indices: random neighbours (with replacement) of each goal frame, -1
+        where a goal has none."""
+        rows = np.searchsorted(self.frames, goals)
+        if np.any(rows >= len(self.frames)) or np.any(self.frames[np.minimum(rows, len(self.frames) - 1)] != goals):
+            raise DatasetError("a goal frame is not one of the view neighbours' frames")
+        available = (self.table[rows] >= 0).sum(1)
+        picks = (rng.random((len(goals), count)) * np.maximum(available, 1)[:, None]).astype(np.int64)
+        drawn = np.take_along_axis(self.table[rows], picks, axis=1)
+        drawn[available == 0] = -1
+        return drawn

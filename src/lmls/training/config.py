@@ -177,10 +177,20 @@ class SamplerConfig:
     """Dataset mode: how many of each sample's M negatives are actions of its own episode (hard
     negatives: what the demonstrator did elsewhere in the same scene); the rest come from the whole
     dataset (paper: 0)."""
+    view_negatives: int = 0
+    """Dataset mode: real frames added to each sample's InfoNCE as negative states beside its M actions:
+    frames of other training episodes whose camera was nearest where the goal frame was taken, with the
+    gripper in the other state (the empty hand where the goal holds the object). Their logit is
+    cos(R(i), R(i_g)), so d learns that the goal's viewpoint alone is not the goal. Needs gripper labels in
+    both states (paper: 0)."""
 
     def __post_init__(self) -> None:
         self.negative_mode = NegativeMode(self.negative_mode)
         _at_least_one(self, "negatives")
+        if self.view_negatives < 0:
+            raise ConfigError(f"view_negatives must be >= 0, got {self.view_negatives}")
+        if self.view_negatives and self.negative_mode is NegativeMode.POOL:
+            raise ConfigError("view_negatives needs dataset negatives (not pool mode)")
         if not 0 <= self.episode_negatives <= self.negatives:
             count = self.episode_negatives
             raise ConfigError(f"episode_negatives must be in 0..negatives ({self.negatives}), got {count}")

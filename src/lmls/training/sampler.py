@@ -5,8 +5,11 @@
   negatives `pool` (the authors' code): one fixed pool of P training actions; the
   positive is the pool member nearest the true action, all others are negatives.
   `episode_negatives` K replaces K of each sample's M dataset negatives with actions of
-  its own episode. The validation batch keeps dataset negatives, so the validation loss
-  (and the best checkpoint) is measured the same way whatever K.
+  its own episode. `view_negatives` V adds V real frames per sample as negative states
+  (`Batch.view_negatives`, `lmls.data.transitions.ViewNeighbours`): frames of other episodes
+  taken from nearest where the goal frame was, with the gripper in the other state.
+  The validation batch keeps dataset negatives without view negatives, so the validation
+  loss (and the best checkpoint) is measured the same way whatever K and V.
 
 `TransitionSampler` has `state_dict`/`load_state_dict`, so an interrupted run
 resumes mid-epoch with the very batches it would have drawn.
@@ -20,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from lmls.data.config import GoalMode
-from lmls.data.transitions import TransitionIndex
+from lmls.data.transitions import TransitionIndex, ViewNeighbours
 from lmls.errors import ConfigError
 from lmls.training.config import NegativeMode, SamplerConfig
 
@@ -43,13 +46,24 @@ class Batch:
     """(B, M, |a|) negative actions (dataset mode), or (M, |a|) shared by the batch (shared_negatives)."""
     pool_labels: np.ndarray | None
     """(B,) index of the pool member nearest a_t (pool mode)."""
+    view_negatives: np.ndarray | None = None
+    """(B, V) global indices of negative frames, -1 where a sample's goal has none (`view_negatives`)."""
 
 
 class TransitionSampler:
     """Shuffled minibatches over a TransitionIndex, epoch after epoch, resumable."""
 
+    VIEW_POOL = 8
+    """View negatives are drawn from each goal frame's this many nearest frames in the other gripper state."""
+
     def __init__(
-        self, index: TransitionIndex, config: SamplerConfig, goal: GoalMode, batch_size: int, seed: int
+        self,
+        index: TransitionIndex,
+        config: SamplerConfig,
+        goal: GoalMode,
+        batch_size: int,
+        seed: int,
+        views: ViewNeighbours | None = None,
     ) -> None:
         if batch_size < 1:
             raise ConfigError(f"batch_size must be >= 1, got {batch_size}")
@@ -61,6 +75,9 @@ class TransitionSampler:
         self.epoch = 0
         self.position = 0
         self._order = self.rng.permutation(len(index))
+        if config.view_negatives and views is None:
+            raise ConfigError("view_negatives needs the training episodes' ViewNeighbours")
+        self.views = views if config.view_negatives else None
         self.pool = None
         if config.negative_mode is NegativeMode.POOL:
             pool_rng = np.random.default_rng([seed, 31])
@@ -98,14 +115,9 @@ class TransitionSampler:
                 negatives[:, : self.config.episode_negatives] = self.index.actions[own]
         else:
             labels = self.pool_labels(actions)
-        return Batch(
-            self.index.frame[rows],
-            self.index.next_frame[rows],
-            self.index.goal_frames(rows, self.goal, self.rng),
-            actions,
-            negatives,
-            labels,
-        )
+        goals = self.index.goal_frames(rows, self.goal, self.rng)
+        views = None if self.views is None else self.views.draw(goals, self.config.view_negatives, self.rng)
+        return Batch(self.index.frame[rows], self.index.next_frame[rows], goals, actions, negatives, labels, views)
 
     def epoch_batches(self) -> Iterator[Batch]:
         """The batches up to the end of the current epoch (after a resume: the remaining ones)."""

@@ -26,7 +26,7 @@ import torch.nn.functional as F
 
 from lmls import geometry
 from lmls.data.frame_stream import FrameLoader
-from lmls.data.transitions import TransitionIndex
+from lmls.data.transitions import TransitionIndex, ViewNeighbours
 from lmls.data.trunk_features import TrunkFeatures
 from lmls.errors import ConfigError
 from lmls.models.checkpoint import last_checkpoint
@@ -66,11 +66,23 @@ def _batch_loss(
     """The LMLS loss of `batch`, or of its `rows` (a data-parallel share; the random draws are the whole batch's)."""
     device = embedder.device
     count = len(batch.frames)
+    local = slice(None) if rows is None else rows
     everything = np.concatenate([batch.frames, batch.next_frames, batch.goal_frames])
     picked = None if rows is None else np.concatenate([rows, rows + count, rows + 2 * count])
+    views = {}
+    if batch.view_negatives is not None:
+        shown, stand_in = batch.view_negatives >= 0, _view_frames(batch)
+        everything = np.concatenate([everything, stand_in.reshape(-1)])
+        if picked is not None:
+            width = stand_in.shape[1]
+            mine = (3 * count + rows[:, None] * width + np.arange(width)).reshape(-1)
+            picked = np.concatenate([picked, mine])
+        views["view_present"] = torch.from_numpy(shown[local]).to(device)
     z, _ = embedder.embed(everything, generator, train, picked)
-    z_t, z_next, z_goal = z.split(count if rows is None else len(rows))
-    local = slice(None) if rows is None else rows
+    mine = count if rows is None else len(rows)
+    z_t, z_next, z_goal = z[:mine], z[mine : 2 * mine], z[2 * mine : 3 * mine]
+    if views:
+        views["views"] = z[3 * mine :].view(mine, -1, z.shape[1])
     actions = torch.from_numpy(batch.actions[local]).to(device)
     if batch.negatives is not None:
         shared = batch.negatives.ndim == 2  # one set for the whole batch
@@ -80,7 +92,13 @@ def _batch_loss(
             "pool": torch.from_numpy(sampler.pool).to(device),
             "pool_labels": torch.from_numpy(batch.pool_labels[local]).to(device),
         }
-    return lmls_loss(embedder.model.dynamics, z_t, actions, z_next, z_goal, config.loss, **negatives)
+    return lmls_loss(embedder.model.dynamics, z_t, actions, z_next, z_goal, config.loss, **negatives, **views)
+
+
+def _view_frames(batch: Batch) -> np.ndarray:
+    """(B, V) the frames embedded for the batch's view negatives: the goal frame stands in for a missing one
+    (its logit is then left out)."""
+    return np.where(batch.view_negatives >= 0, batch.view_negatives, batch.goal_frames[:, None])
 
 
 def _gripper_loss(
@@ -169,7 +187,12 @@ def _train(config: LMLSConfig, world: distributed.World) -> TrainResult:
     embedder = _Embedder(model, features, device)
     _set_statistics(model, features, run)
     _accelerate(model, features, config, world)
-    sampler = TransitionSampler(run.train_index, config.sampler, settings.goal, config.optim.batch_size, settings.seed)
+    views = None
+    if config.sampler.view_negatives:
+        views = ViewNeighbours(run.ds, run.train_episodes, TransitionSampler.VIEW_POOL)
+    sampler = TransitionSampler(
+        run.train_index, config.sampler, settings.goal, config.optim.batch_size, settings.seed, views
+    )
     gripper_frames, gripper_labels = run.gripper_frames, run.gripper_labels
     if frozen:
         model.trunk.requires_grad_(False)
@@ -244,7 +267,10 @@ def _streamed(
 
     def needed(batch: Batch) -> np.ndarray:
         rows = distributed.share(len(batch.frames), world) if world.distributed else np.arange(len(batch.frames))
-        return np.concatenate([batch.frames[rows], batch.next_frames[rows], batch.goal_frames[rows]])
+        parts = [batch.frames[rows], batch.next_frames[rows], batch.goal_frames[rows]]
+        if batch.view_negatives is not None:
+            parts.append(_view_frames(batch)[rows].reshape(-1))
+        return np.concatenate(parts)
 
     lists = [needed(b) for b in batches]
     for batch, frames, images in zip(batches, lists, loader.batches(lists), strict=True):
