@@ -181,14 +181,12 @@ def test_weighted_shares_of_a_batch_add_up_to_its_loss(dataset: Path, tmp_path: 
     """What each process computes: its rows' loss, weighted by its share, sums to the global batch's loss (with
     view negatives too: each process embeds its own rows' negative frames)."""
     from lmls.data.dataset import EpisodeDataset
-    from lmls.data.transitions import TransitionIndex
+    from lmls.data.transitions import TransitionIndex, ViewNeighbours
     from lmls.data.trunk_features import TrunkFeatures
     from lmls.models.encoder import make_trunk
     from lmls.models.lmls_model import LMLSModel
     from lmls.training import trainer as trainer_module
     from lmls.training.sampler import TransitionSampler
-
-    from lmls.data.transitions import ViewNeighbours
 
     config = _config(
         dataset,
