@@ -12,7 +12,7 @@ import torch.nn.functional as F
 
 from lmls.data.config import GoalMode
 from lmls.data.dataset import EpisodeDataset
-from lmls.data.transitions import TransitionIndex, ViewNeighbours, split_episodes
+from lmls.data.transitions import TransitionIndex, ViewNeighbours, delayed_labels, labelled_frames, split_episodes
 from lmls.errors import ConfigError, DatasetError
 from lmls.models.dynamics import Dynamics
 from lmls.training.config import LossConfig, NegativeMode, SamplerConfig
@@ -171,6 +171,35 @@ def test_a_goal_without_view_neighbours_draws_none(dataset_root: Path) -> None:
     assert set(drawn[2]) == set(neighbours.table[2])
     with pytest.raises(DatasetError, match="not one of"):
         neighbours.draw(np.array([neighbours.frames[-1] + 1]), 1, np.random.default_rng(0))
+
+
+def test_delayed_gripper_labels_move_every_change_later() -> None:
+    labels = np.array([-1, 0, 0, 1, 1, 1, 0, 0])
+    np.testing.assert_array_equal(delayed_labels(labels, 0), labels)
+    np.testing.assert_array_equal(delayed_labels(labels, 2), [-1, -1, -1, 0, 0, 1, 1, 1])
+    np.testing.assert_array_equal(delayed_labels(labels, 20), np.full(8, -1))
+    assert len(delayed_labels(np.zeros(0, np.int64), 3)) == 0
+
+
+@pytest.mark.parametrize("stride", [1, 2])
+def test_labelled_frames_with_a_delay_close_later_on_the_same_frames(dataset_root: Path, stride: int) -> None:
+    ds = EpisodeDataset(dataset_root, stride=stride)
+    frames, labels = labelled_frames(ds, np.arange(3), None, seed=0)
+    late_frames, late = labelled_frames(ds, np.arange(3), None, seed=0, delay=3)
+    np.testing.assert_array_equal(frames, late_frames)
+    for episode in range(3):
+        start = ds.reader.from_index[episode]
+        mine = (frames >= start) & (frames < start + ds.reader.lengths[episode])
+        switch = ds.reader.lengths[episode] // 2  # the stored frame where the synthetic episodes' label closes
+        first_closed = frames[mine][labels[mine] == 1][0] - start
+        first_late = late_frames[mine][late[mine] == 1][0] - start
+        assert first_closed == switch + (-switch) % stride  # the first kept frame from the switch on
+        assert first_late == switch + 3 + (-(switch + 3)) % stride  # ... and from 3 stored frames later
+    assert late.sum() < labels.sum()
+    with pytest.raises(ConfigError, match="gripper_delay"):
+        from lmls.training.config import RunConfig
+
+        RunConfig(dataset=dataset_root, gripper_delay=-1)
 
 
 def test_one_frame_episodes_cannot_be_trained_on(dataset_root: Path) -> None:

@@ -17,11 +17,12 @@ from __future__ import annotations
 import numpy as np
 
 from lmls import geometry
+from lmls.data import schema
 from lmls.data.config import GoalMode
 from lmls.data.dataset import EpisodeDataset
 from lmls.errors import DatasetError
 
-__all__ = ["TransitionIndex", "ViewNeighbours", "constant_label", "labelled_frames", "split_episodes"]
+__all__ = ["TransitionIndex", "ViewNeighbours", "constant_label", "delayed_labels", "labelled_frames", "split_episodes"]
 
 
 def split_episodes(num_episodes: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -87,14 +88,31 @@ def constant_label(labels: np.ndarray) -> int | None:
     return int(labels[0])
 
 
+def delayed_labels(labels: np.ndarray, delay: int) -> np.ndarray:
+    """An episode's gripper labels (stored frames) with every frame taking the label `delay` frames earlier; the
+    first `delay` frames keep the first frame's."""
+    labels = np.asarray(labels)
+    if delay <= 0 or not len(labels):
+        return labels
+    shifted = np.empty_like(labels)
+    head = min(delay, len(labels))
+    shifted[:head] = labels[0]
+    shifted[head:] = labels[: len(labels) - head]
+    return shifted
+
+
 def labelled_frames(
-    ds: EpisodeDataset, episodes: np.ndarray, limit: int | None, seed: int
+    ds: EpisodeDataset, episodes: np.ndarray, limit: int | None, seed: int, delay: int = 0
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(global frame indices, 0/1 labels) of the gripper-labelled frames of `episodes`, at most `limit`."""
+    """(global frame indices, 0/1 labels) of the gripper-labelled frames of `episodes`, at most `limit`; with
+    `delay`, each frame labelled as the stored frame that many before it (`delayed_labels`)."""
     frames, labels = [], []
     for episode in episodes:
         raw = int(ds.reader.from_index[episode]) + np.arange(ds.episode_length(int(episode))) * ds.stride
         values = ds.gripper_labels(int(episode))
+        if delay:
+            stored = ds.reader.episode_column(int(episode), schema.GRIPPER_KEY).astype(np.int64)
+            values = delayed_labels(stored, delay)[:: ds.stride]
         keep = values >= 0
         frames.append(raw[keep])
         labels.append(values[keep])

@@ -101,6 +101,10 @@ class RunConfig:
     # Gripper and planner
     gripper_frames: int | None = None
     """Labelled frames G trains on: None for all, or a random subset of this many (paper: fewer than 100)."""
+    gripper_delay: int = 0
+    """Frames G's labels lag behind the demonstrator's command (stored frames, before the stride): each frame
+    takes the label of the frame this many earlier, so G learns to close where the fingers had closed rather
+    than where closing began, for demonstrators whose fingers take that long (paper: 0)."""
     gripper_weight: float = 1.0
     """Weight of G's binary cross-entropy beside the method's loss."""
     candidates: int = 4096
@@ -135,6 +139,8 @@ class RunConfig:
             raise ConfigError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
         if self.gripper_frames is not None and self.gripper_frames < 1:
             raise ConfigError(f"gripper_frames must be >= 1 or None, got {self.gripper_frames}")
+        if self.gripper_delay < 0:
+            raise ConfigError(f"gripper_delay must be >= 0, got {self.gripper_delay}")
         if self.gripper_weight < 0:
             raise ConfigError(f"gripper_weight must be >= 0, got {self.gripper_weight}")
 

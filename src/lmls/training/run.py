@@ -148,17 +148,18 @@ class TrainingRun:
         rows = rng.choice(len(self.train_index), run.candidates, replace=len(self.train_index) < run.candidates)
         self.candidates = torch.from_numpy(self.train_index.actions[rows])
         """(N, |a|) training actions stored with the model: the planner's candidates."""
+        delay = run.gripper_delay
         self.gripper_frames, self.gripper_labels = labelled_frames(
-            self.ds, self.train_episodes, run.gripper_frames, run.seed
+            self.ds, self.train_episodes, run.gripper_frames, run.seed, delay
         )
-        self.gripper_constant = constant_label(labelled_frames(self.ds, self.train_episodes, None, run.seed)[1])
+        self.gripper_constant = constant_label(labelled_frames(self.ds, self.train_episodes, None, run.seed, delay)[1])
         """The gripper state every labelled training frame has (1 closed), or None; controllers then hold it.
         Read from all of them: G's `gripper_frames` may be a subset that misses the rarer state."""
         if self.gripper_constant is not None:
             state = "closed" if self.gripper_constant else "open"
             log.info("every labelled training frame has the gripper %s: the controllers hold it %s", state, state)
         self.val_gripper = (
-            labelled_frames(self.ds, self.val_episodes, 512, run.seed)
+            labelled_frames(self.ds, self.val_episodes, 512, run.seed, delay)
             if len(self.val_episodes)
             else (np.zeros(0, np.int64), np.zeros(0, np.int64))
         )
