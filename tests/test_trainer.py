@@ -133,6 +133,28 @@ def test_view_negatives_train_and_the_validation_loss_is_measured_without_them(
     assert saved["config"]["sampler"]["view_negatives"] == 3
 
 
+def test_a_gripper_delay_reaches_the_labels_g_trains_on(
+    small_dataset: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from lmls.training import run as run_module
+
+    seen = []
+    real = run_module.labelled_frames
+
+    def recording(*args, **kwargs):
+        frames, labels = real(*args, **kwargs)
+        seen.append(int(labels.sum()))
+        return frames, labels
+
+    monkeypatch.setattr(run_module, "labelled_frames", recording)
+    train(config(small_dataset, tmp_path / "plain", epochs=1))
+    train(config(small_dataset, tmp_path / "late", epochs=1, gripper_delay=2))
+    plain, late = seen[: len(seen) // 2], seen[len(seen) // 2 :]
+    assert len(plain) == 3 and all(b < a for a, b in zip(plain, late, strict=True))  # G's, the constant's, val's
+    _, _, saved = load_checkpoint(tmp_path / "late")
+    assert saved["config"]["run"]["gripper_delay"] == 2
+
+
 def test_gripper_subset_and_matrix_encoding(small_dataset: Path, tmp_path: Path) -> None:
     train(config(small_dataset, tmp_path / "run", epochs=1, gripper_frames=10, encoding="matrix"))
     _, candidates, saved = load_checkpoint(tmp_path / "run")
