@@ -20,6 +20,8 @@ from lmls.training.losses import lmls_loss
 from lmls.training.optim import adam
 from lmls.training.sampler import TransitionSampler
 
+from conftest import make_episode, write_dataset
+
 
 def test_split_is_by_episode_and_reproducible() -> None:
     train, val = split_episodes(10, 0.2, seed=3)
@@ -47,6 +49,34 @@ def test_index_addresses_frames_and_actions(dataset_root: Path, stride: int) -> 
         assert last[row] == end
         assert index.frame[row] < later[row] <= end
         assert (later[row] - ds.reader.from_index[episode]) % stride == 0
+
+
+@pytest.mark.parametrize("stride", [1, 2])
+def test_later_closed_goals_are_later_frames_with_the_gripper_closed(dataset_root: Path, stride: int) -> None:
+    ds = EpisodeDataset(dataset_root, stride=stride)
+    index = TransitionIndex(ds, np.arange(3), "translation")
+    rows = np.arange(len(index))
+    rng = np.random.default_rng(0)
+    drawn = np.stack([index.goal_frames(rows, GoalMode.LATER_CLOSED, rng) for _ in range(20)])
+    for row in rows:
+        episode = int(index.episode[row])
+        start = ds.reader.from_index[episode]
+        labels = ds.gripper_labels(episode)
+        positions = (drawn[:, row] - start) // stride
+        assert (labels[positions] == 1).all() and (drawn[:, row] > index.frame[row]).all()
+        later_closed = np.flatnonzero(labels == 1)
+        later_closed = later_closed[later_closed >= index.goal_first[row]]
+        assert set(positions) <= set(later_closed)
+    assert len(np.unique(drawn[:, 0])) > 1  # random, not always the last frame
+    open_throughout = [make_episode(8, seed=k) for k in range(2)]
+    for episode in open_throughout:
+        episode.gripper_labels[:] = 0
+    root = write_dataset(dataset_root.parent / "open", open_throughout)
+    never = TransitionIndex(EpisodeDataset(root), np.arange(2), "translation")
+    np.testing.assert_array_equal(
+        never.goal_frames(np.arange(len(never)), GoalMode.LATER_CLOSED, rng),
+        never.goal_frames(np.arange(len(never)), GoalMode.LAST, rng),
+    )  # no closed frame: the episode's last
 
 
 def test_sampler_resumes_with_the_same_batches(dataset_root: Path) -> None:
@@ -150,8 +180,6 @@ def test_view_neighbours_are_the_nearest_frames_of_other_episodes_in_the_other_g
 
 
 def test_view_neighbours_need_both_gripper_states(tmp_path: Path) -> None:
-    from conftest import make_episode, write_dataset
-
     episodes = [make_episode(10, seed=k) for k in range(2)]
     for episode in episodes:
         episode.gripper_labels[:] = 1  # a task the expert does with the gripper closed throughout

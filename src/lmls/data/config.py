@@ -15,6 +15,9 @@ class GoalMode(str, enum.Enum):
     """The episode's last frame (the paper)."""
     LATER = "later"
     """A random later frame of the same episode (the authors' code)."""
+    LATER_CLOSED = "later-closed"
+    """A random later frame of the same episode with the gripper labelled closed (on pick-place, the carry);
+    the episode's last frame where no later frame is."""
 
 
 @dataclass

@@ -5,7 +5,9 @@ the data files), so images, decoded-frame caches and trunk-feature caches all
 share one address. With a read-time stride k, a transition is frame t -> t + k.
 
 - goal `last` (paper): i_g is the episode's last (sub-sampled) frame;
-  goal `later` (the authors' code): a uniformly random later frame of the episode.
+  goal `later` (the authors' code): a uniformly random later frame of the episode;
+  goal `later-closed`: a uniformly random later frame whose gripper label is closed (the last
+  frame where there is none).
 
 `ViewNeighbours` finds, for every frame of some episodes, the frames of the other episodes whose camera
 was nearest where it was taken with the gripper in the other state: the hard negative states of
@@ -41,10 +43,13 @@ class TransitionIndex:
     def __init__(self, ds: EpisodeDataset, episodes: np.ndarray, encoding: geometry.ActionEncoding | str) -> None:
         self.encoding = geometry.ActionEncoding.parse(encoding)
         frames, nexts, goal_first, goal_last, actions, owners = [], [], [], [], [], []
+        self._closed: dict[int, np.ndarray] = {}  # episode -> positions of its closed-gripper frames
         for episode in np.asarray(episodes, dtype=int):
             length = ds.episode_length(int(episode))
             if length < 2:
                 continue
+            if schema.GRIPPER_KEY in ds.reader.features:
+                self._closed[int(episode)] = np.flatnonzero(ds.gripper_labels(int(episode)) == 1)
             base = int(ds.reader.from_index[episode])
             raw = base + np.arange(length) * ds.stride  # global indices of the sub-sampled frames
             frames.append(raw[:-1])
@@ -75,7 +80,15 @@ class TransitionIndex:
     def goal_frames(self, rows: np.ndarray, mode: GoalMode, rng: np.random.Generator) -> np.ndarray:
         """Global frame indices of the goals of transitions `rows`."""
         last = self.goal_last[rows]
-        position = last if mode is GoalMode.LAST else rng.integers(self.goal_first[rows], last + 1)
+        if mode is GoalMode.LATER_CLOSED:
+            position = last.copy()
+            for k, row in enumerate(rows):
+                closed = self._closed.get(int(self.episode[row]), np.zeros(0, np.int64))
+                later = closed[closed >= self.goal_first[row]]
+                if len(later):
+                    position[k] = later[rng.integers(0, len(later))]
+        else:
+            position = last if mode is GoalMode.LAST else rng.integers(self.goal_first[rows], last + 1)
         base = np.array([self.episode_base[int(e)] for e in self.episode[rows]])
         return base + position * self.stride
 

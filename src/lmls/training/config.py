@@ -79,7 +79,8 @@ class RunConfig:
     stride: int = 1
     """Use every stride-th frame (the authors' code: 5)."""
     goal: GoalMode = GoalMode.LAST
-    """Goal image of a training tuple: the episode's last frame (paper) or a random later frame (authors' code)."""
+    """Goal image of a training tuple: the episode's last frame (paper), a random later frame (authors' code), or
+    a random later frame with the gripper labelled closed (later-closed; the last frame where there is none)."""
     val_fraction: float = 0.1
     """Share of episodes held out for validation, split by episode and drawn from --seed: every method trained
     with the same seed holds out the same episodes."""
