@@ -217,7 +217,7 @@ def test_weighted_shares_of_a_batch_add_up_to_its_loss(dataset: Path, tmp_path: 
     assert len(rows) == 3 and not np.array_equal(rows, np.arange(9))
 
 
-@pytest.mark.parametrize("views", [0, 2])
+@pytest.mark.parametrize("views", [0, pytest.param(2, marks=pytest.mark.slow)])
 def test_streaming_decode_in_loader_workers_matches_the_frame_cache(
     dataset: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, views: int
 ) -> None:

@@ -147,10 +147,15 @@ def test_a_gripper_delay_reaches_the_labels_g_trains_on(
         return frames, labels
 
     monkeypatch.setattr(run_module, "labelled_frames", recording)
-    train(config(small_dataset, tmp_path / "plain", epochs=1))
     train(config(small_dataset, tmp_path / "late", epochs=1, gripper_delay=2))
-    plain, late = seen[: len(seen) // 2], seen[len(seen) // 2 :]
-    assert len(plain) == 3 and all(b < a for a, b in zip(plain, late, strict=True))  # G's, the constant's, val's
+    late, seen[:] = list(seen), []
+    from lmls.data.dataset import EpisodeDataset
+    from lmls.data.transitions import split_episodes
+
+    train_episodes, val_episodes = split_episodes(5, 0.2, 0)
+    ds = EpisodeDataset(small_dataset)
+    plain = [int(real(ds, e, None, 0)[1].sum()) for e in (train_episodes, train_episodes, val_episodes)]
+    assert len(late) == 3 and all(b < a for a, b in zip(plain, late, strict=True))  # G's, the constant's, val's
     _, _, saved = load_checkpoint(tmp_path / "late")
     assert saved["config"]["run"]["gripper_delay"] == 2
 
