@@ -122,10 +122,11 @@ def labelled_frames(
     frames, labels = [], []
     for episode in episodes:
         raw = int(ds.reader.from_index[episode]) + np.arange(ds.episode_length(int(episode))) * ds.stride
-        values = ds.gripper_labels(int(episode))
         if delay:
             stored = ds.reader.episode_column(int(episode), schema.GRIPPER_KEY).astype(np.int64)
             values = delayed_labels(stored, delay)[:: ds.stride]
+        else:
+            values = ds.gripper_labels(int(episode))
         keep = values >= 0
         frames.append(raw[keep])
         labels.append(values[keep])
