@@ -75,8 +75,8 @@ def _batch_loss(
         everything = np.concatenate([everything, stand_in.reshape(-1)])
         if picked is not None:
             width = stand_in.shape[1]
-            mine = (3 * count + rows[:, None] * width + np.arange(width)).reshape(-1)
-            picked = np.concatenate([picked, mine])
+            view_rows = (3 * count + rows[:, None] * width + np.arange(width)).reshape(-1)
+            picked = np.concatenate([picked, view_rows])
         views["view_present"] = torch.from_numpy(shown[local]).to(device)
     z, _ = embedder.embed(everything, generator, train, picked)
     mine = count if rows is None else len(rows)
