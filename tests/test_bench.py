@@ -9,6 +9,7 @@ import shutil
 from dataclasses import replace
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from lmls.config_io import config_to_dict
@@ -651,6 +652,36 @@ def test_a_finished_run_from_before_the_gripper_rule_is_trained_again(tmp_path: 
     untrained = {"epoch": 5, "gripper_trained": False}  # no labelled frames: no gripper to decide, kept
     (checkpoint / "config.json").write_text(json.dumps(untrained))
     assert cell_stages.train(config, cell, dataset) == (checkpoint, 5) and len(trained) == 2
+
+
+def test_a_finished_run_from_before_the_gripper_rule_is_kept_where_its_frames_carry_both_states(
+    tmp_path: Path, monkeypatch
+) -> None:
+    from lmls.methods import Method
+
+    from conftest import make_episode, write_dataset
+
+    trained = []
+
+    def train_old(self, train_config) -> None:  # a finished run as lmls wrote it before gripper_constant
+        trained.append(train_config.run.out)
+        (train_config.run.out / "checkpoints" / "last").mkdir(parents=True)
+        record = {"epoch": train_config.optim.epochs, "gripper_trained": True}
+        (train_config.run.out / "checkpoints" / "last" / "config.json").write_text(json.dumps(record))
+
+    monkeypatch.setattr(cell_stages, "trunk", lambda config, cell: (TrunkWeights.RANDOM, None))
+    monkeypatch.setattr(Method, "train", train_old)
+    config = resolve(BenchConfig("scaling", work=tmp_path / "work", bc_epochs=5, progress=False))
+    cell = Cell("bc", "pick-place", 50, "random", 0)
+    # every episode opens then closes: a run trained today records gripper_constant None and lets G decide
+    dataset = write_dataset(tmp_path / "pick-place-50", [make_episode(12, seed=s) for s in range(4)])
+    checkpoint, _ = cell_stages.train(config, cell, dataset)
+    assert cell_stages.train(config, cell, dataset) == (checkpoint, 5) and len(trained) == 1
+    closed = [replace(make_episode(12, seed=s), gripper_labels=np.ones(12, np.int64)) for s in range(4)]
+    write_dataset(tmp_path / "closed" / dataset.name, closed)
+    checkpoint, _ = cell_stages.train(config, cell, tmp_path / "closed" / dataset.name)
+    assert cell_stages.train(config, cell, tmp_path / "closed" / dataset.name) == (checkpoint, 0)
+    assert len(trained) == 3  # one state throughout: today's run would hold it, so the old one is trained again
 
 
 def test_an_evaluation_of_a_checkpoint_written_again_is_run_again(tmp_path: Path, monkeypatch) -> None:

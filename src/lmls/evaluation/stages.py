@@ -6,7 +6,8 @@ given and skips its work when the folder already holds it:
 - collect: a dataset collected with the same settings (its meta/lmls_config.json says so) is kept;
 - pretrain: a folder with its trunk.safetensors is kept;
 - train: a run whose newest checkpoint reached the config's epochs is kept, an unfinished one resumes (one
-  written before runs recorded `gripper_constant` is trained again);
+  written before runs recorded `gripper_constant` is trained again where its training frames hold one gripper
+  state, the case in which a run trained today would differ);
 - evaluate: a folder whose eval_info.json was made with the same settings, of the checkpoint that is at its
   path now (`checkpoint_digest`), is kept.
 
@@ -95,7 +96,7 @@ def train_stage(config: Any) -> tuple[Path, int]:
     out = config.run.folder(config.method)
     with stage_lock(out):
         last = last_checkpoint(out) / "config.json"
-        if last.is_file() and _predates_gripper_rule(json.loads(last.read_text())):
+        if last.is_file() and _predates_gripper_rule(json.loads(last.read_text()), config.run):
             log.warning(
                 "%s: trained before lmls recorded whether its demonstrations hold the gripper in one state "
                 "(gripper_constant); training it again",
@@ -110,10 +111,26 @@ def train_stage(config: Any) -> tuple[Path, int]:
     return (best if (best / "config.json").is_file() else last_checkpoint(out)), reached
 
 
-def _predates_gripper_rule(saved: dict) -> bool:
-    """Whether a checkpoint's config was written before runs recorded `gripper_constant`: its controllers would
-    let G decide a gripper that a run trained today holds (`lmls.control.gripper_rule`)."""
-    return bool(saved.get("gripper_trained", True)) and "gripper_constant" not in saved
+def _predates_gripper_rule(saved: dict, run: Any) -> bool:
+    """Whether a checkpoint's config was written before runs recorded `gripper_constant` and its controllers
+    would let G decide a gripper that a run trained today holds (`lmls.control.gripper_rule`).
+
+    `run` is the RunConfig the checkpoint was trained with. Where its training frames carry both gripper
+    states, a run trained today records None and lets G decide too, so the checkpoint is as good as new; where
+    they hold one state, or the dataset cannot be read to say, it predates the rule."""
+    if not bool(saved.get("gripper_trained", True)) or "gripper_constant" in saved:
+        return False
+    from lmls.data.dataset import EpisodeDataset
+    from lmls.data.transitions import constant_label, labelled_frames, split_episodes
+    from lmls.errors import DatasetError
+
+    try:
+        ds = EpisodeDataset(run.dataset, stride=run.stride, progress=False)
+    except (DatasetError, OSError):
+        return True
+    train_episodes, _ = split_episodes(ds.num_episodes, run.val_fraction, run.seed)
+    labels = labelled_frames(ds, train_episodes, None, run.seed, run.gripper_delay)[1]
+    return constant_label(labels) is not None
 
 
 def evaluate_stage(config: EvalConfig, rerun_if: Callable[[dict], bool] | None = None) -> dict:
