@@ -12,7 +12,7 @@ import torch
 
 from lmls.config_io import flat_config
 from lmls.control.baseline_controllers import BCController, IBCController, IQLController
-from lmls.control.config import PolicyConfig
+from lmls.control.config import PlannerConfig, PolicyConfig
 from lmls.control.loading import checkpoint_method, load_controller
 from lmls.data.config import AugmentConfig
 from lmls.data.dataset import EpisodeDataset
@@ -311,6 +311,8 @@ def test_runs_whose_demonstrations_never_move_the_gripper_hold_it(tmp_path: Path
         for image in images:
             action = controller.act(image, images[-1])
             assert action.gripper_close is True and action.info["gripper_probability"] == 1.0, method
+        patient = load_controller(result.checkpoint, planner=PlannerConfig(gripper_patience=3))
+        assert patient.act(images[0], images[-1]).gripper_close is True, method  # patience leaves a constant be
     assert isinstance(load_controller(runs["lmls"].checkpoint), LMLSController)
 
     # with both states among the labels, G decides: its probability is its own, strictly between 0 and 1
@@ -318,6 +320,13 @@ def test_runs_whose_demonstrations_never_move_the_gripper_hold_it(tmp_path: Path
     assert json.loads((mixed.checkpoint / "config.json").read_text())["gripper_constant"] is None
     probability = load_controller(mixed.checkpoint).act(images[0], images[-1]).info["gripper_probability"]
     assert 0.0 < probability < 1.0
+    # where G decides, --gripper-patience holds the state until G has decided the other at that many steps
+    patient = load_controller(mixed.checkpoint, planner=PlannerConfig(gripper_patience=2))
+    said = iter([9.0, 9.0, 9.0, -9.0, 9.0, 9.0])
+    patient.network.gripper_logits = lambda features: torch.tensor([next(said)])
+    assert [patient.act(images[0], images[-1]).gripper_close for _ in range(4)] == [False, True, True, True]
+    patient.reset(1)  # a new episode starts open and counts again
+    assert [patient.act(images[0], images[-1]).gripper_close for _ in range(2)] == [False, True]
     # the state is read from every labelled training frame, not from G's subset of them
     rare = [sim_like_episode(14, k, reach_at=6, solved_at=11) for k in range(6)]
     for episode in rare:
@@ -333,6 +342,21 @@ def test_runs_whose_demonstrations_never_move_the_gripper_hold_it(tmp_path: Path
     held_open: dict = {}
     assert GripperRule(True, False).decide(lambda: torch.tensor([9.0]), 0.5, held_open) is False
     assert held_open == {"gripper_probability": 0.0}
+
+
+def test_gripper_patience_changes_the_state_only_after_that_many_decisions_in_a_row() -> None:
+    from lmls.control.gripper_rule import GripperPatience
+
+    patience = GripperPatience(3)
+    wanted = [True, True, False, True, True, True, True, False, False, False, True]
+    assert [patience.update(w) for w in wanted] == [False] * 5 + [True] * 4 + [False] * 2
+    assert patience.update(True) is False and patience.pending == 2  # two closes pending of three
+    patience.reset()
+    assert patience.closed is False and patience.pending == 0
+    once = GripperPatience(1)
+    assert [once.update(w) for w in wanted] == wanted  # 1: every decision obeyed at once, as without patience
+    with pytest.raises(ConfigError, match="gripper_patience"):
+        PlannerConfig(gripper_patience=0)
 
 
 def dataset_of_both(tmp_path: Path) -> Path:

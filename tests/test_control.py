@@ -114,6 +114,27 @@ def test_horizon_cost_is_sum_or_final() -> None:
         PlannerConfig(horizon=3, horizon_cost="mean")
 
 
+def test_planner_holds_the_gripper_until_g_has_decided_at_patience_steps(checkpoint: Path) -> None:
+    from lmls.control.gripper_rule import GripperRule
+
+    rng = np.random.default_rng(1)
+    images = [rng.integers(0, 255, (32, 32, 3), dtype=np.uint8) for _ in range(8)]
+    said_each_step = [9.0, 9.0, -9.0, 9.0, 9.0, 9.0, -9.0, -9.0]  # G: close twice, open, close three times
+
+    def commands(patience: int) -> list[bool | None]:
+        controller = LMLSController.from_pretrained(
+            checkpoint, PlannerConfig(gripper_patience=patience, encoder="eager")
+        )
+        controller.gripper = GripperRule(True, None)  # G decides, whatever the two push demonstrations held
+        said = iter(said_each_step)
+        controller.model.gripper_logits = lambda features: torch.tensor([next(said)])
+        controller.reset(0)
+        return [controller.act(image, images[-1]).gripper_close for image in images]
+
+    assert commands(1) == [True, True, False, True, True, True, False, False]
+    assert commands(3) == [False] * 5 + [True] * 3  # closes at the third close in a row, then holds two opens
+
+
 def test_planner_can_search_a_user_grid(checkpoint: Path) -> None:
     controller = LMLSController.from_pretrained(checkpoint, PlannerConfig(grid=5, grid_extent=0.01))
     assert controller.candidates.shape == (125, 3)

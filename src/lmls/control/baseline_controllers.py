@@ -22,7 +22,7 @@ import torch
 from lmls import geometry
 from lmls.control.config import PlannerConfig, PolicyConfig
 from lmls.control.controller import Action, check_images
-from lmls.control.gripper_rule import GripperRule
+from lmls.control.gripper_rule import GripperPatience, GripperRule
 from lmls.control.image_features import ImageFeatures, checkpoint_calibration
 
 __all__ = ["BCController", "IBCController", "IQLController"]
@@ -40,12 +40,14 @@ class _FeaturePolicy(ABC):
         self.step_size = step if step is not None else float(self.info["median_step_m"])
         self.image_shape = tuple(self.info["image_shape"])
         self.gripper = GripperRule.of(saved)
+        self._patience = GripperPatience(execution.gripper_patience)  # reset() opens it for each episode
         self.device = device
         calibration = checkpoint_calibration(saved, execution.encoder)
         self.images = ImageFeatures(network.trunk, self.info, device, execution.encoder, calibration)
 
     def reset(self, seed: int | None = None) -> None:
         self.images.reset()
+        self._patience.reset()
 
     @abstractmethod
     def decide(self, features: torch.Tensor, goal_features: torch.Tensor) -> np.ndarray:
@@ -60,7 +62,7 @@ class _FeaturePolicy(ABC):
         motion = geometry.decode_action(chosen, self.encoding, step_size=self.step_size)
         info: dict = {}
         threshold = self.execution.gripper_threshold
-        gripper = self.gripper.decide(lambda: self.network.gripper_logits(features), threshold, info)
+        gripper = self.gripper.decide(lambda: self.network.gripper_logits(features), threshold, info, self._patience)
         return Action(motion=motion, gripper_close=gripper, done=False, info=info)
 
 

@@ -27,6 +27,10 @@ class PlannerConfig:
     off)."""
     gripper_threshold: float = 0.5
     """Close the gripper when G's probability exceeds this."""
+    gripper_patience: int = 1
+    """Controller steps in a row G must decide the other state before the gripper changes to it (1: at once, as
+    the paper decides at every step). Meanwhile the hand goes on as planned, so a grasp closes lower on the
+    object. Applies where G decides, not to a gripper held in one state (`lmls.control.gripper_rule`)."""
     step_size: float | None = None
     """Metres per step for direction-encoded actions (None: the median training step; authors: 0.04)."""
     candidate_seed: int = 0
@@ -73,6 +77,8 @@ class PlannerConfig:
             raise ConfigError(f"stop_rise must be > 0, got {self.stop_rise}")
         if not 0.0 < self.gripper_threshold < 1.0:
             raise ConfigError(f"gripper_threshold must be in (0, 1), got {self.gripper_threshold}")
+        if self.gripper_patience < 1:
+            raise ConfigError(f"gripper_patience must be >= 1 steps, got {self.gripper_patience}")
 
 
 @dataclass

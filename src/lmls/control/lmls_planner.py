@@ -21,7 +21,7 @@ import torch
 from lmls import geometry
 from lmls.control.config import PlannerConfig
 from lmls.control.controller import Action, check_images
-from lmls.control.gripper_rule import GripperRule
+from lmls.control.gripper_rule import GripperPatience, GripperRule
 from lmls.control.image_features import ImageFeatures, checkpoint_calibration
 from lmls.control.stop_test import StopTest
 from lmls.errors import ConfigError
@@ -46,6 +46,7 @@ class LMLSController:
         self.model = model.eval()
         self.config = config
         self._stop = StopTest.of(config).start()  # reset() starts it again for each episode
+        self._patience = GripperPatience(config.gripper_patience)  # reset() opens it for each episode
         self.report_candidates = False
         """Whether act() adds every candidate's predicted distance to its info (`candidate_distances`: a Rerun
         view's, and `--true-dynamics`'s comparison of F with the images the candidates reach)."""
@@ -95,6 +96,7 @@ class LMLSController:
     def reset(self, seed: int | None = None) -> None:
         self.images.reset()
         self._stop = StopTest.of(self.config).start()
+        self._patience.reset()
         if seed is not None:  # multi-step sequences drawn per episode, independent of episode order
             self._rng.manual_seed(int(np.random.SeedSequence([self.config.candidate_seed, seed]).generate_state(1)[0]))
 
@@ -157,5 +159,7 @@ class LMLSController:
         info = {"distance": distance, "predicted_distance": predicted, "candidate": best}
         if self.report_candidates:  # every candidate's one-step predicted distance, for a view of the choice
             info["candidate_distances"] = self.scores(embedding, goal).cpu().numpy()
-        gripper = self.gripper.decide(lambda: self.model.gripper_logits(features), self.config.gripper_threshold, info)
+        gripper = self.gripper.decide(
+            lambda: self.model.gripper_logits(features), self.config.gripper_threshold, info, self._patience
+        )
         return Action(motion=motion, gripper_close=gripper, done=done, info=info)

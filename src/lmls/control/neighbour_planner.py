@@ -22,7 +22,7 @@ import torch
 from lmls import geometry
 from lmls.control.config import PlannerConfig
 from lmls.control.controller import Action, check_images
-from lmls.control.gripper_rule import GripperRule
+from lmls.control.gripper_rule import GripperPatience, GripperRule
 from lmls.control.image_features import ImageFeatures, checkpoint_calibration, training_run
 from lmls.control.stop_test import StopTest
 from lmls.errors import ConfigError
@@ -108,6 +108,7 @@ class NeighbourController:
         self.memory = memory
         self.config = config
         self._stop = StopTest.of(config).start()  # reset() starts it again for each episode
+        self._patience = GripperPatience(config.gripper_patience)  # reset() opens it for each episode
         self.encoding = geometry.ActionEncoding.parse(model_info["encoding"])
         self.device = next(model.parameters()).device
         self.step_size = config.step_size if config.step_size is not None else float(model_info["median_step_m"])
@@ -130,6 +131,7 @@ class NeighbourController:
     def reset(self, seed: int | None = None) -> None:
         self.images.reset()
         self._stop = StopTest.of(self.config).start()
+        self._patience.reset()
 
     @torch.no_grad()
     def plan(self, embedding: torch.Tensor, goal: torch.Tensor) -> tuple[int, float]:
@@ -152,5 +154,7 @@ class NeighbourController:
         motion = geometry.decode_action(chosen, self.encoding, step_size=self.step_size)
         done = self._stop.update(distance)
         info = {"distance": distance, "predicted_distance": predicted, "candidate": row}
-        gripper = self.gripper.decide(lambda: self.model.gripper_logits(features), self.config.gripper_threshold, info)
+        gripper = self.gripper.decide(
+            lambda: self.model.gripper_logits(features), self.config.gripper_threshold, info, self._patience
+        )
         return Action(motion=motion, gripper_close=gripper, done=done, info=info)

@@ -50,6 +50,7 @@ _ADDED_SETTINGS = {
     "oracle_distance": 0,
     "true_dynamics": 0,
     "planner.horizon_cost": "sum",  # the protocol's horizon is 1, where sum and final are the same plan
+    "planner.gripper_patience": 1,
 }
 """lmls eval settings added within this protocol version -> the value that does what evaluations did before
 them. At that value they are left out of the protocol, so earlier evaluations and folders stay valid."""
