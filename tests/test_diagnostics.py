@@ -178,3 +178,29 @@ def test_true_dynamics_summary_counts_every_step_by_phase() -> None:
     assert summary["overall"]["steps"] == 3 and summary["overall"]["rank_correlation"] == pytest.approx(0.0)
     assert summary["approach"] == {"steps": 2, "rank_correlation": 0.5, "regret": 0.05, "picks_best": 0.5}
     assert summary["carry or turn"]["regret"] == pytest.approx(0.3)
+
+
+def _lift_trace(hand_z: list[float], object_z: list[float]) -> list[dict]:
+    return [
+        {"step": k + 1, "hand_after": [0.0, 0.6, h], "object_after": [0.0, 0.6, o]}
+        for k, (h, o) in enumerate(zip(hand_z, object_z, strict=True))
+    ]
+
+
+def test_lifts_name_the_grasp_depth_the_slide_and_the_fall() -> None:
+    from lmls.evaluation.lifts import lift_of, summarise_lifts
+
+    never = _lift_trace([0.2, 0.1, 0.06, 0.05], [0.02, 0.02, 0.021, 0.025])  # nudged, never 1 cm up
+    assert lift_of(never) is None and lift_of([]) is None
+    # lifted at step 3 with the hand 3 cm above it; the puck slides 1 cm in the fingers and stays
+    held = _lift_trace([0.1, 0.05, 0.065, 0.15, 0.25], [0.02, 0.02, 0.035, 0.115, 0.21])
+    assert lift_of(held) == {"lift_step": 3, "hand_above_object_m": 0.03, "slid_m": 0.01, "fell_at": None}
+    # lifted 4.5 cm below the hand, slides 1.5 cm, then out of the fingers at step 5 (still in the air)
+    fell = _lift_trace([0.1, 0.065, 0.2, 0.3, 0.3, 0.3], [0.02, 0.02, 0.155, 0.24, 0.15, 0.02])
+    assert lift_of(fell) == {"lift_step": 3, "hand_above_object_m": 0.045, "slid_m": 0.015, "fell_at": 5}
+    records = [{"trace": t, "success_end": e} for t, e in ((never, False), (held, True), (fell, False))]
+    summary = summarise_lifts(records)
+    assert (summary["episodes"], summary["lifted"], summary["held"], summary["fell"]) == (3, 2, 1, 1)
+    assert (summary["held_solved_end"], summary["fell_solved_end"]) == (1, 0)
+    assert summary["hand_above_object_held_m"] == {"median": 0.03, "min": 0.03, "max": 0.03}
+    assert summary["hand_above_object_fell_m"]["median"] == 0.045 and summary["per_episode"][0] is None
