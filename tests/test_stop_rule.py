@@ -192,3 +192,38 @@ def test_the_command_prints_the_choice_and_writes_the_sweep(tmp_path: Path, caps
     assert written["chosen"]["stop_distance"] is not None and written["sweep"][0]["stop_distance"] is None
     assert written["sweep"][0]["successes"] == [0]
     assert max(row["successes"][0] for row in written["sweep"]) == 1
+
+
+def test_cross_fitting_scores_each_fold_under_the_test_chosen_on_the_others(tmp_path: Path, capsys) -> None:
+    from lmls.evaluation.stop_rule import cross_fit
+
+    def seeded(records: list[dict]) -> list[dict]:
+        return [{**r, "seed": 100 + j} for j, r in enumerate(records)]
+
+    # every start is solved at step 3 only: a threshold chosen on either half stops the other half there too
+    undone = record([-0.1, -0.5, -0.9, -0.4], [False, False, True, False], False)
+    same = [read_evaluation(write_eval(tmp_path / n, seeded([undone] * 4)))[0] for n in ("a", "b")]
+    held = cross_fit(same, "push", 2)
+    assert held["successes"] == [4, 4] and held["successes_without_stop"] == [0, 0] and held["difference"] == 1.0
+    assert all(c["stop_distance"] is not None for c in held["chosen_per_fold"])
+    assert main(["stop-rule", str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(tmp_path / "s.json")]) in (0, None)
+    assert "held out (2 folds of the starts" in capsys.readouterr().out
+    assert json.loads((tmp_path / "s.json").read_text())["cross_fit"]["successes"] == [4, 4]
+    # even starts want a stop at -0.9, odd ones are solved only at their end, after passing -0.9 unsolved: each
+    # half's choice is wrong for the other, which the in-sample best hides
+    late = record([-0.2, -0.9, -0.95, -0.97], [False, False, False, True], True)
+    mixed = [read_evaluation(write_eval(tmp_path / "m", seeded([undone, late] * 2)))[0]]
+    held = cross_fit(mixed, "push", 2)
+    assert held["chosen_per_fold"][0]["stop_distance"] is None  # fold 0 (even) held out: chosen on the odd
+    assert held["chosen_per_fold"][1]["stop_distance"] is not None
+    assert held["outcomes"] == [[0, 0, 0, 0]] and held["successes_without_stop"] == [2]
+    assert held["difference"] == -0.5 and held["ci95"][1] <= 0
+    in_sample = choose_stop(sweep_stop(mixed, "push", FAMILIES))
+    assert in_sample.chosen.never and in_sample.successes[in_sample.best] == [2]
+    with pytest.raises(ConfigError, match="at least 5 episodes"):
+        cross_fit(mixed, "push", 5)
+    other = read_evaluation(write_eval(tmp_path / "o", [{**r, "seed": 7} for r in [undone] * 4]))[0]
+    with pytest.raises(ConfigError, match="same starts"):
+        cross_fit([same[0], other], "push", 2)
+    with pytest.raises(ConfigError, match="cross_fit"):
+        StopRuleConfig(evaluations=[tmp_path / "a"], cross_fit=1)

@@ -246,6 +246,15 @@ def _run_stop_rule(config: Any) -> None:
         print(f"chosen: no stop ({sweep.reason})")
     else:
         print(f"chosen: {sweep.chosen.options()} ({sweep.reason}); report it on the test starts")
+    if sweep.held_out is not None:
+        held, n = sweep.held_out, sweep.episodes[0]
+        low, high = held["ci95"]
+        print(
+            f"held out ({held['folds']} folds of the starts, each under the test chosen on the others): "
+            f"{', '.join(f'{k}/{n}' for k in held['successes'])} against "
+            f"{', '.join(f'{k}/{n}' for k in held['successes_without_stop'])} without a stop, "
+            f"{100 * held['difference']:+.1f} points ({100 * low:+.1f} to {100 * high:+.1f})"
+        )
     if config.out is not None:
         print(f"-> {config.out}")
 

@@ -10,6 +10,11 @@ on the stop, and the episode before it is the same one.
 
 The choice is made on the val starts only (test-split evaluations are refused); evaluate the chosen test once
 on the test starts (`lmls eval --split test --planner.stop-...`) to report it.
+
+The best of a few hundred tests, scored on the episodes it was chosen on, flatters itself. `cross_fit` says
+how much of its gain holds on starts it was not chosen on: the starts are dealt into folds (start j into fold
+j mod K), each fold is scored under the test chosen on the other folds' starts of every evaluation, and the
+folds' outcomes are paired with running to the step limit on the same starts.
 """
 
 from __future__ import annotations
@@ -34,6 +39,7 @@ __all__ = [
     "StopSweep",
     "candidate_tests",
     "choose_stop",
+    "cross_fit",
     "outcome_with_stop",
     "sweep_stop",
 ]
@@ -61,14 +67,19 @@ class StopRuleConfig:
     thresholds: int = 100
     """Values of lambda tried alone: quantiles of the distances the evaluations recorded (a fifth as many
     with patience and rise)."""
+    cross_fit: int = 2
+    """Folds of the starts for the held-out estimate: each fold scored under the test chosen on the others
+    (0: off; needs evaluations of the same starts; skipped where one has fewer episodes than folds)."""
     out: Path | None = None
-    """Write the sweep (every test's success per evaluation, the choice) to this JSON file."""
+    """Write the sweep (every test's success per evaluation, the choice, the cross-fit) to this JSON file."""
 
     def __post_init__(self) -> None:
         if not self.evaluations:
             raise ConfigError("give at least one evaluation folder")
         if self.thresholds < 1:
             raise ConfigError(f"thresholds must be >= 1, got {self.thresholds}")
+        if self.cross_fit < 0 or self.cross_fit == 1:
+            raise ConfigError(f"cross_fit must be 0 (off) or >= 2 folds, got {self.cross_fit}")
         if not self.families:
             raise ConfigError("give at least one family: threshold, patience or rise")
 
@@ -95,6 +106,8 @@ class StopSweep:
     mean_steps: list[float]
     chosen: StopTest = field(default_factory=StopTest)
     reason: str = ""
+    held_out: dict | None = None
+    """`cross_fit`'s record, where one was made."""
 
     def rate(self, j: int) -> float:
         return float(np.mean([k / n for k, n in zip(self.successes[j], self.episodes, strict=True)]))
@@ -115,6 +128,7 @@ class StopSweep:
                 {**t.as_dict(), "successes": k, "mean_rate": self.rate(j), "mean_steps": self.mean_steps[j]}
                 for j, (t, k) in enumerate(zip(self.tests, self.successes, strict=True))
             ],
+            **({"cross_fit": self.held_out} if self.held_out is not None else {}),
         }
 
 
@@ -202,6 +216,48 @@ def choose_stop(sweep: StopSweep) -> StopSweep:
     return sweep
 
 
+def cross_fit(
+    evaluations: Sequence[Evaluation], task: str, folds: int, families: Sequence[str] = FAMILIES, thresholds: int = 100
+) -> dict:
+    """Each fold of the starts (start j in fold j mod `folds`) scored under the stop test chosen on the other
+    folds' starts of every evaluation: each evaluation's held-out successes and per-start outcomes, the same
+    starts' outcomes without a stop, the test each fold used, and their paired difference (the same runs, a
+    95% interval resampling runs and starts)."""
+    from lmls.evaluation.statistics import paired_difference
+
+    seeds = [[r.get("seed") for r in e.records] for e in evaluations]
+    if any(s != seeds[0] for s in seeds):
+        raise ConfigError("cross-fitting pairs the evaluations' starts: give evaluations of the same starts")
+    n = len(seeds[0])
+    if n < folds:
+        raise ConfigError(f"{folds} folds need at least {folds} episodes per evaluation, got {n}")
+    stopped = np.zeros((len(evaluations), n), dtype=np.int64)
+    chosen = []
+    for fold in range(folds):
+        fit = [j for j in range(n) if j % folds != fold]
+        sweep = choose_stop(
+            sweep_stop(
+                [Evaluation(e.path, [e.records[j] for j in fit]) for e in evaluations], task, families, thresholds
+            )
+        )
+        chosen.append(sweep.chosen.as_dict())
+        for i, e in enumerate(evaluations):
+            for j in range(fold, n, folds):
+                stopped[i, j] = outcome_with_stop(e.records[j], sweep.chosen)[0]
+    unstopped = np.array([[int(r["success_end"]) for r in e.records] for e in evaluations])
+    difference = paired_difference(stopped, unstopped, same_runs=True)
+    return {
+        "folds": folds,
+        "rule": "start j is scored under the test chosen on the starts of the other folds (j mod folds)",
+        "chosen_per_fold": chosen,
+        "successes": stopped.sum(1).tolist(),
+        "successes_without_stop": unstopped.sum(1).tolist(),
+        "difference": difference.estimate,
+        "ci95": difference.as_list(),
+        "outcomes": stopped.tolist(),
+    }
+
+
 def run_stop_rule(config: StopRuleConfig) -> StopSweep:
     """`lmls stop-rule`: reads the evaluations, sweeps the stop tests, chooses, optionally writes the sweep."""
     read = [read_evaluation(Path(p)) for p in config.evaluations]
@@ -212,7 +268,10 @@ def run_stop_rule(config: StopRuleConfig) -> StopSweep:
     if len(goals) > 1:
         raise ConfigError(f"evaluations with different goal images ({', '.join(sorted(map(str, goals)))})")
     evaluations = [e for e, _ in read]
-    sweep = choose_stop(sweep_stop(evaluations, str(tasks.pop()), config.families, config.thresholds))
+    task = str(tasks.pop())
+    sweep = choose_stop(sweep_stop(evaluations, task, config.families, config.thresholds))
+    if config.cross_fit and min(sweep.episodes) >= config.cross_fit:  # else too few starts to deal into folds
+        sweep.held_out = cross_fit(evaluations, task, config.cross_fit, config.families, config.thresholds)
     if config.out is not None:
         write_text(config.out, json.dumps(sweep.as_record(), indent=2) + "\n")
     return sweep
