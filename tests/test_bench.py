@@ -230,6 +230,46 @@ def test_stop_rule_val_chooses_lambda_on_a_val_evaluation_and_reports_with_it(
     assert len(evaluated) == 5 and evaluated[4].split.value == "test"
 
 
+def test_gripper_patience_reaches_every_evaluation_and_keys_it_apart(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    evaluated: list[rollout.EvalConfig] = []
+
+    def fake_evaluate(eval_config: rollout.EvalConfig) -> None:
+        evaluated.append(eval_config)
+        eval_config.out.mkdir(parents=True)
+        (eval_config.out / "eval_info.json").write_text(json.dumps({"config": config_to_dict(eval_config)}))
+
+    monkeypatch.setattr(rollout, "evaluate", fake_evaluate)
+    checkpoint = tmp_path / "checkpoint"
+    checkpoint.mkdir()
+    (checkpoint / "config.json").write_text(json.dumps({"method": "bc", "model": {}}))
+    (checkpoint / "model.safetensors").write_bytes(b"")
+    cell = Cell("bc", "push", 1, "pretrain", 0)
+    for patience in (1, 2, 1):
+        work = BenchConfig("smoke", out=tmp_path / f"results-{patience}", work=tmp_path / "work")
+        cell_stages.evaluate(resolve(replace(work, gripper_patience=patience)), cell, checkpoint)
+    assert [e.planner.gripper_patience for e in evaluated] == [1, 2]  # the third is the first's, cached
+    budget = resolve(BenchConfig("smoke", work=tmp_path / "work")).budget
+    key = {"episodes": budget.episodes, "max_steps": budget.max_steps, "checkpoint": str(checkpoint)}
+    key |= {"split": "test", "goal": "independent", "goal_offset": [1.0, 2.0], "protocol": evaluation_protocol()}
+    assert evaluated[0].out.name.endswith(digest(key))  # at 1, the key evaluations always had
+    assert evaluated[1].out.name.endswith(digest(key | {"gripper_patience": 2}))
+    with pytest.raises(ConfigError, match="gripper_patience"):
+        BenchConfig("smoke", gripper_patience=0)
+    # a folder made before the option holds runs whose gripper followed G at once
+    out = tmp_path / "results"
+    config = resolve(BenchConfig("smoke", out=out, work=tmp_path / "work"))
+    old = {"protocol_version": PROTOCOL_VERSION} | {
+        k: v for k, v in _identity(config).items() if k != "gripper_patience"
+    }
+    out.mkdir()
+    (out / "bench_config.json").write_text(json.dumps(old))
+    _check_folder(out, config)
+    with pytest.raises(ConfigError, match=r"gripper_patience=1 \(now 2\)"):
+        _check_folder(out, resolve(BenchConfig("smoke", out=out, work=tmp_path / "work", gripper_patience=2)))
+
+
 def test_settings_added_later_at_their_old_behaviour_leave_the_protocol_as_it_was() -> None:
     """The stop tests came after evaluations and folders were made: at their defaults (no patience, no rise) they
     are not part of the protocol, so those evaluations stay cached and those folders are not refused."""

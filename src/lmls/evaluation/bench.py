@@ -147,6 +147,10 @@ class BenchConfig:
     """When methods planned with d (LMLS and its ablations) stop: none (they run to the step limit, as the
     authors' code does) or val (each run is first evaluated on the val starts without a stop, `lmls stop-rule`
     picks its stop test there, and the reported evaluation stops by it)."""
+    gripper_patience: int = 1
+    """Controller steps in a row G must decide the other gripper state before every method's controller changes
+    to it (`lmls eval --gripper-patience`; 1: at once, the paper's). Runs whose demonstrations held the gripper
+    in one state hold it regardless."""
     tasks: tuple[str, ...] = ()
     """Run only the suite's cells on these tasks (default: all); finished cells of the folder are kept."""
     methods: tuple[str, ...] = ()
@@ -182,6 +186,8 @@ class BenchConfig:
         check_demonstrations(self.approach_offset, self.demonstrators)
         if self.stop_rule not in STOP_RULES:
             raise ConfigError(f"stop_rule must be one of {', '.join(STOP_RULES)}, got {self.stop_rule!r}")
+        if self.gripper_patience < 1:
+            raise ConfigError(f"gripper_patience must be >= 1 steps, got {self.gripper_patience}")
         if self.representation not in ("pretrain", "random", "file"):
             raise ConfigError(f"representation must be pretrain, random or file, got {self.representation!r}")
         if self.representation == "file" and self.weights_path is None:

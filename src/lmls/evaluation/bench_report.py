@@ -408,6 +408,11 @@ def write_report(out: Path, record: dict) -> Path:
             if config.get("demonstrators") == "mixed"
             else ""
         )
+        + (
+            f"; the gripper changes state after G has decided it at {config['gripper_patience']} steps in a row"
+            if config.get("gripper_patience", 1) != 1
+            else ""
+        )
         + f"; each group's training seeds (the seeds column) "
         f"x {config['episodes']} evaluation episodes on the {config.get('split', 'val')} starts with "
         f"{config.get('goal', 'replica')} goal images (the same for every method), max {config['max_steps']} steps"

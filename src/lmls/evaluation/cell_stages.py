@@ -169,6 +169,8 @@ def _evaluation(bench: Bench, cell: Cell, checkpoint: Path, split: Split, stop: 
     settings |= {"protocol": evaluation_protocol()}  # evaluations under other lmls eval defaults are not reused
     if not stop.never:
         settings["stop"] = stop.as_dict()  # without one, the cache key is the one evaluations always had
+    if config.gripper_patience != 1:
+        settings["gripper_patience"] = config.gripper_patience  # likewise
     task = sim_task(config, cell.task)
     name = f"{task}-{cell.demos}-{cell.method}-{cell.representation}-s{cell.seed}-{digest(settings)}"
     return evaluate_stage(
@@ -186,6 +188,11 @@ def _evaluation(bench: Bench, cell: Cell, checkpoint: Path, split: Split, stop: 
             videos=1,
             workers=budget.workers,
             progress=config.progress,
-            planner=PlannerConfig(stop_distance=stop.distance, stop_patience=stop.patience, stop_rise=stop.rise),
+            planner=PlannerConfig(
+                stop_distance=stop.distance,
+                stop_patience=stop.patience,
+                stop_rise=stop.rise,
+                gripper_patience=config.gripper_patience,
+            ),
         ),
     )
