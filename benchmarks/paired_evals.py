@@ -11,6 +11,11 @@ separately (lmls.evaluation.statistics.paired_difference). The JSON holds each s
 difference with its 95% interval for success_end and success_any, the folders and the machine. Where the first
 side's evaluations ran with --true-dynamics, the JSON also pools how F ranked their executed candidates
 (lmls.evaluation.oracle.summarise_fits), per run and over all runs.
+
+`--stop held-out` (and `--versus-stop held-out`) scores a side's success_end under a stop test instead of at the
+step limit: each half of the starts under the test `lmls stop-rule` chooses on the other half of that side's
+evaluations (lmls.evaluation.stop_rule.cross_fit, 2 folds), so no episode is scored under a test chosen on it.
+success_any does not depend on a stop and is paired as it is.
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ import numpy as np
 
 from lmls.evaluation.oracle import summarise_fits
 from lmls.evaluation.statistics import paired_difference
+from lmls.evaluation.stop_rule import cross_fit, read_evaluation
 from lmls.machine import describe
 
 
@@ -36,12 +42,26 @@ def outcomes(runs: list[list[dict]], key: str) -> np.ndarray:
     return np.array([[int(r[key]) for r in run] for run in runs])
 
 
+def held_out_stop(folders: list[Path]) -> tuple[np.ndarray, dict]:
+    """(runs x episodes) success_end of the folders' episodes under the stop test chosen on the other fold of the
+    starts, and the cross-fit's record without its outcomes."""
+    evaluations = [read_evaluation(folder)[0] for folder in folders]
+    task = json.loads((folders[0] / "eval_info.json").read_text())["task"]
+    held = cross_fit(evaluations, task, 2)
+    return np.array(held.pop("outcomes")), held
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("evals", nargs="+", type=Path, help="lmls eval folders of the method compared")
     parser.add_argument("--versus", nargs="+", type=Path, required=True, help="lmls eval folders compared against")
     parser.add_argument("--same-runs", action="store_true", help="both sides are the same trained runs")
     parser.add_argument("--label", default="", help="what the difference is, for the JSON")
+    stops = ("none", "held-out")
+    parser.add_argument(
+        "--stop", choices=stops, default="none", help="success_end at the step limit or under a held-out stop"
+    )
+    parser.add_argument("--versus-stop", choices=stops, default="none", help="the same for the --versus side")
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args()
     result: dict = {
@@ -51,6 +71,8 @@ def main() -> None:
         "same_runs": args.same_runs,
         "evals": [str(p) for p in args.evals],
         "versus": [str(p) for p in args.versus],
+        "stop": args.stop,
+        "versus_stop": args.versus_stop,
     }
     ours_runs, their_runs = records(args.evals), records(args.versus)
     seeds = [[int(r["seed"]) for r in run] for run in ours_runs + their_runs]
@@ -58,6 +80,10 @@ def main() -> None:
         raise SystemExit("the evaluations do not share their episodes' seeds: not the same starts")
     for key in ("success_end", "success_any"):
         ours, theirs = outcomes(ours_runs, key), outcomes(their_runs, key)
+        if key == "success_end" and args.stop == "held-out":
+            ours, result["stop_cross_fit"] = held_out_stop(args.evals)
+        if key == "success_end" and args.versus_stop == "held-out":
+            theirs, result["versus_stop_cross_fit"] = held_out_stop(args.versus)
         difference = paired_difference(ours, theirs, same_runs=args.same_runs)
         result[key] = {
             "per_run": ours.sum(1).tolist(),
