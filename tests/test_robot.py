@@ -676,6 +676,10 @@ def test_knob_expert_turns_the_knob_and_the_camera_executes_rotations(tmp_path: 
     assert main([*args, "--no-realtime", "--no-keys", "--out", str(out)]) == 0
     info = json.loads((out / "run_info.json").read_text())
     assert info["steps"] == 3 and set(info["outcome"]) == {"success", "knob_error_deg"}
+    # the planner's options reach the controller: a stop distance every d is below ends the run at once
+    stopped = tmp_path / "robot-stopped"
+    assert main([*args, "--no-realtime", "--no-keys", "--stop-distance", "2", "--out", str(stopped)]) == 0
+    assert json.loads((stopped / "run_info.json").read_text())["steps"] == 1
     assert (
         main(
             [

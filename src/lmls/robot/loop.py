@@ -40,6 +40,7 @@ from lmls.arm.protocol import Camera, Robot, RobotError
 from lmls.arm.safety import EStop, SafetyFilter, SafetyLimits
 from lmls.atomic import write_text
 from lmls.config_io import config_to_dict, save_config
+from lmls.control.config import PlannerConfig, PolicyConfig
 from lmls.errors import ConfigError, LmlsError
 from lmls.registry import Registry
 
@@ -141,6 +142,11 @@ class RunConfig:
     """sim-panda: the knob task's start (knob angle, goal turn, hand offset) drawn from this seed."""
     limits: SafetyLimits = field(default_factory=SafetyLimits)
     """Safety limits (workspace box, keep-out height, per-step motion, joint speed, clamp or refuse)."""
+    planner: PlannerConfig = field(default_factory=PlannerConfig)
+    """How the controller decides, as in `lmls eval`: the LMLS planner's candidates and stop test, and for every
+    method the gripper threshold and patience, the step size and how the trunk runs."""
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    """IBC's inference settings, as in `lmls eval`."""
     out: Path | None = None
     """Output folder for run_info.json and the config (default: <run>/robot-<robot>)."""
     keys: bool = True
@@ -380,7 +386,7 @@ def run_robot(config: RunConfig) -> RunResult:
     from lmls.control.loading import load_controller
 
     goal = _load_goal(config.goal, config.image_size) if config.goal is not None else None
-    controller = load_controller(config.checkpoint, config.controller)
+    controller = load_controller(config.checkpoint, config.controller, config.planner, config.policy)
     setup = ROBOTS.get(config.robot)(config)
     goal = goal if goal is not None else setup.goal
     if goal is None:
