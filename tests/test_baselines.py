@@ -311,7 +311,7 @@ def test_runs_whose_demonstrations_never_move_the_gripper_hold_it(tmp_path: Path
         for image in images:
             action = controller.act(image, images[-1])
             assert action.gripper_close is True and action.info["gripper_probability"] == 1.0, method
-        patient = load_controller(result.checkpoint, planner=PlannerConfig(gripper_patience=3))
+        patient = load_controller(result.checkpoint, planner=PlannerConfig(gripper_patience=3, encoder="eager"))
         assert patient.act(images[0], images[-1]).gripper_close is True, method  # patience leaves a constant be
     assert isinstance(load_controller(runs["lmls"].checkpoint), LMLSController)
 
@@ -321,7 +321,7 @@ def test_runs_whose_demonstrations_never_move_the_gripper_hold_it(tmp_path: Path
     probability = load_controller(mixed.checkpoint).act(images[0], images[-1]).info["gripper_probability"]
     assert 0.0 < probability < 1.0
     # where G decides, --gripper-patience holds the state until G has decided the other at that many steps
-    patient = load_controller(mixed.checkpoint, planner=PlannerConfig(gripper_patience=2))
+    patient = load_controller(mixed.checkpoint, planner=PlannerConfig(gripper_patience=2, encoder="eager"))
     said = iter([9.0, 9.0, 9.0, -9.0, 9.0, 9.0])
     patient.network.gripper_logits = lambda features: torch.tensor([next(said)])
     assert [patient.act(images[0], images[-1]).gripper_close for _ in range(4)] == [False, True, True, True]
