@@ -65,7 +65,8 @@ class GripperPatience:
     steps: int = 1
     """Decisions in a row that change the state (1: every decision is obeyed at once)."""
     closed: bool = False
-    """The state commanded now: open after a reset, as the simulator and the robot loop start."""
+    """The state commanded now: open after a reset (the simulator starts open; on an arm the first command,
+    open, is sent as the loop starts)."""
     pending: int = 0
     """How many of the latest decisions in a row wanted the other state."""
 
