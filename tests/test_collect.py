@@ -374,7 +374,8 @@ def test_attempts_run_ahead_are_yielded_as_the_serial_loop_records_them(experts:
     assert len(started) > 20 if experts > 1 else len(started) == 20  # run ahead again only where experts alternate
 
 
-@pytest.mark.parametrize("task", ["push", "obstacle-push"])
+# the obstacle push's case, the same check on another expert and twice as long, runs with `make test-slow`
+@pytest.mark.parametrize("task", ["push", pytest.param("obstacle-push", marks=pytest.mark.slow)])
 def test_workers_collect_the_same_dataset(task: str, tmp_path: Path) -> None:
     serial = collect(dataclasses.replace(push_config(tmp_path / "serial"), task=task, episodes=3))
     parallel = collect(dataclasses.replace(push_config(tmp_path / "parallel"), task=task, episodes=3, workers=2))
