@@ -45,9 +45,8 @@ def outcomes(runs: list[list[dict]], key: str) -> np.ndarray:
 def held_out_stop(folders: list[Path]) -> tuple[np.ndarray, dict]:
     """(runs x episodes) success_end of the folders' episodes under the stop test chosen on the other fold of the
     starts, and the cross-fit's record without its outcomes."""
-    evaluations = [read_evaluation(folder)[0] for folder in folders]
-    task = json.loads((folders[0] / "eval_info.json").read_text())["task"]
-    held = cross_fit(evaluations, task, 2)
+    read = [read_evaluation(folder) for folder in folders]  # refuses test-split and stopped evaluations
+    held = cross_fit([evaluation for evaluation, _ in read], str(read[0][1]["task"]), 2)
     return np.array(held.pop("outcomes")), held
 
 
