@@ -4,7 +4,7 @@ A run whose labelled training frames all carry one label (a door opened or a dia
 closed throughout) gives G nothing to separate. Trained on one class, a classifier learns the prior only as
 far as its steps take it; near 0.5 its decision flips from image to image, and on a wrist camera each flip
 changes the image the next decision sees. Such a run's checkpoint records the label as `gripper_constant`
-(`lmls.data.transitions.gripper_constant`), and its controllers hold that state instead of asking G.
+(`lmls.data.transitions.constant_label`), and its controllers hold that state instead of asking G.
 Checkpoints written before lmls recorded it keep G's decision.
 
 Where G decides, `GripperPatience` may hold the gripper's state until G has decided the other one at several

@@ -24,15 +24,7 @@ from lmls.data.config import GoalMode
 from lmls.data.dataset import EpisodeDataset
 from lmls.errors import DatasetError
 
-__all__ = [
-    "TransitionIndex",
-    "ViewNeighbours",
-    "constant_label",
-    "delayed_labels",
-    "gripper_constant",
-    "labelled_frames",
-    "split_episodes",
-]
+__all__ = ["TransitionIndex", "ViewNeighbours", "constant_label", "delayed_labels", "labelled_frames", "split_episodes"]
 
 
 def split_episodes(num_episodes: int, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -107,12 +99,6 @@ def constant_label(labels: np.ndarray) -> int | None:
     if not len(labels) or not (labels == labels[0]).all():
         return None
     return int(labels[0])
-
-
-def gripper_constant(ds: EpisodeDataset, episodes: np.ndarray, seed: int, delay: int = 0) -> int | None:
-    """The state every gripper-labelled frame of `episodes` has (1 closed), or None: what a run trained on them
-    records as `gripper_constant`, read from all of them (`labelled_frames` with `delay`, no limit)."""
-    return constant_label(labelled_frames(ds, episodes, None, seed, delay)[1])
 
 
 def delayed_labels(labels: np.ndarray, delay: int) -> np.ndarray:

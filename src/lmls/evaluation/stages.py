@@ -121,7 +121,7 @@ def _predates_gripper_rule(saved: dict, run: Any) -> bool:
     if not bool(saved.get("gripper_trained", True)) or "gripper_constant" in saved:
         return False
     from lmls.data.dataset import EpisodeDataset
-    from lmls.data.transitions import gripper_constant, split_episodes
+    from lmls.data.transitions import constant_label, labelled_frames, split_episodes
     from lmls.errors import DatasetError
 
     try:
@@ -129,7 +129,8 @@ def _predates_gripper_rule(saved: dict, run: Any) -> bool:
     except (DatasetError, OSError):
         return True
     train_episodes, _ = split_episodes(ds.num_episodes, run.val_fraction, run.seed)
-    return gripper_constant(ds, train_episodes, run.seed, run.gripper_delay) is not None
+    labels = labelled_frames(ds, train_episodes, None, run.seed, run.gripper_delay)[1]
+    return constant_label(labels) is not None
 
 
 def evaluate_stage(config: EvalConfig, rerun_if: Callable[[dict], bool] | None = None) -> dict:

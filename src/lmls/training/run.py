@@ -34,7 +34,7 @@ from lmls import geometry
 from lmls.atomic import write_text
 from lmls.config_io import config_record, config_to_dict
 from lmls.data.dataset import EpisodeDataset
-from lmls.data.transitions import TransitionIndex, gripper_constant, labelled_frames, split_episodes
+from lmls.data.transitions import TransitionIndex, constant_label, labelled_frames, split_episodes
 from lmls.data.trunk_features import TrunkFeatures
 from lmls.errors import ConfigError
 from lmls.models.checkpoint import last_checkpoint, load_weights
@@ -152,7 +152,7 @@ class TrainingRun:
         self.gripper_frames, self.gripper_labels = labelled_frames(
             self.ds, self.train_episodes, run.gripper_frames, run.seed, delay
         )
-        self.gripper_constant = gripper_constant(self.ds, self.train_episodes, run.seed, delay)
+        self.gripper_constant = constant_label(labelled_frames(self.ds, self.train_episodes, None, run.seed, delay)[1])
         """The gripper state every labelled training frame has (1 closed), or None; controllers then hold it.
         Read from all of them: G's `gripper_frames` may be a subset that misses the rarer state."""
         if self.gripper_constant is not None:
