@@ -46,8 +46,11 @@ venv: $(STAMP) $(GL_STAMP)
 
 gl: $(GL_STAMP)
 
+# Test processes for the default suite (pytest-xdist); each keeps a test module's tests and fixtures together.
+TEST_WORKERS ?= 2
+
 test: venv
-	$(PY) -m pytest -m "not slow and not lerobot and not browser" -q; rc=$$?; [ $$rc -eq 5 ] && { echo "no tests ran"; exit 1; }; exit $$rc
+	$(PY) -m pytest -m "not slow and not lerobot and not browser" -q -n $(TEST_WORKERS) --dist loadscope; rc=$$?; [ $$rc -eq 5 ] && { echo "no tests ran"; exit 1; }; exit $$rc
 
 test-slow: venv
 	$(PY) -m pytest -m "slow" -q
