@@ -192,9 +192,11 @@ def test_stop_rule_val_chooses_lambda_on_a_val_evaluation_and_reports_with_it(
     out = tmp_path / "results"
     config = resolve(BenchConfig("smoke", out=out, work=tmp_path / "work", stop_rule="val"))
     evaluated: list[rollout.EvalConfig] = []
-    # solved at step 2 and undone by the end: a lambda between -0.9 and -0.3 stops it solved
+    # the first start is solved at step 2 and undone by the end: a lambda between -0.9 and -0.3 stops it solved;
+    # the second is solved at the end only, which such a lambda keeps and which alone asks for no stop at all
     records = [{"distance_trace": [-0.1, -0.9, -0.3], "solved_trace": [False, True, False], "success_end": False}]
-    records = [r | {"steps": 3, "success_any": True, "seed": k} for k, r in enumerate(records * 2)]
+    records += [{"distance_trace": [-0.1, -0.5, -0.95], "solved_trace": [False, False, True], "success_end": True}]
+    records = [r | {"steps": 3, "success_any": True, "seed": k} for k, r in enumerate(records)]
 
     def fake_evaluate(eval_config: rollout.EvalConfig, traces: bool = True) -> None:
         evaluated.append(eval_config)
@@ -214,8 +216,13 @@ def test_stop_rule_val_chooses_lambda_on_a_val_evaluation_and_reports_with_it(
     chosen = info["stop_rule"]["stop_distance"]  # a threshold alone does it: the first family tried
     assert -0.9 < chosen <= -0.3 and test.planner.stop_distance == chosen and test.planner.stop_patience is None
     assert (
-        info["stop_rule"]["val_success_end_without_stop"] == 0 and info["stop_rule"]["val_success_end_with_stop"] == 2
+        info["stop_rule"]["val_success_end_without_stop"] == 1 and info["stop_rule"]["val_success_end_with_stop"] == 2
     )
+    # held out, each start is scored under the test chosen on the other: the first under no stop (fails), the
+    # second under the first's lambda (holds), so 1 where in-sample says 2
+    held_out = info["stop_rule"]["val_held_out_tests"]
+    assert info["stop_rule"]["val_success_end_held_out"] == 1 and held_out[0]["stop_distance"] is None
+    assert -0.9 < held_out[1]["stop_distance"] <= -0.3
     assert info["stop_rule"]["val_eval_dir"] == str(val.out) and info["eval_dir"] == str(test.out)
     cell_stages.evaluate(config, Cell("lmls", "push", 1, "pretrain", 0), checkpoint)
     assert len(evaluated) == 2  # both cached
@@ -588,8 +595,11 @@ def test_the_report_lists_each_runs_stop_test_and_its_val_counts(tmp_path: Path)
     tables = (tmp_path / "tables.md").read_text()
     assert "## Stop tests chosen on the val starts" in tables
     test = "`--planner.stop-distance -0.93 --planner.stop-patience 5`"
-    row = f"| LMLS | push | 100 | pretrain | 0 | {test} | 25 / 35 of 50 |"
+    row = f"| LMLS | push | 100 | pretrain | 0 | {test} | 25 / 35 / — of 50 |"  # made before held-out counts
     assert row in tables and "| BC | push | 100 | pretrain | 0 |" not in tables
+    runs[0]["stop_rule"] = stop | {"val_success_end_held_out": 31}
+    write_report(tmp_path, REPORT_BASE | {"suite": "table1", "finished_cells": 2, "runs": runs, "aggregates": []})
+    assert f"| {test} | 25 / 35 / 31 of 50 |" in (tmp_path / "tables.md").read_text()
     write_report(tmp_path, REPORT_BASE | {"suite": "table1", "finished_cells": 1, "runs": runs[1:], "aggregates": []})
     assert "Stop tests" not in (tmp_path / "tables.md").read_text()
 

@@ -376,8 +376,10 @@ def _stop_tests(runs: list[dict]) -> list[str]:
     for run in sorted((r for r in runs if "stop_rule" in r), key=lambda r: (r["task"], r["method"], r["seed"])):
         stop = run["stop_rule"]
         test = StopTest.of_record(stop).options()
+        held_out = stop.get("val_success_end_held_out")  # runs made before it was recorded lack it
         counts = (
-            f"{stop['val_success_end_without_stop']} / {stop['val_success_end_with_stop']} of {stop['val_episodes']}"
+            f"{stop['val_success_end_without_stop']} / {stop['val_success_end_with_stop']} / "
+            f"{'—' if held_out is None else held_out} of {stop['val_episodes']}"
         )
         cell = f"{METHOD_NAMES.get(run['method'], run['method'])} | {run['task']} | {run['demos']}"
         rows.append(f"| {cell} | {run['representation']} | {run['seed']} | `{test}` | {counts} |")
@@ -442,9 +444,10 @@ def write_report(out: Path, record: dict) -> Path:
             "## Stop tests chosen on the val starts",
             "",
             "Each run's stop test, chosen by `lmls stop-rule` on its own val-start evaluation without a stop, and "
-            "that evaluation's success_end without it and with it (optimistic: chosen there).",
+            "that evaluation's success_end without it, with it (optimistic: chosen there), and held out (each half "
+            "of the starts under the test chosen on the other half).",
             "",
-            "| method | task | demos | trunk | seed | stop test | val success_end without / with |",
+            "| method | task | demos | trunk | seed | stop test | val success_end without / with / held out |",
             "|---|---|---|---|---|---|---|",
             *stops,
             "",

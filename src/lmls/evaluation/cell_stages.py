@@ -130,19 +130,29 @@ def train(bench: Bench, cell: Cell, dataset: Path) -> tuple[Path, int]:
     return train_stage(set_fields(preset, {**entry.overrides, **sizes, **run}))
 
 
+HELD_OUT_FOLDS = 2
+"""Folds of the val starts in a --stop-rule val run's held-out estimate (`lmls stop-rule --cross-fit`'s default)."""
+
+
 def evaluate(bench: Bench, cell: Cell, checkpoint: Path) -> dict:
     """The cell's evaluation (eval_info.json's contents). With --stop-rule val, a method planned with d is first
     evaluated on the val starts without a stop, its stop test chosen there (`lmls.evaluation.stop_rule`), and
-    the reported evaluation stops by it; the result's `stop_rule` says what was chosen from what."""
+    the reported evaluation stops by it; the result's `stop_rule` says what was chosen from what. Its
+    val_success_end_with_stop is in-sample (the test was chosen on those starts); val_success_end_held_out is
+    the honest val estimate: each half of the starts scored under the test chosen on the other half."""
     from lmls.control.stop_test import StopTest
     from lmls.envs.starts import Split
-    from lmls.evaluation.stop_rule import FAMILIES, Evaluation, choose_stop, sweep_stop
+    from lmls.evaluation.stop_rule import FAMILIES, Evaluation, choose_stop, cross_fit, sweep_stop
 
     config = bench.config
     if config.stop_rule == "none" or not METHODS.get(cell.method).plans_with_distance:
         return _evaluation(bench, cell, checkpoint, config.split, StopTest())
     val = _evaluation(bench, cell, checkpoint, Split.VAL, StopTest(), traces=True)
-    sweep = choose_stop(sweep_stop([Evaluation(Path(val["eval_dir"]), val["records"])], cell.task, FAMILIES))
+    evaluations = [Evaluation(Path(val["eval_dir"]), val["records"])]
+    sweep = choose_stop(sweep_stop(evaluations, cell.task, FAMILIES))
+    held_out = None
+    if len(val["records"]) >= HELD_OUT_FOLDS:
+        held_out = cross_fit(evaluations, cell.task, HELD_OUT_FOLDS, FAMILIES)
     info = _evaluation(bench, cell, checkpoint, config.split, sweep.chosen)
     info["stop_rule"] = {
         "rule": "val",
@@ -151,6 +161,11 @@ def evaluate(bench: Bench, cell: Cell, checkpoint: Path) -> dict:
         "val_success_end_without_stop": sweep.successes[0][0],
         "val_success_end_with_stop": sweep.successes[sweep.best][0],
         "val_episodes": len(val["records"]),
+        **(
+            {"val_success_end_held_out": held_out["successes"][0], "val_held_out_tests": held_out["chosen_per_fold"]}
+            if held_out is not None
+            else {}
+        ),
         "tests_tried": len(sweep.tests),
     }
     return info
