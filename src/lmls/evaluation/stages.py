@@ -121,16 +121,16 @@ def _predates_gripper_rule(saved: dict, run: Any) -> bool:
     if not bool(saved.get("gripper_trained", True)) or "gripper_constant" in saved:
         return False
     from lmls.data.dataset import EpisodeDataset
-    from lmls.data.transitions import constant_label, labelled_frames, split_episodes
+    from lmls.data.transitions import split_episodes
     from lmls.errors import DatasetError
+    from lmls.training.run import gripper_constant
 
     try:
         ds = EpisodeDataset(run.dataset, stride=run.stride, progress=False)
     except (DatasetError, OSError):
         return True
     train_episodes, _ = split_episodes(ds.num_episodes, run.val_fraction, run.seed)
-    labels = labelled_frames(ds, train_episodes, None, run.seed, run.gripper_delay)[1]
-    return constant_label(labels) is not None
+    return gripper_constant(ds, train_episodes, run.seed, run.gripper_delay) is not None
 
 
 def evaluate_stage(config: EvalConfig, rerun_if: Callable[[dict], bool] | None = None) -> dict:

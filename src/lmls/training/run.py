@@ -22,7 +22,7 @@ from __future__ import annotations
 import json
 import logging
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -86,6 +86,13 @@ class TrainResult:
     """Training time of this invocation (a resumed run: only what it added)."""
     samples_per_second: float
     """Training transitions per second in this invocation."""
+
+
+def gripper_constant(ds: EpisodeDataset, train_episodes: Sequence[int], seed: int, delay: int) -> int | None:
+    """The gripper state every labelled frame of the training episodes has (1 closed), or None where they carry
+    both: what a run records as `gripper_constant` (`lmls.control.gripper_rule`). Read from all of them, as G's
+    `gripper_frames` may be a subset that misses the rarer state."""
+    return constant_label(labelled_frames(ds, train_episodes, None, seed, delay)[1])
 
 
 def describe_model(run: RunConfig, ds: EpisodeDataset, train_index: TransitionIndex) -> dict[str, object]:
@@ -152,9 +159,8 @@ class TrainingRun:
         self.gripper_frames, self.gripper_labels = labelled_frames(
             self.ds, self.train_episodes, run.gripper_frames, run.seed, delay
         )
-        self.gripper_constant = constant_label(labelled_frames(self.ds, self.train_episodes, None, run.seed, delay)[1])
-        """The gripper state every labelled training frame has (1 closed), or None; controllers then hold it.
-        Read from all of them: G's `gripper_frames` may be a subset that misses the rarer state."""
+        self.gripper_constant = gripper_constant(self.ds, self.train_episodes, run.seed, delay)
+        """The gripper state every labelled training frame has (1 closed), or None; controllers then hold it."""
         if self.gripper_constant is not None:
             state = "closed" if self.gripper_constant else "open"
             log.info("every labelled training frame has the gripper %s: the controllers hold it %s", state, state)
