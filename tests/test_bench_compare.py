@@ -93,6 +93,28 @@ def test_two_folders_are_compared_paired_on_their_starts(tmp_path: Path, capsys)
     assert record["command"] == f"lmls compare {ours} {theirs} --method lmls" and len(record["comparisons"]) == 3
 
 
+def test_runs_are_the_same_trained_runs_only_where_their_weights_are(tmp_path: Path) -> None:
+    rng = np.random.default_rng(1)
+    mine = [_run("lmls", s, _outcomes(rng, 0.6)) | {"trunk_digest": "aaaa"} for s in range(3)]
+    again = [dict(r, outcomes_end=_outcomes(rng, 0.3)) for r in mine]  # the same runs under another stop test
+
+    def same_runs(theirs: list[dict]) -> bool:
+        return compare_runs(mine, theirs, same=False)[0]["same_runs"]
+
+    assert same_runs(again)
+    # retrained from another trunk of the same recipe: the bench's checkpoint path is the same, the weights not
+    assert not same_runs([r | {"trunk_digest": "bbbb"} for r in again])
+    assert not same_runs([r | {"dataset_digest": {"data": "cccc"}} for r in again])
+    # a recorded checkpoint digest decides: equal digests at other paths are the same weights, others not
+    digested = [r | {"checkpoint_digest": f"d{r['seed']}"} for r in mine]
+    moved = [
+        r | {"checkpoint": f"elsewhere/s{r['seed']}", "outcomes_end": o["outcomes_end"]}
+        for r, o in zip(digested, again, strict=True)
+    ]
+    assert compare_runs(digested, moved, same=False)[0]["same_runs"]
+    assert not compare_runs(digested, [r | {"checkpoint_digest": "other"} for r in moved], same=False)[0]["same_runs"]
+
+
 def test_folders_of_other_protocols_or_without_the_method_are_refused(tmp_path: Path) -> None:
     runs = [_run("lmls", 0, [1] * STARTS), _run("bc", 0, [0] * STARTS)]
     test = _folder(tmp_path / "test", runs)

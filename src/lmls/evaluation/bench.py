@@ -377,6 +377,7 @@ def run_bench(config: BenchConfig) -> Path:
                 "dataset_digest": digest(dataset),  # a re-collected dataset is the same if these are
                 **({"trunk_digest": cell_stages.file_digest(trunk)} if trunk is not None and trunk.is_file() else {}),
                 "checkpoint": str(checkpoint),
+                **({"checkpoint_digest": info["checkpoint_digest"]} if "checkpoint_digest" in info else {}),
                 "eval_dir": info["eval_dir"],
                 "eval_seconds": info["seconds"],
                 "cell_seconds": time.perf_counter() - t0,

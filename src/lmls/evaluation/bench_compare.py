@@ -96,8 +96,8 @@ def compare_runs(
     def outcomes(members: list[dict]) -> np.ndarray:
         return np.array([r["outcomes_end"] for r in sorted(members, key=lambda r: r["seed"])])
 
-    def checkpoints(members: list[dict]) -> list[str | None]:
-        return [r.get("checkpoint") for r in sorted(members, key=lambda r: r["seed"])]
+    def checkpoints(members: list[dict]) -> list[tuple | None]:
+        return [_trained_weights(r) for r in sorted(members, key=lambda r: r["seed"])]
 
     mine, other = grouped(ours), grouped(theirs)
     rows = []
@@ -134,6 +134,18 @@ def compare_runs(
                 }
             )
     return rows
+
+
+def _trained_weights(run: dict) -> tuple | None:
+    """What names the weights a bench run evaluated, for telling whether two folders hold the same trained run:
+    its checkpoint's content digest where recorded, else its checkpoint path with the digests of the data and
+    trunk it trained from (the path alone names a configuration, the same for a run retrained from other files
+    of the same recipe). None where the run records no checkpoint."""
+    if run.get("checkpoint_digest"):
+        return ("checkpoint", run["checkpoint_digest"])
+    if run.get("checkpoint") is None:
+        return None
+    return ("path", run["checkpoint"], json.dumps(run.get("dataset_digest"), sort_keys=True), run.get("trunk_digest"))
 
 
 def _folder(path: Path) -> tuple[dict, dict]:
