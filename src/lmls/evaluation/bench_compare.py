@@ -96,7 +96,7 @@ def compare_runs(
     def outcomes(members: list[dict]) -> np.ndarray:
         return np.array([r["outcomes_end"] for r in sorted(members, key=lambda r: r["seed"])])
 
-    def checkpoints(members: list[dict]) -> list[tuple | None]:
+    def weights(members: list[dict]) -> list[tuple | None]:
         return [_trained_weights(r) for r in sorted(members, key=lambda r: r["seed"])]
 
     mine, other = grouped(ours), grouped(theirs)
@@ -105,6 +105,7 @@ def compare_runs(
         if reference not in methods or key not in other:
             continue
         a = outcomes(methods[reference])
+        mine_weights = weights(methods[reference])
         base_seeds = {r.get("eval_base_seed") for r in methods[reference]}
         for method, members in sorted(other[key].items()):
             if (same and method == reference) or (versus and method not in versus):
@@ -114,8 +115,7 @@ def compare_runs(
                 continue  # not the same starts
             # a folder's runs evaluated again in another (another stop test) are the same trained runs on both
             # sides; random actions name the LMLS run whose candidates they draw, so the method must match too
-            mine_ckpts = checkpoints(methods[reference])
-            same_runs = method == reference and None not in mine_ckpts and mine_ckpts == checkpoints(members)
+            same_runs = method == reference and None not in mine_weights and mine_weights == weights(members)
             difference = paired_difference(a, b, same_runs=same_runs)
             task, demos, representation = key
             rows.append(
