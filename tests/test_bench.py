@@ -117,9 +117,10 @@ def test_a_folder_of_protocol_version_1_is_refused_until_migrated_then_checked_a
     old = {k: v for k, v in _identity(config).items() if not k.startswith("evaluation.")}
     del old["push_task"], old["tilt"]  # what bench_config.json held before the two fields existed
     (out / "bench_config.json").write_text(json.dumps(old))
-    with pytest.raises(ConfigError, match=r"protocol version 1, and this lmls writes version 3; .* --migrate"):
+    refused = rf"protocol version 1, and this lmls writes version {PROTOCOL_VERSION}; .* --migrate"
+    with pytest.raises(ConfigError, match=refused):
         _check_folder(out, config)
-    assert migrate_folder(out).endswith("migrated from protocol version 1 to 3")
+    assert migrate_folder(out).endswith(f"migrated from protocol version 1 to {PROTOCOL_VERSION}")
     migrated = json.loads((out / "bench_config.json").read_text())
     assert migrated["protocol_version"] == PROTOCOL_VERSION and migrated["split"] == "val"
     assert migrated["goal"] == "replica" and "evaluation.seed" not in migrated  # seed 1000 is the val split
@@ -235,6 +236,68 @@ def test_stop_rule_val_chooses_lambda_on_a_val_evaluation_and_reports_with_it(
     (checkpoint / "config.json").write_text(json.dumps({"method": "bc", "model": {}}))
     assert "stop_rule" not in cell_stages.evaluate(config, Cell("bc", "push", 1, "pretrain", 0), checkpoint)
     assert len(evaluated) == 5 and evaluated[4].split.value == "test"
+
+
+def test_stop_rule_val_on_the_val_split_reports_each_start_held_out(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """With --split val, the starts the stop test is chosen on are the reported ones: one val evaluation without
+    a stop, each start scored under the test chosen on the other half, never an in-sample second rollout."""
+    config = resolve(BenchConfig("smoke", out=tmp_path / "results", work=tmp_path / "work", stop_rule="val"))
+    config = resolve(replace(config.config, split="val", goal="replica"))
+    # starts 0, 1 and 2 are solved at step 1 and undone by the end, start 3 is solved at its last step only:
+    # fold 0's test (chosen on starts 1 and 3) is a lambda in (-0.9, -0.5], which stops each in time; fold 1's
+    # (chosen on starts 0 and 2) stops start 1 at step 1 and leaves start 3 to its solved last step
+    undone = {"distance_trace": [-0.1, -0.9, -0.3], "solved_trace": [False, True, False], "success_end": False}
+    late = {"distance_trace": [-0.1, -0.5, -0.95], "solved_trace": [False, False, True], "success_end": True}
+    records = [r | {"steps": 3, "success_any": True, "seed": k} for k, r in enumerate([undone, undone, undone, late])]
+    evaluated: list[rollout.EvalConfig] = []
+
+    def fake_evaluate(eval_config: rollout.EvalConfig) -> None:
+        evaluated.append(eval_config)
+        eval_config.out.mkdir(parents=True)
+        info = {"config": config_to_dict(eval_config), "split": eval_config.split.value, "records": records}
+        info |= {"successes": 1, "successes_any": 4, "success_rate": 0.25, "ci95": [0.0, 1.0]}
+        (eval_config.out / "eval_info.json").write_text(json.dumps(info))
+
+    monkeypatch.setattr(rollout, "evaluate", fake_evaluate)
+    checkpoint = tmp_path / "checkpoint"
+    checkpoint.mkdir()
+    (checkpoint / "config.json").write_text(json.dumps({"method": "lmls", "model": {}}))
+    (checkpoint / "model.safetensors").write_bytes(b"")
+    info = cell_stages.evaluate(config, Cell("lmls", "push", 1, "pretrain", 0), checkpoint)
+    (val,) = evaluated  # no second rollout under the chosen test
+    assert val.split.value == "val" and val.planner.stop_distance is None and info["eval_dir"] == str(val.out)
+    assert info["stop_rule"]["reported"] == "held out" and info["stop_rule"]["val_success_end_held_out"] == 4
+    assert [r["success_end"] for r in info["records"]] == [True, True, True, True] and info["successes"] == 4
+    assert [r["stopped_at"] for r in info["records"]] == [1, 1, 1, 2] and info["records"][0]["steps"] == 2
+    assert info["successes_any"] == 4 and info["ci95"][1] == 1.0 and "other folds" in info["stop_scoring"]
+    # an episode its fold's test stops before it was ever solved counts as failed at the end and at any step
+    records[0] = records[0] | {"distance_trace": [-0.95, -0.9, -0.3], "solved_trace": [False, True, False]}
+    shutil.rmtree(val.out)
+    info = cell_stages.evaluate(config, Cell("lmls", "push", 1, "pretrain", 0), checkpoint)
+    assert info["records"][0]["stopped_at"] == 0 and info["records"][0]["steps"] == 1
+    assert info["records"][0]["success_end"] is False and info["records"][0]["success_any"] is False
+    assert info["successes"] == info["stop_rule"]["val_success_end_held_out"]  # the record is the cross-fit's count
+
+
+def test_a_version_3_folder_drops_its_in_sample_val_stop_runs_when_migrated(tmp_path: Path) -> None:
+    """Version 3 reported --split val --stop-rule val runs in-sample; migrating drops exactly those runs (the
+    next invocation scores them again), keeps the rest and says how many it dropped."""
+    out = tmp_path / "results"
+    config = resolve(BenchConfig("smoke", out=out, work=tmp_path / "work", tasks=("push",), methods=("bc",)))
+    out.mkdir()
+    (out / "bench_config.json").write_text(json.dumps(_identity(config) | {"protocol_version": 3}))
+    run = {"method": "lmls", "task": "push", "demos": 4, "representation": "pretrain", "episodes": 2}
+    runs = [run | {"seed": 0, "eval_split": "val", "stop_rule": {"rule": "val"}}]
+    runs += [run | {"seed": 1, "eval_split": "val"}, run | {"seed": 0, "eval_split": "test", "stop_rule": {}}]
+    (out / "results.json").write_text(json.dumps({"runs": runs}))
+    said = migrate_folder(out, lambda kept: {"aggregates": len(kept)})
+    dropped = "1 runs it cannot convert were dropped, and the same command makes them again"
+    assert said.endswith(f"to {PROTOCOL_VERSION}; {dropped}")
+    migrated = json.loads((out / "results.json").read_text())
+    assert migrated["runs"] == runs[1:] and migrated["aggregates"] == 2
+    assert json.loads((out / "bench_config.json").read_text())["protocol_version"] == PROTOCOL_VERSION
 
 
 def test_gripper_patience_reaches_every_evaluation_and_keys_it_apart(

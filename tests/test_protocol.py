@@ -306,7 +306,8 @@ def test_a_version_2_folder_is_refused_then_migrated_once_with_its_runs(tmp_path
     record = {"suite": "smoke", "config": {}, "runs": runs, "aggregates": []}
     record |= {"machine": {"platform": "p", "cpus": 2}, "wall_seconds": 1.0, "peak_rss_mb": 1.0, "finished_cells": 1}
     (out / "results.json").write_text(json.dumps(record))
-    with pytest.raises(ConfigError, match="protocol version 2, and this lmls writes version 3; .*--migrate"):
+    refused = f"protocol version 2, and this lmls writes version {PROTOCOL_VERSION}; .*--migrate"
+    with pytest.raises(ConfigError, match=refused):
         check_folder(out, identity)
     record["config"] = {"representation": "pretrain", "image_size": 32, "pool_grid": 4, "stride": 2}
     record["config"] |= {"episodes": 2, "max_steps": 4, "split": "val", "goal": "replica"}

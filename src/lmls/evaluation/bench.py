@@ -146,7 +146,8 @@ class BenchConfig:
     stop_rule: Literal["none", "val"] = "none"
     """When methods planned with d (LMLS and its ablations) stop: none (they run to the step limit, as the
     authors' code does) or val (each run is first evaluated on the val starts without a stop, `lmls stop-rule`
-    picks its stop test there, and the reported evaluation stops by it)."""
+    picks its stop test there, and the reported evaluation stops by it; with --split val, each val start is
+    reported under the test picked on the other half of them)."""
     gripper_patience: int = 1
     """Controller steps in a row G must decide the other gripper state before every method's controller changes
     to it (`lmls eval --gripper-patience`; 1: at once, the paper's). Runs whose demonstrations held the gripper

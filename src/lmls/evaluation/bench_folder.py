@@ -32,7 +32,7 @@ __all__ = [
     "migrate_folder",
 ]
 
-PROTOCOL_VERSION = 3
+PROTOCOL_VERSION = 4
 """The version of bench_config.json this lmls writes."""
 
 _PER_CELL = (
@@ -133,9 +133,21 @@ def _runs_from_version_2(runs: list[dict]) -> list[dict]:
     return renamed
 
 
-MIGRATIONS: dict[int, Callable[[dict], dict]] = {1: _from_version_1, 2: _from_version_2}
+# Version 3 reported a --split val --stop-rule val run by evaluating the val starts again under the stop test
+# chosen on them (in-sample); version 4 scores each val start under the test chosen on the other half of them.
+# The settings are the same. The runs so reported are dropped: the next invocation of the same command scores
+# them again from their cached training and val evaluation, without a rollout.
+def _from_version_3(saved: dict) -> dict:
+    return saved | {"protocol_version": 4}
+
+
+def _runs_from_version_3(runs: list[dict]) -> list[dict]:
+    return [run for run in runs if not (run.get("eval_split") == "val" and "stop_rule" in run)]
+
+
+MIGRATIONS: dict[int, Callable[[dict], dict]] = {1: _from_version_1, 2: _from_version_2, 3: _from_version_3}
 """version -> the function that turns a bench_config.json of that version into the next version's."""
-RUN_MIGRATIONS: dict[int, Callable[[list[dict]], list[dict]]] = {2: _runs_from_version_2}
+RUN_MIGRATIONS: dict[int, Callable[[list[dict]], list[dict]]] = {2: _runs_from_version_2, 3: _runs_from_version_3}
 """version -> the function that turns results.json's runs of that version into the next version's (versions
 missing here kept their runs' layout)."""
 
@@ -193,6 +205,7 @@ def migrate_folder(out: Path, aggregate: Callable[[list[dict]], dict] | None = N
         saved = read_json(saved_file, ConfigError)
         record = read_json(results_file, ConfigError) if results_file.is_file() else None
         start = _version(saved)
+        before = len(record["runs"]) if record is not None else 0
         if start > PROTOCOL_VERSION:
             raise ConfigError(f"{saved_file}: protocol version {start} is newer than this lmls ({PROTOCOL_VERSION})")
         while _version(saved) < PROTOCOL_VERSION:
@@ -207,7 +220,9 @@ def migrate_folder(out: Path, aggregate: Callable[[list[dict]], dict] | None = N
         _write(saved_file, saved)
     if start == PROTOCOL_VERSION:
         return f"{saved_file}: already protocol version {PROTOCOL_VERSION}; nothing to migrate"
-    return f"{saved_file}: migrated from protocol version {start} to {PROTOCOL_VERSION}"
+    dropped = before - len(record["runs"]) if record is not None else 0
+    again = f"; {dropped} runs it cannot convert were dropped, and the same command makes them again" if dropped else ""
+    return f"{saved_file}: migrated from protocol version {start} to {PROTOCOL_VERSION}{again}"
 
 
 def _write(path: Path, record: dict) -> None:

@@ -368,6 +368,12 @@ _STOP_RULES = {
 }
 
 
+_VAL_HELD_OUT = (
+    ", and as the reported starts are those val starts, each is scored under the test chosen on the other half "
+    "of them (held out)"
+)
+
+
 def _stop_tests(runs: list[dict]) -> list[str]:
     """A table row per run whose stop test was chosen on val (bench --stop-rule val)."""
     from lmls.control.stop_test import StopTest
@@ -418,7 +424,9 @@ def write_report(out: Path, record: dict) -> Path:
         + f"; each group's training seeds (the seeds column) "
         f"x {config['episodes']} evaluation episodes on the {config.get('split', 'val')} starts with "
         f"{config.get('goal', 'replica')} goal images (the same for every method), max {config['max_steps']} steps"
-        f"{_STOP_RULES[config.get('stop_rule', 'none')]}. "
+        f"{_STOP_RULES[config.get('stop_rule', 'none')]}"
+        + (_VAL_HELD_OUT if config.get("stop_rule") == "val" and config.get("split", "val") == "val" else "")
+        + ". "
         "Cells: success_end, the mean of the seeds' rates (95% interval of a hierarchical bootstrap over seeds and "
         "episodes); 'any' marks success_any where the runs predate success_end; in brackets the paper's "
         "real-robot rate.",

@@ -139,10 +139,19 @@ def evaluate(bench: Bench, cell: Cell, checkpoint: Path) -> dict:
     evaluated on the val starts without a stop, its stop test chosen there (`lmls.evaluation.stop_rule`), and
     the reported evaluation stops by it; the result's `stop_rule` says what was chosen from what. Its
     val_success_end_with_stop is in-sample (the test was chosen on those starts); val_success_end_held_out is
-    the honest val estimate: each half of the starts scored under the test chosen on the other half."""
+    the honest val estimate: each half of the starts scored under the test chosen on the other half. Where the
+    reported split is val itself, that held-out scoring of the val evaluation is what is reported (no start is
+    scored under a test chosen on it); with fewer val starts than folds, the evaluation without a stop."""
     from lmls.control.stop_test import StopTest
     from lmls.envs.starts import Split
-    from lmls.evaluation.stop_rule import FAMILIES, Evaluation, choose_stop, cross_fit, sweep_stop
+    from lmls.evaluation.stop_rule import (
+        FAMILIES,
+        Evaluation,
+        choose_stop,
+        cross_fit,
+        held_out_evaluation,
+        sweep_stop,
+    )
 
     config = bench.config
     if config.stop_rule == "none" or not METHODS.get(cell.method).plans_with_distance:
@@ -153,9 +162,15 @@ def evaluate(bench: Bench, cell: Cell, checkpoint: Path) -> dict:
     held_out = None
     if len(val["records"]) >= HELD_OUT_FOLDS:
         held_out = cross_fit(evaluations, cell.task, HELD_OUT_FOLDS, FAMILIES)
-    info = _evaluation(bench, cell, checkpoint, config.split, sweep.chosen)
+    if config.split == Split.VAL:
+        info = val if held_out is None else held_out_evaluation(val, held_out)
+        scored = "without a stop: too few val starts to hold any out" if held_out is None else "held out"
+    else:
+        info = _evaluation(bench, cell, checkpoint, config.split, sweep.chosen)
+        scored = "under the test chosen on the val starts"
     info["stop_rule"] = {
         "rule": "val",
+        "reported": scored,
         **sweep.chosen.as_dict(),
         "val_eval_dir": val["eval_dir"],
         "val_success_end_without_stop": sweep.successes[0][0],

@@ -40,6 +40,7 @@ __all__ = [
     "candidate_tests",
     "choose_stop",
     "cross_fit",
+    "held_out_evaluation",
     "outcome_with_stop",
     "sweep_stop",
 ]
@@ -138,6 +139,39 @@ def outcome_with_stop(record: dict, test: StopTest) -> tuple[bool, int]:
     if stop is None:
         return bool(record["success_end"]), int(record["steps"])
     return bool(record["solved_trace"][stop]), stop + 1
+
+
+def held_out_evaluation(info: dict, held_out: dict) -> dict:
+    """An evaluation without a stop (eval_info.json's contents, one of `held_out`'s cross-fitted evaluations)
+    scored as `cross_fit` scores it: each start under the test chosen on the other folds' starts. Each record's
+    success_end and steps become those of the episode cut where its fold's test fires (`stopped_at`: that
+    step, None where it never fires), success_any whether it was solved at any controller step up to there;
+    the counts and Wilson intervals are recomputed. The records keep their traces."""
+    from lmls.evaluation.statistics import wilson_interval
+
+    tests = [StopTest.of_record(chosen) for chosen in held_out["chosen_per_fold"]]
+    records = []
+    for j, record in enumerate(info["records"]):
+        stop = tests[j % held_out["folds"]].first_stop(record["distance_trace"])
+        if stop is None:
+            records.append(record | {"stopped_at": None})
+            continue
+        solved = record["solved_trace"][: stop + 1]
+        cut = {"success_end": bool(solved[-1]), "success_any": any(solved), "steps": stop + 1, "stopped_at": stop}
+        records.append(record | cut)
+    n = len(records)
+    successes = sum(bool(r["success_end"]) for r in records)
+    successes_any = sum(bool(r["success_any"]) for r in records)
+    return info | {
+        "records": records,
+        "successes": successes,
+        "success_rate": successes / n,
+        "ci95": list(wilson_interval(successes, n)),
+        "successes_any": successes_any,
+        "success_rate_any": successes_any / n,
+        "ci95_any": list(wilson_interval(successes_any, n)),
+        "stop_scoring": held_out["rule"],
+    }
 
 
 def read_evaluation(path: Path) -> tuple[Evaluation, dict]:
