@@ -159,24 +159,14 @@ def test_other_evaluation_defaults_are_refused_by_the_folder_and_get_their_own_e
     assert saved["split"] == "test" and saved["goal"] == "independent"
     assert saved["evaluation.planner.gripper_threshold"] == 0.5 and "evaluation.split" not in saved
 
-    evaluated: list[Path] = []
-
-    def fake_evaluate(eval_config: rollout.EvalConfig) -> None:
-        evaluated.append(eval_config.out)
-        eval_config.out.mkdir(parents=True)
-        (eval_config.out / "eval_info.json").write_text(json.dumps({"config": config_to_dict(eval_config)}))
-
-    monkeypatch.setattr(rollout, "evaluate", fake_evaluate)
-    cell, checkpoint = Cell("lmls", "push", 1, "pretrain", 0), tmp_path / "checkpoint"
-    checkpoint.mkdir()  # what the stage reads of it: the method that trained it
-    (checkpoint / "config.json").write_text(json.dumps({"method": "lmls", "model": {}}))
-    (checkpoint / "model.safetensors").write_bytes(b"")
+    evaluated = _fake_rollouts(monkeypatch)
+    cell, checkpoint = Cell("lmls", "push", 1, "pretrain", 0), _fake_checkpoint(tmp_path)
     cell_stages.evaluate(config, cell, checkpoint)
     cell_stages.evaluate(config, cell, checkpoint)  # cached
     budget = config.budget
     key = {"episodes": budget.episodes, "max_steps": budget.max_steps, "checkpoint": str(checkpoint)}
     key |= {"split": "test", "goal": "independent", "goal_offset": [1.0, 2.0]}
-    assert len(evaluated) == 1 and evaluated[0].name.endswith(digest(key | {"protocol": evaluation_protocol()}))
+    assert len(evaluated) == 1 and evaluated[0].out.name.endswith(digest(key | {"protocol": evaluation_protocol()}))
 
     changed = evaluation_protocol() | {"planner.gripper_threshold": 0.7}  # as if lmls eval's default changed
     monkeypatch.setattr(bench, "evaluation_protocol", lambda: changed)
@@ -184,7 +174,37 @@ def test_other_evaluation_defaults_are_refused_by_the_folder_and_get_their_own_e
     with pytest.raises(ConfigError, match=r"evaluation.planner.gripper_threshold=0.5 \(now 0.7\); evaluation.\* are"):
         _check_folder(out, config)
     cell_stages.evaluate(config, cell, checkpoint)
-    assert len(evaluated) == 2 and evaluated[1] != evaluated[0]  # not the other protocol's evaluation
+    assert len(evaluated) == 2 and evaluated[1].out != evaluated[0].out  # not the other protocol's evaluation
+
+
+def _fake_checkpoint(tmp_path: Path, method: str = "lmls") -> Path:
+    """A checkpoint folder holding what the evaluation stage reads of it: the method that trained it."""
+    checkpoint = tmp_path / "checkpoint"
+    checkpoint.mkdir()
+    (checkpoint / "config.json").write_text(json.dumps({"method": method, "model": {}}))
+    (checkpoint / "model.safetensors").write_bytes(b"")
+    return checkpoint
+
+
+def _write_evaluation(eval_config: rollout.EvalConfig, records: list[dict] | None = None, **summary: object) -> None:
+    """The eval_info.json an evaluation under `eval_config` writes, with `records` and `summary` in it."""
+    eval_config.out.mkdir(parents=True)
+    info = {"config": config_to_dict(eval_config), "split": eval_config.split.value, **summary}
+    if records is not None:
+        info["records"] = records
+    (eval_config.out / "eval_info.json").write_text(json.dumps(info))
+
+
+def _fake_rollouts(monkeypatch: pytest.MonkeyPatch, records: list[dict] | None = None, **summary: object) -> list:
+    """Replaces the simulator's evaluation: each writes `records` and `summary`; returns the configs it ran."""
+    evaluated: list[rollout.EvalConfig] = []
+
+    def fake_evaluate(eval_config: rollout.EvalConfig) -> None:
+        evaluated.append(eval_config)
+        _write_evaluation(eval_config, records, **summary)
+
+    monkeypatch.setattr(rollout, "evaluate", fake_evaluate)
+    return evaluated
 
 
 def test_stop_rule_val_chooses_lambda_on_a_val_evaluation_and_reports_with_it(
@@ -192,25 +212,13 @@ def test_stop_rule_val_chooses_lambda_on_a_val_evaluation_and_reports_with_it(
 ) -> None:
     out = tmp_path / "results"
     config = resolve(BenchConfig("smoke", out=out, work=tmp_path / "work", stop_rule="val"))
-    evaluated: list[rollout.EvalConfig] = []
     # the first start is solved at step 2 and undone by the end: a lambda between -0.9 and -0.3 stops it solved;
     # the second is solved at the end only, which such a lambda keeps and which alone asks for no stop at all
     records = [{"distance_trace": [-0.1, -0.9, -0.3], "solved_trace": [False, True, False], "success_end": False}]
     records += [{"distance_trace": [-0.1, -0.5, -0.95], "solved_trace": [False, False, True], "success_end": True}]
     records = [r | {"steps": 3, "success_any": True, "seed": k} for k, r in enumerate(records)]
-
-    def fake_evaluate(eval_config: rollout.EvalConfig, traces: bool = True) -> None:
-        evaluated.append(eval_config)
-        eval_config.out.mkdir(parents=True)
-        kept = records if traces else [{k: v for k, v in r.items() if "trace" not in k} for r in records]
-        info = {"config": config_to_dict(eval_config), "split": eval_config.split.value, "records": kept}
-        (eval_config.out / "eval_info.json").write_text(json.dumps(info))
-
-    monkeypatch.setattr(rollout, "evaluate", fake_evaluate)
-    checkpoint = tmp_path / "checkpoint"
-    checkpoint.mkdir()
-    (checkpoint / "config.json").write_text(json.dumps({"method": "lmls", "model": {}}))
-    (checkpoint / "model.safetensors").write_bytes(b"")
+    evaluated = _fake_rollouts(monkeypatch, records)
+    checkpoint = _fake_checkpoint(tmp_path)
     info = cell_stages.evaluate(config, Cell("lmls", "push", 1, "pretrain", 0), checkpoint)
     val, test = evaluated
     assert val.split.value == "val" and val.planner.stop_distance is None and test.split.value == "test"
@@ -229,13 +237,13 @@ def test_stop_rule_val_chooses_lambda_on_a_val_evaluation_and_reports_with_it(
     assert len(evaluated) == 2  # both cached
     # a cached val evaluation made before records held their traces is run again
     shutil.rmtree(val.out)
-    fake_evaluate(val, traces=False)
+    _write_evaluation(val, [{k: v for k, v in r.items() if "trace" not in k} for r in records])
     cell_stages.evaluate(config, Cell("lmls", "push", 1, "pretrain", 0), checkpoint)
-    assert len(evaluated) == 4 and evaluated[3].out == val.out
+    assert len(evaluated) == 3 and evaluated[2].out == val.out
     # BC has no distance: one evaluation, no stop rule
     (checkpoint / "config.json").write_text(json.dumps({"method": "bc", "model": {}}))
     assert "stop_rule" not in cell_stages.evaluate(config, Cell("bc", "push", 1, "pretrain", 0), checkpoint)
-    assert len(evaluated) == 5 and evaluated[4].split.value == "test"
+    assert len(evaluated) == 4 and evaluated[3].split.value == "test"
 
 
 def test_stop_rule_val_on_the_val_split_reports_each_start_held_out(
@@ -251,20 +259,9 @@ def test_stop_rule_val_on_the_val_split_reports_each_start_held_out(
     undone = {"distance_trace": [-0.1, -0.9, -0.3], "solved_trace": [False, True, False], "success_end": False}
     late = {"distance_trace": [-0.1, -0.5, -0.95], "solved_trace": [False, False, True], "success_end": True}
     records = [r | {"steps": 3, "success_any": True, "seed": k} for k, r in enumerate([undone, undone, undone, late])]
-    evaluated: list[rollout.EvalConfig] = []
-
-    def fake_evaluate(eval_config: rollout.EvalConfig) -> None:
-        evaluated.append(eval_config)
-        eval_config.out.mkdir(parents=True)
-        info = {"config": config_to_dict(eval_config), "split": eval_config.split.value, "records": records}
-        info |= {"successes": 1, "successes_any": 4, "success_rate": 0.25, "ci95": [0.0, 1.0]}
-        (eval_config.out / "eval_info.json").write_text(json.dumps(info))
-
-    monkeypatch.setattr(rollout, "evaluate", fake_evaluate)
-    checkpoint = tmp_path / "checkpoint"
-    checkpoint.mkdir()
-    (checkpoint / "config.json").write_text(json.dumps({"method": "lmls", "model": {}}))
-    (checkpoint / "model.safetensors").write_bytes(b"")
+    summary = {"successes": 1, "successes_any": 4, "success_rate": 0.25, "ci95": [0.0, 1.0]}
+    evaluated = _fake_rollouts(monkeypatch, records, **summary)
+    checkpoint = _fake_checkpoint(tmp_path)
     info = cell_stages.evaluate(config, Cell("lmls", "push", 1, "pretrain", 0), checkpoint)
     (val,) = evaluated  # no second rollout under the chosen test
     assert val.split.value == "val" and val.planner.stop_distance is None and info["eval_dir"] == str(val.out)
@@ -303,18 +300,8 @@ def test_a_version_3_folder_drops_its_in_sample_val_stop_runs_when_migrated(tmp_
 def test_gripper_patience_reaches_every_evaluation_and_keys_it_apart(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    evaluated: list[rollout.EvalConfig] = []
-
-    def fake_evaluate(eval_config: rollout.EvalConfig) -> None:
-        evaluated.append(eval_config)
-        eval_config.out.mkdir(parents=True)
-        (eval_config.out / "eval_info.json").write_text(json.dumps({"config": config_to_dict(eval_config)}))
-
-    monkeypatch.setattr(rollout, "evaluate", fake_evaluate)
-    checkpoint = tmp_path / "checkpoint"
-    checkpoint.mkdir()
-    (checkpoint / "config.json").write_text(json.dumps({"method": "bc", "model": {}}))
-    (checkpoint / "model.safetensors").write_bytes(b"")
+    evaluated = _fake_rollouts(monkeypatch)
+    checkpoint = _fake_checkpoint(tmp_path, "bc")
     cell = Cell("bc", "push", 1, "pretrain", 0)
     for patience in (1, 2, 1):
         work = BenchConfig("smoke", out=tmp_path / f"results-{patience}", work=tmp_path / "work")
