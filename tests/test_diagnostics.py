@@ -8,7 +8,7 @@ import pytest
 
 from lmls import geometry
 from lmls.control.controller import Action
-from lmls.envs.metaworld_tasks import SimTask
+from lmls.envs.metaworld_tasks import TASKS, SimTask
 from lmls.envs.sim_camera import SimCameraConfig
 from lmls.envs.starts import episode_seed
 from lmls.evaluation.agreement import phase_of, step_agreement, summarise
@@ -52,6 +52,12 @@ def test_phases_come_from_meta_worlds_flags() -> None:
     assert phase_of({"near_object": 1.0, "grasp_success": 1.0}, True) == "solved"
     assert phase_of({}, False) == "start"  # a reset's state: Meta-World reports no flags there
     assert phase_of({"knob_error_deg": 30.0, "success": 0.0}, False) == "all"  # a task without them
+    # dial-turn's grasp_success is always 1: away from the dial is the approach, at it is the turn
+    dial = {"near_object": 0.0, "grasp_success": 1.0}
+    assert phase_of(dial, False) == "carry or turn" and phase_of(dial, False, grasp_flag=False) == "approach"
+    assert phase_of(dial | {"near_object": 1.0}, False, grasp_flag=False) == "carry or turn"
+    assert phase_of({"knob_error_deg": 30.0}, False, grasp_flag=False) == "all"
+    assert not TASKS.get("dial-turn").grasp_flag and TASKS.get("door-open").grasp_flag
 
 
 def test_a_motion_without_direction_has_no_angle() -> None:

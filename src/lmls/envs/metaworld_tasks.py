@@ -76,6 +76,9 @@ class SimTaskSpec:
     """The simulator family, recorded as the dataset's source kind."""
     revision: int = 0
     """Bumped when the experts change what they demonstrate (lmls bench names its datasets by it)."""
+    grasp_flag: bool = True
+    """Whether Meta-World's grasp_success flag says the hand holds or works the object. Dial-turn's is a constant
+    1 (its dial is pushed round by the rim), so `lmls eval --agreement` reads its phases from near_object alone."""
     independent_goals: bool = True
     """Whether `lmls eval --goal independent` can make its goals with a noisy run of the expert (else it falls
     back to `perturbed`)."""
@@ -107,7 +110,7 @@ TASKS.add(
     "pick-place", SimTaskSpec("pick-place-v3", "SawyerPickPlaceV3Policy", "pick up the puck and place it at the goal")
 )
 TASKS.add("door-open", SimTaskSpec("door-open-v3", "SawyerDoorOpenV3Policy", "open the door"))
-TASKS.add("dial-turn", SimTaskSpec("dial-turn-v3", "SawyerDialTurnV3Policy", "turn the dial"))
+TASKS.add("dial-turn", SimTaskSpec("dial-turn-v3", "SawyerDialTurnV3Policy", "turn the dial", grasp_flag=False))
 TASKS.add(
     "obstacle-push",
     SimTaskSpec(

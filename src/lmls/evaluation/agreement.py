@@ -10,6 +10,9 @@ read from Meta-World's flags:
 - carry or turn: holding or working it (grasp_success 1), the task not yet solved;
 - solved: the task is solved at this state (what follows is hold, release or undo).
 
+On a task whose grasp_success says nothing (dial-turn's is always 1; `SimTaskSpec.grasp_flag`), a state not
+near the object is in the approach and one near it is turning it; there is no grasp phase.
+
 The first step of an episode, whose state comes from a reset that reports no flags, is "start"; tasks
 without those flags (the simulated Panda's knob) put every other step in one phase, "all". The evaluation's
 `agreement` aggregates the steps of every episode per phase; a low angle with failed episodes says the
@@ -31,14 +34,17 @@ StepAgreement = tuple[str, float | None, bool | None]
 """(phase, angle in degrees or None, gripper decisions equal or None)."""
 
 
-def phase_of(info: dict, solved: bool) -> str:
-    """The task's phase at a state with Meta-World's `info` flags."""
+def phase_of(info: dict, solved: bool, grasp_flag: bool = True) -> str:
+    """The task's phase at a state with Meta-World's `info` flags; `grasp_flag`: whether its grasp_success
+    flag means anything."""
     if solved:
         return "solved"
     if not info:
         return "start"
-    if "near_object" not in info or "grasp_success" not in info:
+    if "near_object" not in info or (grasp_flag and "grasp_success" not in info):
         return "all"
+    if not grasp_flag:
+        return "carry or turn" if info["near_object"] else "approach"
     if not info["near_object"] and not info["grasp_success"]:
         return "approach"
     return "carry or turn" if info["grasp_success"] else "grasp"

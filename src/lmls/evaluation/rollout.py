@@ -206,7 +206,9 @@ def run_episode(
         if action.done:
             done = True
             break
-        phase = phase_of(step.info, bool(step.success)) if execution.agreement or execution.true_dynamics else ""
+        phase = ""
+        if execution.agreement or execution.true_dynamics:
+            phase = phase_of(step.info, bool(step.success), task.spec.grasp_flag)
         close = bool(expert[3] > 0) if execution.oracle_gripper else action.gripper_close
         if execution.gripper_steps and bool(close) != closed:  # a blocking grasp or release, hand held still
             step, simulated = task.actuate_gripper(bool(close), execution.gripper_steps)
