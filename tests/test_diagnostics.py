@@ -8,7 +8,7 @@ import pytest
 
 from lmls import geometry
 from lmls.control.controller import Action
-from lmls.envs.metaworld_tasks import TASKS, SimTask
+from lmls.envs.metaworld_tasks import DIAL_PUSH_OFFSET, TASKS, SimTask
 from lmls.envs.sim_camera import SimCameraConfig
 from lmls.envs.starts import episode_seed
 from lmls.evaluation.agreement import phase_of, step_agreement, summarise
@@ -52,12 +52,32 @@ def test_phases_come_from_meta_worlds_flags() -> None:
     assert phase_of({"near_object": 1.0, "grasp_success": 1.0}, True) == "solved"
     assert phase_of({}, False) == "start"  # a reset's state: Meta-World reports no flags there
     assert phase_of({"knob_error_deg": 30.0, "success": 0.0}, False) == "all"  # a task without them
-    # dial-turn's grasp_success is always 1: away from the dial is the approach, at it is the turn
-    dial = {"near_object": 0.0, "grasp_success": 1.0}
-    assert phase_of(dial, False) == "carry or turn" and phase_of(dial, False, grasp_flag=False) == "approach"
-    assert phase_of(dial | {"near_object": 1.0}, False, grasp_flag=False) == "carry or turn"
-    assert phase_of({"knob_error_deg": 30.0}, False, grasp_flag=False) == "all"
-    assert not TASKS.get("dial-turn").grasp_flag and TASKS.get("door-open").grasp_flag
+    # a task that reads its phase off its state (dial-turn): that phase, after the start and before solved
+    dial = {"near_object": 0.0, "grasp_success": 1.0}  # dial-turn's flags: grasp_success is always 1
+    assert phase_of(dial, False) == "carry or turn" and phase_of(dial, False, "approach") == "approach"
+    assert phase_of({}, False, "approach") == "start" and phase_of(dial, True, "approach") == "solved"
+
+
+def test_dial_turn_is_turning_where_its_expert_pushes_and_approaching_before() -> None:
+    """Dial-turn's phase is its expert's: above the dial or still descending is the approach, the hand within
+    2 cm of the push point (across and in height) is turning; the expert's own episode goes through both."""
+    phase = TASKS.get("dial-turn").phase
+    assert TASKS.get("door-open").phase is None  # its flags say its phase
+    state = np.zeros(39)
+    state[4:7] = [0.0, 0.7, 0.0]  # the dial's rim point
+    push = state[4:7] + DIAL_PUSH_OFFSET
+    state[:3] = push + np.array([0.0, 0.0, 0.11])  # above it, at the expert's travel height
+    assert phase(state) == "approach"
+    state[:3] = push + np.array([0.015, -0.01, 0.015])
+    assert phase(state) == "carry or turn"
+    state[:3] = push + np.array([0.025, 0.0, 0.0])
+    assert phase(state) == "approach"
+    with SimTask("dial-turn", SimCameraConfig(image_size=32)) as task:
+        task.reset(episode_seed(1000, 0))
+        phases = [phase(task.step(task.expert_action(), render=False).state) for _ in range(60)]
+    first_turn = phases.index("carry or turn")  # the expert reaches the push point after about 30 steps
+    assert 10 < first_turn < 50 and set(phases[:first_turn]) == {"approach"}
+    assert phases[first_turn:].count("carry or turn") >= 0.9 * len(phases[first_turn:])  # then it pushes
 
 
 def test_a_motion_without_direction_has_no_angle() -> None:

@@ -76,9 +76,9 @@ class SimTaskSpec:
     """The simulator family, recorded as the dataset's source kind."""
     revision: int = 0
     """Bumped when the experts change what they demonstrate (lmls bench names its datasets by it)."""
-    grasp_flag: bool = True
-    """Whether Meta-World's grasp_success flag says the hand holds or works the object. Dial-turn's is a constant
-    1 (its dial is pushed round by the rim), so `lmls eval --agreement` reads its phases from near_object alone."""
+    phase: Callable[[np.ndarray], str] | None = None
+    """The task's phase at a state (`lmls.evaluation.agreement.PHASES`) from its (39,) observation, where
+    Meta-World's near_object and grasp_success flags do not tell it; None: read the flags."""
     independent_goals: bool = True
     """Whether `lmls eval --goal independent` can make its goals with a noisy run of the expert (else it falls
     back to `perturbed`)."""
@@ -110,7 +110,20 @@ TASKS.add(
     "pick-place", SimTaskSpec("pick-place-v3", "SawyerPickPlaceV3Policy", "pick up the puck and place it at the goal")
 )
 TASKS.add("door-open", SimTaskSpec("door-open-v3", "SawyerDoorOpenV3Policy", "open the door"))
-TASKS.add("dial-turn", SimTaskSpec("dial-turn-v3", "SawyerDialTurnV3Policy", "turn the dial", grasp_flag=False))
+DIAL_PUSH_OFFSET = np.array([0.05, 0.02, 0.09])
+"""Where dial-turn's expert puts the hand to push the dial round, from the dial's rim point (metres)."""
+
+
+def dial_turn_phase(state: np.ndarray) -> str:
+    """Dial-turn's phase as its expert's: turning once the hand is within 2 cm of the dial's push point across
+    and in height, where the expert starts to push; the approach before. Its grasp_success flag is always 1, and
+    near_object (1 cm of the push point) is true only in passing, as the pushing hand leads that point."""
+    hand, push = state[:3], state[4:7] + DIAL_PUSH_OFFSET
+    near = np.linalg.norm(hand[:2] - push[:2]) <= 0.02 and abs(hand[2] - push[2]) <= 0.02
+    return "carry or turn" if near else "approach"
+
+
+TASKS.add("dial-turn", SimTaskSpec("dial-turn-v3", "SawyerDialTurnV3Policy", "turn the dial", phase=dial_turn_phase))
 TASKS.add(
     "obstacle-push",
     SimTaskSpec(

@@ -10,8 +10,9 @@ read from Meta-World's flags:
 - carry or turn: holding or working it (grasp_success 1), the task not yet solved;
 - solved: the task is solved at this state (what follows is hold, release or undo).
 
-On a task whose grasp_success says nothing (dial-turn's is always 1; `SimTaskSpec.grasp_flag`), a state not
-near the object is in the approach and one near it is turning it; there is no grasp phase.
+A task whose flags do not say its phase reads it off its state instead (`SimTaskSpec.phase`): dial-turn,
+which holds nothing, is in the approach until the hand is where its expert starts to push the dial round, and
+turning it from there; it has no grasp phase.
 
 The first step of an episode, whose state comes from a reset that reports no flags, is "start"; tasks
 without those flags (the simulated Panda's knob) put every other step in one phase, "all". The evaluation's
@@ -34,17 +35,17 @@ StepAgreement = tuple[str, float | None, bool | None]
 """(phase, angle in degrees or None, gripper decisions equal or None)."""
 
 
-def phase_of(info: dict, solved: bool, grasp_flag: bool = True) -> str:
-    """The task's phase at a state with Meta-World's `info` flags; `grasp_flag`: whether its grasp_success
-    flag means anything."""
+def phase_of(info: dict, solved: bool, state_phase: str | None = None) -> str:
+    """The task's phase at a state with Meta-World's `info` flags; `state_phase`: the phase the task reads off
+    the state itself, where its flags do not say it (`SimTaskSpec.phase`)."""
     if solved:
         return "solved"
     if not info:
         return "start"
-    if "near_object" not in info or (grasp_flag and "grasp_success" not in info):
+    if state_phase is not None:
+        return state_phase
+    if "near_object" not in info or "grasp_success" not in info:
         return "all"
-    if not grasp_flag:
-        return "carry or turn" if info["near_object"] else "approach"
     if not info["near_object"] and not info["grasp_success"]:
         return "approach"
     return "carry or turn" if info["grasp_success"] else "grasp"

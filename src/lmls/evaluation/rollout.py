@@ -208,7 +208,8 @@ def run_episode(
             break
         phase = ""
         if execution.agreement or execution.true_dynamics:
-            phase = phase_of(step.info, bool(step.success), task.spec.grasp_flag)
+            own = task.spec.phase(step.state) if task.spec.phase is not None else None
+            phase = phase_of(step.info, bool(step.success), own)
         close = bool(expert[3] > 0) if execution.oracle_gripper else action.gripper_close
         if execution.gripper_steps and bool(close) != closed:  # a blocking grasp or release, hand held still
             step, simulated = task.actuate_gripper(bool(close), execution.gripper_steps)
