@@ -991,3 +991,40 @@ def test_the_submitit_launcher_without_its_extra_names_it(tmp_path: Path, monkey
     with pytest.raises(ConfigError, match=r"--launcher submitit needs submitit .*lmls\[cluster\]"):
         launch(config)
     assert not (tmp_path / "work").exists() and not (tmp_path / "results").exists()
+
+
+def test_the_checkpoint_option_evaluates_the_last_epoch_and_keeps_a_folder_to_one_rule(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """--checkpoint last evaluates the run's last epoch where best would evaluate checkpoints/best; a folder
+    made before the option holds best-epoch runs, and the report says when the last epoch was evaluated."""
+    from lmls.config_io import flat_config
+    from lmls.evaluation.stages import train_stage
+    from lmls.training.config import LMLSConfig
+
+    run = tmp_path / "run"
+    config = flat_config(LMLSConfig, dataset=tmp_path / "data", out=run, epochs=3)
+    for name, epoch in (("epoch-0003", 3), ("best", 1)):
+        (run / "checkpoints" / name).mkdir(parents=True)
+        saved = {"epoch": epoch, "method": "lmls", "gripper_constant": None}
+        (run / "checkpoints" / name / "config.json").write_text(json.dumps(saved))
+        (run / "checkpoints" / name / "model.safetensors").write_bytes(b"")
+    (run / "checkpoints" / "last").symlink_to("epoch-0003")
+    assert train_stage(config) == (run / "checkpoints" / "best", 3)  # finished: nothing is trained
+    assert train_stage(config, checkpoint="last") == (run / "checkpoints" / "last", 3)
+
+    asked = []
+    monkeypatch.setattr("lmls.evaluation.stages.train_stage", lambda c, checkpoint: asked.append(checkpoint) or (run, 0))
+    monkeypatch.setattr("lmls.evaluation.stages.collect_stage", lambda c: c.out)  # the trunk's data
+    monkeypatch.setattr("lmls.evaluation.stages.pretrain_stage", lambda c: None)
+    for rule in ("best", "last"):
+        bench_config = BenchConfig("table1", out=tmp_path / "results", work=tmp_path / "work", checkpoint=rule)
+        cell_stages.train(resolve(bench_config), Cell("lmls", "push", 100, "pretrain", 0), tmp_path / "data")
+    assert asked == ["best", "last"]
+    with pytest.raises(ConfigError, match="checkpoint must be best or last"):
+        BenchConfig("smoke", checkpoint="first")
+    plain = resolve(BenchConfig("smoke", work=tmp_path / "work"))
+    out = _folder_before(tmp_path / "old", plain, "checkpoint")
+    _check_folder(out, plain)  # a folder that predates the option evaluated each run's best epoch
+    with pytest.raises(ConfigError, match=r"checkpoint='best' \(now 'last'\)"):
+        _check_folder(out, resolve(BenchConfig("smoke", work=tmp_path / "work", checkpoint="last")))

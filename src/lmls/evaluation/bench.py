@@ -152,6 +152,10 @@ class BenchConfig:
     """Controller steps in a row G must decide the other gripper state before every method's controller changes
     to it (`lmls eval --gripper-patience`; 1: at once, the paper's). Runs whose demonstrations held the gripper
     in one state hold it regardless."""
+    checkpoint: Literal["best", "last"] = "best"
+    """The checkpoint of every method's run that is evaluated: best, the epoch with the lowest validation loss
+    (LMLS's InfoNCE distance loss, each baseline's own loss), or last, the final epoch. The paper does not say
+    which it evaluates."""
     tasks: tuple[str, ...] = ()
     """Run only the suite's cells on these tasks (default: all); finished cells of the folder are kept."""
     methods: tuple[str, ...] = ()
@@ -187,6 +191,8 @@ class BenchConfig:
         check_demonstrations(self.approach_offset, self.demonstrators)
         if self.stop_rule not in STOP_RULES:
             raise ConfigError(f"stop_rule must be one of {', '.join(STOP_RULES)}, got {self.stop_rule!r}")
+        if self.checkpoint not in ("best", "last"):
+            raise ConfigError(f"checkpoint must be best or last, got {self.checkpoint!r}")
         if self.gripper_patience < 1:
             raise ConfigError(f"gripper_patience must be >= 1 steps, got {self.gripper_patience}")
         if self.representation not in ("pretrain", "random", "file"):

@@ -172,7 +172,13 @@ def check_folder(out: Path, identity: dict[str, Any], write: bool = True) -> Non
         write_text(saved_file, json.dumps(identity, indent=2) + "\n")
 
 
-ADDED_OPTIONS = {"stop_rule": "none", "approach_offset": 0.0, "demonstrators": "expert", "gripper_patience": 1}
+ADDED_OPTIONS = {
+    "stop_rule": "none",
+    "approach_offset": 0.0,
+    "demonstrators": "expert",
+    "gripper_patience": 1,
+    "checkpoint": "best",
+}
 """Options added within this protocol version -> the value every run before them had (a folder that predates
 one holds runs made with that value)."""
 

@@ -421,6 +421,7 @@ def write_report(out: Path, record: dict) -> Path:
             if config.get("gripper_patience", 1) != 1
             else ""
         )
+        + ("; every run evaluated at its last epoch" if config.get("checkpoint", "best") == "last" else "")
         + f"; each group's training seeds (the seeds column) "
         f"x {config['episodes']} evaluation episodes on the {config.get('split', 'val')} starts with "
         f"{config.get('goal', 'replica')} goal images (the same for every method), max {config['max_steps']} steps"

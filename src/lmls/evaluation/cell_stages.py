@@ -127,7 +127,7 @@ def train(bench: Bench, cell: Cell, dataset: Path) -> tuple[Path, int]:
     preset = apply_preset(entry.config(run=RunConfig(dataset=dataset)), "cpu")
     run = {f"run.{k}": v for k, v in identity.items()} | {"run.out": out, "run.progress": config.progress}
     run |= {"run.encoder": encoder, "run.augment": augment}
-    return train_stage(set_fields(preset, {**entry.overrides, **sizes, **run}))
+    return train_stage(set_fields(preset, {**entry.overrides, **sizes, **run}), checkpoint=config.checkpoint)
 
 
 HELD_OUT_FOLDS = 2

@@ -24,7 +24,7 @@ import logging
 import shutil
 from contextlib import AbstractContextManager
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
 from lmls.config_io import config_to_dict, differing_settings
 from lmls.file_lock import locked
@@ -85,12 +85,12 @@ def pretrain_stage(config: PretrainConfig) -> Path:
     return trunk
 
 
-def train_stage(config: Any) -> tuple[Path, int]:
+def train_stage(config: Any, checkpoint: Literal["best", "last"] = "best") -> tuple[Path, int]:
     """Trains (or resumes, or reuses) the run `config` describes.
 
-    Returns the checkpoint to evaluate (checkpoints/best where the run keeps one, else checkpoints/last) and the
-    epoch the run had reached before this call: 0 for a fresh run, an earlier invocation's last epoch for a
-    resumed or finished one."""
+    Returns the checkpoint to evaluate and the epoch the run had reached before this call: 0 for a fresh run, an
+    earlier invocation's last epoch for a resumed or finished one. The checkpoint is checkpoints/best where
+    `checkpoint` is best and the run keeps one, else the run's last epoch's folder."""
     from lmls.models.checkpoint import last_checkpoint
 
     out = config.run.folder(config.method)
@@ -108,7 +108,7 @@ def train_stage(config: Any) -> tuple[Path, int]:
         if reached < epochs:
             METHODS.get(config.method).train(config)
     best = out / "checkpoints" / "best"
-    return (best if (best / "config.json").is_file() else last_checkpoint(out)), reached
+    return (best if checkpoint == "best" and (best / "config.json").is_file() else last_checkpoint(out)), reached
 
 
 def _predates_gripper_rule(saved: dict, run: Any) -> bool:
