@@ -1013,8 +1013,13 @@ def test_the_checkpoint_option_evaluates_the_last_epoch_and_keeps_a_folder_to_on
     assert train_stage(config) == (run / "checkpoints" / "best", 3)  # finished: nothing is trained
     assert train_stage(config, checkpoint="last") == (run / "checkpoints" / "last", 3)
 
-    asked = []
-    monkeypatch.setattr("lmls.evaluation.stages.train_stage", lambda c, checkpoint: asked.append(checkpoint) or (run, 0))
+    asked: list[str] = []
+
+    def train_stage_spy(config: object, checkpoint: str) -> tuple[Path, int]:
+        asked.append(checkpoint)
+        return run, 0
+
+    monkeypatch.setattr("lmls.evaluation.stages.train_stage", train_stage_spy)
     monkeypatch.setattr("lmls.evaluation.stages.collect_stage", lambda c: c.out)  # the trunk's data
     monkeypatch.setattr("lmls.evaluation.stages.pretrain_stage", lambda c: None)
     for rule in ("best", "last"):
