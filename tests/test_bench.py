@@ -567,6 +567,10 @@ def test_tables_follow_the_papers_layout(tmp_path: Path) -> None:
     mixed = base | {"config": base["config"] | {"demonstrators": "mixed"}}
     write_report(tmp_path, {**mixed, "suite": "table1", "aggregates": [row("lmls", "push", 9)]})
     assert "own demonstrations by human-like demonstrators" in (tmp_path / "tables.md").read_text()
+    assert "last epoch" not in tables
+    last = base | {"config": base["config"] | {"checkpoint": "last"}}
+    write_report(tmp_path, {**last, "suite": "table1", "aggregates": [row("lmls", "push", 9)]})
+    assert "every run evaluated at its last epoch" in (tmp_path / "tables.md").read_text()
     seeded = row("lmls", "pick-place", 9) | {"seeds": [0, 1], "per_seed": [4, 5], "episodes": 40}
     aggregates = [row("lmls", "push", 9), row("bc", "push", 4), seeded, row("iql", "pick-place", 2)]
     write_report(tmp_path, {**base, "suite": "table1", "aggregates": aggregates})
@@ -997,7 +1001,7 @@ def test_the_checkpoint_option_evaluates_the_last_epoch_and_keeps_a_folder_to_on
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """--checkpoint last evaluates the run's last epoch where best would evaluate checkpoints/best; a folder
-    made before the option holds best-epoch runs, and the report says when the last epoch was evaluated."""
+    made before the option holds best-epoch runs (the report's line: test_tables_follow_the_papers_layout)."""
     from lmls.config_io import flat_config
     from lmls.evaluation.stages import train_stage
     from lmls.training.config import LMLSConfig

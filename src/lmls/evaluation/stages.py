@@ -90,7 +90,7 @@ def train_stage(config: Any, checkpoint: Literal["best", "last"] = "best") -> tu
 
     Returns the checkpoint to evaluate and the epoch the run had reached before this call: 0 for a fresh run, an
     earlier invocation's last epoch for a resumed or finished one. The checkpoint is checkpoints/best where
-    `checkpoint` is best and the run keeps one, else the run's last epoch's folder."""
+    `checkpoint` is best and the run keeps one, else checkpoints/last (the newest epoch)."""
     from lmls.models.checkpoint import last_checkpoint
 
     out = config.run.folder(config.method)
